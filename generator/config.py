@@ -8,20 +8,36 @@ with the same config hash (so resuming can never mix two configs).
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import typed_config
+
 PRESET_DIR = Path(__file__).parent / "configs"
 
 
-class ConfigError(ValueError):
+class ConfigError(typed_config.ConfigError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
+
+
+# The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, ``physics`` is
+# a free-form dict merged one level deep, relative paths are relative to the working directory, no hint or comment.
+_LOADER = typed_config.ConfigLoader(
+    PRESET_DIR,
+    ConfigError,
+    override_form="key.sub=value",
+    unknown_where=" in {prefix}",
+    close_match_hint=False,
+    comment_key=None,
+    resolve_paths=False,
+    shallow_merge_keys=frozenset({"physics"}),
+    overlay_defaults=True,
+)
+# The shared machinery under this module's names.
+_pos, _range, _choice = _LOADER.check_positive, _LOADER.check_range, _LOADER.check_choice
+_plain, _coerce, _build, _deep_merge = typed_config.plain, _LOADER.coerce, _LOADER.build, _LOADER.merge
+_load_layer, preset_names, parse_override = _LOADER.load_layer, _LOADER.preset_names, _LOADER.parse_override
 
 
 @dataclass
@@ -96,7 +112,7 @@ class AssetConfig:
 
 
 @dataclass
-class GeneratorConfig:
+class GeneratorConfig(typed_config.ConfigRoot):
     seed: int = 0
     camera: CameraConfig = field(default_factory=CameraConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -105,13 +121,6 @@ class GeneratorConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     assets: AssetConfig = field(default_factory=AssetConfig)
     physics: dict[str, Any] = field(default_factory=dict)  # overrides of generator.physics.PhysicsConfig
-
-    def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
-
-    def hash(self) -> str:
-        """SHA-256 of the canonical JSON of everything that determines the data."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
 
     def validate(self) -> GeneratorConfig:
         c, s = self.camera, self.scene
@@ -144,173 +153,9 @@ class GeneratorConfig:
         return self
 
 
-def _pos(name: str, v: float) -> None:
-    if not v > 0:
-        raise ConfigError(f"{name} must be > 0, got {v!r}")
-
-
-def _range(name: str, r: tuple[float, float], lo: float | None = None, hi: float | None = None) -> None:
-    a, b = r
-    if a > b:
-        raise ConfigError(f"{name} is a [min, max] range but min > max: {list(r)}")
-    if lo is not None and a < lo:
-        raise ConfigError(f"{name} must be >= {lo}, got {list(r)}")
-    if hi is not None and b > hi:
-        raise ConfigError(f"{name} must be <= {hi}, got {list(r)}")
-
-
-def _choice(name: str, v: str, options: tuple[str, ...]) -> None:
-    if v not in options:
-        raise ConfigError(f"{name} must be one of {list(options)}, got {v!r}")
-
-
-def _plain(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
-
-
-# ------------------------------------------------------------------------------------------------ construction
-def _coerce(tp: Any, value: Any, key: str) -> Any:
-    """Check/convert a JSON value against a type annotation, raising ConfigError naming ``key``."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(a, value, key)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
-    if origin is tuple:
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise ConfigError(f"{key} must be a list of {len(args)} values, got {value!r}")
-        return tuple(_coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key} must be an object, got {value!r}")
-        return dict(value)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, key)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key} must be a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}")
-        return value
-    if tp is Any:
-        return value
-    raise ConfigError(f"{key}: unsupported type {tp}")
-
-
-def _build(cls: type, data: Any, prefix: str = "") -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'} must be an object, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        where = f" in {prefix}" if prefix else ""
-        raise ConfigError(f"unknown config key(s){where}: {unknown} (known: {sorted(names)})")
-    base = cls()
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        key = f"{prefix}.{f.name}" if prefix else f.name
-        if f.name in data:
-            cur = getattr(base, f.name)
-            if dataclasses.is_dataclass(cur) and isinstance(data[f.name], dict):
-                merged = {**dataclasses.asdict(cur), **data[f.name]}
-                kwargs[f.name] = _build(type(cur), merged, key)
-            else:
-                kwargs[f.name] = _coerce(hints[f.name], data[f.name], key)
-    return dataclasses.replace(base, **kwargs)
-
-
-def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    out = dict(a)
-    for k, v in b.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "physics":
-            out[k] = _deep_merge(out[k], v)
-        elif isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = {**out[k], **v}
-        else:
-            out[k] = v
-    return out
-
-
-def preset_names() -> list[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
-
-
-def _load_layer(name_or_file: str, seen: tuple[str, ...] = ()) -> dict[str, Any]:
-    p = Path(name_or_file)
-    if p.suffix == ".json" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"config file {p} does not exist")
-        src = p
-    else:
-        src = PRESET_DIR / f"{name_or_file}.json"
-        if not src.is_file():
-            raise ConfigError(
-                f"unknown config preset {name_or_file!r} (presets: {preset_names()}; or give a .json file)"
-            )
-    if str(src) in seen:
-        raise ConfigError(f"config {src}: circular 'base' chain {list(seen)}")
-    try:
-        data = json.loads(src.read_text())
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"config {src}: not valid JSON: {e}") from e
-    if not isinstance(data, dict):
-        raise ConfigError(f"config {src}: top level must be an object")
-    base = data.pop("base", None)
-    if base is not None:
-        if not isinstance(base, str):
-            raise ConfigError(f"config {src}: 'base' must be a preset name or file")
-        data = _deep_merge(_load_layer(base, (*seen, str(src))), data)
-    return data
-
-
-def parse_override(s: str) -> dict[str, Any]:
-    """``"camera.width=128"`` -> ``{"camera": {"width": 128}}`` (the value is parsed as JSON, else a string)."""
-    if "=" not in s:
-        raise ConfigError(f"override {s!r} must look like key.sub=value")
-    key, raw = s.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except ValueError:
-        value = raw
-    out: dict[str, Any] = {}
-    cur = out
-    parts = key.strip().split(".")
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = value
-    return out
-
-
 def load_config(name_or_file: str = "default", overrides: list[str] | None = None) -> GeneratorConfig:
     """Resolve a preset name or JSON file (with ``base`` chains) plus ``key=value`` overrides; validate."""
-    data = _load_layer(name_or_file)
-    for o in overrides or []:
-        data = _deep_merge(data, parse_override(o))
-    return _build(GeneratorConfig, data).validate()
+    return config_from_dict(_LOADER.resolve(name_or_file, overrides))
 
 
 def config_from_dict(d: dict[str, Any]) -> GeneratorConfig:

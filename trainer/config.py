@@ -18,14 +18,12 @@ The resolved config (``TrainerConfig.to_dict()``) is what every output saves bes
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import hashlib
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from generator import typed_config
 
 __all__ = [
     "PRESET_DIR",
@@ -46,8 +44,16 @@ __all__ = [
 PRESET_DIR = Path(__file__).parent / "configs"
 
 
-class ConfigError(ValueError):
+class ConfigError(typed_config.ConfigError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
+
+
+# ``generator.typed_config`` with its default rules: close-match hints, a "comment" key, relative bases per file.
+_LOADER = typed_config.ConfigLoader(PRESET_DIR, ConfigError, preset_label="trainer config")
+# The shared machinery under this module's names.
+_pos, _prob, _choice = _LOADER.check_positive, _LOADER.check_probability, _LOADER.check_choice
+_plain, _coerce, _build, _deep_merge = typed_config.plain, _LOADER.coerce, _LOADER.build, _LOADER.merge
+_load_layer, preset_names, parse_override = _LOADER.load_layer, _LOADER.preset_names, _LOADER.parse_override
 
 
 # --------------------------------------------------------------------------------------------------- sections
@@ -254,7 +260,7 @@ class TrainConfig:
 
 
 @dataclass
-class TrainerConfig:
+class TrainerConfig(typed_config.ConfigRoot):
     """All sections. Add a stage by adding a dataclass field here (see the module docstring)."""
 
     name: str = "default"
@@ -272,164 +278,6 @@ class TrainerConfig:
                 v.validate()
         return self
 
-    def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
-
-    def hash(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
-
-
-# ------------------------------------------------------------------------------------------------- validators
-def _pos(name: str, v: float) -> None:
-    if not v > 0:
-        raise ConfigError(f"{name} must be > 0, got {v!r}")
-
-
-def _prob(name: str, v: float) -> None:
-    if not 0.0 <= v <= 1.0:
-        raise ConfigError(f"{name} must be in [0, 1], got {v!r}")
-
-
-def _choice(name: str, v: str, options: tuple[str, ...]) -> None:
-    if v not in options:
-        raise ConfigError(f"{name} must be one of {list(options)}, got {v!r}")
-
-
-def _plain(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
-
-
-# ---------------------------------------------------------------------------------------------- construction
-def _coerce(tp: Any, value: Any, key: str) -> Any:
-    """Check/convert a JSON value against a type annotation, raising ``ConfigError`` naming ``key``."""
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(a, value, key)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
-    if origin is list:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key} must be a list, got {value!r}")
-        return [_coerce(args[0], v, f"{key}[{i}]") for i, v in enumerate(value)] if args else list(value)
-    if origin is tuple:
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise ConfigError(f"{key} must be a list of {len(args)} values, got {value!r}")
-        return tuple(_coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, key)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key} must be a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}")
-        return value
-    if tp is Any:
-        return value
-    raise ConfigError(f"{key}: unsupported type {tp}")
-
-
-def _build(cls: type, data: Any, prefix: str = "") -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'} must be an object, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        where = f" in section {prefix!r}" if prefix else ""
-        hint = ""
-        close = difflib.get_close_matches(unknown[0], names, n=1)
-        if close:
-            hint = f"; did you mean {(prefix + '.' if prefix else '') + close[0]!r}?"
-        raise ConfigError(f"unknown config key(s){where}: {unknown} (known: {sorted(names)}){hint}")
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        key = f"{prefix}.{f.name}" if prefix else f.name
-        kwargs[f.name] = _coerce(hints[f.name], data[f.name], key)
-    return cls(**kwargs)
-
-
-def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def preset_names() -> list[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
-
-
-def _load_layer(name_or_file: str | Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
-    p = Path(name_or_file)
-    if p.suffix == ".json" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"config file {p} does not exist")
-        src = p
-    else:
-        src = PRESET_DIR / f"{name_or_file}.json"
-        if not src.is_file():
-            raise ConfigError(f"unknown trainer config preset {str(name_or_file)!r} (presets: {preset_names()}; "
-                              "or give a .json file)")
-    if str(src.resolve()) in seen:
-        raise ConfigError(f"config {src}: circular 'base' chain {list(seen)}")
-    try:
-        data = json.loads(src.read_text())
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"config {src}: not valid JSON: {e}") from e
-    if not isinstance(data, dict):
-        raise ConfigError(f"config {src}: top level must be an object")
-    data.pop("comment", None)  # presets may explain themselves in a top-level "comment"
-    base = data.pop("base", None)
-    if base is not None:
-        if not isinstance(base, str):
-            raise ConfigError(f"config {src}: 'base' must be a preset name or file")
-        if base.endswith(".json") and not Path(base).is_absolute():
-            base = str(src.parent / base)
-        data = _deep_merge(_load_layer(base, (*seen, str(src.resolve()))), data)
-    return data
-
-
-def parse_override(s: str) -> dict[str, Any]:
-    """``"data.crop_size=64"`` -> ``{"data": {"crop_size": 64}}`` (the value is parsed as JSON, else a string)."""
-    if "=" not in s:
-        raise ConfigError(f"override {s!r} must look like section.key=value")
-    key, raw = s.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except ValueError:
-        value = raw
-    out: dict[str, Any] = {}
-    cur = out
-    parts = key.strip().split(".")
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = value
-    return out
-
 
 def load_config(
     name_or_file: str | Path = "default",
@@ -441,13 +289,7 @@ def load_config(
         name_or_file: a preset name (``tiny``, ``default``, ``paper``) or a path to a JSON file.
         overrides: ``["data.crop_size=64", ...]`` strings or a nested dict merged on top.
     """
-    data = _load_layer(name_or_file)
-    if isinstance(overrides, dict):
-        data = _deep_merge(data, overrides)
-    else:
-        for o in overrides or []:
-            data = _deep_merge(data, parse_override(o))
-    return config_from_dict(data)
+    return config_from_dict(_LOADER.resolve(name_or_file, overrides))
 
 
 def config_from_dict(d: dict[str, Any]) -> TrainerConfig:
