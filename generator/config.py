@@ -22,14 +22,14 @@ class ConfigError(typed_config.ConfigError):
 
 
 # The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, ``physics`` is
-# a free-form dict merged one level deep, relative paths are relative to the working directory, no hint or comment.
+# a free-form dict merged one level deep, relative paths are relative to the working directory, no close-match hint;
+# a top-level "comment" explains a preset and is dropped.
 _LOADER = typed_config.ConfigLoader(
     PRESET_DIR,
     ConfigError,
     override_form="key.sub=value",
     unknown_where=" in {prefix}",
     close_match_hint=False,
-    comment_key=None,
     resolve_paths=False,
     shallow_merge_keys=frozenset({"physics"}),
     overlay_defaults=True,

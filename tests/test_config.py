@@ -14,6 +14,15 @@ def test_presets_load_and_hash_stable():
         assert cfg.hash() == load_config(name).hash()
     assert load_config("tiny").hash() != load_config("default").hash()
     assert load_config("fake").render.renderer == "fake" and load_config("fake").camera.width == 64  # base chain
+    small = load_config("small")  # the CPU training demo: tiny's physics and assets, larger frames, 60 objects
+    assert (small.camera.width, small.assets.max_objects, small.render.samples) == (128, 60, 8)
+    assert small.assets.collision == load_config("tiny").assets.collision  # base chain; its "comment" is dropped
+
+
+def test_comment_is_dropped_and_not_hashed(tmp_path):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"base": "tiny", "comment": "why this file exists"}))
+    assert load_config(str(f)).hash() == load_config("tiny").hash()
 
 
 def test_file_with_base_and_overrides(tmp_path):
