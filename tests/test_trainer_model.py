@@ -27,6 +27,7 @@ from trainer.matching import (  # noqa: E402
     predict_matches,
 )
 from trainer.model import (  # noqa: E402
+    ambiguous_unmatched,
     batch_match_counts,
     build_model,
     count_parameters,
@@ -298,6 +299,41 @@ def test_balanced_loss_weights_matched_and_dustbin_terms(cfg, episodes):
     pos = -rows[vs & (s2q >= 0)].mean()
     neg = -torch.cat([rows[vs & (s2q < 0)], lp[..., N, :N][vq & (q2s < 0)]]).mean()
     torch.testing.assert_close(matching_loss(out, batch, 0.75)[0], 0.75 * pos + 0.25 * neg)
+
+
+def test_unmatched_margin_leaves_the_ignore_band_out_of_the_loss(cfg, episodes):
+    """SuperGlue's ignore band, checked against a KD-tree: unmatched points near the other view are no dustbin term."""
+    from scipy.spatial import cKDTree
+
+    from trainer.correspondence import assignment_nll
+
+    batch = collate(episodes[:2])
+    with torch.no_grad():
+        out = _model(cfg)(batch)
+    s2q, q2s = batch.match_s2q, batch.match_q2s
+    B, k, N = s2q.shape
+    none_s, none_q = ambiguous_unmatched(batch, s2q, q2s, N, 1.0)
+    assert not none_s.any() and not none_q.any()
+    torch.testing.assert_close(matching_loss(out, batch, 0.0, 1.0)[0], matching_loss(out, batch)[0])
+    margin = 2.0
+    amb_s, amb_q = ambiguous_unmatched(batch, s2q, q2s, N, margin)
+    qo = query_points_object_frame(batch).numpy()
+    on_q = (batch.query_valid & batch.query_on_obj).numpy()
+    for b in range(B):
+        r = margin * float(batch.corr_threshold_m[b])
+        for v in range(k):
+            sp, vs = batch.support_points[b, v].numpy(), batch.support_valid[b, v].numpy()
+            d_s = cKDTree(qo[b][on_q[b]]).query(sp)[0]  # nearest on-object query point
+            d_q = cKDTree(sp[vs]).query(qo[b])[0]  # nearest valid support point
+            far_s, far_q = np.abs(d_s - r) > 1e-6, np.abs(d_q - r) > 1e-6  # float32 vs float64: skip the rim
+            np.testing.assert_array_equal(amb_s[b, v].numpy()[far_s], ((s2q[b, v].numpy() < 0) & (d_s <= r))[far_s])
+            np.testing.assert_array_equal(amb_q[b, v].numpy()[far_q],
+                                          ((q2s[b, v].numpy() < 0) & on_q[b] & (d_q <= r))[far_q])
+    assert amb_s.any() and amb_q.any(), "the episodes should have points in the band"
+    assert not (amb_s & (s2q >= 0)).any() and not (amb_q & (q2s >= 0)).any()  # matches are never ignored
+    vq = batch.query_valid[:, None].expand(B, k, N)
+    want = assignment_nll(out.log_assign, s2q, q2s, batch.support_valid & ~amb_s, vq & ~amb_q).mean()
+    torch.testing.assert_close(matching_loss(out, batch, 0.0, margin)[0], want)
 
 
 def test_match_points_subset_model(cfg, episodes):

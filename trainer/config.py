@@ -148,7 +148,9 @@ class ModelConfig:
     ``match_threshold``: probability threshold of ``trainer.matching.predict_matches``.
     ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
     assignments); w in (0, 1) = ``w * mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the
-    (often few) matched pairs up (``trainer.model.matching_loss``).
+    (often few) matched pairs up (``trainer.model.matching_loss``). ``unmatched_margin``: points without a
+    ground-truth partner but within this many correspondence radii of the other view's points are left out of the
+    loss (SuperGlue's ignore band between its matched and unmatched thresholds; 1 = none left out).
     """
 
     cnn_widths: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
@@ -169,6 +171,7 @@ class ModelConfig:
     match_points: int = 0
     match_threshold: float = 0.2
     match_loss_balance: float = 0.0
+    unmatched_margin: float = 1.0
 
     def validate(self) -> None:
         if not self.cnn_widths or len(self.cnn_widths) != len(self.point_widths):
@@ -198,6 +201,8 @@ class ModelConfig:
         _prob("model.match_threshold", self.match_threshold)
         if not 0.0 <= self.match_loss_balance < 1.0:
             raise ConfigError(f"model.match_loss_balance must be in [0, 1), got {self.match_loss_balance}")
+        if not self.unmatched_margin >= 1.0:
+            raise ConfigError(f"model.unmatched_margin must be >= 1 (1 = no ignore band), got {self.unmatched_margin}")
 
 
 @dataclass

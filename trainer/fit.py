@@ -305,7 +305,7 @@ def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist,
         batch = batch.to(d.device)
         with torch.autocast(d.device.type, dtype=dtype, enabled=dtype is not None):
             out = model(batch)
-            loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance)
+            loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
         counts = counts + batch_match_counts(out, batch, gt, cfg.model.match_threshold)
         mnn = mnn + batch_match_counts(out, batch, gt, 0.0)  # every mutual argmax, no probability threshold
         loss_sum += float(loss) * len(batch.obj_id)
@@ -420,7 +420,7 @@ def fit(opts: FitOptions) -> FitResult:
                 g["lr"] = lr
             with torch.autocast(d.device.type, dtype=dtype, enabled=dtype is not None):
                 out = model(batch)
-                loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance)
+                loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
             scaler.scale(loss).backward()
             if cfg.optim.grad_clip > 0:
                 scaler.unscale_(optimizer)

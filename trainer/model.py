@@ -212,21 +212,52 @@ def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
     return mutual_nearest_matches_torch(batch.support_points[:, :, :M], q_obj, thr, batch.support_valid[:, :, :M], vq)
 
 
-def matching_loss(out: MatchOutput, batch, balance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, margin: float
+                        ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Unmatched points too close to the other view to call unmatched: (B, k, M) bool for support and query.
+
+    A support point without a ground-truth partner whose nearest on-object query point is within ``margin`` times
+    the correspondence radius (and such a query point, towards the nearest valid support point) is neither a match
+    nor clearly a dustbin point: with sparse point samples its partner is often just one sample away. SuperGlue
+    (Sarlin et al. 2020, §5) leaves these out of the loss (matched below 3 px, unmatched above 5 px); so does
+    ``matching_loss`` with ``margin > 1``. ``margin <= 1``: none are ambiguous.
+    """
+    B, k = s2q.shape[:2]
+    if margin <= 1.0:
+        none = torch.zeros_like(s2q, dtype=torch.bool)
+        return none, torch.zeros_like(q2s, dtype=torch.bool)
+    sp = batch.support_points[:, :, :M].float()  # (B, k, M, 3) object frame
+    qp = query_points_object_frame(batch)[:, :M].float()  # (B, M, 3) object frame under the ground-truth pose
+    on_q = (batch.query_valid & batch.query_on_obj)[:, :M]  # (B, M)
+    vs = batch.support_valid[:, :, :M]  # (B, k, M)
+    d = torch.cdist(sp.reshape(B, k * M, 3), qp).view(B, k, M, M)  # (B, k, M_s, M_q)
+    inf = torch.finfo(d.dtype).max
+    d_s = d.masked_fill(~on_q[:, None, None, :], inf).amin(-1)  # (B, k, M) nearest on-object query point
+    d_q = d.masked_fill(~vs[..., None], inf).amin(-2)  # (B, k, M) nearest valid support point of each query point
+    r = margin * batch.corr_threshold_m.float()[:, None, None]
+    return (s2q < 0) & (d_s <= r), (q2s < 0) & on_q[:, None] & (d_q <= r)
+
+
+def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margin: float = 1.0
+                  ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """NLL of the ground-truth assignment over all (query, view) pairs (SuperGlue eq. 10, FS6D §3.3.4).
 
     Args:
         balance: 0 = ``assignment_nll`` (one mean over matched pairs, unmatched support points and unmatched query
             points, per pair), averaged over pairs; w in (0, 1) = ``w * matched + (1 - w) * unmatched``, each a mean
             over its own terms (``model.match_loss_balance``).
+        unmatched_margin: unmatched points within this many correspondence radii of the other view are left out of
+            the loss (``ambiguous_unmatched``; ``model.unmatched_margin``; 1 = every unmatched point is a dustbin
+            term).
 
     Returns:
         ``(loss, gt_s2q)``: the scalar loss and the (B, k, M) ground truth it used.
     """
     s2q, q2s = ground_truth_matches(batch, out.match_points)
     B, k = s2q.shape[:2]
-    vs = out.support_valid  # (B, k, M)
-    vq = out.query_valid[:, None].expand(B, k, -1)  # (B, k, M)
+    amb_s, amb_q = ambiguous_unmatched(batch, s2q, q2s, out.match_points, unmatched_margin)
+    vs = out.support_valid & ~amb_s  # (B, k, M)
+    vq = out.query_valid[:, None].expand(B, k, -1) & ~amb_q  # (B, k, M)
     if not balance:
         return assignment_nll(out.log_assign, s2q, q2s, vs, vq).mean(), s2q  # (B, k) -> ()
     pos = vs & (s2q >= 0)
