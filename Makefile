@@ -8,7 +8,7 @@ OUT     ?= data/shapenet6d
 CONFIG  ?= default
 WORKERS ?= 1
 
-.PHONY: setup test test-fast lint render bench bench-render bench-data bench-pose bench-train setup-bench clean
+.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-pose bench-train setup-bench clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,15 @@ lint: $(STAMP)
 
 render: $(STAMP)
 	$(BIN)/python -m generator render --out $(OUT) --shards $(SHARDS) --config $(CONFIG) --workers $(WORKERS)
+
+# The CPU training demo (README): render the `small` preset (~5 min on 2 cores), train the `small` trainer preset
+# (~15 min), evaluate on the held-out objects (~5 min). DEMO=dir picks the dataset folder.
+DEMO    ?= data/small
+demo: $(STAMP)
+	$(BIN)/python -m generator render --out $(DEMO) --shards 40 --config small --workers $(WORKERS)
+	$(BIN)/python -m trainer fit --data $(DEMO) --out runs/small --config small
+	$(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt --out evals/small --max-queries 10 \
+	  --set model.match_threshold=0.0
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
 bench: bench-render bench-data bench-pose bench-train

@@ -15,6 +15,9 @@ def test_presets_load_and_differ():
     assert (default.data.crop_size, default.data.num_points, default.data.k_support) == (128, 1024, 16)
     assert (paper.data.crop_size, paper.data.num_points, paper.data.k_support) == (255, 12800, 16)
     assert tiny.name == "tiny" and tiny.data.bbox_enlarge == default.data.bbox_enlarge  # inherited from base
+    small = load_config("small")  # the CPU demo: tiny's network, the radius and loss of a run that learns
+    assert (small.name, small.model.feat_dim, small.data.corr_threshold, small.model.unmatched_margin) == (
+        "small", tiny.model.feat_dim, 0.12, 1.5)
     # The JSON presets spell out every data key of the defaults they document.
     assert load_config("default").data == DataConfig()
 

@@ -55,8 +55,10 @@ def _run_fit(args: argparse.Namespace) -> int:
     if not res.is_main:
         return 0
     v = res.val or {}
-    print(f"done: step {res.step}, val precision {v.get('precision', float('nan')):.3f} recall "
-          f"{v.get('recall', float('nan')):.3f}, best {res.best_metric}, run {res.run_dir}")
+    nan = float("nan")
+    print(f"done: step {res.step}, val precision {v.get('precision', nan):.3f} recall {v.get('recall', nan):.3f} "
+          f"(mutual-NN precision {v.get('precision_mnn', nan):.3f} recall {v.get('recall_mnn', nan):.3f}), "
+          f"best.pt: train.best_metric {res.best_metric}, run {res.run_dir}")
     return 0
 
 
