@@ -202,3 +202,18 @@ def test_python_m_trainer_fit_subprocess(root, tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert "done: step 1" in p.stdout
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "config.json").is_file()
+
+
+def test_torchrun_two_cpu_ranks(root, tmp_path):
+    """``torchrun --nproc_per_node 2`` on the CPU (gloo): both ranks train, rank 0 writes the run folder."""
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "trainer", "fit", "--data", str(root), "--out", str(run), "--config", "tiny", "--steps", "2",
+           "--no-progress", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "device cpu x2" in p.stdout + p.stderr and p.stdout.count("done: step 2") == 1  # rank 0 reports
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["step"] == 2 and ckpt["world_size"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
