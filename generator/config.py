@@ -36,8 +36,8 @@ _LOADER = typed_config.ConfigLoader(
 )
 # The shared machinery under this module's names.
 _pos, _range, _choice = _LOADER.check_positive, _LOADER.check_range, _LOADER.check_choice
-_plain, _coerce, _build, _deep_merge = typed_config.plain, _LOADER.coerce, _LOADER.build, _LOADER.merge
-_load_layer, preset_names, parse_override = _LOADER.load_layer, _LOADER.preset_names, _LOADER.parse_override
+_build, _deep_merge = _LOADER.build, _LOADER.merge
+preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
 
 
 @dataclass

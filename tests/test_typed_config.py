@@ -14,7 +14,7 @@ from generator.typed_config import ConfigLoader
 
 
 class MyError(typed_config.ConfigError):
-    pass
+    """A module's own error class, as each config module defines one."""
 
 
 @dataclass
