@@ -109,6 +109,8 @@ class AssetConfig:
     max_diameter_m: float = 0.30
     collision: str = "vhacd"  # vhacd (convex decomposition, cached) | hull (one convex hull: fast, coarser)
     max_faces: int = 100_000  # larger meshes are decimated
+    prepare_timeout_s: float = 120.0  # one mesh's preparation deadline: past it the mesh is rejected as 'timeout'
+    vhacd_timeout_s: float = 60.0  # one V-HACD run's deadline: past it the collision shape is the convex hull
 
 
 @dataclass
@@ -147,6 +149,8 @@ class GeneratorConfig(typed_config.ConfigRoot):
         _pos("assets.max_objects", self.assets.max_objects)
         _choice("assets.collision", self.assets.collision, ("vhacd", "hull"))
         _pos("assets.max_faces", self.assets.max_faces)
+        _pos("assets.prepare_timeout_s", self.assets.prepare_timeout_s)
+        _pos("assets.vhacd_timeout_s", self.assets.vhacd_timeout_s)
         _range("assets diameter", (self.assets.min_diameter_m, self.assets.max_diameter_m), lo=1e-3)
         if s.objects_per_scene[1] > self.assets.max_objects and self.assets.meshes != "default":
             pass  # objects may repeat within a scene; fine

@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import socket
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -59,11 +60,30 @@ class DatasetContext:
 
 
 # ---------------------------------------------------------------------------------------------------- dataset
+#: How long a worker waits for another process holding a dataset's creation lock (which prepares the object
+#: library: bounded, since every mesh has a deadline) before it gives up with an error.
+DATASET_LOCK_TIMEOUT_S = 3 * 3600.0
+
+
 @contextmanager
-def _locked(path: Path):
+def _locked(path: Path, timeout_s: float = DATASET_LOCK_TIMEOUT_S):
+    """Hold an exclusive ``flock`` on ``path``; wait at most ``timeout_s`` for it (the kernel releases the lock of
+    a process that dies, so a dead holder never blocks). Raises ``OutputError`` after the deadline."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+        t0, told = time.monotonic(), False
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() - t0 > timeout_s:
+                    raise OutputError(f"{path}: another process held this lock for over {timeout_s:.0f} s; "
+                                      "is a render of this folder stuck? (delete nothing: stop that process)") from None
+                if not told:
+                    print(f"waiting for another process to finish creating {path.parent} ...", file=sys.stderr)
+                    told = True
+                time.sleep(0.5)
         try:
             yield
         finally:
@@ -111,7 +131,8 @@ def prepare_objects(cfg: GeneratorConfig, progress: bool) -> list[Any]:
 
     a = cfg.assets
     params = PrepareParams(size_range_m=(a.min_diameter_m, a.max_diameter_m), collision=a.collision,
-                           max_faces=a.max_faces)  # fmt: skip
+                           max_faces=a.max_faces, prepare_timeout_s=a.prepare_timeout_s,
+                           vhacd_timeout_s=a.vhacd_timeout_s)  # fmt: skip
     workers = max(1, min(4, os.cpu_count() or 1))  # V-HACD is ~1 s per mesh: use the cores, once (cached)
     prepared, report = prepare_library(a.meshes, Path(a.cache), max_objects=a.max_objects, seed=cfg.seed,
                                        progress=progress, params=params, workers=workers)  # fmt: skip

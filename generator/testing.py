@@ -8,6 +8,10 @@ shards with geometrically exact depth, masks, UV and poses.
 from __future__ import annotations
 
 import hashlib
+import os
+import signal
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -16,7 +20,7 @@ import numpy as np
 from .config import GeneratorConfig, load_config
 from .meshio import write_obj
 
-__all__ = ["make_fake_dataset", "procedural_objects"]
+__all__ = ["MisbehavingPreparer", "make_fake_dataset", "procedural_objects"]
 
 
 def _spherical_uv(V: np.ndarray) -> np.ndarray:
@@ -102,3 +106,28 @@ def make_fake_dataset(
     for i in range(shards):
         render_shard(ctx, i, r)
     return root
+
+
+@dataclass(frozen=True)
+class MisbehavingPreparer:
+    """A ``prepare_library(preparer=...)`` hook that misbehaves on the meshes whose object id contains ``match``, as
+    native code does: ``mode="hang"`` sleeps forever (a deadlocked thread join), ``"segfault"`` kills its own
+    process with SIGSEGV, ``"exit"`` leaves with ``os._exit(3)``. Every other mesh is prepared normally.
+    Picklable, so it reaches spawned workers."""
+
+    match: str
+    mode: str = "hang"
+
+    def __call__(self, record, cache_dir, seed, params):
+        if self.match in record.object_id:
+            if self.mode == "hang":
+                while True:
+                    time.sleep(3600)
+            if self.mode == "segfault":
+                os.kill(os.getpid(), signal.SIGSEGV)
+            if self.mode == "exit":
+                os._exit(3)
+            raise ValueError(f"unknown mode {self.mode!r}")
+        from .assets.preprocess import _prepare_safe
+
+        return _prepare_safe(record, cache_dir, seed, params)

@@ -7,7 +7,9 @@ rejection rules one by one, the bad-mesh corpus through ``prepare_library``, can
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ from generator.assets.preprocess import (
     clean_mesh,
     content_hash,
     decimate_vertex_clustering,
+    make_collision,
     max_pairwise_distance,
     mesh_diameter,
     prepare_library,
@@ -241,7 +244,7 @@ def test_unexpected_exception_is_recorded_not_raised(tmp_path: Path, monkeypatch
         raise RuntimeError("simulated bug")
 
     monkeypatch.setattr(pp, "_build_canonical", boom)
-    objects, report = prepare_library([_rec(good)], tmp_path / "cache", progress=False, params=HULL)
+    objects, report = prepare_library([_rec(good)], tmp_path / "cache", progress=False, params=HULL, workers=0)
     assert objects == [] and report.rejected[0].reason == "prepare_error"
     assert "simulated bug" in report.rejected[0].detail
 
@@ -399,7 +402,7 @@ def test_second_run_does_no_work(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 
     monkeypatch.setattr(pp, "_build_canonical", no_work)
     monkeypatch.setattr(pp, "make_collision", no_work)
-    objs2, rep2 = prepare_library(recs, tmp_path / "cache", progress=False, params=HULL)
+    objs2, rep2 = prepare_library(recs, tmp_path / "cache", progress=False, params=HULL, workers=0)
     assert rep2.n_cached == 3 and not rep2.rejected
     assert [o.to_dict() for o in objs2] == [o.to_dict() for o in objs1]
     assert mtimes == {p: os.stat(p).st_mtime_ns for p in mtimes}
@@ -436,7 +439,7 @@ def test_incomplete_cache_entry_is_redone(tmp_path: Path):
 
 def test_workers_give_the_same_result(tmp_path: Path):
     recs = ProceduralSource(tmp_path / "src", n=4, seed=1).records()
-    a, _ = prepare_library(recs, tmp_path / "c1", progress=False, params=HULL, workers=1)
+    a, _ = prepare_library(recs, tmp_path / "c1", progress=False, params=HULL, workers=0)
     b, rep = prepare_library(recs, tmp_path / "c2", progress=False, params=HULL, workers=2)
     assert [o.object_id for o in b] == [r.object_id for r in recs] and rep.n_prepared == 4
     assert [o.content_hash for o in a] == [o.content_hash for o in b]
@@ -498,3 +501,51 @@ def test_prepare_embedded_default_subset_offline_and_cached(tmp_path: Path):
         assert Path(o.collision_path).is_file()
     _, rep2 = prepare_library("default", tmp_path / "cache", max_objects=5, progress=False, params=HULL)
     assert rep2.n_cached == 5
+
+
+# ------------------------------------------------------------------------------------------------- deadlines
+@pytest.mark.parametrize("mode,reason", [("hang", "timeout"), ("segfault", "worker_crashed"),
+                                         ("exit", "worker_crashed")])
+def test_a_hanging_or_crashing_mesh_costs_that_mesh_only(tmp_path: Path, mode: str, reason: str):
+    """A native hang (xatlas' thread pool seen deadlocked) or crash in one mesh's preparation: the library run ends
+    in bounded time, that mesh rejected with a reason, every other one prepared (also by the worker that replaced
+    the killed one)."""
+    from generator.testing import MisbehavingPreparer
+
+    recs = ProceduralSource(tmp_path / "src", n=5, seed=0).records()
+    bad = recs[1].object_id
+    params = dataclasses.replace(HULL, prepare_timeout_s=3.0)
+    t0 = time.monotonic()
+    objs, rep = prepare_library(recs, tmp_path / "cache", progress=False, params=params, workers=2,
+                                preparer=MisbehavingPreparer(bad, mode))
+    assert time.monotonic() - t0 < 60  # bounded: the hang is cut at 3 s (the rest is spawn + preparation)
+    assert [r.object_id for r in rep.rejected] == [bad] and rep.rejected[0].reason == reason
+    assert [o.object_id for o in objs] == [r.object_id for r in recs if r.object_id != bad]
+    # a timeout is cached like other rejections (the next run does not wait again); a crash is not (may be the host)
+    _, rep2 = prepare_library(recs, tmp_path / "cache", progress=False, params=params, workers=1)
+    assert [(r.object_id, r.reason) for r in rep2.rejected] == ([(bad, "timeout")] if mode == "hang" else [])
+
+
+def test_map_with_deadline_outcomes_and_order():
+    from generator.deadlines import map_with_deadline
+
+    out = dict(map_with_deadline(_square_or_fail, [1, 2, -1, 3], workers=2, timeout_s=30))
+    assert [out[i].status for i in range(4)] == ["ok", "ok", "error", "ok"]
+    assert [out[i].value for i in (0, 1, 3)] == [1, 4, 9] and "negative" in out[2].detail
+
+
+def _square_or_fail(x: int) -> int:
+    if x < 0:
+        raise ValueError("negative input")
+    return x * x
+
+
+def test_vhacd_past_its_deadline_falls_back_to_the_hull(tmp_path: Path):
+    """V-HACD runs in a child process with ``vhacd_timeout_s``: a run cut short (here by a deadline it cannot meet)
+    is killed and the collision shape is the convex hull."""
+    src = _box_obj(tmp_path / "a.obj")
+    o, _ = prepare_object(_rec(src), tmp_path / "cache", params=HULL)
+    out = tmp_path / "col.obj"
+    slow = PrepareParams(collision="vhacd", vhacd_timeout_s=1e-3)
+    assert make_collision(o.mesh_path, out, slow) == "hull" and out.is_file()
+    assert not list(tmp_path.glob(".col.obj.vhacd*"))  # the child's temporary files are gone

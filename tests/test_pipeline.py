@@ -147,3 +147,22 @@ def test_annotations_agree_with_geometry(tmp_path):
             np.testing.assert_allclose(T_world_obj[rows], np.broadcast_to(T_world_obj[rows[0]], (len(rows), 4, 4)),
                                        atol=1e-9)  # fmt: skip
     assert np.allclose(invert_T(a.T_world_cam[0]) @ a.T_world_cam[0], np.eye(4))
+
+
+def test_dataset_lock_wait_has_a_deadline(tmp_path):
+    """A worker waiting for another process's dataset-creation lock gives up with a clear error after the deadline
+    instead of waiting forever; a free lock is taken at once."""
+    import fcntl
+
+    from generator.errors import OutputError
+    from generator.pipeline import _locked
+
+    lock = tmp_path / ".dataset.lock"
+    with open(lock, "a+") as holder:  # another open file description: flock conflicts as across processes
+        fcntl.flock(holder, fcntl.LOCK_EX)
+        with pytest.raises(OutputError, match="held this lock"):
+            with _locked(lock, timeout_s=1.0):
+                pass
+        fcntl.flock(holder, fcntl.LOCK_UN)
+    with _locked(lock, timeout_s=1.0):
+        pass

@@ -1,6 +1,7 @@
 """Few-shot episodes from real (fake-rendered) shards: shapes, splits, geometry of points and correspondences."""
 
 import pickle
+import time
 
 import numpy as np
 import pytest
@@ -343,3 +344,21 @@ def test_supports_can_exclude_the_query_scene(root, split):
         ep = ds.episode_np(i)
         q_scene = scene[(int(ep.query_ref[0]), int(ep.query_ref[1]))]
         assert all(scene[(int(r[0]), int(r[1]))] != q_scene for r in ep.support_ref)
+
+
+class _StuckDataset(torch.utils.data.Dataset):
+    """Every item blocks, as a worker stuck in a decoder or on a dead network mount would."""
+
+    def __len__(self) -> int:
+        return 4
+
+    def __getitem__(self, i: int):
+        time.sleep(3600)
+
+
+def test_a_stuck_loader_worker_fails_loudly_instead_of_stalling():
+    loader = make_loader(_StuckDataset(), batch_size=2, workers=1, seed=0, timeout_s=2.0)
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="timed out"):
+        next(iter(loader))
+    assert time.monotonic() - t0 < 60

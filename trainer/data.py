@@ -72,6 +72,7 @@ __all__ = [
     "collate",
     "episode_to_tensors",
     "make_episode_datasets",
+    "LOADER_TIMEOUT_S",
     "make_loader",
     "worker_init_fn",
 ]
@@ -286,6 +287,11 @@ def worker_init_fn(worker_id: int) -> None:
     torch.manual_seed(seed)
 
 
+#: Seconds a training process waits for one batch from its DataLoader workers before it raises (a worker stuck in
+#: a decoder or on a dead network mount must fail the run loudly, never stall it; an episode takes ~0.1 s).
+LOADER_TIMEOUT_S = 600.0
+
+
 def make_loader(
     dataset: EpisodeDataset,
     batch_size: int,
@@ -296,6 +302,7 @@ def make_loader(
     drop_last: bool = False,
     pin_memory: bool = False,
     persistent_workers: bool = False,
+    timeout_s: float = LOADER_TIMEOUT_S,
 ) -> DataLoader:
     """A ``DataLoader`` of ``Episode`` batches with deterministic order and worker seeding.
 
@@ -316,6 +323,7 @@ def make_loader(
         drop_last=drop_last,
         pin_memory=pin_memory,
         persistent_workers=persistent_workers and workers > 0,
+        timeout=float(timeout_s) if workers > 0 else 0.0,  # a batch later than this raises (workers only)
     )
 
 

@@ -27,6 +27,8 @@ def _params(args: argparse.Namespace):
     kw = {"collision": getattr(args, "collision", "vhacd")}
     if getattr(args, "max_faces", None):
         kw["max_faces"] = args.max_faces
+    if getattr(args, "prepare_timeout", None) is not None:
+        kw["prepare_timeout_s"] = args.prepare_timeout
     return PrepareParams(**kw)
 
 
@@ -126,7 +128,11 @@ def add_assets_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
 
     def prep_opts(p: argparse.ArgumentParser) -> None:
         mesh_opts(p)
-        p.add_argument("--workers", type=int, default=1, help="processes preparing meshes in parallel")
+        p.add_argument("--workers", type=int, default=1,
+                       help="worker processes preparing meshes in parallel (each mesh with a deadline; "
+                            "0: in this process, no deadline)")
+        p.add_argument("--prepare-timeout", type=float, default=None, metavar="S",
+                       help="seconds one mesh may take before it is rejected as 'timeout' (default 120; 0: none)")
         p.add_argument("--collision", choices=("vhacd", "hull"), default="vhacd", help="collision shape method")
         p.add_argument("--max-faces", type=int, default=None, help="decimate meshes above this face count")
         p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -32,17 +32,17 @@ as ``rejected.json``. The hash covers the source file's bytes, its sidecar files
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
 import re
 import shutil
+import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,8 +51,8 @@ import numpy as np
 
 from generator.assets.meshes import MESH_EXTENSIONS, MeshRecord, open_source
 from generator.conventions import derive_seed
+from generator.deadlines import map_with_deadline
 from generator.meshio import load_obj, write_obj
-from generator.quiet import quiet_c_output
 
 __all__ = [
     "CATEGORY_DIAMETER_M",
@@ -117,6 +117,10 @@ class PrepareParams:
     vhacd_resolution: int = 100_000
     vhacd_concavity: float = 0.0025
     vhacd_max_vertices_per_hull: int = 64
+    # Deadlines (not in any hash: they never change a prepared object). A mesh whose whole preparation takes
+    # longer is rejected as ``timeout``; a V-HACD run that takes longer falls back to the convex hull.
+    prepare_timeout_s: float = 120.0  # <= 0: no deadline
+    vhacd_timeout_s: float = 60.0
 
     def mesh_key(self) -> dict[str, Any]:
         return {
@@ -807,30 +811,34 @@ def make_collision(mesh_path: str | os.PathLike, out_path: str | os.PathLike, pa
         tmp = out.with_name(f".{out.name}.vhacd{os.getpid()}.obj")
         log = out.with_name(f".{out.name}.vhacd{os.getpid()}.log")
         try:
-            # pybullet prints its build time (import/connect) and V-HACD its progress from C: silence both
-            with quiet_c_output():
-                import pybullet as pb
-
-                cid = pb.connect(pb.DIRECT)
-                try:
-                    pb.vhacd(
-                        str(mesh_path), str(tmp), str(log),
-                        resolution=int(params.vhacd_resolution), concavity=float(params.vhacd_concavity),
-                        maxNumVerticesPerCH=int(params.vhacd_max_vertices_per_hull), physicsClientId=cid,
-                    )  # fmt: skip
-                finally:
-                    pb.disconnect(cid)
+            # V-HACD is native code that can take arbitrarily long (or hang): it runs in its own process with a
+            # deadline (killed past it), which also keeps pybullet's C-level printing out of our output.
+            cmd = [sys.executable, "-m", "generator.assets._vhacd", str(mesh_path), str(tmp), str(log),
+                   str(int(params.vhacd_resolution)), repr(float(params.vhacd_concavity)),
+                   str(int(params.vhacd_max_vertices_per_hull))]  # fmt: skip
+            timeout = params.vhacd_timeout_s if params.vhacd_timeout_s > 0 else None
+            subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           timeout=timeout, check=True, env=_child_env())  # fmt: skip
             if tmp.is_file():
                 Vc, Fc, _ = load_obj(tmp)
                 if len(Vc) >= 4 and len(Fc) >= 4:
                     os.replace(tmp, out)
                     return "vhacd"
-        except Exception:  # V-HACD is best effort: the hull below is always a valid (coarser) shape
-            pass
+        except (subprocess.TimeoutExpired, subprocess.CalledProcessError, OSError, ValueError):
+            pass  # V-HACD is best effort: the hull below is always a valid (coarser) shape
         finally:
             for p in (tmp, log):
                 p.unlink(missing_ok=True)
     return _write_hull(V, out)
+
+
+def _child_env() -> dict[str, str]:
+    """The environment for a child Python: this process's, with the directory holding ``generator`` first on
+    ``PYTHONPATH`` (so the child runs this very code, also from a checkout that is not installed)."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env
 
 
 # ---------------------------------------------------------------------------------------------------- one object
@@ -1038,6 +1046,18 @@ def _records_of(source: Any, cache_dir: Path, seed: int) -> list[MeshRecord]:
     return list(source)
 
 
+def record_rejection(record: MeshRecord, cache_dir: str | os.PathLike, seed: int, params: PrepareParams,
+                     reason: str, detail: str) -> None:
+    """Cache a rejection decided outside ``prepare_object`` (a ``timeout``), so the next run skips the mesh too."""
+    try:
+        target_d = target_diameter(record.category, record.object_id, seed, params)
+        d = _obj_dir(Path(cache_dir), content_hash(record, target_d, params))
+        d.mkdir(parents=True, exist_ok=True)
+        _write_json(d / "rejected.json", {"reason": reason, "detail": detail, "mesh_path": record.mesh_path})
+    except OSError:  # the file vanished or the cache is unwritable: the rejection is still reported
+        pass
+
+
 def prepare_library(
     source: str | os.PathLike | Iterable[MeshRecord] | Any,
     cache_dir: str | os.PathLike,
@@ -1047,14 +1067,21 @@ def prepare_library(
     workers: int = 1,
     progress: bool = True,
     params: PrepareParams | None = None,
+    preparer: Callable[..., tuple[str, Any, bool]] | None = None,
 ) -> tuple[list[PreparedObject], PrepareReport]:
     """Prepare every mesh of ``source`` (a spec string/path, a ``MeshSource`` or ``MeshRecord``s).
 
     Bad meshes are rejected with a recorded reason and never stop the run (a spec naming a path that does not
     exist raises ``FileNotFoundError`` before any work: that is a configuration error, not a bad mesh).
     Results keep the source's order.
-    ``workers > 1`` prepares in that many processes. Everything is cached under ``cache_dir``: a second run
-    with the same inputs only hashes files.
+
+    ``workers >= 1`` prepares in that many spawned worker processes (``generator.deadlines``), each mesh with a
+    deadline of ``params.prepare_timeout_s``: a mesh past it is killed with its worker and rejected as
+    ``timeout`` (cached, like other rejections), a worker that dies (a native crash) costs its mesh as
+    ``worker_crashed`` (not cached: it may be the machine), and the run goes on with a fresh worker.
+    ``workers=0`` prepares in this process, without deadlines (debugging, tests that patch the steps).
+    ``preparer`` replaces ``_prepare_safe`` (same signature; picklable): a hook for tests.
+    Everything is cached under ``cache_dir``: a second run with the same inputs only hashes files.
 
     Returns:
         (prepared objects, report).
@@ -1067,26 +1094,31 @@ def prepare_library(
         records = records[: max(0, int(max_objects))]
     report = PrepareReport(n_records=len(records))
     results: list[tuple[str, Any, bool] | None] = [None] * len(records)
+    prep = preparer or _prepare_safe
 
     bar = _progress(len(records), progress, "preparing meshes")
     try:
-        if workers <= 1 or len(records) <= 1:
+        if workers <= 0:
             for i, rec in enumerate(records):
-                results[i] = _prepare_safe(rec, str(cache_dir), seed, params)
+                results[i] = prep(rec, str(cache_dir), seed, params)
                 bar.update(1)
         else:
-            with ProcessPoolExecutor(max_workers=int(workers)) as ex:
-                futs = {ex.submit(_prepare_safe, rec, str(cache_dir), seed, params): i for i, rec in enumerate(records)}
-                for fut in as_completed(futs):
-                    i = futs[fut]
-                    try:
-                        results[i] = fut.result()
-                    except BrokenProcessPool as e:
-                        rec = records[i]
-                        detail = f"a worker process died (native crash?): {e}"
-                        results[i] = ("rejected", RejectedItem(rec.object_id, rec.mesh_path, "worker_crashed", detail),
-                                      False)
-                    bar.update(1)
+            call = functools.partial(_apply_preparer, prep, cache_dir=str(cache_dir), seed=seed, params=params)
+            timeout = params.prepare_timeout_s if params.prepare_timeout_s > 0 else None
+            for i, out in map_with_deadline(call, records, workers=workers, timeout_s=timeout):
+                rec = records[i]
+                if out.status == "ok":
+                    results[i] = out.value
+                else:
+                    reason = {"timeout": "timeout", "crashed": "worker_crashed"}.get(out.status, "prepare_error")
+                    detail = out.detail if out.status != "timeout" else (
+                        f"preparation took longer than assets.prepare_timeout_s = {params.prepare_timeout_s:g} s "
+                        "(worker killed)")
+                    if reason == "timeout":
+                        record_rejection(rec, cache_dir, seed, params, reason, detail)
+                        bar.write(f"{rec.object_id}: rejected ({detail})")
+                    results[i] = ("rejected", RejectedItem(rec.object_id, rec.mesh_path, reason, detail), False)
+                bar.update(1)
     finally:
         bar.close()
 
@@ -1104,8 +1136,16 @@ def prepare_library(
     return objects, report
 
 
+def _apply_preparer(prep: Callable[..., tuple[str, Any, bool]], record: MeshRecord, *, cache_dir: str, seed: int,
+                    params: PrepareParams) -> tuple[str, Any, bool]:
+    return prep(record, cache_dir, seed, params)
+
+
 class _NoBar:
     def update(self, n: int = 1) -> None:
+        pass
+
+    def write(self, msg: str) -> None:  # quiet: the report's summary lists every rejection
         pass
 
     def close(self) -> None:

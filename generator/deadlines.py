@@ -1,0 +1,156 @@
+"""Run functions in spawned worker processes with a deadline per call: a hang or a crash in native code (xatlas,
+V-HACD, a mesh loader) costs that one call, never the run.
+
+Why spawned processes: a ``fork``-ed child inherits the parent's threads' locks in whatever state they were in;
+xatlas' thread pool was seen deadlocked in its destructor (``TaskScheduler::~TaskScheduler`` joining threads) in
+such a child (``make render`` waited forever at "preparing meshes 99/100"). ``spawn`` starts a clean interpreter.
+Why not ``concurrent.futures``: a ``ProcessPoolExecutor`` cannot kill one stuck task; here every call's worker is
+killed (SIGKILL) once the call is past its deadline and replaced by a fresh one, and the pool goes on.
+
+``map_with_deadline(fn, items, workers=, timeout_s=)`` yields ``(index, Outcome)`` as calls finish. ``fn`` and
+the items must be picklable (a module-level function, ``functools.partial`` of one): the workers import ``fn``'s
+module afresh.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+__all__ = ["Outcome", "map_with_deadline"]
+
+#: Seconds a worker gets to exit after being told to stop before it is killed.
+_STOP_GRACE_S = 5.0
+
+
+@dataclass
+class Outcome:
+    """What one call came to: ``status`` is ``"ok"`` (``value`` holds the return value), ``"error"`` (the function
+    raised: ``detail`` holds the traceback's last line), ``"timeout"`` (killed after ``timeout_s``) or
+    ``"crashed"`` (the worker died: a segfault, ``os._exit``, the OOM killer; ``detail`` gives the exit code)."""
+
+    status: str
+    value: Any = None
+    detail: str = ""
+    elapsed_s: float = 0.0
+
+
+def _worker_main(conn: Connection, fn: Callable[..., Any]) -> None:
+    """Worker loop: receive ``(index, item)``, send back ``(index, ok, value_or_error)``; ``None`` stops it."""
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if msg is None:
+            return
+        index, item = msg
+        try:
+            conn.send((index, True, fn(item)))
+        except BaseException as e:  # noqa: BLE001 - everything goes back to the parent as data
+            tb = traceback.format_exception_only(type(e), e)[-1].strip()
+            try:
+                conn.send((index, False, tb))
+            except Exception:  # the result itself could not be pickled: report that instead
+                conn.send((index, False, f"{type(e).__name__} (unpicklable error)"))
+
+
+class _Worker:
+    def __init__(self, ctx: Any, fn: Callable[..., Any]):
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, fn), daemon=True)
+        self.proc.start()
+        child.close()
+        self.index: int | None = None  # the call it is running
+        self.started = 0.0
+
+    def give(self, index: int, item: Any) -> None:
+        self.index, self.started = index, time.monotonic()
+        self.conn.send((index, item))
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=_STOP_GRACE_S)
+        self.conn.close()
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout=_STOP_GRACE_S)
+        self.kill()
+
+
+def map_with_deadline(
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    *,
+    workers: int = 1,
+    timeout_s: float | None = None,
+) -> Iterator[tuple[int, Outcome]]:
+    """Call ``fn(item)`` for every item in up to ``workers`` spawned processes; yield ``(index, Outcome)`` in the
+    order calls finish. A call running longer than ``timeout_s`` seconds (None: no limit) is killed with its
+    worker, reported as ``"timeout"``, and a fresh worker takes the next item. Every worker is gone when the
+    iterator is exhausted or closed (also on KeyboardInterrupt)."""
+    todo = list(enumerate(items))
+    todo.reverse()  # pop() from the end keeps the items' order
+    if not todo:
+        return
+    ctx = mp.get_context("spawn")
+    n = max(1, min(int(workers), len(todo)))
+    pool: list[_Worker] = []
+    try:
+        pool = [_Worker(ctx, fn) for _ in range(n)]
+        for w in pool:
+            w.give(*todo.pop())
+        while any(w.index is not None for w in pool):
+            busy = [w for w in pool if w.index is not None]
+            wait_s = None
+            if timeout_s is not None:
+                now = time.monotonic()
+                wait_s = max(0.0, min(w.started + timeout_s - now for w in busy)) + 0.01
+            wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=wait_s)
+            for k, w in enumerate(pool):
+                if w.index is None:
+                    continue
+                index, elapsed = w.index, time.monotonic() - w.started
+                outcome: Outcome | None = None
+                replace = False
+                if w.conn.poll():
+                    try:
+                        got, ok, value = w.conn.recv()
+                        outcome = Outcome("ok", value, "", elapsed) if ok else Outcome("error", None, value, elapsed)
+                        assert got == index
+                    except (EOFError, OSError):
+                        outcome, replace = None, True
+                if outcome is None and (replace or not w.proc.is_alive()):
+                    w.proc.join(timeout=_STOP_GRACE_S)
+                    code = w.proc.exitcode
+                    how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+                    outcome, replace = Outcome("crashed", None, f"worker process died ({how})", elapsed), True
+                if outcome is None and timeout_s is not None and elapsed > timeout_s:
+                    detail = f"no result after {timeout_s:g} s (killed)"
+                    outcome, replace = Outcome("timeout", None, detail, elapsed), True
+                if outcome is None:
+                    continue
+                w.index = None
+                if replace:
+                    w.kill()
+                    if todo:
+                        w = pool[k] = _Worker(ctx, fn)
+                if todo and w.proc.is_alive():
+                    w.give(*todo.pop())
+                yield index, outcome
+    finally:
+        for w in pool:
+            if w.index is not None:
+                w.kill()
+            else:
+                w.stop()
