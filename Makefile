@@ -50,20 +50,20 @@ demo: $(STAMP)
 bench: bench-render bench-data bench-pose bench-train
 
 bench-render: $(STAMP)
-	$(BIN)/python -m generator.bench_render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2
+	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2
 
 bench-data: $(STAMP)
-	$(BIN)/python -m trainer.bench_data
+	$(BIN)/python -m bench.data
 
 # Open3D is the peer for the pose solver: a benchmark-only extra (needs Debian's libusb-1.0-0).
 setup-bench: $(STAMP)
 	@$(BIN)/python -c "import open3d" >/dev/null 2>&1 || { echo "open3d does not import (see make setup)"; exit 1; }
 
 bench-pose: setup-bench
-	$(BIN)/python -m trainer.bench_pose
+	$(BIN)/python -m bench.pose
 
 bench-train: $(STAMP)
-	$(BIN)/python -m trainer.bench_train
+	$(BIN)/python -m bench.train
 
 clean:
 	rm -rf $(VENV) .pytest_cache

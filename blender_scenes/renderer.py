@@ -582,7 +582,7 @@ class BlenderRenderer:
         # Anything left without users (node groups, embedded copies) goes too, so memory stays flat.
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         # Cycles' persistent session outlives the scene and grew by ~70 KB per scene when kept across scenes
-        # (blender_scenes.memcheck, bpy 5.0.1); switching persistent data off frees it (RE_FreePersistentData via
+        # (bench.memcheck, bpy 5.0.1); switching persistent data off frees it (RE_FreePersistentData via
         # the property's update) and the next scene starts a fresh session, costing ~0.1 s on its first view.
         # Within a scene the views still share one session.
         if self._scene.render.use_persistent_data:

@@ -1,6 +1,6 @@
 """``make bench-render``: the whole render pipeline at a stated reference setting, where the time goes.
 
-    python -m generator.bench_render [--width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2]
+    python -m bench.render [--width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2]
 
 Renders one real shard (embedded assets, PyBullet settling, Blender/Cycles, annotation, EXR writing) into a
 temporary folder, after a warm-up scene, and prints seconds per frame, each stage's share of the wall time, the
@@ -28,9 +28,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache", default="data/cache", help="asset cache (prepared meshes are reused)")
     args = ap.parse_args(argv)
 
-    from .config import load_config
-    from .pipeline import make_renderer, open_or_create_dataset, render_shard
-    from .shards import open_dataset
+    from generator.config import load_config
+    from generator.pipeline import make_renderer, open_or_create_dataset, render_shard
+    from generator.shards import open_dataset
 
     fx = 572.4 * args.width / 640
     cfg = load_config("default", [

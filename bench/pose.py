@@ -1,4 +1,4 @@
-"""Pose-solver benchmark: ``python -m trainer.bench_pose [--views 16] [--n 500] [--inlier-ratio 0.5] [--device cuda]``.
+"""Pose-solver benchmark: ``python -m bench.pose [--views 16] [--n 500] [--inlier-ratio 0.5] [--device cuda]``.
 
 A synthetic few-shot query: ``--views`` support views, each with ``--n`` correspondences (object-frame support
 points in a 10 cm box -> camera-frame query points 0.6-1 m away) of which ``--inlier-ratio`` are true (Gaussian
@@ -92,7 +92,7 @@ def _time(fn, repeats: int) -> tuple[float, object]:
 def _ours(prob, iters: int, threshold: float, device: str, seed: int, refit_iters: int):
     import torch
 
-    from .pose import ransac_umeyama
+    from trainer.pose import ransac_umeyama
 
     src = torch.tensor(prob["src"], dtype=torch.float32, device=device)
     dst = torch.tensor(prob["dst"], dtype=torch.float32, device=device)
@@ -135,7 +135,7 @@ def _open3d(prob, iters: int, threshold: float, confidence: float, seed: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m trainer.bench_pose", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.pose", description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=16, help="support views (k)")
     ap.add_argument("--n", type=int, default=500, help="correspondences per view")
     ap.add_argument("--inlier-ratio", type=float, default=0.5)

@@ -1,4 +1,4 @@
-"""Episode throughput: ``python -m trainer.bench_data [--data DIR] [--preset default] [--workers 0,1,2]``.
+"""Episode throughput: ``python -m bench.data [--data DIR] [--preset default] [--workers 0,1,2]``.
 
 Builds episodes of the training side of the config's split through ``make_loader`` and prints episodes/s for each
 worker count (the first batch, which pays for worker start-up, is timed separately), plus a per-stage profile of
@@ -22,8 +22,7 @@ __all__ = ["main"]
 def _profile(ds, n: int) -> dict[str, float]:
     """Mean seconds per episode of each stage, measured in this process (no loader)."""
     from generator.conventions import make_rng
-
-    from .data import episode_to_tensors
+    from trainer.data import episode_to_tensors
 
     b = ds.builder
     t_read = t_build = t_tensor = 0.0
@@ -54,7 +53,7 @@ def _profile(ds, n: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m trainer.bench_data", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.data", description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: a fake one in a temp folder)")
     ap.add_argument("--preset", "--config", dest="preset", default="default", help="trainer preset or JSON file")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="override, e.g. data.num_points=512")
@@ -67,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from .config import load_config
-    from .data import make_episode_datasets, make_loader
+    from trainer.config import load_config
+    from trainer.data import make_episode_datasets, make_loader
 
     cfg = load_config(args.preset, args.overrides)
     tmp = None

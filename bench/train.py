@@ -1,4 +1,4 @@
-"""Training throughput: ``python -m trainer.bench_train [--data DIR] [--steps N] [--gpu-presets paper,default]``.
+"""Training throughput: ``python -m bench.train [--data DIR] [--steps N] [--gpu-presets paper,default]``.
 
 CPU: the ``tiny`` preset, (a) the whole training step as ``fit`` runs it (episode loading included, the preset's
 ``train.workers``) and (b) the optimiser step alone on one fixed batch (forward, NLL, backward, clip, AdamW);
@@ -47,8 +47,8 @@ def _sync(device: torch.device) -> None:
 
 def _optim_step_fn(cfg, device: torch.device):
     """(model, step(batch) -> loss) as ``trainer.fit`` does one step (AMP per ``train.amp`` on CUDA)."""
-    from .fit import amp_dtype, configure_optimizer
-    from .model import build_model, matching_loss
+    from trainer.fit import amp_dtype, configure_optimizer
+    from trainer.model import build_model, matching_loss
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg).to(device).train()
@@ -73,7 +73,7 @@ def _optim_step_fn(cfg, device: torch.device):
 
 def bench_fixed_batch(cfg, batch, device: torch.device, steps: int, warmup: int) -> dict[str, float]:
     """Optimiser steps on one fixed batch: steps/s, episodes/s, peak memory."""
-    from .model import count_parameters
+    from trainer.model import count_parameters
 
     model, step, dtype = _optim_step_fn(cfg, device)
     batch = batch.to(device)
@@ -101,7 +101,7 @@ def bench_fixed_batch(cfg, batch, device: torch.device, steps: int, warmup: int)
 
 def bench_with_loader(cfg, ds, steps: int, warmup: int) -> dict[str, float]:
     """The CPU training step including episode loading (``trainer.fit.train_batches``)."""
-    from .fit import Dist, train_batches
+    from trainer.fit import Dist, train_batches
 
     d = Dist()
     _, step, _ = _optim_step_fn(cfg, d.device)
@@ -121,7 +121,7 @@ def _fmt(d: dict[str, float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m trainer.bench_train", description=__doc__.splitlines()[0],
+    ap = argparse.ArgumentParser(prog="python -m bench.train", description=__doc__.splitlines()[0],
                                  epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: a fake one in a temp folder)")
     ap.add_argument("--steps", type=int, default=20, help="timed CPU steps (after --warmup)")
@@ -131,8 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="override for every preset")
     args = ap.parse_args(argv)
 
-    from .config import load_config
-    from .data import EpisodeDataset, collate, make_episode_datasets
+    from trainer.config import load_config
+    from trainer.data import EpisodeDataset, collate, make_episode_datasets
 
     tmp = None
     root = args.data

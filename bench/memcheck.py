@@ -1,6 +1,6 @@
 """Memory over many scenes in one process: does the renderer's cleanup keep RSS flat?
 
-    python -m blender_scenes.memcheck --scenes 50
+    python -m bench.memcheck --scenes 50
 
 Renders ``--scenes`` tiny scenes (``blender_scenes.demo``; every scene writes its own new meshes, texture and HDRI
 files, so nothing can be shared between scenes) and prints the resident set size at the start, after the first
@@ -38,8 +38,8 @@ def main(argv: list[str] | None = None) -> None:
 
     import bpy
 
-    from .demo import demo_spec
-    from .renderer import BlenderRenderer
+    from blender_scenes.demo import demo_spec
+    from blender_scenes.renderer import BlenderRenderer
 
     def blocks() -> str:
         ids = " ".join(f"{k}={len(getattr(bpy.data, k))}" for k in ("objects", "meshes", "materials", "images",

@@ -1,6 +1,6 @@
 """Benchmark the Blender adapter: seconds per frame and the share of wall time outside Cycles' path tracing.
 
-    python -m blender_scenes.bench --width 640 --height 480 --samples 16 --objects 5 --views 4
+    python -m bench.render_adapter --width 640 --height 480 --samples 16 --objects 5 --views 4
 
 Renders ``--scenes`` hand-made scenes (``blender_scenes.demo``: primitives 5-15 cm, an HDRI, two lights, one
 texture) after one untimed warm-up scene (Cycles loads its kernels on the first render of a process), and prints
@@ -14,7 +14,7 @@ import resource
 import tempfile
 import time
 
-from .demo import default_K, demo_spec
+from blender_scenes.demo import default_K, demo_spec
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
-    from .renderer import BlenderRenderer  # bpy import + Blender start are part of the startup time
+    from blender_scenes.renderer import BlenderRenderer  # bpy import + Blender start are part of the startup time
 
     renderer = BlenderRenderer(device=args.device, threads=args.threads, filter_width=args.filter_width)
     startup = time.perf_counter() - t0
