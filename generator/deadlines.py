@@ -26,6 +26,9 @@ __all__ = ["Outcome", "map_with_deadline"]
 
 #: Seconds a worker gets to exit after being told to stop before it is killed.
 _STOP_GRACE_S = 5.0
+#: Seconds a fresh worker may take to start (a new interpreter importing ``fn``'s module, on a busy machine) before
+#: its first call's own deadline starts counting.
+STARTUP_ALLOWANCE_S = 60.0
 
 
 @dataclass
@@ -50,6 +53,7 @@ def _worker_main(conn: Connection, fn: Callable[..., Any]) -> None:
         if msg is None:
             return
         index, item = msg
+        conn.send(("begin", index))  # the call's deadline counts from here, not from the interpreter's start
         try:
             conn.send((index, True, fn(item)))
         except BaseException as e:  # noqa: BLE001 - everything goes back to the parent as data
@@ -67,11 +71,15 @@ class _Worker:
         self.proc.start()
         child.close()
         self.index: int | None = None  # the call it is running
-        self.started = 0.0
+        self.started = 0.0  # when the call began (or was handed over, until the worker says it began)
+        self.fresh = True  # no call has begun in this worker yet: allow for its start-up
 
     def give(self, index: int, item: Any) -> None:
         self.index, self.started = index, time.monotonic()
         self.conn.send((index, item))
+
+    def deadline(self, timeout_s: float) -> float:
+        return self.started + timeout_s + (STARTUP_ALLOWANCE_S if self.fresh else 0.0)
 
     def kill(self) -> None:
         if self.proc.is_alive():
@@ -115,27 +123,32 @@ def map_with_deadline(
             wait_s = None
             if timeout_s is not None:
                 now = time.monotonic()
-                wait_s = max(0.0, min(w.started + timeout_s - now for w in busy)) + 0.01
+                wait_s = max(0.0, min(w.deadline(timeout_s) - now for w in busy)) + 0.01
             wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=wait_s)
             for k, w in enumerate(pool):
                 if w.index is None:
                     continue
-                index, elapsed = w.index, time.monotonic() - w.started
+                index = w.index
                 outcome: Outcome | None = None
                 replace = False
-                if w.conn.poll():
-                    try:
-                        got, ok, value = w.conn.recv()
+                try:
+                    while outcome is None and w.conn.poll():
+                        got, *rest = w.conn.recv()
+                        if got == "begin":
+                            w.started, w.fresh = time.monotonic(), False
+                            continue
+                        ok, value = rest
+                        elapsed = time.monotonic() - w.started
                         outcome = Outcome("ok", value, "", elapsed) if ok else Outcome("error", None, value, elapsed)
-                        assert got == index
-                    except (EOFError, OSError):
-                        outcome, replace = None, True
+                except (EOFError, OSError):
+                    outcome, replace = None, True
+                elapsed = time.monotonic() - w.started
                 if outcome is None and (replace or not w.proc.is_alive()):
                     w.proc.join(timeout=_STOP_GRACE_S)
                     code = w.proc.exitcode
                     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
                     outcome, replace = Outcome("crashed", None, f"worker process died ({how})", elapsed), True
-                if outcome is None and timeout_s is not None and elapsed > timeout_s:
+                if outcome is None and timeout_s is not None and time.monotonic() > w.deadline(timeout_s):
                     detail = f"no result after {timeout_s:g} s (killed)"
                     outcome, replace = Outcome("timeout", None, detail, elapsed), True
                 if outcome is None:

@@ -1,6 +1,6 @@
 """The project's own small OBJ dialect: writer and fast numpy reader (no trimesh, importable anywhere).
 
-Canonical meshes (``generator.assets.preprocess``) and collision shapes are written in exactly this subset, so
+Canonical meshes (``generator.assets.prepare``) and collision shapes are written in exactly this subset, so
 the fake renderer and tests can load them in milliseconds:
 
 - ``v x y z`` vertex positions in metres (object frame);

@@ -127,7 +127,7 @@ def _objects_from_table(root: Path, table: list[dict[str, Any]]) -> list[Dataset
 
 def prepare_objects(cfg: GeneratorConfig, progress: bool) -> list[Any]:
     """Prepare the configured mesh library into canonical objects (cached by content hash)."""
-    from .assets.preprocess import PrepareParams, prepare_library
+    from .assets.prepare import PrepareParams, prepare_library
 
     a = cfg.assets
     params = PrepareParams(size_range_m=(a.min_diameter_m, a.max_diameter_m), collision=a.collision,
@@ -221,7 +221,7 @@ def open_or_create_dataset(
 
     Several workers may call this at once: creation happens under a file lock, and an existing dataset with a
     different config hash is refused (resuming must never mix configs). ``prepared`` (objects with the fields of
-    ``generator.assets.preprocess.PreparedObject``) and ``pools`` (textures, hdris) replace the configured asset
+    ``generator.assets.prepare.PreparedObject``) and ``pools`` (textures, hdris) replace the configured asset
     sources, e.g. in tests.
     """
     root = Path(root)

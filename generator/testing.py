@@ -34,7 +34,7 @@ def _spherical_uv(V: np.ndarray) -> np.ndarray:
 def procedural_objects(cache: Path, n: int = 6, seed: int = 0) -> list[SimpleNamespace]:
     """``n`` small canonical meshes (boxes, cylinders, capsules, ellipsoids; 6-16 cm), written as OBJ into ``cache``.
 
-    Returns objects with the fields of ``generator.assets.preprocess.PreparedObject`` that the pipeline uses.
+    Returns objects with the fields of ``generator.assets.prepare.PreparedObject`` that the pipeline uses.
     """
     import trimesh
 
@@ -128,6 +128,6 @@ class MisbehavingPreparer:
             if self.mode == "exit":
                 os._exit(3)
             raise ValueError(f"unknown mode {self.mode!r}")
-        from .assets.preprocess import _prepare_safe
+        from .assets.prepare.library import _prepare_safe
 
         return _prepare_safe(record, cache_dir, seed, params)

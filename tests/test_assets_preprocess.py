@@ -1,4 +1,4 @@
-"""Preprocessing to canonical objects (generator.assets.preprocess) and the OBJ subset (generator.meshio).
+"""Preprocessing to canonical objects (generator.assets.prepare) and the OBJ subset (generator.meshio).
 
 Order: meshio round trips and the subset's edges, geometry helpers against brute force / hand values, repair and
 rejection rules one by one, the bad-mesh corpus through ``prepare_library``, canonical-object properties
@@ -18,9 +18,8 @@ import trimesh
 from PIL import Image
 from scipy.spatial.distance import pdist
 
-from generator.assets import preprocess as pp
 from generator.assets.meshes import MeshRecord, ProceduralSource, list_meshes
-from generator.assets.preprocess import (
+from generator.assets.prepare import (
     CATEGORY_DIAMETER_M,
     MeshRejectedError,
     PrepareParams,
@@ -35,6 +34,7 @@ from generator.assets.preprocess import (
     target_diameter,
     uv_coverage,
 )
+from generator.assets.prepare import library as pp
 from generator.meshio import load_obj, write_obj
 
 HULL = PrepareParams(collision="hull")
@@ -514,11 +514,11 @@ def test_a_hanging_or_crashing_mesh_costs_that_mesh_only(tmp_path: Path, mode: s
 
     recs = ProceduralSource(tmp_path / "src", n=5, seed=0).records()
     bad = recs[1].object_id
-    params = dataclasses.replace(HULL, prepare_timeout_s=3.0)
+    params = dataclasses.replace(HULL, prepare_timeout_s=10.0)
     t0 = time.monotonic()
     objs, rep = prepare_library(recs, tmp_path / "cache", progress=False, params=params, workers=2,
                                 preparer=MisbehavingPreparer(bad, mode))
-    assert time.monotonic() - t0 < 60  # bounded: the hang is cut at 3 s (the rest is spawn + preparation)
+    assert time.monotonic() - t0 < 120  # bounded: the hang is cut at 10 s (the rest is spawn + preparation)
     assert [r.object_id for r in rep.rejected] == [bad] and rep.rejected[0].reason == reason
     assert [o.object_id for o in objs] == [r.object_id for r in recs if r.object_id != bad]
     # a timeout is cached like other rejections (the next run does not wait again); a crash is not (may be the host)

@@ -22,7 +22,7 @@ __all__ = ["add_assets_parser", "cmd_fetch_hdris", "cmd_list", "cmd_prepare", "c
 
 
 def _params(args: argparse.Namespace):
-    from generator.assets.preprocess import PrepareParams
+    from generator.assets.prepare import PrepareParams
 
     kw = {"collision": getattr(args, "collision", "vhacd")}
     if getattr(args, "max_faces", None):
@@ -53,7 +53,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def _prepare(args: argparse.Namespace):
-    from generator.assets.preprocess import prepare_library
+    from generator.assets.prepare import prepare_library
 
     return prepare_library(
         args.meshes, args.cache, max_objects=args.max_objects, seed=args.seed, workers=args.workers,

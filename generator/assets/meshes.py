@@ -16,7 +16,7 @@ spec                        meaning
                             else a plain folder
 ==========================  =========================================================================================
 
-Records only point at raw files (any units, any axes); ``generator.assets.preprocess`` turns them into canonical
+Records only point at raw files (any units, any axes); ``generator.assets.prepare`` turns them into canonical
 objects. Listing is deterministic (sorted paths) so ``max_objects`` selects the same subset every time. The only
 files a source writes are the procedural shapes, generated deterministically from the seed into
 ``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size).

@@ -1,6 +1,6 @@
-"""``python -m generator.assets._vhacd MESH OUT LOG RESOLUTION CONCAVITY MAX_VERTICES``: one PyBullet V-HACD run.
+"""``python -m generator.assets.prepare._vhacd MESH OUT LOG RESOLUTION CONCAVITY MAX_VERTICES``: one V-HACD run.
 
-Run as a child process by ``preprocess.make_collision`` with a deadline: V-HACD is native code that may take very
+Run as a child process by ``prepare.collision.make_collision`` with a deadline: V-HACD is native code that may take very
 long or never return, and a process is the only thing that can be stopped from outside. Exit 0 when it wrote OUT.
 """
 
