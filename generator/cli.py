@@ -69,7 +69,9 @@ def _index_from_env() -> int | None:
 
 
 def cmd_render_shard(args: argparse.Namespace) -> int:
-    from .executors import claim_and_render
+    """Exit 0 when the shard is complete (rendered now or before), 75 (EX_TEMPFAIL) when another live worker holds
+    it, so that array schedulers retry the task later."""
+    from .executors import EX_TEMPFAIL, claim_and_render
     from .pipeline import clean_stale_tmp, load_dataset_config, make_renderer, open_or_create_dataset
 
     index = args.index if args.index is not None else _index_from_env()
@@ -95,6 +97,9 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         status = claim_and_render(ctx, index, renderer)
     finally:
         renderer.close()
+    if status == "busy":
+        print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
+        return EX_TEMPFAIL
     print(f"shard {index}: {status}")
     return 0
 
@@ -186,7 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     common_config(r)
     r.set_defaults(func=cmd_render)
 
-    rs = sub.add_parser("render-shard", help="render one shard: what a Slurm/Kubernetes array task runs")
+    rs = sub.add_parser("render-shard", help="render one shard: what a Slurm/Kubernetes array task runs",
+                        description="Render one shard. Exit 0 when it is complete (rendered now or before), 75 "
+                        "(EX_TEMPFAIL) when another live worker holds it: let the scheduler retry the task.")
     rs.add_argument("--out", default=DEFAULT_OUT, help=f"dataset folder (default {DEFAULT_OUT})")
     rs.add_argument("--index", type=int, help=f"shard index (default: ${' / $'.join(INDEX_ENV)})")
     rs.add_argument("--index-offset", type=int, default=0, help="added to the index (array ids starting at 1 etc.)")

@@ -365,22 +365,23 @@ def clean_stale_tmp(root: Path) -> list[Path]:
     """Remove ``.tmp-shard-*`` folders left by dead writers on this host (their process is gone or a zombie).
 
     Folders of writers on other hosts sharing the file system are left alone (their pid means nothing here);
-    they are invisible to readers and cost only disk space.
+    they are invisible to readers and cost only disk space. A folder whose shard a live worker claims is left
+    alone too: its pid may belong to another PID namespace (a container on this host with the same host name).
     """
+    from .executors import ShardClaim, pid_alive
+
     removed = []
     sdir = Path(root) / SHARDS_DIR
     for p in sdir.glob(f"{TMP_PREFIX}*") if sdir.is_dir() else []:
         try:
-            _index, pid_s, _token, host = p.name[len(TMP_PREFIX):].split("-", 3)
-            pid = int(pid_s)
+            index_s, pid_s, _token, host = p.name[len(TMP_PREFIX):].split("-", 3)
+            index, pid = int(index_s), int(pid_s)
         except ValueError:
             continue
         here = "".join(c if c.isalnum() or c in "._" else "_" for c in socket.gethostname())[:64]
         if host != here:
             continue
-        from .executors import pid_alive
-
-        if not pid_alive(pid):
+        if not pid_alive(pid) and not ShardClaim.is_held(root, index):
             shutil.rmtree(p, ignore_errors=True)
             removed.append(p)
     return removed

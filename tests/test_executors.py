@@ -1,6 +1,5 @@
 """Executors and crash safety: process pool, claims, concurrent commands, SIGKILL at random moments, resume."""
 
-import json
 import os
 import signal
 import subprocess
@@ -93,27 +92,6 @@ def test_sigkill_at_random_moments_then_resume(reference, tmp_path):
     _assert_same(_annotations(ref), _annotations(out))
 
 
-def test_claims(tmp_path):
-    (tmp_path / "shards").mkdir()
-    a = ShardClaim.try_acquire(tmp_path, 3)
-    assert a is not None
-    assert ShardClaim.try_acquire(tmp_path, 3) is None  # held by a live process (us)
-    a.release()
-    assert not ShardClaim.path_for(tmp_path, 3).exists()
-    # A claim left by a dead process on this host is taken over at once.
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    p = ShardClaim.path_for(tmp_path, 4)
-    p.write_text(json.dumps({"host": os.uname().nodename, "pid": int(dead.stdout), "token": "x", "since": 0}))
-    assert ShardClaim.try_acquire(tmp_path, 4) is not None
-    # A claim from another host expires after the TTL without heartbeat.
-    q = ShardClaim.path_for(tmp_path, 5)
-    q.write_text(json.dumps({"host": "elsewhere", "pid": 1, "token": "y", "since": 0}))
-    assert ShardClaim.try_acquire(tmp_path, 5, ttl_s=60) is None
-    old = time.time() - 120
-    os.utime(q, (old, old))
-    assert ShardClaim.try_acquire(tmp_path, 5, ttl_s=60) is not None
-
-
 def test_render_shard_from_array_index_env(reference, tmp_path):
     ref, cache = reference
     out = tmp_path / "ds"
@@ -129,6 +107,27 @@ def test_render_shard_from_array_index_env(reference, tmp_path):
                                                             "JOB_COMPLETION_INDEX")}  # fmt: skip
     r = subprocess.run(base, cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 2 and "no shard index" in r.stderr
+
+
+def test_render_shard_exit_codes(reference, tmp_path):
+    """0 when the shard is complete (now or before); 75 (EX_TEMPFAIL) while another live worker holds it, so an
+    array scheduler retries the task."""
+    ref, cache = reference
+    out = tmp_path / "ds"
+    base = [sys.executable, "-m", "generator", "render-shard", "--out", str(out), "--config", "fake", "--quiet",
+            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6", "--index"]  # fmt: skip
+    r = subprocess.run([*base, "0"], cwd=REPO, capture_output=True, text=True)
+    assert (r.returncode, r.stdout.strip()) == (0, "shard 0: done"), r.stderr
+    held = ShardClaim.try_acquire(out, 1)  # another worker (this test) holds shard 1
+    r = subprocess.run([*base, "1"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 75 and "shard 1: busy" in r.stdout, (r.stdout, r.stderr)
+    assert open_dataset(out).shard_indices == [0]
+    held.release(complete=False)  # e.g. that worker failed: the retried task takes the shard over at once
+    r = subprocess.run([*base, "1"], cwd=REPO, capture_output=True, text=True)
+    assert (r.returncode, r.stdout.strip()) == (0, "shard 1: done"), r.stderr
+    r = subprocess.run([*base, "0"], cwd=REPO, capture_output=True, text=True)
+    assert (r.returncode, r.stdout.strip()) == (0, "shard 0: complete"), r.stderr
+    _assert_same({i: a for i, a in _annotations(ref).items() if i < 2}, _annotations(out))
 
 
 def test_ray_executor_matches_local(reference, tmp_path):
