@@ -1,13 +1,17 @@
 """Typed render configuration: presets (``generator/configs/*.json``) + a JSON file + ``--set`` overrides.
 
 A config file is JSON: ``{"base": "tiny", "camera": {"width": 128}}`` starts from the ``tiny`` preset and overrides
-one value. Unknown keys, wrong types and out-of-range values are rejected with a message that names the key.
-The resolved config is saved in ``dataset.json`` with its hash; a dataset folder only accepts shards rendered
-with the same config hash (so resuming can never mix two configs).
+one value. Unknown keys, wrong types and out-of-range values are rejected with a message that names the key, when
+the config is loaded, before any work: every number of every section (``physics`` included) has its allowed values
+in ``BOUNDS``, and every ``[min, max]`` range must have min <= max within them. The resolved config is saved in
+``dataset.json`` with its hash; a dataset folder only accepts shards rendered with the same config hash (so
+resuming can never mix two configs).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,9 +25,8 @@ class ConfigError(typed_config.ConfigError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
 
 
-# The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, ``physics`` is
-# a free-form dict merged one level deep, relative paths are relative to the working directory, no close-match hint;
-# a top-level "comment" explains a preset and is dropped.
+# The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, relative paths
+# are relative to the working directory, no close-match hint; a top-level "comment" explains a preset and is dropped.
 _LOADER = typed_config.ConfigLoader(
     PRESET_DIR,
     ConfigError,
@@ -31,13 +34,102 @@ _LOADER = typed_config.ConfigLoader(
     unknown_where=" in {prefix}",
     close_match_hint=False,
     resolve_paths=False,
-    shallow_merge_keys=frozenset({"physics"}),
     overlay_defaults=True,
 )
 # The shared machinery under this module's names.
-_pos, _range, _choice = _LOADER.check_positive, _LOADER.check_range, _LOADER.check_choice
+_range, _choice = _LOADER.check_range, _LOADER.check_choice
 _build, _deep_merge = _LOADER.build, _LOADER.merge
 preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The allowed values of a number: ``lo <= v`` (``lo < v`` when ``lo_open``) and ``v <= hi`` where given. For a
+    ``[min, max]`` range both ends must lie within them (and min <= max). ``what`` names the kind in messages."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    what: str = ""
+
+
+_POSITIVE, _NON_NEGATIVE, _AT_LEAST_1, _UNIT = Bound(0, lo_open=True), Bound(0), Bound(1), Bound(0, 1)
+_PROBABILITY = Bound(0, 1, what="a probability")
+
+#: The allowed values of every number of every section, by key. A section's number that is missing here is a bug
+#: (``tests/test_config.py`` checks every field against this table); ``_ELSEWHERE`` are checked with others.
+BOUNDS: dict[str, Bound] = {
+    "camera.width": _POSITIVE, "camera.height": _POSITIVE, "camera.fx": _POSITIVE, "camera.fy": _POSITIVE,
+    "camera.distance_m": Bound(0.05),
+    "camera.elevation_deg": Bound(0, 90, lo_open=True),  # cameras look down at the floor (z up, elevation > 0)
+    "camera.target_jitter_m": _NON_NEGATIVE, "camera.min_objects_in_view": _NON_NEGATIVE,
+    "scene.scenes_per_shard": _POSITIVE, "scene.views_per_scene": _POSITIVE,
+    "scene.objects_per_scene": Bound(1, 250), "scene.box_size_m": Bound(0.05), "scene.box_height_m": _POSITIVE,
+    "materials.p_texture": _PROBABILITY, "materials.p_mesh_texture": _PROBABILITY,
+    "materials.p_metallic": _PROBABILITY, "materials.p_wall_hdri": _PROBABILITY,
+    "materials.roughness": _UNIT, "materials.specular": _UNIT,  # principled BSDF roughness, IOR level: [0, 1]
+    "lighting.extra_lights": _NON_NEGATIVE,
+    "lighting.temperature_k": Bound(1000, 40000),  # the black-body fit's range (scene.kelvin_to_linear_rgb)
+    "lighting.strength_w": _NON_NEGATIVE, "lighting.world_strength": _NON_NEGATIVE,
+    "lighting.area_light_fraction": _PROBABILITY,
+    "render.samples": _POSITIVE, "render.adaptive_threshold": _UNIT,
+    "render.max_bounces": Bound(0, 1024),  # Cycles' own limits
+    "assets.max_objects": _POSITIVE, "assets.num_hdris": _NON_NEGATIVE, "assets.max_faces": _POSITIVE,
+    "physics.gravity_mps2": _POSITIVE, "physics.timestep_s": _POSITIVE, "physics.substeps": _AT_LEAST_1,
+    "physics.solver_iterations": _AT_LEAST_1, "physics.max_sim_time_s": _POSITIVE,
+    "physics.rest_lin_vel_mps": _POSITIVE, "physics.rest_ang_vel_radps": _POSITIVE,
+    "physics.rest_steps": _AT_LEAST_1, "physics.rest_drift_m": _NON_NEGATIVE,
+    "physics.rest_drift_rad": _NON_NEGATIVE, "physics.rest_drift_steps": _AT_LEAST_1,
+    "physics.lateral_friction": _NON_NEGATIVE, "physics.rolling_friction": _NON_NEGATIVE,
+    "physics.spinning_friction": _NON_NEGATIVE, "physics.restitution": _UNIT,
+    "physics.linear_damping": _UNIT, "physics.angular_damping": _UNIT,  # fractions of velocity lost per second
+    "physics.collision_margin_m": _NON_NEGATIVE, "physics.contact_processing_threshold_m": _NON_NEGATIVE,
+    "physics.wall_thickness_m": _POSITIVE, "physics.max_drop_attempts": _AT_LEAST_1,
+    "physics.max_object_failures": _AT_LEAST_1, "physics.resettle_time_s": _NON_NEGATIVE,
+    "physics.drop_height_m": _NON_NEGATIVE, "physics.drop_gap_m": _NON_NEGATIVE,
+    "physics.explode_lin_vel_mps": _POSITIVE, "physics.explode_ang_vel_radps": _POSITIVE,
+    "physics.leave_tolerance_m": _NON_NEGATIVE, "physics.ceiling_margin_m": _POSITIVE,
+}  # fmt: skip
+_ELSEWHERE = frozenset({"camera.cx", "camera.cy", "assets.min_diameter_m", "assets.max_diameter_m"})
+
+
+def _check_number(key: str, v: float, b: Bound) -> None:
+    ok_lo = b.lo is None or (v > b.lo if b.lo_open else v >= b.lo)
+    if ok_lo and (b.hi is None or v <= b.hi):
+        return
+    if b.lo is not None and b.hi is not None:
+        what = f"{b.what} " if b.what else ""
+        raise ConfigError(f"{key} must be {what}in {'(' if b.lo_open else '['}{b.lo}, {b.hi}], got {v!r}")
+    if not ok_lo:
+        raise ConfigError(f"{key} must be {'>' if b.lo_open else '>='} {b.lo}, got {v!r}")
+    raise ConfigError(f"{key} must be <= {b.hi}, got {v!r}")
+
+
+def _check_range(key: str, r: tuple[float, float], b: Bound) -> None:
+    _range(key, r, lo=b.lo, hi=b.hi)
+    if b.lo_open and r[0] <= b.lo:
+        raise ConfigError(f"{key} must be > {b.lo}, got {list(r)}")
+
+
+def _check_section(name: str, section: Any) -> None:
+    """Every number of a config section: finite, within ``BOUNDS`` (a ``[min, max]`` pair: min <= max too)."""
+    for f in dataclasses.fields(section):
+        key, v = f"{name}.{f.name}", getattr(section, f.name)
+        if v is None or isinstance(v, bool | str):
+            continue
+        values = v if isinstance(v, tuple) else (v,)
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in values):
+            continue
+        bad = [x for x in values if not math.isfinite(x)]
+        if bad:
+            raise ConfigError(f"{key} must be a finite number, got {v!r}")
+        b = BOUNDS.get(key)
+        if b is None:
+            continue  # _ELSEWHERE
+        if isinstance(v, tuple):
+            _check_range(key, v, b)
+        else:
+            _check_number(key, v, b)
 
 
 @dataclass
@@ -111,6 +203,108 @@ class AssetConfig:
     max_faces: int = 100_000  # larger meshes are decimated
 
 
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Settings of the physics stage (SI units): the config's ``physics`` section, used by ``generator.physics``.
+    The defaults are chosen so piles settle quickly without sticking, jitter or tunnelling; measured on 5-10
+    objects of 5-15 cm (see ``tests/test_physics.py``).
+
+    Integration
+        ``timestep_s`` = 1/240 s is PyBullet's default step and the unit of the rest counter; ``substeps`` = 4
+        splits it into 1/960 s solver steps. Bullet detects collisions discretely and its CCD does not help mesh
+        shapes (measured: a swept-sphere radius did not stop a plate), so the small step is what keeps thin parts
+        from passing through each other. Measured with two 2 mm convex plates: at 2 m/s (a 0.2 m fall) one substep
+        lets 13/13 drops through, two substeps 0/13; at 3 m/s (a 0.45 m fall) two substeps still let 10/13 through,
+        four 0/13. Four substeps cost ~1.5x two (0.35 s vs 0.23 s per 10-object scene, 2 cores). The floor is an
+        infinite half-space and the walls are ``wall_thickness_m`` = 10 cm thick, so those cannot be tunnelled.
+        ``solver_iterations`` = 50 is PyBullet's default.
+
+    Contact
+        Bullet combines the two bodies' coefficients of a contact: friction and restitution by *product*, rolling and
+        spinning friction as ``r_a f_b + r_b f_a``. All values below are per body and the floor and walls get the same
+        ones, so the effective friction is ``lateral_friction**2`` (0.8**2 = 0.64, a dry wood/plastic value: objects
+        stop sliding instead of creeping across the floor). ``restitution`` 0.1 gives 0.01 per contact: objects barely
+        bounce, so none hops over a wall and piles do not keep hopping (settling was not sensitive to it: 0.6 per body
+        also settled every test scene). ``rolling_friction`` / ``spinning_friction`` 0.002 (an effective lever arm of
+        2 * 0.002 * 0.8 ~ 3 mm) stop spheres and cylinders rolling and spinning: measured on six 8-object piles of
+        boxes, spheres and cylinders, they rest after 1.0-1.8 s of simulated time; without them after 2.7-3.8 s, and
+        3 of the 6 hit the 4 s cap and were redone. Much larger values stop round objects on
+        slopes unnaturally. ``collision_margin_m``: Bullet inflates every convex shape by a margin; PyBullet's default
+        of 1 mm makes objects float 1 mm above the floor and 2 mm apart. 0.2 mm leaves the lowest vertex of a resting
+        object 0.18 mm above the floor (measured) while keeping a positive margin, which the Bullet manual advises
+        for the reliability of its convex-convex (GJK) tests. ``contact_processing_threshold_m`` None keeps Bullet's
+        default of processing every contact point in the manifold, including speculative ones that have not closed
+        yet (0 would process only penetrating ones; on the test piles that made no measurable difference, so the
+        default stays and the knob exists for meshes that jitter).
+
+    Damping
+        ``linear_damping`` 0.04 (PyBullet's default) and ``angular_damping`` 0.1 (fractions of velocity lost per
+        second, negligible during a 0.3 s fall) drain the residual energy of a pile's micro-oscillations; the
+        free-fall test sets both to 0. Measured: after the rest test passes, 2 s more simulation moves no object by
+        more than 0.13 mm / 0.11 degrees.
+
+    Rest and failure detection
+        An object is at rest when ``|v| < rest_lin_vel_mps`` and ``|w| < rest_ang_vel_radps`` for ``rest_steps``
+        consecutive steps (0.1 s: longer than a bounce's turning point, so an object at the top of a hop is not
+        taken as resting), or when it jitters in place: its centre of mass stays within ``rest_drift_m`` and its
+        orientation within ``rest_drift_rad`` of where they were ``rest_drift_steps`` steps (0.5 s) ago. The second
+        test exists because a compound (V-HACD) object can settle into a contact limit cycle: measured on a
+        random_urdfs blob, speed 1.3-3.5 mm/s and spin 0.02-0.13 rad/s with a 9-step period for 4 s while its pose
+        stayed put, which the velocity test alone never accepts (the scene ran into the time cap and was redone).
+        The simulation stops when every object is at rest, or after ``max_sim_time_s``.
+        An object *explodes* when its speed exceeds ``explode_lin_vel_mps`` (a 0.5 m drop reaches 3 m/s; 10 m/s
+        only comes from a solver blow-up, e.g. deep initial interpenetration) or ``explode_ang_vel_radps``, or its
+        pose becomes non-finite. It *leaves the box* when its centre of mass is more than ``leave_tolerance_m``
+        outside the inner footprint, below the floor, or above ``ceiling_margin_m`` over the highest drop point.
+
+    Retries
+        A failed attempt is rerun from freshly sampled drop poses (``sample_drop_poses`` with the caller's rng), up
+        to ``max_drop_attempts`` simulations. An object that failed in ``max_object_failures`` attempts is removed
+        from the scene and recorded in ``SettleResult.dropped``; on the last attempt failing objects are removed as
+        they fail and the rest simulate on. With ``drop_unsettled`` objects still moving at the last attempt's time
+        cap are removed too (then the others get ``resettle_time_s`` more to settle without them).
+
+    Drop sampling
+        Objects start ``drop_height_m`` (lowest point of the bounding sphere above the floor, sampled uniformly) over
+        the floor, at least ``drop_gap_m`` from the walls and from each other's bounding spheres; where random
+        placement would overlap, an object is lifted until its sphere clears the ones below (stacking).
+    """
+
+    gravity_mps2: float = 9.81
+    timestep_s: float = 1.0 / 240.0
+    substeps: int = 4
+    solver_iterations: int = 50
+    max_sim_time_s: float = 4.0
+    rest_lin_vel_mps: float = 0.005
+    rest_ang_vel_radps: float = 0.05
+    rest_steps: int = 24
+    rest_drift_m: float = 0.0005
+    rest_drift_rad: float = 0.01
+    rest_drift_steps: int = 120
+    lateral_friction: float = 0.8
+    rolling_friction: float = 0.002
+    spinning_friction: float = 0.002
+    restitution: float = 0.1
+    linear_damping: float = 0.04
+    angular_damping: float = 0.1
+    collision_margin_m: float = 0.0002
+    contact_processing_threshold_m: float | None = None  # None: Bullet's default (process all contacts)
+    wall_thickness_m: float = 0.1
+    max_drop_attempts: int = 3
+    max_object_failures: int = 2
+    drop_unsettled: bool = True
+    resettle_time_s: float = 1.0
+    drop_height_m: tuple[float, float] = (0.02, 0.25)
+    drop_gap_m: float = 0.01
+    explode_lin_vel_mps: float = 10.0
+    explode_ang_vel_radps: float = 300.0
+    leave_tolerance_m: float = 0.02
+    ceiling_margin_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_section("physics", self)  # also when built in code (tests, tools), not only when loaded
+
+
 @dataclass
 class GeneratorConfig(typed_config.ConfigRoot):
     seed: int = 0
@@ -120,36 +314,24 @@ class GeneratorConfig(typed_config.ConfigRoot):
     lighting: LightingConfig = field(default_factory=LightingConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     assets: AssetConfig = field(default_factory=AssetConfig)
-    physics: dict[str, Any] = field(default_factory=dict)  # overrides of generator.physics.PhysicsConfig
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
     def validate(self) -> GeneratorConfig:
-        c, s = self.camera, self.scene
-        _pos("camera.width", c.width)
-        _pos("camera.height", c.height)
-        _pos("camera.fx", c.fx)
-        _pos("camera.fy", c.fy)
-        _range("camera.distance_m", c.distance_m, lo=0.05)
-        _range("camera.elevation_deg", c.elevation_deg, lo=-90, hi=90)
-        _pos("scene.scenes_per_shard", s.scenes_per_shard)
-        _pos("scene.views_per_scene", s.views_per_scene)
-        _range("scene.objects_per_scene", s.objects_per_scene, lo=1, hi=250)
-        _range("scene.box_size_m", s.box_size_m, lo=0.05)
-        _pos("scene.box_height_m", s.box_height_m)
+        """Check every value (``BOUNDS``, choices, cross-field rules); raise ``ConfigError`` naming the key."""
+        for name in ("camera", "scene", "materials", "lighting", "render", "assets", "physics"):
+            _check_section(name, getattr(self, name))
+        c, s, a = self.camera, self.scene, self.assets
+        for key, v, size in (("camera.cx", c.cx, c.width), ("camera.cy", c.cy, c.height)):
+            if v is not None and not -0.5 <= v <= size - 0.5:
+                raise ConfigError(f"{key} must lie in the image, [-0.5, {size - 0.5}] px, got {v!r}")
         _choice("scene.placement", s.placement, ("physics", "floor"))
         _choice("render.renderer", self.render.renderer, ("blender", "fake"))
         _choice("render.device", self.render.device, ("CPU", "CUDA", "OPTIX"))
-        _pos("render.samples", self.render.samples)
-        for name in ("p_texture", "p_mesh_texture", "p_metallic", "p_wall_hdri"):
-            v = getattr(self.materials, name)
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"materials.{name} must be a probability in [0, 1], got {v}")
-        _range("lighting.extra_lights", self.lighting.extra_lights, lo=0)
-        _pos("assets.max_objects", self.assets.max_objects)
-        _choice("assets.collision", self.assets.collision, ("vhacd", "hull"))
-        _pos("assets.max_faces", self.assets.max_faces)
-        _range("assets diameter", (self.assets.min_diameter_m, self.assets.max_diameter_m), lo=1e-3)
-        if s.objects_per_scene[1] > self.assets.max_objects and self.assets.meshes != "default":
-            pass  # objects may repeat within a scene; fine
+        _choice("assets.collision", a.collision, ("vhacd", "hull"))
+        _range("assets diameter", (a.min_diameter_m, a.max_diameter_m), lo=1e-3)
+        for key, v in (("assets.meshes", a.meshes), ("assets.cache", a.cache)):
+            if not v.strip():
+                raise ConfigError(f"{key} must not be empty")
         return self
 
 

@@ -41,6 +41,7 @@ with quiet_c_output():  # pybullet prints its build banner from C at import
     import pybullet
     from pybullet_utils import bullet_client
 
+from generator.config import PhysicsConfig  # the settings: a typed section of the render config, checked at load
 from generator.conventions import (
     invert_T,
     is_rotation,
@@ -53,114 +54,6 @@ from generator.conventions import (
 from generator.spec import BoxSpec, ObjectInstance, SceneSpec
 
 __all__ = ["PhysicsConfig", "SettleResult", "sample_drop_poses", "settle"]
-
-
-# ---------------------------------------------------------------------------------------------------------- config
-@dataclass(frozen=True)
-class PhysicsConfig:
-    """Settings of the physics stage (SI units). The defaults are chosen so piles settle quickly without sticking,
-    jitter or tunnelling; measured on 5-10 objects of 5-15 cm (see ``tests/test_physics.py``).
-
-    Integration
-        ``timestep_s`` = 1/240 s is PyBullet's default step and the unit of the rest counter; ``substeps`` = 4
-        splits it into 1/960 s solver steps. Bullet detects collisions discretely and its CCD does not help mesh
-        shapes (measured: a swept-sphere radius did not stop a plate), so the small step is what keeps thin parts
-        from passing through each other. Measured with two 2 mm convex plates: at 2 m/s (a 0.2 m fall) one substep
-        lets 13/13 drops through, two substeps 0/13; at 3 m/s (a 0.45 m fall) two substeps still let 10/13 through,
-        four 0/13. Four substeps cost ~1.5x two (0.35 s vs 0.23 s per 10-object scene, 2 cores). The floor is an
-        infinite half-space and the walls are ``wall_thickness_m`` = 10 cm thick, so those cannot be tunnelled.
-        ``solver_iterations`` = 50 is PyBullet's default.
-
-    Contact
-        Bullet combines the two bodies' coefficients of a contact: friction and restitution by *product*, rolling and
-        spinning friction as ``r_a f_b + r_b f_a``. All values below are per body and the floor and walls get the same
-        ones, so the effective friction is ``lateral_friction**2`` (0.8**2 = 0.64, a dry wood/plastic value: objects
-        stop sliding instead of creeping across the floor). ``restitution`` 0.1 gives 0.01 per contact: objects barely
-        bounce, so none hops over a wall and piles do not keep hopping (settling was not sensitive to it: 0.6 per body
-        also settled every test scene). ``rolling_friction`` / ``spinning_friction`` 0.002 (an effective lever arm of
-        2 * 0.002 * 0.8 ~ 3 mm) stop spheres and cylinders rolling and spinning: measured on six 8-object piles of
-        boxes, spheres and cylinders, they rest after 1.0-1.8 s of simulated time; without them after 2.7-3.8 s, and
-        3 of the 6 hit the 4 s cap and were redone. Much larger values stop round objects on
-        slopes unnaturally. ``collision_margin_m``: Bullet inflates every convex shape by a margin; PyBullet's default
-        of 1 mm makes objects float 1 mm above the floor and 2 mm apart. 0.2 mm leaves the lowest vertex of a resting
-        object 0.18 mm above the floor (measured) while keeping a positive margin, which the Bullet manual advises
-        for the reliability of its convex-convex (GJK) tests. ``contact_processing_threshold_m`` None keeps Bullet's
-        default of processing every contact point in the manifold, including speculative ones that have not closed
-        yet (0 would process only penetrating ones; on the test piles that made no measurable difference, so the
-        default stays and the knob exists for meshes that jitter).
-
-    Damping
-        ``linear_damping`` 0.04 (PyBullet's default) and ``angular_damping`` 0.1 (fractions of velocity lost per
-        second, negligible during a 0.3 s fall) drain the residual energy of a pile's micro-oscillations; the
-        free-fall test sets both to 0. Measured: after the rest test passes, 2 s more simulation moves no object by
-        more than 0.13 mm / 0.11 degrees.
-
-    Rest and failure detection
-        An object is at rest when ``|v| < rest_lin_vel_mps`` and ``|w| < rest_ang_vel_radps`` for ``rest_steps``
-        consecutive steps (0.1 s: longer than a bounce's turning point, so an object at the top of a hop is not
-        taken as resting), or when it jitters in place: its centre of mass stays within ``rest_drift_m`` and its
-        orientation within ``rest_drift_rad`` of where they were ``rest_drift_steps`` steps (0.5 s) ago. The second
-        test exists because a compound (V-HACD) object can settle into a contact limit cycle: measured on a
-        random_urdfs blob, speed 1.3-3.5 mm/s and spin 0.02-0.13 rad/s with a 9-step period for 4 s while its pose
-        stayed put, which the velocity test alone never accepts (the scene ran into the time cap and was redone).
-        The simulation stops when every object is at rest, or after ``max_sim_time_s``.
-        An object *explodes* when its speed exceeds ``explode_lin_vel_mps`` (a 0.5 m drop reaches 3 m/s; 10 m/s
-        only comes from a solver blow-up, e.g. deep initial interpenetration) or ``explode_ang_vel_radps``, or its
-        pose becomes non-finite. It *leaves the box* when its centre of mass is more than ``leave_tolerance_m``
-        outside the inner footprint, below the floor, or above ``ceiling_margin_m`` over the highest drop point.
-
-    Retries
-        A failed attempt is rerun from freshly sampled drop poses (``sample_drop_poses`` with the caller's rng), up
-        to ``max_drop_attempts`` simulations. An object that failed in ``max_object_failures`` attempts is removed
-        from the scene and recorded in ``SettleResult.dropped``; on the last attempt failing objects are removed as
-        they fail and the rest simulate on. With ``drop_unsettled`` objects still moving at the last attempt's time
-        cap are removed too (then the others get ``resettle_time_s`` more to settle without them).
-
-    Drop sampling
-        Objects start ``drop_height_m`` (lowest point of the bounding sphere above the floor, sampled uniformly) over
-        the floor, at least ``drop_gap_m`` from the walls and from each other's bounding spheres; where random
-        placement would overlap, an object is lifted until its sphere clears the ones below (stacking).
-    """
-
-    gravity_mps2: float = 9.81
-    timestep_s: float = 1.0 / 240.0
-    substeps: int = 4
-    solver_iterations: int = 50
-    max_sim_time_s: float = 4.0
-    rest_lin_vel_mps: float = 0.005
-    rest_ang_vel_radps: float = 0.05
-    rest_steps: int = 24
-    rest_drift_m: float = 0.0005
-    rest_drift_rad: float = 0.01
-    rest_drift_steps: int = 120
-    lateral_friction: float = 0.8
-    rolling_friction: float = 0.002
-    spinning_friction: float = 0.002
-    restitution: float = 0.1
-    linear_damping: float = 0.04
-    angular_damping: float = 0.1
-    collision_margin_m: float = 0.0002
-    contact_processing_threshold_m: float | None = None  # None: Bullet's default (process all contacts)
-    wall_thickness_m: float = 0.1
-    max_drop_attempts: int = 3
-    max_object_failures: int = 2
-    drop_unsettled: bool = True
-    resettle_time_s: float = 1.0
-    drop_height_m: tuple[float, float] = (0.02, 0.25)
-    drop_gap_m: float = 0.01
-    explode_lin_vel_mps: float = 10.0
-    explode_ang_vel_radps: float = 300.0
-    leave_tolerance_m: float = 0.02
-    ceiling_margin_m: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.timestep_s <= 0 or self.substeps < 1 or self.max_sim_time_s <= 0:
-            raise ValueError("PhysicsConfig: need timestep_s > 0, substeps >= 1 and max_sim_time_s > 0")
-        if min(self.max_drop_attempts, self.max_object_failures, self.rest_steps, self.rest_drift_steps) < 1:
-            raise ValueError("PhysicsConfig: need max_drop_attempts, max_object_failures and rest*_steps >= 1")
-        lo, hi = self.drop_height_m
-        if not 0.0 <= lo <= hi:
-            raise ValueError(f"PhysicsConfig: need 0 <= drop_height_m[0] <= drop_height_m[1], got {self.drop_height_m}")
 
 
 @dataclass

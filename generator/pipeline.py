@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from .annotate import annotate_scene
-from .config import GeneratorConfig, config_from_dict
+from .config import ConfigError, GeneratorConfig, config_from_dict
 from .conventions import derive_seed, make_rng
-from .errors import InputError, OutputError
+from .errors import InputError, OutputError, UserError
 from .scene import DatasetObject, SceneSamplingError, place_on_floor, sample_cameras, sample_scene
 from .shards import (
     DATASET_FILE,
@@ -203,6 +203,7 @@ def open_or_create_dataset(
     ``generator.assets.preprocess.PreparedObject``) and ``pools`` (textures, hdris) replace the configured asset
     sources, e.g. in tests.
     """
+    cfg.validate()  # a config built in code gets the same checks as a loaded one, before anything is written
     root = Path(root)
     try:
         root.mkdir(parents=True, exist_ok=True)
@@ -265,10 +266,9 @@ def make_renderer(cfg: GeneratorConfig):
 def _settle(spec: SceneSpec, cfg: GeneratorConfig, rng: np.random.Generator) -> tuple[SceneSpec, list, dict]:
     if cfg.scene.placement == "floor":
         return place_on_floor(spec, rng), [], {}
-    from .physics import PhysicsConfig, sample_drop_poses, settle
+    from .physics import sample_drop_poses, settle
 
-    pcfg = PhysicsConfig(**cfg.physics)
-    res = settle(sample_drop_poses(spec, rng, pcfg), rng, pcfg)
+    res = settle(sample_drop_poses(spec, rng, cfg.physics), rng, cfg.physics)
     if not res.spec.objects:
         raise SceneSamplingError("every object was dropped by physics")
     return res.spec, list(res.dropped), {"physics_s": getattr(res, "wall_time_s", 0.0)}
@@ -314,9 +314,9 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     t = time.perf_counter()
                     images = renderer.render(spec)
                     timings["render_s"] += time.perf_counter() - t
-                    for k, v in (getattr(renderer, "last_timings", None) or {}).items():
-                        if k.startswith("cycles_"):  # Cycles' own sync / path-tracing time, for the benchmark
-                            timings[f"{k}_s"] = timings.get(f"{k}_s", 0.0) + float(v)
+                    for name, v in (getattr(renderer, "last_timings", None) or {}).items():
+                        if name.startswith("cycles_"):  # Cycles' own sync / path-tracing time, for the benchmark
+                            timings[f"{name}_s"] = timings.get(f"{name}_s", 0.0) + float(v)
                     # Texture coordinates repeat (tiled textures have UVs beyond [0, 1]): store them wrapped, which
                     # is what a repeating texture lookup does, so the UV pass is always in [0, 1).
                     uv = images["uv"]
@@ -326,6 +326,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     frames = annotate_scene(spec, images)
                     timings["annotate_s"] += time.perf_counter() - t
                     break
+                except (ConfigError, UserError):
+                    raise  # the config or an input is wrong: resampling cannot help, and must not hide it
                 except (SceneSamplingError, RuntimeError, ValueError) as e:
                     w.record_skip(f"scene {scene_id} attempt {attempt}", f"{type(e).__name__}: {e}",
                                   scene_id=scene_id, attempt=attempt)  # fmt: skip

@@ -40,6 +40,11 @@ def run(capsys, out, cache, *extra, shards=1):
         ("camera.widht=3", "error: config: unknown config key(s) in camera: ['widht']"),
         ('camera.width="wide"', "error: config: camera.width must be an integer, got 'wide'"),
         ("scene.objects_per_scene=[5, 2]", "error: config: scene.objects_per_scene is a [min, max] range"),
+        ("physics.timestep_s=0", "error: config: physics.timestep_s must be > 0, got 0.0"),
+        ("physics.bogus=1", "error: config: unknown config key(s) in physics: ['bogus']"),
+        ("lighting.temperature_k=[500, 6000]",
+         "error: config: lighting.temperature_k must be >= 1000, got [500.0, 6000.0]"),
+        ("render.max_bounces=-1", "error: config: render.max_bounces must be in [0, 1024], got -1"),
     ],
 )
 def test_invalid_config_values(capsys, tmp_path, cache, override, message):
@@ -78,6 +83,21 @@ def test_hdri_folder_without_hdris(capsys, tmp_path, cache):
     (d / "readme.txt").write_text("no maps here")
     rc, _, err = run(capsys, tmp_path / "ds", cache, "--hdris", str(d))
     assert rc == 1 and "error: HDRIs:" in err
+
+
+def test_render_shard_on_a_shard_another_worker_holds(capsys, tmp_path, cache):
+    from generator.executors import ShardClaim
+
+    out = tmp_path / "ds"
+    assert run(capsys, out, cache)[0] == 0
+    held = ShardClaim.try_acquire(out, 1)  # a live worker (this test) is rendering shard 1
+    argv = ["render-shard", "--config", "fake", "--out", str(out), "--quiet", "--set", f'assets.cache="{cache}"',
+            "--set", "assets.max_objects=4"]  # fmt: skip
+    rc, out_s = main([*argv, "--index", "1"]), capsys.readouterr().out
+    assert rc == 75 and "shard 1: busy (another worker holds its claim); exit 75: retry later" in out_s
+    assert main([*argv, "--index", "0"]) == 0 and "shard 0: complete" in capsys.readouterr().out
+    held.release()
+    assert verify_dataset(out).shards_ok == [0]
 
 
 def test_dataset_rendered_with_another_config(capsys, tmp_path, cache):

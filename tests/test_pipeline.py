@@ -147,3 +147,82 @@ def test_annotations_agree_with_geometry(tmp_path):
             np.testing.assert_allclose(T_world_obj[rows], np.broadcast_to(T_world_obj[rows[0]], (len(rows), 4, 4)),
                                        atol=1e-9)  # fmt: skip
     assert np.allclose(invert_T(a.T_world_cam[0]) @ a.T_world_cam[0], np.eye(4))
+
+
+def test_retries_after_a_post_render_failure_get_their_own_seeds(tmp_path, monkeypatch):
+    """A scene that fails after rendering (here: in annotation) is retried with the seed of (scene k, attempt a):
+    two failed scenes of one shard get different retry seeds."""
+    import generator.pipeline as pipeline
+    from generator.conventions import derive_seed
+    from generator.fake_renderer import FakeRenderer
+    from generator.pipeline import MAX_SCENE_ATTEMPTS
+
+    cfg = fake_config(seed=4, scenes_per_shard=2)
+    objs = procedural_objects(tmp_path / ".procedural", n=6, seed=4)
+    ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, prepared=objs, pools=([], []))
+    real, failed = pipeline.annotate_scene, set()
+
+    def first_attempt_fails(spec, images):
+        if spec.scene_id not in failed:
+            failed.add(spec.scene_id)
+            raise ValueError("annotation failed")
+        return real(spec, images)
+
+    monkeypatch.setattr(pipeline, "annotate_scene", first_attempt_fails)
+    rendered = []
+
+    class Recording(FakeRenderer):
+        def render(self, spec):
+            rendered.append((spec.scene_id, spec.seed))
+            return super().render(spec)
+
+    path = render_shard(ctx, 0, Recording())
+    attempt_of = {derive_seed(4, "shard", 0, "scene", k, "attempt", a): (k, a)
+                  for k in (0, 1) for a in range(MAX_SCENE_ATTEMPTS)}  # fmt: skip
+    # Every render is seeded from its own scene's attempts; per scene the first render failed, the second is kept.
+    assert [attempt_of.get(seed, (None,))[0] for _, seed in rendered] == [0, 0, 1, 1]
+    retried = [rendered[1][1], rendered[3][1]]
+    assert retried[0] != retried[1] and min(attempt_of[s][1] for s in retried) >= 1
+    scenes = json.loads((path / "scenes.json").read_text())["scenes"]
+    assert [s["seed"] for s in scenes] == retried
+    skipped = json.loads((path / "manifest.json").read_text())["skipped"]
+    for k, seed in zip((0, 1), retried, strict=True):  # the attempt that worked follows the recorded failures
+        assert attempt_of[seed][1] == 1 + max(s["attempt"] for s in skipped if s["scene_id"] == k)
+
+
+@pytest.mark.parametrize("error", ["config", "input"])
+def test_configuration_errors_are_not_resampled(tmp_path, error):
+    """The retry loop resamples scene failures only: a configuration or input error stops the shard at once."""
+    from generator.config import ConfigError
+    from generator.errors import InputError
+    from generator.fake_renderer import FakeRenderer
+
+    cfg = fake_config(seed=4)
+    objs = procedural_objects(tmp_path / ".procedural", n=6, seed=4)
+    ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, prepared=objs, pools=([], []))
+    calls = []
+
+    class Misconfigured(FakeRenderer):
+        def render(self, spec):
+            calls.append(spec.scene_id)
+            if error == "config":
+                raise ConfigError("render.device must be one of ['CPU', 'CUDA', 'OPTIX'], got 'METAL'")
+            raise InputError("textures: no .jpg/.png files under /textures")
+
+    with pytest.raises(ConfigError if error == "config" else InputError):
+        render_shard(ctx, 0, Misconfigured())
+    assert calls == [0]  # not retried with another seed
+    ds = open_dataset(tmp_path / "ds")
+    assert ds.shard_indices == [] and ds.incomplete() == []
+
+
+def test_a_bad_config_built_in_code_never_reaches_dataset_json(tmp_path):
+    import dataclasses
+
+    from generator.config import ConfigError
+
+    cfg = fake_config(seed=4)
+    bad = dataclasses.replace(cfg, lighting=dataclasses.replace(cfg.lighting, temperature_k=(8000.0, 2500.0)))
+    with pytest.raises(ConfigError, match="lighting.temperature_k is a"):
+        open_or_create_dataset(tmp_path / "ds", bad, progress=False, prepared=[], pools=([], []))
+    assert not (tmp_path / "ds").exists()
