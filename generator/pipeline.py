@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .annotate import annotate_scene
+from .assetrefs import portable_scene_dict
 from .config import ConfigError, GeneratorConfig, config_from_dict
 from .conventions import derive_seed, make_rng
 from .errors import InputError, OutputError, UserError
@@ -274,15 +275,6 @@ def _settle(spec: SceneSpec, cfg: GeneratorConfig, rng: np.random.Generator) -> 
     return res.spec, list(res.dropped), {"physics_s": getattr(res, "wall_time_s", 0.0)}
 
 
-def _rel(root: Path, p: str | None) -> str | None:
-    if p is None:
-        return None
-    try:
-        return Path(p).resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        return p
-
-
 def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, heartbeat=None) -> Path:
     """Render shard ``index`` of the dataset (skipped if complete). Returns the shard folder.
 
@@ -342,11 +334,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 w.add_frame(imgs, fr)
                 if progress:
                     progress(1)
-            d = spec.to_dict()
-            for o in d["objects"]:
-                o["mesh_path"] = _rel(root, o["mesh_path"])
-                o["collision_path"] = _rel(root, o["collision_path"])
-            w.add_scene(d)
+            w.add_scene(portable_scene_dict(spec.to_dict(), root))  # paths relative to root or content hashes
             timings["write_s"] += time.perf_counter() - t
             if heartbeat:
                 heartbeat()
