@@ -278,7 +278,7 @@ class ShardClaim:
             claim = cls(root, index, gen, token, ttl_s)
             if not _create_exclusive(claim.path, claim._body()):
                 continue  # another worker created this generation first: look again (it is live, normally)
-            if claim.holds():  # re-read: still the newest generation, with our token
+            if claim.holds(list_all=True):  # re-read: still the newest generation, with our token
                 for g, p in cls.generations(root, index):
                     if g < gen:
                         p.unlink(missing_ok=True)  # the dead owners' files
@@ -287,11 +287,16 @@ class ShardClaim:
             return None
         return None
 
-    def holds(self) -> bool:
-        """Whether this claim is still the shard's claim: its file has our token and no newer generation exists."""
+    def holds(self, *, list_all: bool = False) -> bool:
+        """Whether this claim is still the shard's claim: its file has our token and no newer generation exists
+        (the next one, which every takeover creates first; ``list_all``: any, by listing the folder)."""
         info = _read_claim(self.path)
-        return (info is not None and info.get("token") == self.token
-                and not self.path_for(self.root, self.index, self.generation + 1).exists())  # fmt: skip
+        if info is None or info.get("token") != self.token:
+            return False
+        if list_all:
+            gens = self.generations(self.root, self.index)
+            return bool(gens) and gens[-1][0] == self.generation
+        return not self.path_for(self.root, self.index, self.generation + 1).exists()
 
     def heartbeat(self) -> bool:
         """Write a fresh heartbeat into the claim; False (and ``lost`` set) when another worker took it over."""

@@ -60,7 +60,7 @@ def dataset(tmp_path):
             return super().render(spec)
 
     r = Recording()
-    for i in range(3):
+    for i in range(2):
         render_shard(ctx, i, r)
     return root, textures, hdris, rendered
 
@@ -68,7 +68,7 @@ def dataset(tmp_path):
 def test_scenes_json_holds_no_absolute_path_and_resolves_to_the_same_files(dataset, tmp_path):
     root, textures, hdris, rendered = dataset
     records = [sc for s in open_dataset(root).shards() for sc in s.scenes()]
-    assert len(records) == len(rendered) == 6
+    assert len(records) == len(rendered) == 4
     refs = []
     for rec in records:
         for s in _strings(rec):

@@ -154,14 +154,14 @@ def test_concurrent_takeover_exactly_one_renders(tmp_path):
 
 # ------------------------------------------------------------------------------------------------- heartbeats
 def test_heartbeat_keeps_the_claim_during_a_scene_longer_than_the_ttl(tmp_path):
-    ttl = 0.6
+    ttl = 1.0
     ctx = _fake_ctx(tmp_path / "ds", scenes_per_shard=1, views_per_scene=1)
     seen = []
 
     class Slow(FakeRenderer):
         def render(self, spec):
-            for _ in range(4):  # 4 x 0.45 s = 3 TTLs in one scene; another worker tries to take over meanwhile
-                time.sleep(0.45)
+            for _ in range(4):  # 4 x 0.75 s = 3 TTLs in one scene; another worker tries to take over meanwhile
+                time.sleep(0.75)
                 seen.append(ShardClaim.try_acquire(ctx.root, 0, ttl_s=ttl))
                 seen.append(ShardClaim.is_held(ctx.root, 0, ttl_s=ttl))
             return super().render(spec)
