@@ -19,14 +19,14 @@ Claims
     on an old view of the folder can only create a generation that is then checked again.
 
     Each claim records its owner: token, host name, boot id (``/proc/sys/kernel/random/boot_id``), PID namespace,
-    pid, TTL and a heartbeat timestamp by the owner's clock. It is stale when released, when its host rebooted
-    since (another boot id), when its pid is dead — checked only when host, boot and PID namespace are this
-    process's own, since pids mean nothing across machines or containers — or when its heartbeat is older than
-    its TTL (``claim_ttl_s``, default 15 min: hosts' clocks must agree to well within it, as NTP gives). File
-    modification times are not used (on shared file systems they come from the server's clock). While it renders
-    the owner beats from a thread every TTL / 4 (at most every minute), so a scene slower than the TTL keeps its
-    claim, and it checks after every scene that nobody took the claim over (a worker paused past its TTL then
-    stops: ``ClaimLostError``, reported as busy).
+    pid, TTL and a heartbeat timestamp by the owner's clock. It is stale when released, when its pid is dead —
+    checked only when host, boot and PID namespace are this process's own, since pids mean nothing across
+    machines, reboots or containers — or when its heartbeat is older than its TTL (``claim_ttl_s``, default
+    15 min: hosts' clocks must agree to well within it, as NTP gives). File modification times are not used (on
+    shared file systems they come from the server's clock). While it renders the owner beats from a thread every
+    TTL / 4 (at most every minute), so a scene slower than the TTL keeps its claim, and it checks after every
+    scene that nobody took the claim over (a worker paused past its TTL then stops: ``ClaimLostError``, reported
+    as busy).
 
 Publication is atomic anyway (see ``generator.shards``), so even two workers racing past the claim could never
 both publish a shard.
@@ -181,16 +181,15 @@ def _read_claim(path: Path) -> dict[str, Any] | None:
 
 
 def claim_is_stale(info: dict[str, Any], ttl_s: float = DEFAULT_CLAIM_TTL_S, now: float | None = None) -> bool:
-    """Whether a claim body's owner is gone: it released the claim, its host rebooted since (other boot id), its
-    process is dead (checked only in the same host, boot and PID namespace: ``same_process_space``), or its
-    heartbeat, a timestamp the owner writes into the claim by its own clock, is older than the claim's ``ttl_s``
-    (``ttl_s`` when the claim does not say). File modification times are never used: on shared file systems
-    they come from the server's clock and caches. A body that is not a claim (``{}``) is stale."""
+    """Whether a claim body's owner is gone: it released the claim, its process is dead (checked only in the same
+    host, boot and PID namespace: ``same_process_space``; a pid from elsewhere, or from before a reboot, may name
+    any process here), or its heartbeat, a timestamp the owner writes into the claim by its own clock, is older
+    than the claim's ``ttl_s`` (``ttl_s`` when the claim does not say). File modification times are never used: on
+    shared file systems they come from the server's clock and caches. A body that is not a claim (``{}``) is
+    stale. A different boot id alone proves nothing (two machines may share a host name), so it only stops the
+    pid from being trusted."""
     if not info or info.get("released"):
         return True
-    here = process_space()
-    if info.get("host") == here["host"] and here["boot_id"] and info.get("boot_id") not in (None, here["boot_id"]):
-        return True  # the owner's machine rebooted: the owner is gone
     pid = info.get("pid")
     if same_process_space(info) and isinstance(pid, int) and not pid_alive(pid):
         return True

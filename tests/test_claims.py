@@ -62,8 +62,11 @@ def test_liveness_does_not_trust_pids_or_mtimes_across_hosts_boots_namespaces(tm
     p = _plant(tmp_path, 3, host="elsewhere", heartbeat_unix=now - 120)
     os.utime(p, (now + 3600, now + 3600))  # "fresh" by the file system's clock: irrelevant
     assert ShardClaim.try_acquire(tmp_path, 3, ttl_s=60) is not None
-    # This host rebooted since the claim was written: its owner is gone.
-    _plant(tmp_path, 4, boot_id="an-earlier-boot", pid=os.getpid())
+    # Another boot id (this host rebooted, or another machine has the same name): the pid is not trusted either
+    # way, the heartbeat decides.
+    _plant(tmp_path, 4, boot_id="an-earlier-boot", pid=dead)
+    assert ShardClaim.try_acquire(tmp_path, 4, ttl_s=60) is None
+    _plant(tmp_path, 4, boot_id="an-earlier-boot", pid=dead, heartbeat_unix=now - 61)
     assert ShardClaim.try_acquire(tmp_path, 4, ttl_s=60) is not None
     # The claim's own TTL rules: a worker with a shorter TTL does not take over a claim that promised longer.
     info = {"token": "x", **here, "host": "elsewhere", "heartbeat_unix": now - 100, "ttl_s": 300.0}
