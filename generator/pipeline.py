@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 
 from .annotate import annotate_scene
-from .config import GeneratorConfig, config_from_dict
+from .assetrefs import portable_scene_dict
+from .config import ConfigError, GeneratorConfig, config_from_dict
 from .conventions import derive_seed, make_rng
-from .errors import InputError, OutputError
+from .errors import InputError, OutputError, UserError
 from .scene import DatasetObject, SceneSamplingError, place_on_floor, sample_cameras, sample_scene
 from .shards import (
     DATASET_FILE,
@@ -224,6 +225,7 @@ def open_or_create_dataset(
     ``generator.assets.prepare.PreparedObject``) and ``pools`` (textures, hdris) replace the configured asset
     sources, e.g. in tests.
     """
+    cfg.validate()  # a config built in code gets the same checks as a loaded one, before anything is written
     root = Path(root)
     try:
         root.mkdir(parents=True, exist_ok=True)
@@ -286,22 +288,12 @@ def make_renderer(cfg: GeneratorConfig):
 def _settle(spec: SceneSpec, cfg: GeneratorConfig, rng: np.random.Generator) -> tuple[SceneSpec, list, dict]:
     if cfg.scene.placement == "floor":
         return place_on_floor(spec, rng), [], {}
-    from .physics import PhysicsConfig, sample_drop_poses, settle
+    from .physics import sample_drop_poses, settle
 
-    pcfg = PhysicsConfig(**cfg.physics)
-    res = settle(sample_drop_poses(spec, rng, pcfg), rng, pcfg)
+    res = settle(sample_drop_poses(spec, rng, cfg.physics), rng, cfg.physics)
     if not res.spec.objects:
         raise SceneSamplingError("every object was dropped by physics")
     return res.spec, list(res.dropped), {"physics_s": getattr(res, "wall_time_s", 0.0)}
-
-
-def _rel(root: Path, p: str | None) -> str | None:
-    if p is None:
-        return None
-    try:
-        return Path(p).resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        return p
 
 
 def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, heartbeat=None) -> Path:
@@ -335,9 +327,9 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     t = time.perf_counter()
                     images = renderer.render(spec)
                     timings["render_s"] += time.perf_counter() - t
-                    for k, v in (getattr(renderer, "last_timings", None) or {}).items():
-                        if k.startswith("cycles_"):  # Cycles' own sync / path-tracing time, for the benchmark
-                            timings[f"{k}_s"] = timings.get(f"{k}_s", 0.0) + float(v)
+                    for name, v in (getattr(renderer, "last_timings", None) or {}).items():
+                        if name.startswith("cycles_"):  # Cycles' own sync / path-tracing time, for the benchmark
+                            timings[f"{name}_s"] = timings.get(f"{name}_s", 0.0) + float(v)
                     # Texture coordinates repeat (tiled textures have UVs beyond [0, 1]): store them wrapped, which
                     # is what a repeating texture lookup does, so the UV pass is always in [0, 1).
                     uv = images["uv"]
@@ -347,6 +339,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     frames = annotate_scene(spec, images)
                     timings["annotate_s"] += time.perf_counter() - t
                     break
+                except (ConfigError, UserError):
+                    raise  # the config or an input is wrong: resampling cannot help, and must not hide it
                 except (SceneSamplingError, RuntimeError, ValueError) as e:
                     w.record_skip(f"scene {scene_id} attempt {attempt}", f"{type(e).__name__}: {e}",
                                   scene_id=scene_id, attempt=attempt)  # fmt: skip
@@ -361,11 +355,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 w.add_frame(imgs, fr)
                 if progress:
                     progress(1)
-            d = spec.to_dict()
-            for o in d["objects"]:
-                o["mesh_path"] = _rel(root, o["mesh_path"])
-                o["collision_path"] = _rel(root, o["collision_path"])
-            w.add_scene(d)
+            w.add_scene(portable_scene_dict(spec.to_dict(), root))  # paths relative to root or content hashes
             timings["write_s"] += time.perf_counter() - t
             if heartbeat:
                 heartbeat()
@@ -386,22 +376,23 @@ def clean_stale_tmp(root: Path) -> list[Path]:
     """Remove ``.tmp-shard-*`` folders left by dead writers on this host (their process is gone or a zombie).
 
     Folders of writers on other hosts sharing the file system are left alone (their pid means nothing here);
-    they are invisible to readers and cost only disk space.
+    they are invisible to readers and cost only disk space. A folder whose shard a live worker claims is left
+    alone too: its pid may belong to another PID namespace (a container on this host with the same host name).
     """
+    from .executors import ShardClaim, pid_alive
+
     removed = []
     sdir = Path(root) / SHARDS_DIR
     for p in sdir.glob(f"{TMP_PREFIX}*") if sdir.is_dir() else []:
         try:
-            _index, pid_s, _token, host = p.name[len(TMP_PREFIX):].split("-", 3)
-            pid = int(pid_s)
+            index_s, pid_s, _token, host = p.name[len(TMP_PREFIX):].split("-", 3)
+            index, pid = int(index_s), int(pid_s)
         except ValueError:
             continue
         here = "".join(c if c.isalnum() or c in "._" else "_" for c in socket.gethostname())[:64]
         if host != here:
             continue
-        from .executors import pid_alive
-
-        if not pid_alive(pid):
+        if not pid_alive(pid) and not ShardClaim.is_held(root, index):
             shutil.rmtree(p, ignore_errors=True)
             removed.append(p)
     return removed
