@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import json
 import os
+import re
 import shutil
 import socket
 import time
@@ -24,18 +24,26 @@ import numpy as np
 from .annotate import annotate_scene
 from .config import GeneratorConfig, config_from_dict
 from .conventions import derive_seed, make_rng
-from .errors import InputError, OutputError
+from .errors import InputError, OutputError, UserError
 from .scene import DatasetObject, SceneSamplingError, place_on_floor, sample_cameras, sample_scene
 from .shards import (
     DATASET_FILE,
     DATASET_SCHEMA,
+    DATASET_SCHEMA_VERSION,
     MANIFEST_FILE,
-    SCHEMA_VERSION,
     SHARDS_DIR,
+    STALE_PREFIX,
     TMP_PREFIX,
     ShardFormatError,
     ShardWriter,
+    _fsync_dir,
+    _read_json,
     atomic_write_json,
+    canonical_json_sha256,
+    check_inside,
+    check_manifest,
+    dataset_files,
+    read_dataset_info,
     shard_name,
 )
 from .spec import SceneSpec
@@ -74,16 +82,58 @@ _OUTPUT_ERRNOS = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded"
                   errno.EACCES: "permission denied", errno.EPERM: "operation not permitted"}  # fmt: skip
 
 
+# What libraries that lose the errno (OpenEXR raises RuntimeError('Failed to write pixel data to image file "…".
+# No space left on device.')) still say in their message: the C library's strerror texts.
+_DISK_FULL_TEXTS = {"No space left on device": errno.ENOSPC, "Disk quota exceeded": errno.EDQUOT}
+MIN_FREE_BYTES = 1 << 20  # below this, a write error without an errno is taken as a full disk
+
+
+def _free_bytes(path: Path) -> int | None:
+    """Bytes this process may still write on the file system of ``path`` (``None`` if unknown)."""
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        st = os.statvfs(p)
+    except OSError:
+        return None
+    return (st.f_bfree if os.geteuid() == 0 else st.f_bavail) * st.f_frsize
+
+
+def _output_errno(e: BaseException, path: Path | None) -> int | None:
+    """The user-fixable errno behind ``e``: its own, one named in its message, or ENOSPC when the output file
+    system has (almost) no space left."""
+    if isinstance(e, OSError) and e.errno in _OUTPUT_ERRNOS:
+        return e.errno
+    if not isinstance(e, OSError | RuntimeError) or isinstance(e, UserError):
+        return None
+    for text, code in _DISK_FULL_TEXTS.items():
+        if text.lower() in str(e).lower():
+            return code
+    if path is not None and (free := _free_bytes(path)) is not None and free < MIN_FREE_BYTES:
+        return errno.ENOSPC
+    return None
+
+
 @contextmanager
-def output_errors(what: str):
-    """Turn the OS errors a user can fix (full disk, read-only, permissions) into one clear ``OutputError``."""
+def output_errors(what: str, path: str | Path | None = None):
+    """Turn the OS errors a user can fix (full disk, read-only, permissions) into one clear ``OutputError``.
+
+    A disk-full error is recognised also when a library dropped its errno (OpenEXR raises a bare
+    ``RuntimeError``): by the strerror text in its message, or by the free space left under ``path``.
+    """
     try:
         yield
-    except OSError as e:
-        if e.errno in _OUTPUT_ERRNOS:
-            raise OutputError(f"{what}: {_OUTPUT_ERRNOS[e.errno]} ({e.filename or ''}). Complete shards are kept; "
-                              "fix it and rerun the same command to resume.") from e
-        raise
+    except (OSError, RuntimeError) as e:
+        code = _output_errno(e, Path(path) if path is not None else None)
+        if code is None:
+            raise
+        filename = getattr(e, "filename", None)
+        if not filename:
+            quoted = re.search(r'"([^"]+)"', str(e))  # OpenEXR quotes the file it failed to write
+            filename = quoted.group(1) if quoted else (str(path) if path is not None else "")
+        raise OutputError(f"{what}: {_OUTPUT_ERRNOS[code]} ({filename}). Complete shards are kept; "
+                          "fix it and rerun the same command to resume.") from e
 
 
 def _objects_from_table(root: Path, table: list[dict[str, Any]]) -> list[DatasetObject]:
@@ -211,21 +261,27 @@ def open_or_create_dataset(
     if not os.access(root, os.W_OK):
         raise OutputError(f"output folder {root} is not writable (read-only file system or permissions)")
     dpath = root / DATASET_FILE
-    with output_errors(f"preparing dataset folder {root}"), _locked(root / ".dataset.lock"):
+    with output_errors(f"preparing dataset folder {root}", root), _locked(root / ".dataset.lock"):
         if dpath.exists():
-            info = json.loads(dpath.read_text())
-            if info.get("schema") != DATASET_SCHEMA or info.get("schema_version") != SCHEMA_VERSION:
-                raise ShardFormatError(f"{dpath}: not a version-{SCHEMA_VERSION} dataset")
-            if info.get("config_hash") != cfg.hash():
+            info = read_dataset_info(root)  # version 1 (no checksums) or 2, checked key by key; never rewritten
+            if info["config_hash"] != cfg.hash():
                 raise DatasetConfigMismatchError(
-                    f"{root} was rendered with a different config (hash {info.get('config_hash', '?')[:12]} vs "
+                    f"{root} was rendered with a different config (hash {info['config_hash'][:12]} vs "
                     f"{cfg.hash()[:12]}); render into a new --out folder, or use the same config to resume"
                 )
         else:
+            existing = _existing_shards(root)
+            if existing:
+                # Never build a new object table (and models/) under shards whose obj_ids refer to the old one.
+                raise DatasetConfigMismatchError(
+                    f"{dpath} is missing but {root / SHARDS_DIR} holds {len(existing)} shard folder(s) "
+                    f"({existing[0].name}, ...): refusing to write a new dataset.json and models/ under them; "
+                    "restore dataset.json, or render into a new --out folder"
+                )
             table = _build_object_table(root, prepared if prepared is not None else prepare_objects(cfg, progress))
             info = {
                 "schema": DATASET_SCHEMA,
-                "schema_version": SCHEMA_VERSION,
+                "schema_version": DATASET_SCHEMA_VERSION,
                 "name": root.name,
                 "units": "metres",
                 "camera_convention": "OpenCV (x right, y down, z forward); K pixel centres at integer coordinates",
@@ -234,22 +290,113 @@ def open_or_create_dataset(
                 "config_hash": cfg.hash(),
                 "created_unix": time.time(),
                 "objects": table,
+                "files": dataset_files(root),
             }
+            info["self_sha256"] = canonical_json_sha256(info)
+            _fsync_tree(root / "models")  # the files dataset.json vouches for are on disk before it is
             (root / SHARDS_DIR).mkdir(exist_ok=True)
             atomic_write_json(dpath, info)
+            _fsync_dir(root)
     textures, hdris = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
                           textures=textures, hdris=hdris)  # fmt: skip
 
 
+def _existing_shards(root: Path) -> list[Path]:
+    """Shard folders (complete or being written) under ``root/shards``."""
+    sdir = root / SHARDS_DIR
+    if not sdir.is_dir():
+        return []
+    return sorted(p for p in sdir.iterdir() if p.name.startswith(("shard-", TMP_PREFIX)))
+
+
+def _fsync_tree(folder: Path) -> None:
+    if not folder.is_dir():
+        return
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+    for d in sorted({p.parent for p in folder.rglob("*")} | {folder}):
+        _fsync_dir(d)
+
+
 def load_dataset_config(root: str | Path) -> GeneratorConfig:
-    info = json.loads((Path(root) / DATASET_FILE).read_text())
-    return config_from_dict(info["config"])
+    """The config recorded in ``root/dataset.json`` (checked; a malformed one is a ``ShardFormatError``)."""
+    from .config import ConfigError
+
+    info = read_dataset_info(root)
+    try:
+        return config_from_dict(info["config"])
+    except (ConfigError, TypeError, ValueError, KeyError, AttributeError) as e:
+        raise ShardFormatError(f"{Path(root) / DATASET_FILE}: 'config' is not a valid generator config: {e}") from e
 
 
 # ------------------------------------------------------------------------------------------------------ shards
+_HASH_CACHE: dict[Path, tuple[tuple[int, int, int], str]] = {}
+
+
+def _dataset_config_hash(root: Path) -> str:
+    """``config_hash`` of ``root/dataset.json`` (checked), cached while the file is unchanged."""
+    dpath = Path(root).resolve() / DATASET_FILE
+    try:
+        st = dpath.stat()
+    except FileNotFoundError as e:
+        raise ShardFormatError(f"{dpath}: missing (a shard folder exists without its dataset.json)") from e
+    key = (st.st_ino, st.st_size, st.st_mtime_ns)
+    hit = _HASH_CACHE.get(dpath)
+    if hit is None or hit[0] != key:
+        hit = (key, read_dataset_info(dpath.parent)["config_hash"])
+        _HASH_CACHE[dpath] = hit
+    return hit[1]
+
+
+def shard_state(root: Path, index: int) -> str:
+    """``"complete"``, ``"missing"`` (no manifest) or ``"torn"`` for shard ``index`` of the dataset at ``root``.
+
+    A shard is complete when its manifest parses and every file it lists has the listed size. A manifest that does
+    not parse, or lists a missing or resized file (a write torn by a power loss, or a damaged copy), is ``"torn"``:
+    rendered again. A manifest of another config than ``dataset.json`` (or of a schema this code does not know, or a
+    shard folder that links out of the dataset) is refused: ``DatasetConfigMismatchError`` / ``ShardFormatError``.
+    """
+    root = Path(root)
+    d = root / SHARDS_DIR / shard_name(index)
+    if not (d / MANIFEST_FILE).exists():
+        return "missing"
+    check_inside(root, d)
+    try:
+        raw = _read_json(d / MANIFEST_FILE)
+    except ShardFormatError:
+        return "torn"
+    m = check_manifest(raw, d)
+    dataset_hash = _dataset_config_hash(root)
+    if m["config_hash"] != dataset_hash:
+        raise DatasetConfigMismatchError(
+            f"{d}: shard {index} was rendered with config {m['config_hash'][:12] or '(none)'}, but "
+            f"{root / DATASET_FILE} has config {dataset_hash[:12]}: a dataset never mixes configs (move the shard out, "
+            "or render into a new --out folder)"
+        )
+    for e in m["files"]:
+        try:
+            if (d / e["path"]).stat().st_size != e["size"]:
+                return "torn"
+        except OSError:
+            return "torn"
+    return "complete"
+
+
 def is_complete(root: Path, index: int) -> bool:
-    return (Path(root) / SHARDS_DIR / shard_name(index) / MANIFEST_FILE).exists()
+    """Shard ``index`` is complete (see ``shard_state``); raises for a shard of another config."""
+    return shard_state(root, index) == "complete"
+
+
+def _set_aside(shard_dir: Path) -> Path:
+    """Move a torn shard folder out of the way (``shards/.stale-shard-NNNNNN-<hex>``), keeping its files."""
+    import secrets
+
+    dst = shard_dir.with_name(f"{STALE_PREFIX}{shard_dir.name}-{secrets.token_hex(3)}")
+    shard_dir.rename(dst)
+    return dst
 
 
 def make_renderer(cfg: GeneratorConfig):
@@ -290,11 +437,15 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     (optional) after every scene, to keep a claim alive (``generator.executors``).
     """
     root, cfg = ctx.root, ctx.config
-    if is_complete(root, index):
+    state = shard_state(root, index)
+    if state == "complete":
         return root / SHARDS_DIR / shard_name(index)
+    if state == "torn":
+        _set_aside(root / SHARDS_DIR / shard_name(index))
     seed = derive_seed(cfg.seed, index)
     timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
-    with output_errors(f"writing shard {index}"), ShardWriter(root, index, seed=seed, config_hash=cfg.hash()) as w:
+    with (output_errors(f"writing shard {index}", root),
+          ShardWriter(root, index, seed=seed, config_hash=cfg.hash()) as w):  # fmt: skip
         for k in range(cfg.scene.scenes_per_shard):
             scene_id = index * cfg.scene.scenes_per_shard + k
             for attempt in range(MAX_SCENE_ATTEMPTS):

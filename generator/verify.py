@@ -1,10 +1,14 @@
 """``python -m generator verify DIR``: check every complete shard against its manifest and its own content.
 
-Checks, per shard: manifest schema and safe paths; every listed file exists with the listed size and SHA-256
+Checks, for the dataset: ``dataset.json`` key by key and (version 2) against its own ``self_sha256``; every file
+under ``models/`` against the size and SHA-256 that ``dataset.json`` lists, and no unlisted ones. Per shard: the
+folder lies inside the dataset (no symlink out); the manifest's schema, types and safe paths; its ``config_hash``
+equals ``dataset.json``'s; every listed file exists with the listed size and SHA-256
 (decoders only ever see files whose checksum matched); no unlisted files; the annotations decode with the right
 dtypes/shapes; every frame EXR decodes with the manifest's image size; value ranges (finite non-negative depth,
 UV in [0, 1], instance ids that the frame's annotations know); pose validity (orthonormal R with det +1, finite t,
-objects in front of the camera); pixel counts consistent with the masks. Incomplete shards are reported.
+objects in front of the camera); pixel counts consistent with the masks; ``obj_id`` values known to ``dataset.json``;
+``scenes.json``'s structure. Incomplete shards are reported. Malformed input is a reported problem, never a crash.
 """
 
 from __future__ import annotations
@@ -17,10 +21,16 @@ import numpy as np
 from .conventions import is_rotation
 from .shards import (
     ANNOTATIONS_FILE,
+    DATASET_FILE,
     MANIFEST_FILE,
     SCENES_FILE,
     Dataset,
     ShardFormatError,
+    _read_json,
+    canonical_json_sha256,
+    check_config_hash,
+    check_inside,
+    check_scenes,
     frame_file,
     load_annotations,
     read_frame_exr,
@@ -44,9 +54,44 @@ class VerifyReport:
         return not self.problems
 
 
-def _verify_shard(path: Path, deep: bool, report: VerifyReport) -> bool:
+def _verify_dataset_files(ds: Dataset, report: VerifyReport) -> None:
+    """``dataset.json`` against its ``self_sha256``; ``models/`` against the files it lists (version 2)."""
+    info, root = ds.info, ds.root
+    dpath = root / DATASET_FILE
+    if info["schema_version"] < 2:
+        return  # version 1 recorded no dataset-level checksums: only the meshes' presence is checked
+    body = {k: v for k, v in info.items() if k != "self_sha256"}
     try:
+        ok = canonical_json_sha256(body) == info["self_sha256"]
+    except ValueError:  # NaN or infinity: never written by the generator
+        ok = False
+    if not ok:
+        report.problems.append(f"{dpath}: checksum mismatch (self_sha256): edited or corrupted since it was written")
+    listed = set()
+    for e in info["files"]:
+        listed.add(e["path"])
+        p = safe_relpath(root, e["path"], dpath)
+        if not p.is_file():
+            report.problems.append(f"{p}: missing (listed in {dpath})")
+        elif p.stat().st_size != e["size"]:
+            report.problems.append(f"{p}: size {p.stat().st_size} B differs from the {e['size']} B listed in {dpath}")
+        elif sha256_file(p) != e["sha256"]:
+            report.problems.append(f"{p}: checksum mismatch (listed in {dpath}): changed or corrupted")
+    models = root / "models"
+    for p in sorted(models.rglob("*")) if models.is_dir() else []:
+        if p.is_file() and p.relative_to(root).as_posix() not in listed:
+            report.problems.append(f"{p}: not listed in {dpath}")
+    for oid, o in ds.objects.items():
+        for k in ("mesh", "collision", "texture"):
+            if o.get(k) and o[k] not in listed:
+                report.problems.append(f"{dpath}: object {oid}'s {k} {o[k]!r} is not among the listed files")
+
+
+def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> bool:
+    try:
+        check_inside(ds.root, path)
         m = read_manifest(path)
+        check_config_hash(m, path, ds.info["config_hash"], ds.root / DATASET_FILE)
     except ShardFormatError as e:
         report.problems.append(str(e))
         return False
@@ -81,6 +126,11 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport) -> bool:
     for f in range(n):
         if frame_file(f) not in listed:
             bad.append(f"{mpath}: does not list {frame_file(f)}")
+    if SCENES_FILE in checksum_ok:
+        try:
+            check_scenes(_read_json(path / SCENES_FILE), path / SCENES_FILE)
+        except ShardFormatError as e:
+            bad.append(str(e))
     ann = None
     if ANNOTATIONS_FILE in checksum_ok:
         try:
@@ -90,6 +140,9 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport) -> bool:
     if ann is not None:
         if ann.num_frames != n:
             bad.append(f"{path / ANNOTATIONS_FILE}: {ann.num_frames} frames, manifest says {n}")
+        unknown = sorted(set(np.unique(ann.obj_id).tolist()) - set(ds.objects))
+        if unknown:
+            bad.append(f"{path / ANNOTATIONS_FILE}: obj_id {unknown[:10]} not in {ds.root / DATASET_FILE}")
         for f in range(ann.num_frames):
             K = ann.K[f]
             finite = np.all(np.isfinite(K))
@@ -114,7 +167,7 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport) -> bool:
                 continue
             p = path / rel
             try:
-                im = read_frame_exr(p)
+                im = read_frame_exr(p, image_size=(H, W))
             except ShardFormatError as e:
                 bad.append(str(e))
                 continue
@@ -165,11 +218,15 @@ def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = Fals
                 report.problems.append(f"{p}: canonical mesh of object {oid} is missing")
         except ShardFormatError as e:
             report.problems.append(str(e))
+    try:
+        _verify_dataset_files(ds, report)
+    except ShardFormatError as e:
+        report.problems.append(str(e))
     sdir = Path(root) / "shards"
     dirs = sorted(p for p in sdir.glob("shard-*") if p.is_dir()) if sdir.is_dir() else []
     report.incomplete = [str(p) for p in ds.incomplete()]
     for p in tqdm(dirs, desc="verify", unit="shard", disable=not progress):
         if not (p / MANIFEST_FILE).exists():
             continue
-        _verify_shard(p, deep, report)
+        _verify_shard(p, deep, report, ds)
     return report

@@ -137,5 +137,5 @@ def test_corrupt_dataset_json(capsys, tmp_path, cache):
     d.mkdir()
     (d / "dataset.json").write_text(json.dumps({"schema": "something-else"}))
     rc, _, err = run(capsys, d, cache)
-    assert rc == 1 and "dataset.json: not a version-1 dataset" in err
+    assert rc == 1 and "dataset.json: not a shapenet6d-dataset file (schema='something-else')" in err
     assert Path(d / "dataset.json").read_text() == json.dumps({"schema": "something-else"})  # left untouched

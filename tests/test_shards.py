@@ -50,8 +50,11 @@ def _ann(rng, n_inst, scene_id=0, view_id=0):
 
 @pytest.fixture
 def dataset_dir(tmp_path):
+    # A minimal version-1 dataset.json (no dataset-level checksums): the reader still reads version 1.
     (tmp_path / DATASET_FILE).write_text(json.dumps({"schema": "shapenet6d-dataset", "schema_version": 1,
-                                                     "objects": []}))  # fmt: skip
+                                                     "config": {}, "config_hash": "abc", "objects": [
+        {"obj_id": k, "name": f"o{k}", "mesh": f"models/obj_{k:06d}.obj", "diameter_m": 0.1} for k in range(10, 15)
+    ]}))  # fmt: skip
     return tmp_path
 
 
@@ -160,9 +163,9 @@ def test_wrong_schema_version(dataset_dir):
     with pytest.raises(ShardFormatError, match=r"manifest.json: schema version 99 is not supported"):
         open_dataset(dataset_dir).shards()
     d = json.loads((dataset_dir / DATASET_FILE).read_text())
-    d["schema_version"] = 2
+    d["schema_version"] = 99
     (dataset_dir / DATASET_FILE).write_text(json.dumps(d))
-    with pytest.raises(ShardFormatError, match="dataset.json: schema version 2"):
+    with pytest.raises(ShardFormatError, match="dataset.json: schema version 99"):
         open_dataset(dataset_dir)
 
 
@@ -184,10 +187,14 @@ def test_pickled_annotations_refused(dataset_dir):
     with ShardWriter(dataset_dir, 0, seed=0) as w:
         w.add_frame(_images(rng), _ann(rng, 1))
         p = w.finalize()
-    np.savez(p / "annotations.npz", scene_id=np.array([object()], dtype=object))
+    from generator.shards import load_annotations
+
+    arrays = load_annotations(p / "annotations.npz").to_npz_dict()
+    arrays["scene_id"] = np.array([object()], dtype=object)  # a pickle: refused from its header, never unpickled
+    np.savez(p / "annotations.npz", **arrays)
     s = open_dataset(dataset_dir).shard(0)
     s._files["annotations.npz"]["size"] = (p / "annotations.npz").stat().st_size  # pretend the size matches
-    with pytest.raises(ShardFormatError, match="annotations.npz: cannot read annotations"):
+    with pytest.raises(ShardFormatError, match="annotations.npz: annotation 'scene_id' has dtype object"):
         _ = s.annotations
 
 
