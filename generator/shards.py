@@ -237,7 +237,7 @@ def load_annotations(path: Path) -> ShardAnnotations:
             if nbytes > MAX_NPZ_BYTES:
                 raise ShardFormatError(f"{path}: {nbytes} B exceeds the {MAX_NPZ_BYTES} B limit on annotations.npz")
             n_entries = _zip_entry_count(path, f)
-            if n_entries > len(expected):
+            if n_entries > 4 * len(expected):  # before zipfile reads a directory of that many entries
                 raise ShardFormatError(f"{path}: {n_entries} archive members, annotations.npz holds exactly "
                                        f"{len(expected)} ({sorted(_ANN_DTYPES)})")
             f.seek(0)
@@ -782,11 +782,11 @@ def _want(d: dict[str, Any], key: str, ok, what: str, path: Path, where: str = "
     """``d[key]`` if ``ok(value)``; otherwise a ``ShardFormatError`` naming the file, the key and the value."""
     if key not in d:
         if required:
-            raise ShardFormatError(f"{path}: missing key {where}{key!r}")
+            raise ShardFormatError(f"{path}: missing key '{where}{key}'")
         return None
     v = d[key]
     if not ok(v):
-        raise ShardFormatError(f"{path}: {where}{key!r} must be {what}, got {_short(v)}")
+        raise ShardFormatError(f"{path}: '{where}{key}' must be {what}, got {_short(v)}")
     return v
 
 

@@ -147,3 +147,146 @@ def test_annotations_agree_with_geometry(tmp_path):
             np.testing.assert_allclose(T_world_obj[rows], np.broadcast_to(T_world_obj[rows[0]], (len(rows), 4, 4)),
                                        atol=1e-9)  # fmt: skip
     assert np.allclose(invert_T(a.T_world_cam[0]) @ a.T_world_cam[0], np.eye(4))
+
+
+# --------------------------------------------------------------------------- one config per dataset, durable shards
+def _tree_digest(folder):
+    import hashlib
+
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def _small(root, seed, shards):
+    return make_fake_dataset(root, shards=shards, seed=seed, scenes_per_shard=1, views_per_scene=2)
+
+
+def test_shard_of_another_config_is_refused_everywhere(tmp_path):
+    """A shard copied in from a dataset of another config: resume, reader and verify refuse it, naming it."""
+    import shutil
+
+    from generator.pipeline import DatasetConfigMismatchError
+    from generator.shards import ShardFormatError
+
+    a, b = _small(tmp_path / "a", 0, 2), _small(tmp_path / "b", 1, 3)
+    shutil.copytree(b / "shards" / "shard-000002", a / "shards" / "shard-000002")
+    intruder = a / "shards" / "shard-000002"
+    with pytest.raises(DatasetConfigMismatchError, match=f"{intruder}: shard 2 was rendered with config"):
+        _small(a, 0, 3)  # resume with the dataset's own config
+    with pytest.raises(ShardFormatError, match=f"{intruder}: shard 2 was rendered with config .* never mixes"):
+        open_dataset(a).shards()
+    rep = verify_dataset(a)
+    assert rep.shards_ok == [0, 1]
+    assert any(p.startswith(f"{intruder}: shard 2 was rendered with config") for p in rep.problems), rep.problems
+
+
+def test_replaced_dataset_json_is_refused(tmp_path):
+    """dataset.json swapped for another config's: rendering with that config refuses the old shards, and so does
+    the reader."""
+    import shutil
+
+    from generator.pipeline import DatasetConfigMismatchError
+    from generator.shards import ShardFormatError
+
+    a, b = _small(tmp_path / "a", 0, 1), _small(tmp_path / "b", 1, 1)
+    shutil.copyfile(b / "dataset.json", a / "dataset.json")
+    before = _tree_digest(a / "shards")
+    with pytest.raises(DatasetConfigMismatchError, match="shard-000000: shard 0 was rendered with config"):
+        _small(a, 1, 1)  # the config the new dataset.json names
+    with pytest.raises(ShardFormatError, match="shard-000000: shard 0 was rendered with config"):
+        open_dataset(a).shards()
+    assert _tree_digest(a / "shards") == before  # nothing rewritten
+
+
+def test_deleted_dataset_json_next_to_shards_is_refused(tmp_path):
+    root = _small(tmp_path / "ds", 0, 2)
+    (root / "dataset.json").unlink()
+    models = _tree_digest(root / "models")
+    cfg = fake_config(seed=0, scenes_per_shard=1, views_per_scene=2)
+    objs = procedural_objects(tmp_path / ".other", n=3, seed=9)  # another object table would break every obj_id
+    with pytest.raises(DatasetConfigMismatchError, match=r"dataset.json is missing but .*shards holds 2 shard folder"):
+        open_or_create_dataset(root, cfg, progress=False, prepared=objs, pools=([], []))
+    assert not (root / "dataset.json").exists()
+    assert _tree_digest(root / "models") == models  # models/ never rewritten under existing shards
+
+
+def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
+    from generator.shards import canonical_json_sha256, sha256_file
+
+    root = _small(tmp_path / "ds", 0, 1)
+    info = json.loads((root / "dataset.json").read_text())
+    assert info["schema_version"] == 2
+    listed = {e["path"]: e for e in info["files"]}
+    on_disk = {p.relative_to(root).as_posix() for p in (root / "models").rglob("*") if p.is_file()}
+    assert set(listed) == on_disk and "models/obj_000001.obj" in listed
+    for rel, e in listed.items():
+        assert e["size"] == (root / rel).stat().st_size and e["sha256"] == sha256_file(root / rel)
+    assert info["self_sha256"] == canonical_json_sha256({k: v for k, v in info.items() if k != "self_sha256"})
+    # A version-1 dataset.json (no checksums) is still read, verified and resumed, and left as it is.
+    v1 = {k: v for k, v in info.items() if k not in ("files", "self_sha256")} | {"schema_version": 1}
+    (root / "dataset.json").write_text(json.dumps(v1))
+    text = (root / "dataset.json").read_text()
+    assert open_dataset(root).shard_indices == [0]
+    assert verify_dataset(root).ok
+    _small(root, 0, 2)
+    assert verify_dataset(root).shards_ok == [0, 1] and (root / "dataset.json").read_text() == text
+
+
+def test_torn_shard_is_rendered_again(tmp_path):
+    """A manifest whose files fail the size check (a power loss on a file system that reordered writes) is not a
+    complete shard: resume moves it aside and renders it again, identically."""
+    from generator.pipeline import is_complete, shard_state
+
+    root = _small(tmp_path / "ds", 2, 2)
+    before = _all_annotations(root)
+    victim = root / "shards" / "shard-000001" / "frames" / "000001.exr"
+    victim.write_bytes(victim.read_bytes()[:50])
+    (root / "shards" / "shard-000000" / "manifest.json").write_bytes(b"\0" * 64)  # a torn manifest, same story
+    assert shard_state(root, 1) == "torn" and not is_complete(root, 1) and not is_complete(root, 0)
+    _small(root, 2, 2)
+    assert verify_dataset(root).shards_ok == [0, 1]
+    after = _all_annotations(root)
+    for i in (0, 1):
+        for k in before[i]:
+            np.testing.assert_array_equal(before[i][k], after[i][k])
+    stale = sorted(p.name for p in (root / "shards").iterdir() if p.name.startswith(".stale-"))
+    assert len(stale) == 2 and stale[0].startswith(".stale-shard-000000-")  # kept aside, not deleted
+    assert (root / "shards" / stale[1] / "frames" / "000001.exr").stat().st_size == 50
+
+
+def test_disk_full_without_errno(tmp_path, monkeypatch):
+    """OpenEXR reports a full disk as a RuntimeError without errno: the same message as the errno case."""
+    import os
+
+    import generator.shards as shards_mod
+    from generator.errors import OutputError
+    from generator.fake_renderer import FakeRenderer
+
+    cfg = fake_config(seed=0, scenes_per_shard=1, views_per_scene=2)
+    ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False,
+                                 prepared=procedural_objects(tmp_path / ".p", n=3), pools=([], []))  # fmt: skip
+    exr = str(tmp_path / "x.exr")
+
+    def no_space(path, images):  # what OpenEXR 3.3 raises on a full tmpfs (seen in a real run)
+        raise RuntimeError(f'Failed to write pixel data to image file "{exr}". No space left on device.')
+
+    monkeypatch.setattr(shards_mod, "write_frame_exr", no_space)
+    with pytest.raises(OutputError, match=rf"^writing shard 0: disk full \({exr}\)\. Complete shards are kept; fix it"):
+        render_shard(ctx, 0, FakeRenderer())
+
+    def opaque(path, images):
+        raise RuntimeError("Iex: cannot write scanline block")
+
+    monkeypatch.setattr(shards_mod, "write_frame_exr", opaque)
+    with pytest.raises(RuntimeError, match="Iex: cannot write") as ei:  # plenty of space: not a disk-full error
+        render_shard(ctx, 0, FakeRenderer())
+    assert not isinstance(ei.value, OutputError)
+
+    class Full:  # the output file system has no block left: an error without errno is taken as the full disk
+        f_bavail = f_bfree = 0
+        f_frsize = 4096
+
+    monkeypatch.setattr(os, "statvfs", lambda p: Full())
+    with pytest.raises(OutputError, match=r"^writing shard 0: disk full \(.*ds\)\. Complete shards are kept"):
+        render_shard(ctx, 0, FakeRenderer())
+    assert open_dataset(tmp_path / "ds").incomplete() == []  # nothing half-written left behind

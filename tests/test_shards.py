@@ -290,3 +290,224 @@ def test_verify_reports_incomplete_and_unlisted(copy_of, capsys):
     rep = verify_dataset(copy_of)
     assert len(rep.incomplete) == 1
     assert any("extra.bin: not listed" in p for p in rep.problems)
+
+
+# ---------------------------------------------------------------------------------------------------- durability
+def test_fsync_order_files_then_manifest_then_parent(dataset_dir, monkeypatch):
+    """Power loss: every file and frames/ are durable before the manifest, the manifest before the rename, and the
+    shards/ folder (which holds the renamed entry) after it."""
+    calls = []
+    real = os.fsync
+    final = dataset_dir / "shards" / "shard-000000"
+
+    def recording_fsync(fd):
+        calls.append((Path(os.readlink(f"/proc/self/fd/{fd}")), final.exists()))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    rng = np.random.default_rng(8)
+    with ShardWriter(dataset_dir, 0, seed=0) as w:
+        for _ in range(3):
+            w.add_frame(_images(rng), _ann(rng, 1))
+        w.add_scene({"scene_id": 0})
+        w.finalize()
+    paths = [p for p, _ in calls]
+    manifest_at = next(i for i, p in enumerate(paths) if p.name.startswith(f".{MANIFEST_FILE}."))
+    tmp = paths[manifest_at].parent
+    assert tmp.name.startswith(".tmp-shard-000000-")
+    shard_files = [tmp / "frames" / f"{f:06d}.exr" for f in range(3)] + [tmp / "annotations.npz", tmp / "scenes.json"]
+    for p in [*shard_files, tmp / "frames", tmp]:
+        assert p in paths[:manifest_at], f"{p} not fsynced before the manifest: {paths}"
+    assert tmp in paths[manifest_at + 1:]  # the manifest's entry in the shard folder
+    assert calls[-1] == (dataset_dir / "shards", True)  # last: the parent folder, after the rename
+    assert not any(done for _, done in calls[:-1])  # everything else before the rename
+
+
+# ---------------------------------------------------------------------------------------------- untrusted input
+def _resign(shard_dir, rel):
+    """Make the manifest agree with a modified file, so the reader's decoders (not the size check) see it."""
+    from generator.shards import sha256_file
+
+    mpath = shard_dir / MANIFEST_FILE
+    m = json.loads(mpath.read_text())
+    for e in m["files"]:
+        if e["path"] == rel:
+            e["size"], e["sha256"] = (shard_dir / rel).stat().st_size, sha256_file(shard_dir / rel)
+    mpath.write_text(json.dumps(m))
+
+
+@pytest.mark.parametrize("text", ["[" * 100_000 + "]" * 100_000, '{"a": ' * 40 + "0" + "}" * 40],
+                         ids=["past-the-parser's-recursion-limit", "past-MAX_JSON_DEPTH"])  # fmt: skip
+def test_deeply_nested_json_is_a_clean_error(copy_of, text):
+    mpath = copy_of / "shards" / "shard-000000" / MANIFEST_FILE
+    mpath.write_text(text)
+    with pytest.raises(ShardFormatError, match=f"{mpath}: not valid JSON: nested more than 32 levels"):
+        open_dataset(copy_of).shards()
+    assert any(p.startswith(f"{mpath}: not valid JSON: nested") for p in verify_dataset(copy_of).problems)
+
+
+@pytest.mark.parametrize("file, mutate, message", [
+    ("dataset.json", lambda d: d.update(objects=5), "'objects' must be a list, got 5"),
+    ("dataset.json", lambda d: d["objects"][0].update(obj_id="1"), "'objects[0].obj_id' must be an integer >= 1"),
+    ("dataset.json", lambda d: d["objects"][1].update(obj_id=1), "obj_id 1 appears twice"),
+    ("dataset.json", lambda d: d["objects"][0].update(diameter_m=float("nan")), "'objects[0].diameter_m' must be"),
+    ("dataset.json", lambda d: d["objects"][0].update(mesh=["models/x.obj"]), "'objects[0].mesh' must be a string"),
+    ("dataset.json", lambda d: d.update(config_hash=None), "'config_hash' must be a string, got None"),
+    ("dataset.json", lambda d: d["files"].append({"path": "models/x", "size": "1", "sha256": "0" * 64}),
+     "'files[%d].size' must be an integer >= 0"),
+    ("manifest.json", lambda m: m.update(num_frames="2"), "'num_frames' must be an integer >= 0, got '2'"),
+    ("manifest.json", lambda m: m.update(num_frames=10**12), "num_frames 1000000000000 but only"),
+    ("manifest.json", lambda m: m.update(image_size=[48]), "'image_size' must be [H, W]"),
+    ("manifest.json", lambda m: m.update(image_size=[10**6, 10**6]), "'image_size' must be [H, W]"),
+    ("manifest.json", lambda m: m.update(shard_index=True), "'shard_index' must be an integer"),
+    ("manifest.json", lambda m: m["files"][0].update(size=-1), "'files[0].size' must be an integer >= 0"),
+    ("manifest.json", lambda m: m["files"][0].update(sha256=7), "'files[0].sha256' must be 64 lowercase hex"),
+    ("manifest.json", lambda m: m["files"].append(dict(m["files"][0])), "is listed twice in 'files'"),
+    ("manifest.json", lambda m: m.update(files={"a": 1}), "'files' must be a list"),
+    ("manifest.json", lambda m: m.update(config_hash=5), "'config_hash' must be a string"),
+    ("scenes.json", lambda d: d.update(scenes={}), "'scenes' must be a list, got {}"),
+    ("scenes.json", lambda d: d["scenes"][0].update(scene_id=None), "'scenes[0].scene_id' must be an integer"),
+    ("scenes.json", lambda d: d["scenes"][0]["camera"].update(clip_near="0.1"), "'scenes[0].camera.clip_near' must"),
+    ("scenes.json", lambda d: d.update(schema_version="1"), "schema version '1' is not supported"),
+])  # fmt: skip
+def test_wrong_types_are_clean_errors(copy_of, file, mutate, message):
+    sdir = copy_of / "shards" / "shard-000000"
+    path = copy_of / file if file == DATASET_FILE else sdir / file
+    d = json.loads(path.read_text())
+    mutate(d)
+    if "%d" in message:
+        message = message % (len(d["files"]) - 1)
+    path.write_text(json.dumps(d))
+    if file == "scenes.json":
+        _resign(sdir, file)
+    with pytest.raises(ShardFormatError, match=f"{path}: .*" + __import__("re").escape(message)):
+        ds = open_dataset(copy_of)
+        for s in ds.shards():
+            s.scenes()
+    rep = verify_dataset(copy_of)  # never raises: reports it, naming the file
+    assert any(p.startswith(f"{path}: ") and message in p for p in rep.problems), rep.problems
+
+
+def _npz_bytes(arrays):
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def test_npz_with_undocumented_member_refused_before_decompressing(copy_of, monkeypatch):
+    import zipfile
+
+    from generator.shards import load_annotations
+
+    sdir = copy_of / "shards" / "shard-000000"
+    arrays = load_annotations(sdir / "annotations.npz").to_npz_dict()
+    (sdir / "annotations.npz").write_bytes(_npz_bytes({**arrays, "payload": np.zeros(1000)}))
+    _resign(sdir, "annotations.npz")
+    opened = []
+    real_open = zipfile.ZipFile.open
+    monkeypatch.setattr(zipfile.ZipFile, "open", lambda self, name, *a, **k: opened.append(name) or
+                        real_open(self, name, *a, **k))  # fmt: skip
+    with pytest.raises(ShardFormatError, match=r"annotations.npz: undocumented members \['payload.npy'\]"):
+        _ = open_dataset(copy_of).shard(0).annotations
+    assert opened == []  # refused from the archive's directory: no member was decompressed
+    assert any("undocumented members" in p for p in verify_dataset(copy_of).problems)
+
+
+def test_npz_size_caps_and_lying_headers(copy_of, monkeypatch):
+    import io
+
+    import generator.shards as shards_mod
+    from generator.shards import load_annotations
+
+    sdir = copy_of / "shards" / "shard-000000"
+    npz = sdir / "annotations.npz"
+    good = npz.read_bytes()
+    arrays = load_annotations(npz).to_npz_dict()
+    monkeypatch.setattr(shards_mod, "MAX_NPZ_MEMBER_BYTES", 100)
+    with pytest.raises(ShardFormatError, match=r"annotations.npz: member \w+\.npy declares \d+ B, more than the 100 B"):
+        load_annotations(npz)
+    monkeypatch.setattr(shards_mod, "MAX_NPZ_MEMBER_BYTES", 256 << 20)
+    monkeypatch.setattr(shards_mod, "MAX_NPZ_BYTES", len(good) - 1)
+    with pytest.raises(ShardFormatError, match=rf"annotations.npz: {len(good)} B exceeds the"):
+        load_annotations(npz)
+    monkeypatch.setattr(shards_mod, "MAX_NPZ_BYTES", 1 << 30)
+    # A header that claims 10^12 rows for a few bytes of data: refused before any allocation.
+    hdr = io.BytesIO()
+    np.lib.format.write_array_header_1_0(hdr, {"descr": "<i8", "fortran_order": False, "shape": (10**12,)})
+    import zipfile
+
+    with zipfile.ZipFile(npz, "w") as z:
+        for k, a in arrays.items():
+            b = io.BytesIO()
+            np.lib.format.write_array(b, a)
+            z.writestr(f"{k}.npy", hdr.getvalue() + b"\0" * 8 if k == "scene_id" else b.getvalue())
+    with pytest.raises(ShardFormatError, match=r"member scene_id.npy: header declares shape \(1000000000000,\)"):
+        load_annotations(npz)
+    npz.write_bytes(good[: len(good) // 2])  # truncated: clean error too
+    with pytest.raises(ShardFormatError, match="annotations.npz: cannot read annotations"):
+        load_annotations(npz)
+    # A JSON file over the cap.
+    monkeypatch.setattr(shards_mod, "MAX_JSON_BYTES", 200)
+    with pytest.raises(ShardFormatError, match=r"dataset.json: \d+ B exceeds the 200 B limit on JSON files"):
+        open_dataset(copy_of).shards()
+
+
+def test_shard_folder_symlinked_out_of_the_dataset(copy_of, tmp_path):
+    outside = tmp_path / "elsewhere"
+    shutil.move(copy_of / "shards" / "shard-000001", outside)
+    link = copy_of / "shards" / "shard-000001"
+    link.symlink_to(outside, target_is_directory=True)
+    with pytest.raises(ShardFormatError, match=f"{link}: shard folder is a symlink out of the dataset"):
+        open_dataset(copy_of).shards()
+    rep = verify_dataset(copy_of)
+    assert rep.shards_ok == [0] and any(p.startswith(f"{link}: shard folder is a symlink out") for p in rep.problems)
+
+
+def test_exr_of_another_size_refused_before_decoding(copy_of, monkeypatch):
+    sdir = copy_of / "shards" / "shard-000000"
+    rng = np.random.default_rng(9)
+    write_frame_exr(sdir / "frames" / "000000.exr", _images(rng, 5, 7))
+    _resign(sdir, "frames/000000.exr")
+    import OpenEXR
+
+    decoded = []
+    real = OpenEXR.File
+    monkeypatch.setattr(OpenEXR, "File", lambda *a, **k: decoded.append(a) or real(*a, **k))
+    with pytest.raises(ShardFormatError, match=r"000000.exr: EXR is 5x7 \(H x W\), the manifest's image_size is 48x64"):
+        open_dataset(copy_of).read_frame(0, 0)
+    assert decoded == []
+    assert any("EXR is 5x7" in p for p in verify_dataset(copy_of).problems)
+
+
+# ------------------------------------------------------------------------------------- dataset-level checksums
+def test_verify_checks_dataset_json_and_models(rendered, tmp_path):
+    cases = {
+        "flip": lambda d: (d / "models" / "obj_000001.obj").write_bytes(
+            (d / "models" / "obj_000001.obj").read_bytes().replace(b"v ", b"v  ", 1)),
+        "edit": lambda d: (d / "dataset.json").write_text(
+            (d / "dataset.json").read_text().replace('"diameter_m": ', '"diameter_m": 1', 1)),
+        "extra": lambda d: (d / "models" / "stray.obj").write_text("v 0 0 0\n"),
+        "gone": lambda d: (d / "models" / "obj_000002.obj").unlink(),
+    }  # fmt: skip
+    expect = {
+        "flip": "models/obj_000001.obj: size",
+        "edit": "dataset.json: checksum mismatch (self_sha256)",
+        "extra": "models/stray.obj: not listed in",
+        "gone": "models/obj_000002.obj: missing (listed in",
+    }
+    for name, damage in cases.items():
+        d = tmp_path / name
+        shutil.copytree(rendered, d)
+        damage(d)
+        rep = verify_dataset(d)
+        assert any(expect[name] in p for p in rep.problems), (name, rep.problems)
+    # Same size, other bytes: the checksum catches it.
+    d = tmp_path / "same-size"
+    shutil.copytree(rendered, d)
+    f = d / "models" / "obj_000003.obj"
+    b = bytearray(f.read_bytes())
+    b[-2] ^= 0x01
+    f.write_bytes(bytes(b))
+    assert any(f"{f}: checksum mismatch (listed in" in p for p in verify_dataset(d).problems)
