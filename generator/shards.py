@@ -486,6 +486,8 @@ def safe_relpath(base: Path, rel: str, what: Path) -> Path:
     parts = rel.split("/")
     if any(p in ("", ".", "..") for p in parts):
         raise ShardFormatError(f"{what}: unsafe path {rel!r} (no '..', '.' or empty components)")
+    if len(rel) > 1024 or any(len(p.encode("utf-8", "surrogateescape")) > 255 for p in parts):
+        raise ShardFormatError(f"{what}: unsafe path {_short(rel)} (longer than a file system allows)")
     p = (base / rel).resolve()
     b = base.resolve()
     if p != b and b not in p.parents:
@@ -727,6 +729,8 @@ class Shard:
             size = p.stat().st_size
         except FileNotFoundError as e:
             raise ShardFormatError(f"{p}: missing (listed in {mpath})") from e
+        except OSError as e:
+            raise ShardFormatError(f"{p}: cannot read: {e.strerror or e}") from e
         if size != entry["size"]:
             raise ShardFormatError(f"{p}: size {size} B differs from the manifest's {entry['size']} B "
                                    "(truncated or overwritten)")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .conventions import is_rotation
+from .conventions import derive_seed, is_rotation
 from .shards import (
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -71,12 +71,16 @@ def _verify_dataset_files(ds: Dataset, report: VerifyReport) -> None:
     for e in info["files"]:
         listed.add(e["path"])
         p = safe_relpath(root, e["path"], dpath)
-        if not p.is_file():
-            report.problems.append(f"{p}: missing (listed in {dpath})")
-        elif p.stat().st_size != e["size"]:
-            report.problems.append(f"{p}: size {p.stat().st_size} B differs from the {e['size']} B listed in {dpath}")
-        elif sha256_file(p) != e["sha256"]:
-            report.problems.append(f"{p}: checksum mismatch (listed in {dpath}): changed or corrupted")
+        try:
+            if not p.is_file():
+                report.problems.append(f"{p}: missing (listed in {dpath})")
+            elif p.stat().st_size != e["size"]:
+                report.problems.append(f"{p}: size {p.stat().st_size} B differs from the {e['size']} B listed in "
+                                       f"{dpath}")  # fmt: skip
+            elif sha256_file(p) != e["sha256"]:
+                report.problems.append(f"{p}: checksum mismatch (listed in {dpath}): changed or corrupted")
+        except OSError as err:
+            report.problems.append(f"{p}: cannot read: {err.strerror or err}")
     models = root / "models"
     for p in sorted(models.rglob("*")) if models.is_dir() else []:
         if p.is_file() and p.relative_to(root).as_posix() not in listed:
@@ -103,17 +107,24 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
         rel = e["path"]
         listed.add(rel)
         p = safe_relpath(path, rel, mpath)
-        if not p.is_file():
-            bad.append(f"{p}: missing (listed in {mpath})")
-            continue
-        size = p.stat().st_size
-        if size != e["size"]:
-            bad.append(f"{p}: size {size} B differs from the manifest's {e['size']} B (truncated or overwritten)")
-            continue
-        if sha256_file(p) != e["sha256"]:
-            bad.append(f"{p}: checksum mismatch (corrupted)")
+        try:
+            if not p.is_file():
+                bad.append(f"{p}: missing (listed in {mpath})")
+                continue
+            size = p.stat().st_size
+            if size != e["size"]:
+                bad.append(f"{p}: size {size} B differs from the manifest's {e['size']} B (truncated or overwritten)")
+                continue
+            if sha256_file(p) != e["sha256"]:
+                bad.append(f"{p}: checksum mismatch (corrupted)")
+                continue
+        except OSError as err:
+            bad.append(f"{p}: cannot read: {err.strerror or err}")
             continue
         checksum_ok.add(rel)
+    cfg_seed = ds.info["config"].get("seed")
+    if type(cfg_seed) is int and m["seed"] != derive_seed(cfg_seed, m["shard_index"]):
+        bad.append(f"{mpath}: seed {m['seed']} is not derive_seed(config.seed, {m['shard_index']})")
     for p in sorted(path.rglob("*")):
         if p.is_file():
             rel = p.relative_to(path).as_posix()
@@ -140,6 +151,10 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     if ann is not None:
         if ann.num_frames != n:
             bad.append(f"{path / ANNOTATIONS_FILE}: {ann.num_frames} frames, manifest says {n}")
+        counts = {"num_scenes": len(np.unique(ann.scene_id)), "num_instances": len(ann.inst_id)}
+        for k, v in counts.items():
+            if k in m and m[k] != v:
+                bad.append(f"{mpath}: {k} is {m[k]}, the annotations hold {v}")
         unknown = sorted(set(np.unique(ann.obj_id).tolist()) - set(ds.objects))
         if unknown:
             bad.append(f"{path / ANNOTATIONS_FILE}: obj_id {unknown[:10]} not in {ds.root / DATASET_FILE}")
