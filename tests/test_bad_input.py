@@ -139,3 +139,139 @@ def test_corrupt_dataset_json(capsys, tmp_path, cache):
     rc, _, err = run(capsys, d, cache)
     assert rc == 1 and "dataset.json: not a shapenet6d-dataset file (schema='something-else')" in err
     assert Path(d / "dataset.json").read_text() == json.dumps({"schema": "something-else"})  # left untouched
+
+
+def _digest(folder):
+    import hashlib
+
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def test_deleted_dataset_json_next_to_shards(capsys, tmp_path, cache):
+    out = tmp_path / "ds"
+    assert run(capsys, out, cache)[0] == 0
+    (out / "dataset.json").unlink()
+    models = _digest(out / "models")
+    rc, _, err = run(capsys, out, cache, shards=2)
+    assert rc == 1
+    assert (f"error: {out}/dataset.json is missing but {out}/shards holds 1 shard folder(s) (shard-000000, ...): "
+            "refusing to write a new dataset.json and models/ under them; restore dataset.json, or render into a new "
+            "--out folder") in err  # fmt: skip
+    assert not (out / "dataset.json").exists() and _digest(out / "models") == models
+
+
+def test_shard_of_another_config_in_the_folder(capsys, tmp_path, cache):
+    import shutil
+
+    out, other = tmp_path / "ds", tmp_path / "other"
+    assert run(capsys, out, cache)[0] == 0
+    assert run(capsys, other, cache, "--set", "render.samples=5", shards=2)[0] == 0
+    shutil.copytree(other / "shards" / "shard-000001", out / "shards" / "shard-000001")  # a stray copy
+    rc, _, err = run(capsys, out, cache, shards=2)
+    intruder = out / "shards" / "shard-000001"
+    assert rc == 1
+    assert (f"shard 1 FAILED: DatasetConfigMismatchError: {intruder}: shard 1 was rendered with config ") in err
+    assert f"but {out}/dataset.json has config " in err and "a dataset never mixes configs" in err
+    assert main(["verify", str(out), "--quiet"]) == 1
+    assert f"PROBLEM  {intruder}: shard 1 was rendered with config " in capsys.readouterr().out
+
+
+def test_full_disk_while_openexr_writes_a_frame(capsys, tmpfs, cache, monkeypatch):
+    """The disk fills while a frame is written: OpenEXR raises a RuntimeError without errno; same message."""
+    from generator.fake_renderer import FakeRenderer
+
+    out = tmpfs / "ds"
+    assert run(capsys, out, cache)[0] == 0
+    filler = tmpfs / "filler"
+    real_render = FakeRenderer.render
+
+    def render_then_fill(self, spec):
+        images = real_render(self, spec)
+        if not filler.exists():
+            with open(filler, "wb", buffering=0) as f:  # page-sized writes: the file system ends up truly full
+                try:
+                    while True:
+                        f.write(b"\0" * 4096)
+                except OSError:
+                    pass
+        return images
+
+    monkeypatch.setattr(FakeRenderer, "render", render_then_fill)
+    rc, _, err = run(capsys, out, cache, shards=2)
+    assert rc == 1
+    assert "shard 1 FAILED: OutputError: writing shard 1: disk full (" in err
+    assert ".exr). Complete shards are kept; fix it and rerun the same command to resume." in err
+    rep = verify_dataset(out)
+    assert rep.shards_ok == [0] and rep.ok and rep.incomplete == []
+    filler.unlink()
+    monkeypatch.setattr(FakeRenderer, "render", real_render)
+    assert run(capsys, out, cache, shards=2)[0] == 0
+    assert verify_dataset(out).shards_ok == [0, 1]
+
+
+def test_torn_shard_after_power_loss(capsys, tmp_path, cache):
+    out = tmp_path / "ds"
+    assert run(capsys, out, cache, shards=2)[0] == 0
+    victim = out / "shards" / "shard-000001" / "annotations.npz"
+    victim.write_bytes(victim.read_bytes()[:10])  # the manifest made it to disk, this file's data did not
+    rc, stdout, _ = run(capsys, out, cache, shards=2)
+    assert rc == 0 and "1 rendered, 1 already complete" in stdout
+    assert verify_dataset(out).shards_ok == [0, 1]
+    assert len(list((out / "shards").glob(".stale-shard-000001-*"))) == 1  # the torn copy is kept aside
+
+
+@pytest.fixture(scope="module")
+def one_shard(tmp_path_factory, cache):
+    out = tmp_path_factory.mktemp("one") / "ds"
+    assert main(["render", "--config", "fake", "--out", str(out), "--shards", "1", "--workers", "0", "--quiet",
+                 "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=4"]) == 0  # fmt: skip
+    return out
+
+
+@pytest.fixture
+def rendered_copy(one_shard, tmp_path):
+    import shutil
+
+    shutil.copytree(one_shard, tmp_path / "ds")
+    return tmp_path / "ds"
+
+
+def test_models_changed_after_rendering(capsys, rendered_copy):
+    out = rendered_copy
+    mesh = out / "models" / "obj_000001.obj"
+    mesh.write_text(mesh.read_text().replace("v ", "v 1", 1))
+    assert main(["verify", str(out), "--quiet"]) == 1
+    o = capsys.readouterr().out
+    assert f"PROBLEM  {mesh}: size " in o and f"B listed in {out}/dataset.json" in o
+
+
+@pytest.mark.parametrize("damage, problem", [
+    (lambda d: _set_key(d / "shards/shard-000000/manifest.json", "num_frames", "two"),
+     "shards/shard-000000/manifest.json: 'num_frames' must be an integer >= 0, got 'two'"),
+    (lambda d: (d / "shards/shard-000000/manifest.json").write_text("[" * 5000 + "]" * 5000),
+     "shards/shard-000000/manifest.json: not valid JSON: nested more than 32 levels"),
+    (lambda d: _symlink_out(d), "shards/shard-000000: shard folder is a symlink out of the dataset (to "),
+])  # fmt: skip
+def test_malformed_or_hostile_dataset(capsys, rendered_copy, damage, problem):
+    out = rendered_copy
+    damage(out)
+    capsys.readouterr()
+    assert main(["verify", str(out), "--quiet"]) == 1
+    assert f"PROBLEM  {out}/{problem}" in capsys.readouterr().out
+    assert main(["stats", str(out)]) == 1  # every reader of the dataset: the same clean error, no traceback
+    assert f"error: {out}/{problem}" in capsys.readouterr().err
+
+
+def _set_key(path, key, value):
+    m = json.loads(path.read_text())
+    m[key] = value
+    path.write_text(json.dumps(m))
+
+
+def _symlink_out(d):
+    import shutil
+
+    outside = d.parent / "elsewhere"
+    shutil.move(d / "shards" / "shard-000000", outside)
+    (d / "shards" / "shard-000000").symlink_to(outside, target_is_directory=True)
