@@ -230,6 +230,16 @@ def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
     assert verify_dataset(root).ok
     _small(root, 0, 2)
     assert verify_dataset(root).shards_ok == [0, 1] and (root / "dataset.json").read_text() == text
+    # The upgrade in docs/FORMAT.md ("Versioning"), step by step: the result verifies as version 2.
+    from generator.shards import atomic_write_json, dataset_files
+
+    info = json.loads((root / "dataset.json").read_text())
+    info.pop("self_sha256", None)
+    info.update(schema_version=2, files=dataset_files(root))
+    info["self_sha256"] = canonical_json_sha256(info)
+    atomic_write_json(root / "dataset.json", info)
+    rep = verify_dataset(root)
+    assert rep.ok and rep.shards_ok == [0, 1] and open_dataset(root).info["schema_version"] == 2
 
 
 def test_torn_shard_is_rendered_again(tmp_path):
