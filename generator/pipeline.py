@@ -36,14 +36,14 @@ from .shards import (
     TMP_PREFIX,
     ShardFormatError,
     ShardWriter,
-    _fsync_dir,
-    _read_json,
     atomic_write_json,
     canonical_json_sha256,
     check_inside,
     check_manifest,
     dataset_files,
+    fsync_dir,
     read_dataset_info,
+    read_json,
     shard_name,
 )
 from .spec import SceneSpec
@@ -296,7 +296,7 @@ def open_or_create_dataset(
             _fsync_tree(root / "models")  # the files dataset.json vouches for are on disk before it is
             (root / SHARDS_DIR).mkdir(exist_ok=True)
             atomic_write_json(dpath, info)
-            _fsync_dir(root)
+            fsync_dir(root)
     textures, hdris = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
                           textures=textures, hdris=hdris)  # fmt: skip
@@ -318,7 +318,7 @@ def _fsync_tree(folder: Path) -> None:
             with open(p, "rb") as f:
                 os.fsync(f.fileno())
     for d in sorted({p.parent for p in folder.rglob("*")} | {folder}):
-        _fsync_dir(d)
+        fsync_dir(d)
 
 
 def load_dataset_config(root: str | Path) -> GeneratorConfig:
@@ -333,6 +333,8 @@ def load_dataset_config(root: str | Path) -> GeneratorConfig:
 
 
 # ------------------------------------------------------------------------------------------------------ shards
+# dataset.json's config hash by (inode, size, mtime): resume checks it once per shard, and a big object table takes a
+# while to parse. A replaced file (new inode) or any edit that changes size or mtime is read again.
 _HASH_CACHE: dict[Path, tuple[tuple[int, int, int], str]] = {}
 
 
@@ -365,7 +367,7 @@ def shard_state(root: Path, index: int) -> str:
         return "missing"
     check_inside(root, d)
     try:
-        raw = _read_json(d / MANIFEST_FILE)
+        raw = read_json(d / MANIFEST_FILE)
     except ShardFormatError:
         return "torn"
     m = check_manifest(raw, d)
@@ -441,7 +443,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     if state == "complete":
         return root / SHARDS_DIR / shard_name(index)
     if state == "torn":
-        _set_aside(root / SHARDS_DIR / shard_name(index))
+        with output_errors(f"setting torn shard {index} aside", root):
+            _set_aside(root / SHARDS_DIR / shard_name(index))
     seed = derive_seed(cfg.seed, index)
     timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
     with (output_errors(f"writing shard {index}", root),

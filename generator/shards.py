@@ -457,7 +457,7 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     """Make a folder's entries (created, renamed files) durable. Skipped where folders cannot be opened."""
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -495,7 +495,7 @@ def safe_relpath(base: Path, rel: str, what: Path) -> Path:
     return base / rel
 
 
-def _read_json(path: Path, max_bytes: int | None = None) -> Any:
+def read_json(path: Path, max_bytes: int | None = None) -> Any:
     """Parse an untrusted JSON file: at most ``max_bytes`` (``MAX_JSON_BYTES``) and ``MAX_JSON_DEPTH`` levels."""
     max_bytes = MAX_JSON_BYTES if max_bytes is None else max_bytes
     try:
@@ -640,8 +640,8 @@ class ShardWriter:
             if p.is_file():
                 rel = p.relative_to(self.tmp_dir).as_posix()
                 files.append({"path": rel, "size": p.stat().st_size, "sha256": _sha256_fsync(p)})
-        _fsync_dir(self.tmp_dir / FRAMES_DIR)
-        _fsync_dir(self.tmp_dir)
+        fsync_dir(self.tmp_dir / FRAMES_DIR)
+        fsync_dir(self.tmp_dir)
         manifest = {
             "schema": SHARD_SCHEMA,
             "schema_version": SCHEMA_VERSION,
@@ -669,7 +669,7 @@ class ShardWriter:
                                    f"shard {self.shard_index} was rendered with {self.config_hash[:12] or '(none)'} "
                                    "(was dataset.json replaced meanwhile?); the shard is discarded, never mixed in")
         atomic_write_json(self.tmp_dir / MANIFEST_FILE, manifest)
-        _fsync_dir(self.tmp_dir)
+        fsync_dir(self.tmp_dir)
         self._done = True
         try:
             os.rename(self.tmp_dir, self.final_dir)
@@ -685,7 +685,7 @@ class ShardWriter:
                 os.rename(self.tmp_dir, self.final_dir)
             else:
                 raise
-        _fsync_dir(self.final_dir.parent)
+        fsync_dir(self.final_dir.parent)
         return self.final_dir
 
 
@@ -767,7 +767,7 @@ class Shard:
 
     def scenes(self) -> list[dict[str, Any]]:
         p = self.file(SCENES_FILE)
-        return check_scenes(_read_json(p), p)
+        return check_scenes(read_json(p), p)
 
 
 def _check_schema(d: Any, path: Path, schema: str, versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> None:
@@ -867,7 +867,7 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
 def read_dataset_info(root: str | Path) -> dict[str, Any]:
     """Read and check ``root/dataset.json``."""
     path = Path(root) / DATASET_FILE
-    return check_dataset_info(_read_json(path), path)
+    return check_dataset_info(read_json(path), path)
 
 
 def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
@@ -898,7 +898,7 @@ def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
 
 
 def read_manifest(shard_dir: Path) -> dict[str, Any]:
-    return check_manifest(_read_json(shard_dir / MANIFEST_FILE), shard_dir)
+    return check_manifest(read_json(shard_dir / MANIFEST_FILE), shard_dir)
 
 
 def check_scenes(d: Any, path: Path) -> list[dict[str, Any]]:

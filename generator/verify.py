@@ -26,7 +26,6 @@ from .shards import (
     SCENES_FILE,
     Dataset,
     ShardFormatError,
-    _read_json,
     canonical_json_sha256,
     check_config_hash,
     check_inside,
@@ -34,6 +33,7 @@ from .shards import (
     frame_file,
     load_annotations,
     read_frame_exr,
+    read_json,
     read_manifest,
     safe_relpath,
     sha256_file,
@@ -139,7 +139,7 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
             bad.append(f"{mpath}: does not list {frame_file(f)}")
     if SCENES_FILE in checksum_ok:
         try:
-            check_scenes(_read_json(path / SCENES_FILE), path / SCENES_FILE)
+            check_scenes(read_json(path / SCENES_FILE), path / SCENES_FILE)
         except ShardFormatError as e:
             bad.append(str(e))
     ann = None
