@@ -94,7 +94,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
     clean_stale_tmp(out)
     renderer = make_renderer(cfg)
     try:
-        status = claim_and_render(ctx, index, renderer)
+        status = claim_and_render(ctx, index, renderer, watchdog_s=cfg.render.scene_timeout_s)
     finally:
         renderer.close()
     if status == "busy":

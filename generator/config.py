@@ -74,6 +74,7 @@ BOUNDS: dict[str, Bound] = {
     "lighting.area_light_fraction": _PROBABILITY,
     "render.samples": _POSITIVE, "render.adaptive_threshold": _UNIT,
     "render.max_bounces": Bound(0, 1024),  # Cycles' own limits
+    "render.scene_timeout_s": _POSITIVE,
     "assets.max_objects": _POSITIVE, "assets.num_hdris": _NON_NEGATIVE, "assets.max_faces": _POSITIVE,
     "assets.prepare_timeout_s": _POSITIVE, "assets.vhacd_timeout_s": _POSITIVE,
     "physics.gravity_mps2": _POSITIVE, "physics.timestep_s": _POSITIVE, "physics.substeps": _AT_LEAST_1,
@@ -188,6 +189,9 @@ class RenderConfig:
     denoise: bool = True
     device: str = "CPU"  # CPU | CUDA | OPTIX
     max_bounces: int = 4
+    # A worker in which no scene finished for this long (a hung Blender, a deadlocked native call) exits so that
+    # its shard is retried (``executors.ShardClaim.start_heartbeat``); a 640x480 scene takes ~1-2 min on 2 cores.
+    scene_timeout_s: float = 1800.0
 
 
 @dataclass

@@ -54,6 +54,7 @@ from .shards import SHARDS_DIR
 CLAIM_PREFIX = ".claim-"
 CLAIM_TMP_PREFIX = ".claimtmp-"
 DEFAULT_CLAIM_TTL_S = 900.0
+EX_STALLED = 124  # as timeout(1): a worker stopped by its watchdog (no scene finished in render.scene_timeout_s)
 EX_TEMPFAIL = 75  # sysexits.h: "temporary failure, retry later": render-shard on a shard another worker holds
 
 
@@ -218,6 +219,7 @@ class ShardClaim:
         self.lost = False
         self._released = False
         self._stop = threading.Event()
+        self._last_progress = time.monotonic()  # last scene boundary (``check``): the watchdog measures from here
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
 
@@ -314,16 +316,29 @@ class ShardClaim:
 
     def check(self) -> None:
         """Raise ``ClaimLostError`` when another worker took the claim over (``render_shard``'s per-scene hook)."""
+        self._last_progress = time.monotonic()
         if self.lost or not self.heartbeat():
             raise ClaimLostError(f"shard {self.index}: another worker took over the claim")
 
-    def start_heartbeat(self, interval_s: float | None = None) -> None:
+    def start_heartbeat(self, interval_s: float | None = None, watchdog_s: float | None = None) -> None:
         """Beat from a daemon thread every ``interval_s`` (default ``min(ttl_s / 4, 60)``) until ``release``, so a
-        scene that renders longer than the TTL never loses the claim (Blender releases the GIL while rendering)."""
+        scene that renders longer than the TTL never loses the claim (Blender releases the GIL while rendering).
+
+        Because the beat keeps a claim alive however long a scene takes, it is also the watchdog: when no scene
+        boundary (``check``) came for ``watchdog_s`` seconds (``render.scene_timeout_s``: a hung Blender, a
+        deadlocked native call), the process exits with ``EX_STALLED`` at once. Its executor (local pool, Ray, an
+        array scheduler) sees a failed worker and retries; the claim of a dead process is taken over."""
         interval = min(self.ttl_s / 4.0, 60.0) if interval_s is None else interval_s
+        if watchdog_s is not None:
+            interval = min(interval, max(0.05, watchdog_s / 4.0))
 
         def beat() -> None:
             while not self._stop.wait(interval):
+                if watchdog_s is not None and time.monotonic() - self._last_progress > watchdog_s:
+                    print(f"shard {self.index}: no scene finished in {watchdog_s:g} s (render.scene_timeout_s): "
+                          f"stopping this worker (exit {EX_STALLED}) so that the shard is retried", file=sys.stderr,
+                          flush=True)  # fmt: skip
+                    os._exit(EX_STALLED)
                 if not self.heartbeat():
                     return
 
@@ -350,7 +365,8 @@ class ShardClaim:
                 pass  # it expires after its TTL anyway
 
 
-def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float = DEFAULT_CLAIM_TTL_S) -> str:
+def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float = DEFAULT_CLAIM_TTL_S,
+                     watchdog_s: float | None = None) -> str:
     """Render shard ``index`` if it is neither complete nor claimed by a live worker.
 
     Returns ``"done"``, ``"complete"`` (nothing to do) or ``"busy"`` (another worker holds the claim, or took it
@@ -364,7 +380,7 @@ def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float =
         claim = ShardClaim.try_acquire(ctx.root, index, ttl_s)
     if claim is None:
         return "busy"
-    claim.start_heartbeat()
+    claim.start_heartbeat(watchdog_s=watchdog_s)
     try:
         if is_complete(ctx.root, index):  # finished by someone else between our check and our claim
             return "complete"
@@ -402,7 +418,7 @@ def _shard_process(root: str, cfg_dict: dict[str, Any], index: int, q: Any, ttl_
         renderer = make_renderer(cfg)
         try:
             status = claim_and_render(ctx, index, renderer, progress=lambda n: q.put(("frames", index, n)),
-                                      ttl_s=ttl_s)  # fmt: skip
+                                      ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s)  # fmt: skip
         finally:
             renderer.close()
         q.put((status, index, ""))
@@ -531,7 +547,8 @@ def _ray_task(root: str, cfg_dict: dict[str, Any], index: int, ttl_s: float) -> 
     ctx = open_or_create_dataset(root, cfg, progress=False)
     renderer = make_renderer(cfg)
     try:
-        return claim_and_render(ctx, index, renderer, ttl_s=ttl_s), index, socket.gethostname()
+        status = claim_and_render(ctx, index, renderer, ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s)
+        return status, index, socket.gethostname()
     finally:
         renderer.close()
 

@@ -207,3 +207,35 @@ def test_heartbeat_thread_beats_by_the_claims_clock(tmp_path):
     finally:
         c.release(complete=True)
     assert not c.path.exists()
+
+
+# --------------------------------------------------------------------------------------------------- watchdog
+class _HangingRenderer(FakeRenderer):
+    """A render call that never returns (a hung Blender, a deadlocked native call)."""
+
+    def render(self, spec):
+        while True:
+            time.sleep(3600)
+
+
+def _hang_worker(root: str, cfg_dict: dict, watchdog_s: float) -> None:
+    from generator.config import config_from_dict
+
+    ctx = open_or_create_dataset(root, config_from_dict(cfg_dict), progress=False, pools=([], []))
+    claim_and_render(ctx, 0, _HangingRenderer(), ttl_s=3600, watchdog_s=watchdog_s)
+
+
+def test_watchdog_stops_a_worker_whose_scene_never_finishes(tmp_path):
+    """The heartbeat keeps a claim alive however long a scene takes, so it is also the watchdog: no scene boundary
+    for ``watchdog_s`` and the worker exits with EX_STALLED (its executor retries); its claim, held by a dead
+    process on this host, is taken over at once, although its TTL is an hour."""
+    from generator.executors import EX_STALLED
+
+    ctx = _fake_ctx(tmp_path / "ds", scenes_per_shard=1, views_per_scene=1)
+    p = mp.get_context("spawn").Process(target=_hang_worker, args=(str(ctx.root), ctx.config.to_dict(), 1.0))
+    t0 = time.monotonic()
+    p.start()
+    p.join(timeout=120)
+    assert p.exitcode == EX_STALLED and time.monotonic() - t0 < 120
+    assert ShardClaim.is_held(ctx.root, 0, ttl_s=3600) is False
+    assert claim_and_render(ctx, 0, FakeRenderer(), ttl_s=3600) == "done"
