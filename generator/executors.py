@@ -362,7 +362,13 @@ class ShardClaim:
                     tmp = _write_new_file(self.path, self._body(released=True))
                     os.replace(tmp, self.path)
             except OSError:
-                pass  # it expires after its TTL anyway
+                # No room to write the marker (a full disk: the usual reason a render failed): remove the claim,
+                # which needs no space, so that the rerun after the disk is freed is not refused as "busy" by a
+                # claim of this very (live) process.
+                try:
+                    self.path.unlink(missing_ok=True)
+                except OSError:
+                    pass  # it expires after its TTL anyway
 
 
 def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float = DEFAULT_CLAIM_TTL_S,
