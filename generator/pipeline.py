@@ -269,6 +269,7 @@ def open_or_create_dataset(
                     f"{root} was rendered with a different config (hash {info['config_hash'][:12]} vs "
                     f"{cfg.hash()[:12]}); render into a new --out folder, or use the same config to resume"
                 )
+            _check_models_sizes(root, info)
         else:
             existing = _existing_shards(root)
             if existing:
@@ -300,6 +301,24 @@ def open_or_create_dataset(
     textures, hdris = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
                           textures=textures, hdris=hdris)  # fmt: skip
+
+
+def _check_models_sizes(root: Path, info: dict[str, Any]) -> None:
+    """Resume only where ``dataset.json`` (version 2) describes the ``models/`` on disk: a dataset.json replaced by
+    another run's (same config, another object table) would render new shards against the wrong meshes. Sizes
+    only, so every worker can afford it; ``verify`` compares the checksums."""
+    for e in info.get("files", []):
+        p = root / e["path"]
+        try:
+            size = p.stat().st_size
+        except OSError:
+            size = None
+        if size != e["size"]:
+            raise DatasetConfigMismatchError(
+                f"{root / DATASET_FILE} does not describe {p} ({'missing' if size is None else f'{size} B'}, it lists "
+                f"{e['size']} B): dataset.json was replaced or models/ changed; restore them, or render into a new "
+                "--out folder"
+            )
 
 
 def _existing_shards(root: Path) -> list[Path]:

@@ -237,13 +237,18 @@ def rendered_copy(one_shard, tmp_path):
     return tmp_path / "ds"
 
 
-def test_models_changed_after_rendering(capsys, rendered_copy):
+def test_models_changed_after_rendering(capsys, rendered_copy, cache):
     out = rendered_copy
     mesh = out / "models" / "obj_000001.obj"
     mesh.write_text(mesh.read_text().replace("v ", "v 1", 1))
+    capsys.readouterr()
     assert main(["verify", str(out), "--quiet"]) == 1
     o = capsys.readouterr().out
     assert f"PROBLEM  {mesh}: size " in o and f"B listed in {out}/dataset.json" in o
+    rc, _, err = run(capsys, out, cache, shards=2)  # resume refuses to render against other meshes
+    assert rc == 1 and f"error: {out}/dataset.json does not describe {mesh} (" in err
+    assert "dataset.json was replaced or models/ changed; restore them, or render into a new --out folder" in err
+    assert not (out / "shards" / "shard-000001").exists()
 
 
 @pytest.mark.parametrize("damage, problem", [

@@ -188,14 +188,31 @@ def test_replaced_dataset_json_is_refused(tmp_path):
     from generator.pipeline import DatasetConfigMismatchError
     from generator.shards import ShardFormatError
 
-    a, b = _small(tmp_path / "a", 0, 1), _small(tmp_path / "b", 1, 1)
-    shutil.copyfile(b / "dataset.json", a / "dataset.json")
+    a = _small(tmp_path / "a", 0, 1)
+    cfg1 = fake_config(seed=1, scenes_per_shard=1, views_per_scene=2)  # another config, the same objects
+    same_objects = procedural_objects(tmp_path / ".same", n=6, seed=0)
+    open_or_create_dataset(tmp_path / "b", cfg1, progress=False, prepared=same_objects, pools=([], []))
+    shutil.copyfile(tmp_path / "b" / "dataset.json", a / "dataset.json")
     before = _tree_digest(a / "shards")
     with pytest.raises(DatasetConfigMismatchError, match="shard-000000: shard 0 was rendered with config"):
         _small(a, 1, 1)  # the config the new dataset.json names
     with pytest.raises(ShardFormatError, match="shard-000000: shard 0 was rendered with config"):
         open_dataset(a).shards()
     assert _tree_digest(a / "shards") == before  # nothing rewritten
+
+
+def test_dataset_json_of_another_object_table_is_refused(tmp_path):
+    """Same config, another object table (another run's dataset.json): resume refuses to render against models/."""
+    import shutil
+
+    a = _small(tmp_path / "a", 0, 1)
+    cfg = fake_config(seed=0, scenes_per_shard=1, views_per_scene=2)
+    other_objects = procedural_objects(tmp_path / ".other", n=6, seed=5)
+    open_or_create_dataset(tmp_path / "b", cfg, progress=False, prepared=other_objects, pools=([], []))
+    shutil.copyfile(tmp_path / "b" / "dataset.json", a / "dataset.json")
+    with pytest.raises(DatasetConfigMismatchError, match=r"dataset.json does not describe .*models/obj_0000\d\d.obj"):
+        _small(a, 0, 2)
+    assert open_dataset(a).shard_indices == [0] and not verify_dataset(a).ok
 
 
 def test_deleted_dataset_json_next_to_shards_is_refused(tmp_path):
