@@ -28,8 +28,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache", default="data/cache", help="asset cache (prepared meshes are reused)")
     args = ap.parse_args(argv)
 
+    from generator.cli import make_renderer
     from generator.config import load_config
-    from generator.pipeline import make_renderer, open_or_create_dataset, render_shard
+    from generator.dataset import open_or_create_dataset
+    from generator.pipeline import render_shard
     from generator.shards import open_dataset
 
     fx = 572.4 * args.width / 640

@@ -12,6 +12,19 @@ DEFAULT_OUT = "data/shapenet6d"
 INDEX_ENV = ("SHARD_INDEX", "SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX")
 
 
+def make_renderer(cfg):
+    """The command line's renderer choice (``render.renderer``): Blender/Cycles, or the numpy fake for tests. The
+    CLI is the composition root: the only module of ``generator`` that names ``blender_scenes``, and only here, at
+    run time; executors receive this function and send it to their workers."""
+    if cfg.render.renderer == "fake":
+        from .fake_renderer import FakeRenderer
+
+        return FakeRenderer()
+    from blender_scenes import BlenderRenderer
+
+    return BlenderRenderer(device=cfg.render.device)
+
+
 def _resolve_config(args: argparse.Namespace):
     from .config import load_config
 
@@ -42,7 +55,7 @@ def _check_asset_dirs(args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from .pipeline import render_dataset
+    from .executors import render_dataset
 
     _check_asset_dirs(args)
     cfg = _resolve_config(args)
@@ -51,7 +64,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return 2
     summary = render_dataset(args.out, cfg, args.shards, workers=args.workers, progress=not args.quiet,
                              start=args.start, executor=args.executor, timeout_s=args.timeout, retries=args.retries,
-                             ray_address=args.ray_address)  # fmt: skip
+                             ray_address=args.ray_address, make_renderer=make_renderer)  # fmt: skip
     print(f"{args.out}: {summary.line()}")
     for i, msg in summary.failed:
         print(f"  shard {i} FAILED: {msg.splitlines()[0] if msg else ''}", file=sys.stderr)
@@ -71,8 +84,8 @@ def _index_from_env() -> int | None:
 def cmd_render_shard(args: argparse.Namespace) -> int:
     """Exit 0 when the shard is complete (rendered now or before), 75 (EX_TEMPFAIL) when another live worker holds
     it, so that array schedulers retry the task later."""
-    from .executors import EX_TEMPFAIL, claim_and_render
-    from .pipeline import clean_stale_tmp, load_dataset_config, make_renderer, open_or_create_dataset
+    from .claims import EX_TEMPFAIL, claim_and_render, clean_stale_tmp
+    from .dataset import load_dataset_config, open_or_create_dataset
 
     index = args.index if args.index is not None else _index_from_env()
     if index is None:

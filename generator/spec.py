@@ -31,8 +31,9 @@ The box walls and floor are part of the scene (they have depth and normals) but 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -217,3 +218,28 @@ def _to_jsonable(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+# ------------------------------------------------------------------------------------------------------ renderer
+class Renderer(Protocol):
+    """What the pipeline needs of a renderer (``blender_scenes.BlenderRenderer``, ``generator.fake_renderer``).
+
+    ``render(spec)`` returns, for the V cameras and I objects of a finished spec: ``rgb`` (V, H, W, 3) float32 in
+    [0, 1] (display sRGB), ``depth`` (V, H, W) float32 planar metres (0: no surface), ``instance`` (V, H, W) uint16
+    (``inst_id``, 0: background), ``uv`` (V, H, W, 2) float32, ``normal`` (V, H, W, 3) float16 (camera frame),
+    ``px_count_all`` (V, I) int32 (pixels each object covers rendered alone). ``last_timings`` holds the seconds
+    of the last ``render`` by stage, ``versions()`` the software that rendered (for the manifest), ``close()``
+    frees everything (the process may go on)."""
+
+    last_timings: dict[str, float]
+
+    def render(self, spec: SceneSpec) -> dict[str, np.ndarray]: ...
+
+    def versions(self) -> dict[str, str]: ...
+
+    def close(self) -> None: ...
+
+
+#: ``make_renderer(cfg) -> Renderer``: how executors get a renderer without knowing which (picklable: it travels to
+#: spawned workers and Ray tasks). The command line's is ``generator.cli.make_renderer``.
+RendererFactory = Callable[[Any], Renderer]

@@ -94,8 +94,9 @@ def make_fake_dataset(
     progress: bool = False,
 ) -> Path:
     """Render a complete dataset with the FakeRenderer into ``root`` and return ``root``."""
+    from .dataset import open_or_create_dataset
     from .fake_renderer import FakeRenderer
-    from .pipeline import open_or_create_dataset, render_shard
+    from .pipeline import render_shard
 
     root = Path(root)
     cfg = fake_config(seed=seed, width=width, height=height, scenes_per_shard=scenes_per_shard,

@@ -9,9 +9,10 @@ import pytest
 from PIL import Image
 
 from generator.assetrefs import asset_ref, resolve_asset_ref, scene_from_record
+from generator.dataset import open_or_create_dataset
 from generator.errors import InputError
 from generator.fake_renderer import FakeRenderer
-from generator.pipeline import open_or_create_dataset, render_shard
+from generator.pipeline import render_shard
 from generator.shards import open_dataset
 from generator.testing import fake_config, procedural_objects
 

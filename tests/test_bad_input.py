@@ -86,7 +86,7 @@ def test_hdri_folder_without_hdris(capsys, tmp_path, cache):
 
 
 def test_render_shard_on_a_shard_another_worker_holds(capsys, tmp_path, cache):
-    from generator.executors import ShardClaim
+    from generator.claims import ShardClaim
 
     out = tmp_path / "ds"
     assert run(capsys, out, cache)[0] == 0

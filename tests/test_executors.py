@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from generator.executors import ShardClaim
+from generator.claims import ShardClaim
 from generator.shards import open_dataset
 from generator.verify import verify_dataset
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from generator.conventions import invert_T, is_rotation
+from generator.dataset import DatasetConfigMismatchError, open_or_create_dataset
 from generator.meshio import load_obj
-from generator.pipeline import DatasetConfigMismatchError, open_or_create_dataset, render_shard
+from generator.pipeline import render_shard
 from generator.raster import rasterize
 from generator.shards import open_dataset
 from generator.testing import fake_config, make_fake_dataset, procedural_objects
@@ -154,8 +155,8 @@ def test_dataset_lock_wait_has_a_deadline(tmp_path):
     instead of waiting forever; a free lock is taken at once."""
     import fcntl
 
+    from generator.dataset import _locked
     from generator.errors import OutputError
-    from generator.pipeline import _locked
 
     lock = tmp_path / ".dataset.lock"
     with open(lock, "a+") as holder:  # another open file description: flock conflicts as across processes
@@ -263,7 +264,7 @@ def test_shard_of_another_config_is_refused_everywhere(tmp_path):
     """A shard copied in from a dataset of another config: resume, reader and verify refuse it, naming it."""
     import shutil
 
-    from generator.pipeline import DatasetConfigMismatchError
+    from generator.dataset import DatasetConfigMismatchError
     from generator.shards import ShardFormatError
 
     a, b = _small(tmp_path / "a", 0, 2), _small(tmp_path / "b", 1, 3)
@@ -283,7 +284,7 @@ def test_replaced_dataset_json_is_refused(tmp_path):
     the reader."""
     import shutil
 
-    from generator.pipeline import DatasetConfigMismatchError
+    from generator.dataset import DatasetConfigMismatchError
     from generator.shards import ShardFormatError
 
     a = _small(tmp_path / "a", 0, 1)

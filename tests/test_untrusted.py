@@ -14,8 +14,9 @@ import zipfile
 import numpy as np
 import pytest
 
+from generator.dataset import load_dataset_config, open_or_create_dataset
 from generator.errors import UserError
-from generator.pipeline import is_complete, load_dataset_config, open_or_create_dataset
+from generator.pipeline import is_complete
 from generator.shards import ShardFormatError, open_dataset, sha256_file
 from generator.testing import fake_config, make_fake_dataset
 from generator.verify import verify_dataset
