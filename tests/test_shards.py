@@ -418,21 +418,21 @@ def test_npz_with_undocumented_member_refused_before_decompressing(copy_of, monk
 def test_npz_size_caps_and_lying_headers(copy_of, monkeypatch):
     import io
 
-    import generator.shards as shards_mod
+    import generator.annotations as annotations_mod
     from generator.shards import load_annotations
 
     sdir = copy_of / "shards" / "shard-000000"
     npz = sdir / "annotations.npz"
     good = npz.read_bytes()
     arrays = load_annotations(npz).to_npz_dict()
-    monkeypatch.setattr(shards_mod, "MAX_NPZ_MEMBER_BYTES", 100)
+    monkeypatch.setattr(annotations_mod, "MAX_NPZ_MEMBER_BYTES", 100)
     with pytest.raises(ShardFormatError, match=r"annotations.npz: member \w+\.npy declares \d+ B, more than the 100 B"):
         load_annotations(npz)
-    monkeypatch.setattr(shards_mod, "MAX_NPZ_MEMBER_BYTES", 256 << 20)
-    monkeypatch.setattr(shards_mod, "MAX_NPZ_BYTES", len(good) - 1)
+    monkeypatch.setattr(annotations_mod, "MAX_NPZ_MEMBER_BYTES", 256 << 20)
+    monkeypatch.setattr(annotations_mod, "MAX_NPZ_BYTES", len(good) - 1)
     with pytest.raises(ShardFormatError, match=rf"annotations.npz: {len(good)} B exceeds the"):
         load_annotations(npz)
-    monkeypatch.setattr(shards_mod, "MAX_NPZ_BYTES", 1 << 30)
+    monkeypatch.setattr(annotations_mod, "MAX_NPZ_BYTES", 1 << 30)
     # A header that claims 10^12 rows for a few bytes of data: refused before any allocation.
     hdr = io.BytesIO()
     np.lib.format.write_array_header_1_0(hdr, {"descr": "<i8", "fortran_order": False, "shape": (10**12,)})
@@ -449,7 +449,9 @@ def test_npz_size_caps_and_lying_headers(copy_of, monkeypatch):
     with pytest.raises(ShardFormatError, match="annotations.npz: cannot read annotations"):
         load_annotations(npz)
     # A JSON file over the cap.
-    monkeypatch.setattr(shards_mod, "MAX_JSON_BYTES", 200)
+    import generator.files as files_mod
+
+    monkeypatch.setattr(files_mod, "MAX_JSON_BYTES", 200)
     with pytest.raises(ShardFormatError, match=r"dataset.json: \d+ B exceeds the 200 B limit on JSON files"):
         open_dataset(copy_of).shards()
 

@@ -1,0 +1,76 @@
+"""The shard format's names, versions, limits and channel table (``docs/FORMAT.md``), and its error type."""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+SCHEMA_VERSION = 1  # manifest.json and scenes.json
+DATASET_SCHEMA_VERSION = 2  # dataset.json; 2 added the checksums of dataset-level files (docs/FORMAT.md)
+DATASET_SCHEMA_VERSIONS_READ = (1, 2)
+DATASET_SCHEMA = "shapenet6d-dataset"
+SHARD_SCHEMA = "shapenet6d-shard"
+DATASET_FILE = "dataset.json"
+MANIFEST_FILE = "manifest.json"
+ANNOTATIONS_FILE = "annotations.npz"
+SCENES_FILE = "scenes.json"
+SHARDS_DIR = "shards"
+FRAMES_DIR = "frames"
+TMP_PREFIX = ".tmp-shard-"
+STALE_PREFIX = ".stale-"
+
+# Limits on untrusted input (docs/FORMAT.md, "Limits"): far above what the generator writes, low enough that a
+# hostile file cannot make a reader allocate gigabytes or recurse without bound.
+MAX_JSON_BYTES = 64 << 20  # any JSON file of a dataset
+MAX_JSON_DEPTH = 32  # nesting of objects/lists; the generator writes at most ~8
+MAX_NPZ_BYTES = 1 << 30  # annotations.npz on disk
+MAX_NPZ_MEMBER_BYTES = 256 << 20  # one uncompressed annotations.npz member
+MAX_IMAGE_SIDE = 16384  # image_size [H, W] and an EXR's data window
+
+#: Image keys of a frame, their EXR channels and the in-memory dtype the reader returns.
+IMAGE_CHANNELS: dict[str, tuple[list[str], str]] = {
+    "rgb": (["R", "G", "B"], "uint8"),
+    "depth": (["depth.Z"], "float32"),
+    "instance": (["instance.id"], "uint16"),
+    "uv": (["uv.U", "uv.V"], "float32"),
+    "normal": (["normal.X", "normal.Y", "normal.Z"], "float32"),
+}
+REQUIRED_IMAGES = ("rgb", "depth", "instance", "uv")
+
+FRAME_KEYS = ("scene_id", "view_id", "K", "T_world_cam")
+INSTANCE_KEYS = (
+    "inst_frame", "inst_id", "obj_id", "T_cam_obj", "bbox_obj", "bbox_visib",
+    "px_count_all", "px_count_visib", "visib_fract",
+)  # fmt: skip
+
+
+class ShardFormatError(Exception):
+    """A dataset or shard file is missing, corrupt, of the wrong version or unsafe. The message names the file."""
+
+
+def _short(x: Any, n: int = 60) -> str:
+    r = repr(x)
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    """A finite JSON number (not a bool)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{int(index):06d}"
+
+
+def frame_file(frame: int) -> str:
+    return f"{FRAMES_DIR}/{int(frame):06d}.exr"
+
+
