@@ -17,46 +17,10 @@ from generator.assets.prepare.params import (
     PrepareParams,
     _obj_sidecars,
 )
+from generator.mesh import max_pairwise_distance, mesh_diameter  # noqa: F401 (re-exported)
 
 
 # ---------------------------------------------------------------------------------------------------- geometry
-def max_pairwise_distance(points: np.ndarray, block: int = 2048) -> float:
-    """Largest Euclidean distance between two of ``points`` (N, 3), exact, in blocks of ``block`` rows (memory
-    O(block * N))."""
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 2 or P.shape[1] != 3:
-        raise ValueError(f"max_pairwise_distance: need (N,3), got {P.shape}")
-    if len(P) < 2:
-        return 0.0
-    sq = np.einsum("ij,ij->i", P, P)
-    best = 0.0
-    for s in range(0, len(P), block):
-        B = P[s : s + block]
-        d2 = sq[s : s + block, None] + sq[None, :] - 2.0 * B @ P.T  # (b, N)
-        best = max(best, float(d2.max()))
-    return float(np.sqrt(max(best, 0.0)))
-
-
-def _hull_vertices(V: np.ndarray) -> np.ndarray:
-    """Vertices of the convex hull of ``V`` (N, 3); the input for flat/degenerate point sets (qhull can't)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    if len(V) < 5:
-        return V
-    try:
-        return V[ConvexHull(V).vertices]
-    except (QhullError, ValueError):
-        try:  # flat sets: joggled input still returns indices into V (options 'QJ')
-            return V[ConvexHull(V, qhull_options="QJ").vertices]
-        except (QhullError, ValueError):
-            return V
-
-
-def mesh_diameter(V: np.ndarray) -> float:
-    """Diameter of a vertex set (N, 3): max pairwise distance over its convex hull's vertices (same units)."""
-    return max_pairwise_distance(_hull_vertices(np.asarray(V, dtype=np.float64)))
-
-
 def _face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(F,) triangle areas of faces F (F, 3) over points V (N, 2 or 3)."""
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
