@@ -5,7 +5,7 @@ import json
 import pytest
 
 from trainer.config import ConfigError, DataConfig, TrainerConfig, config_from_dict, load_config, preset_names
-from trainer.splits import GROUP_PRESETS, Split, make_groups, make_split, split_from_groups
+from trainer.splits import GROUP_PRESETS, Split, make_groups, make_split
 
 
 def test_presets_load_and_differ():
@@ -94,15 +94,14 @@ def test_modulo_random_and_list_groups():
 
 
 def test_linemod_groups_are_expressible():
+    # The preset itself is pinned to the paper's table in tests/test_trainer_paper.py.
     lm = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
     groups = make_groups(lm, "preset", preset="linemod")
-    assert groups == [(1, 2, 4, 5), (6, 8, 9, 10), (11, 12, 13, 14, 15)]
+    assert groups == [tuple(g) for g in GROUP_PRESETS["linemod"]]
     assert sum(len(g) for g in GROUP_PRESETS["linemod"]) == 13
-    s = split_from_groups(groups, 1)
-    assert s.test_obj_ids == (6, 8, 9, 10) and s.train_obj_ids == (1, 2, 4, 5, 11, 12, 13, 14, 15)
     cfg = load_config("tiny", {"split": {"mode": "preset", "preset": "linemod", "test_group": 2}}).split
     s = make_split(lm, cfg)
-    assert s.test_obj_ids == (11, 12, 13, 14, 15) and 3 not in s.train_obj_ids and 7 not in s.train_obj_ids
+    assert s.test_obj_ids == (12, 13, 14, 15) and 3 not in s.train_obj_ids and 7 not in s.train_obj_ids
 
 
 def test_split_is_disjoint_and_all_test():

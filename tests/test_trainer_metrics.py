@@ -169,16 +169,20 @@ def test_per_object_table_rows_and_mean():
     # Object 1 ADD-S AUC: d = [0.005, 0.05], acc [0.5, 1]: 0.005*0.5 + 0.045*1 + 0.05*1 = 0.0975 -> 97.5 %.
     assert r1["adds_auc"] == pytest.approx(97.5)
     # Object 1 ADD(S) = ADD: [0.01, inf], acc [0.5]: 0.01*0.5 + 0.09*0.5 = 0.05 -> 50 %.
-    assert r1["add_s_auc"] == pytest.approx(50.0)
-    assert r1["add_01d"] == pytest.approx(50.0)  # 0.01 < 0.02 passes, 0.2 fails
-    # Object 2: ADD-S [0.004]: 0.004*1 + 0.096*1 = 0.1 -> 100 % for both AUCs; 0.004 < 0.01 -> 100 %.
+    assert r1["add_s_auc"] == pytest.approx(50.0) and r1["add_auc"] == pytest.approx(50.0)
+    assert r1["add_01d"] == pytest.approx(50.0) and r1["add_s_01d"] == pytest.approx(50.0)  # 0.01 < 0.02, 0.2 fails
+    # Object 2 (symmetric): ADD-S [0.004]: 0.004*1 + 0.096*1 = 0.1 -> 100 % for ADD-S and ADD(S) AUC, 0.004 < 0.01 ->
+    # ADD(S)-0.1d 100 %; its plain ADD 0.3 is beyond 10 cm and 0.1 d: ADD AUC and ADD-0.1d are 0.
     assert r2["adds_auc"] == pytest.approx(100.0) and r2["add_s_auc"] == pytest.approx(100.0)
-    assert r2["add_01d"] == pytest.approx(100.0) and r2["symmetric"] is True
+    assert r2["add_auc"] == 0.0 and r2["add_01d"] == 0.0
+    assert r2["add_s_01d"] == pytest.approx(100.0) and r2["symmetric"] is True
     assert mean["n"] == 3
     assert mean["adds_auc"] == pytest.approx(98.75) and mean["add_s_auc"] == pytest.approx(75.0)
-    assert mean["add_01d"] == pytest.approx(75.0)
+    assert mean["add_auc"] == pytest.approx(25.0)
+    assert mean["add_01d"] == pytest.approx(25.0) and mean["add_s_01d"] == pytest.approx(75.0)
     text = format_table(rows)
-    assert "| 2* | 1 | 100.00 | 100.00 | 100.00 |" in text and "| mean | 3 |" in text
+    assert "| object | n | ADD-S AUC | ADD AUC | ADD(S) AUC | ADD-0.1d | ADD(S)-0.1d |" in text
+    assert "| 2* | 1 | 100.00 | 0.00 | 100.00 | 0.00 | 100.00 |" in text and "| mean | 3 |" in text
 
 
 # ---------------------------------------------------------------------------------------------------- baselines
@@ -223,7 +227,7 @@ def test_fpfh_ransac_registration_recovers_pose():
     R = random_rotation(rng)
     t = np.array([0.02, -0.01, 0.7])
     query = model[rng.permutation(len(model))[:3000]] @ R.T + t + rng.normal(scale=0.0003, size=(3000, 3))
-    res = fpfh_ransac_registration(model, query, voxel_size=0.004, seed=0)
+    res = fpfh_ransac_registration(model, query, voxel_size=0.004, seed=0, icp=True)
     assert rotation_error_deg(res.R, R) < 3.0
     assert np.linalg.norm(res.t - t) < 0.005
     assert 0.0 < res.fitness <= 1.0

@@ -6,7 +6,8 @@
   is not taken from the query's ground truth (that would make ADD trivially small); it comes from the query's
   observed points (see ``tp_ub``).
 * ``fpfh_ransac_registration``: classical geometric registration, Open3D FPFH features + feature-matching RANSAC
-  (+ optional point-to-point ICP), registering the support points (object frame) to the query points (camera
+  (optional point-to-point ICP, off by default: FS6D §4.3, "all baselines and the proposed one are not equipped with
+  iterative refinement, e.g., ICP"), registering the support points (object frame) to the query points (camera
   frame). Open3D is an optional dependency (``pip install open3d==0.20.0``; needs Debian's ``libusb-1.0-0``):
   imported inside the function only, never by the core.
 
@@ -124,12 +125,13 @@ def fpfh_ransac_registration(
     distance_threshold: float | None = None,
     max_iterations: int = 100_000,
     confidence: float = 0.999,
-    icp: bool = True,
+    icp: bool = False,
     icp_max_dist: float | None = None,
     icp_iterations: int = 30,
     seed: int = 0,
 ) -> RegistrationResult:
-    """Open3D FPFH + RANSAC (``registration_ransac_based_on_feature_matching``) then optional point-to-point ICP.
+    """Open3D FPFH + RANSAC (``registration_ransac_based_on_feature_matching``), then point-to-point ICP if ``icp``
+    (off by default: the paper compares methods without iterative refinement, §4.3).
 
     The pipeline of Open3D's global-registration tutorial (Rusu et al. 2009 FPFH; RANSAC with edge-length and
     distance checkers): voxel-downsample both clouds, estimate normals (radius ``normal_radius``, default

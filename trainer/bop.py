@@ -69,7 +69,13 @@ __all__ = [
     "PlyMesh",
     "bbox_from_bop",
     "load_ply",
+    "TARGETS_BOP19",
+    "bop_splits",
+    "default_split",
+    "image_ids",
+    "is_bop_folder",
     "open_any",
+    "read_bop19_targets",
     "read_ply",
 ]
 
@@ -713,10 +719,80 @@ def _symmetry_m(v: dict[str, Any]) -> dict[str, Any] | None:
     return out or None
 
 
+def is_bop_folder(path: str | os.PathLike) -> bool:
+    """``path`` is a BOP dataset folder (``camera*.json`` or ``models*/models_info.json``), not our dataset."""
+    p = Path(path)
+    if (p / "dataset.json").is_file() or not p.is_dir():
+        return False
+    return _find_camera_file(p) is not None or any(p.glob("models*/models_info.json"))
+
+
+def bop_splits(root: str | os.PathLike) -> list[str]:
+    """The split folders of a BOP dataset folder (those holding at least one scene with ``scene_camera.json``)."""
+    return _list_splits(Path(root))
+
+
+TARGETS_BOP19 = "test_targets_bop19.json"
+
+
+def read_bop19_targets(root: str | os.PathLike) -> list[dict[str, int]]:
+    """``ROOT/test_targets_bop19.json`` (BOP 2019+ challenges: the test instances to evaluate): a list of
+    ``{"scene_id", "im_id", "obj_id", "inst_count"}`` (ints). Raises ``BopFormatError`` naming the file."""
+    path = Path(root) / TARGETS_BOP19
+    data = _read_json(path)
+    if not isinstance(data, list):
+        raise BopFormatError(f"{path}: expected a JSON list of {{scene_id, im_id, obj_id, inst_count}}")
+    out = []
+    for i, t in enumerate(data):
+        try:
+            out.append({k: int(t[k]) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+        except (KeyError, TypeError, ValueError) as e:
+            raise BopFormatError(f"{path}: entry {i}: {e!r} (need scene_id, im_id, obj_id, inst_count)") from e
+    return out
+
+
+def image_ids(ds: Any, shard: int, frame: int) -> tuple[int, int]:
+    """``(scene_id, im_id)`` of a frame as BOP results files address it: a BOP folder's own ids (``im_id`` is the
+    image's id, not its rank); for our shards ``scene_id`` = shard index and ``im_id`` = frame index (the mapping of
+    ``generator.bop``'s export, docs/FORMAT.md)."""
+    if isinstance(ds, BopDataset):
+        return int(shard), ds.shard(int(shard)).im_id(int(frame))
+    return int(shard), int(frame)
+
+
+def default_split(root: str | os.PathLike, role: str, protocol: str | None) -> tuple[str, str]:
+    """The split a BOP folder's ``role`` views come from when none is given: ``(split, why)``.
+
+    ``role``: ``"support"`` (support views; also what ``trainer fit`` trains on: the training images) or ``"query"``.
+    For the paper's protocols (``trainer.paper.DEFAULT_SPLITS``: LineMOD supports from ``train`` or else
+    ``train_real``, YCB-V from ``train_real``, queries from ``test``) the first listed split present; a folder
+    without any of them is an error, never another split. Other datasets: the folder's only split, else an error
+    asking for one.
+    """
+    from .paper import DEFAULT_SPLITS
+
+    root = Path(root)
+    splits = _list_splits(root)
+    if role not in ("support", "query"):
+        raise ValueError(f"default_split: role must be 'support' or 'query', got {role!r}")
+    flag = "--support-split (trainer fit: --split)" if role == "support" else "--query-split"
+    if protocol in DEFAULT_SPLITS:
+        names = DEFAULT_SPLITS[protocol][role]
+        for name in names:
+            if name in splits:
+                return name, f"the {protocol} protocol's {role} split"
+        raise BopFormatError(f"{root}: no {' or '.join(repr(n) for n in names)} split for the {role} views of the "
+                             f"{protocol} protocol (splits here: {splits}); add it or pass {flag}")  # fmt: skip
+    if len(splits) == 1:
+        return splits[0], "the folder's only split"
+    raise BopFormatError(f"{root}: several splits {splits} and no default for this dataset: pass {flag}")
+
+
 def open_any(path: str | os.PathLike, split: str | None = None, *, models: str = "models") -> Dataset | BopDataset:
     """Open our dataset (``dataset.json`` present: ``generator.shards.open_dataset``) or a BOP folder
     (``camera*.json`` or ``models*/models_info.json`` present: ``BopDataset``). A BOP split folder itself (e.g.
-    ``lm/test``) is accepted too. ``split`` defaults to ``train_pbr`` when present, else the folder's only split.
+    ``lm/test``) is accepted too. ``split`` defaults to the folder's only split; a folder with several splits needs
+    ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones).
     """
     p = Path(path)
     if (p / "dataset.json").is_file():
@@ -732,10 +808,11 @@ def open_any(path: str | os.PathLike, split: str | None = None, *, models: str =
                              f"models/models_info.json); see docs/FORMAT.md or {BOP_FORMAT_DOC}")  # fmt: skip
     if split is None:
         splits = _list_splits(root)
-        if "train_pbr" in splits:
-            split = "train_pbr"
-        elif len(splits) == 1:
+        if len(splits) == 1:
             split = splits[0]
+        elif not splits:
+            raise BopFormatError(f"{root}: no split folder with scenes (SPLIT/NNNNNN/scene_camera.json)")
         else:
-            raise BopFormatError(f"{root}: several splits {splits}: pass split=")
+            raise BopFormatError(f"{root}: several splits {splits}: say which one (split=; trainer eval: "
+                                 "--support-split / --query-split, trainer fit: --split)")  # fmt: skip
     return BopDataset(root, split, models=models)

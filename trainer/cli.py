@@ -24,10 +24,14 @@ examples:
   python -m trainer fit --out runs/a --resume                         # continue runs/a from runs/a/last.pt
   python -m trainer fit --data other/ --out runs/ft --init runs/a/best.pt --set optim.lr=1e-4   # fine-tune
   torchrun --nproc_per_node 4 -m trainer fit --data data/shapenet6d --out runs/big --config paper
+  python -m trainer fit --data data/bop/lm --out runs/lm-g0 --init runs/pretrain/best.pt \
+      --set split.preset='"linemod"' --set split.test_group=0    # FS6D's fine-tuning on LineMOD groups 1 and 2
 
 writes RUN/config.json (resolved config), RUN/split.json, RUN/last.pt and RUN/best.pt (checkpoints: plain dicts
 with config, model, optimiser, step, RNG states), RUN/metrics.jsonl and TensorBoard logs in RUN/tb
-(tensorboard --logdir RUN/tb). Validation = match precision/recall on the split's held-out objects.
+(tensorboard --logdir RUN/tb). Validation = match precision/recall on the split's held-out objects. On a BOP
+folder fit reads one split (--split; default the protocol's training images: lm train, ycbv train_real) and never
+trains on a held-out object; the paper fine-tunes for 5 epochs (fit prints how many steps that is).
 """
 
 
@@ -36,7 +40,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     from .fit import FitError, FitOptions, fit
 
     opts = FitOptions(out=args.out, data=args.data, config=args.config, overrides=args.overrides,
-                      resume=args.resume, init=args.init, steps=args.steps, device=args.device,
+                      resume=args.resume, init=args.init, split=args.split, steps=args.steps, device=args.device,
                       progress=args.progress)  # fmt: skip
     if args.resume and args.init is not None:
         print("error: --resume and --init exclude each other (resume continues a run; init starts one from weights)",
@@ -84,6 +88,9 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
                    help="continue RUN from RUN/last.pt: weights, optimiser, LR schedule position, step, RNG states")
     p.add_argument("--init", type=Path, default=None, metavar="CKPT",
                    help="start from the weights of CKPT only (step 0, fresh optimiser): pretrain -> fine-tune")
+    p.add_argument("--split", default=None, metavar="NAME",
+                   help="BOP dataset folders: the split to train on (default: the protocol's training images, "
+                   "train for LineMOD (lm), train_real for YCB-V (ycbv); a folder's only split otherwise)")
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="stop at global step N (default: optim.max_steps); the LR schedule still ends at "
                    "optim.max_steps, so set that for a short complete schedule")  # fmt: skip

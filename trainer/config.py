@@ -64,7 +64,9 @@ class SplitConfig:
     ``mode``: ``"modulo"`` (group = ``obj_id % num_groups``), ``"random"`` (seeded permutation cut into
     ``num_groups`` near-equal groups), ``"lists"`` (explicit ``groups``), ``"preset"`` (a named group list of
     ``trainer.splits.GROUP_PRESETS``, e.g. ``"linemod"``), ``"all_test"`` (every object is novel: evaluation on a
-    dataset rendered from meshes never trained on).
+    dataset rendered from meshes never trained on). Setting ``preset`` while ``mode`` is left at its default
+    ``"modulo"`` selects the preset (``--set split.preset='"linemod"'`` is enough); with ``"random"``, ``"lists"`` or
+    ``"all_test"`` it is a contradiction and refused.
     """
 
     mode: str = "modulo"
@@ -75,10 +77,18 @@ class SplitConfig:
     preset: str | None = None  # mode "preset"
     unlisted: str = "drop"  # objects in no group ("lists"/"preset"): "drop" | "train" | "error"
 
+    @property
+    def effective_mode(self) -> str:
+        """``mode``, except that a ``preset`` given with the default mode ``"modulo"`` means ``"preset"``."""
+        return "preset" if self.preset and self.mode == "modulo" else self.mode
+
     def validate(self) -> None:
         _choice("split.mode", self.mode, ("modulo", "random", "lists", "preset", "all_test"))
         _choice("split.unlisted", self.unlisted, ("drop", "train", "error"))
-        if self.mode in ("modulo", "random"):
+        if self.preset and self.mode not in ("modulo", "preset"):
+            raise ConfigError(f"split.preset {self.preset!r} contradicts split.mode {self.mode!r} (a preset is its own "
+                              "grouping: leave split.mode at 'modulo' or set it to 'preset')")
+        if self.effective_mode in ("modulo", "random"):
             _pos("split.num_groups", self.num_groups)
             if not 0 <= self.test_group < self.num_groups:
                 raise ConfigError(f"split.test_group must be in [0, {self.num_groups}), got {self.test_group}")
@@ -237,12 +247,12 @@ class OptimConfig:
 @dataclass
 class TrainConfig:
     """The loop of ``trainer.fit``: batch size (episodes per step and per process), loader workers, intervals in
-    steps, validation size (the first ``eval_episodes`` episodes of the held-out objects), mixed precision
-    (``amp``: ``"auto"`` = bf16 where the GPU supports it else fp16; CPU runs are always float32) and the metric
-    ``best.pt`` tracks (``"f1"``, ``"precision"``, ``"recall"`` of the validation matches, or ``"loss"``; ties go to
-    the lower validation loss). ``eval_augment``: validate on held-out episodes drawn with the training augmentations
-    (texture blending, box jitter, deformation; the same draws at every validation) -- for synthetic objects with no
-    texture of their own, whose plain views are featureless."""
+    steps, validation size (``eval_episodes``: a seeded sample of the held-out episodes, ``fit.validation_indices``),
+    mixed precision (``amp``: ``"auto"`` = bf16 where the GPU supports it else fp16; CPU runs are always float32)
+    and the metric ``best.pt`` tracks (``"f1"``, ``"precision"``, ``"recall"`` of the validation matches, or
+    ``"loss"``; ties go to the lower validation loss). ``eval_augment``: validate on held-out episodes drawn with
+    the training augmentations (texture blending, box jitter, deformation; the same draws at every validation) --
+    for synthetic objects with no texture of their own, whose plain views are featureless."""
 
     batch_size: int = 4
     workers: int = 2

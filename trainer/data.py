@@ -231,13 +231,14 @@ class EpisodeDataset(TorchDataset):
         augment: training randomness (jitter, deformation, texture blending); defaults to on.
         textures: a ``TextureBank`` (or None: no texture blending).
         seed: base seed of every item's RNG. max_retries: other queries tried when a view is unusable.
+        split: for a BOP dataset folder, the split to read (e.g. ``train``).
 
     The dataset folder is opened lazily in each worker process; nothing open is pickled.
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, textures: TextureBank | None = None, seed: int = 0,
-                 max_retries: int = 8, cache_frames: int = 8) -> None:  # fmt: skip
+                 max_retries: int = 8, cache_frames: int = 8, split: str | None = None) -> None:  # fmt: skip
         self.cfg = cfg
         self.textures = textures
         self.seed = int(seed)
@@ -246,7 +247,7 @@ class EpisodeDataset(TorchDataset):
         self.epoch = 0
         self.builder = EpisodeBuilder(root, cfg, obj_ids, augment=augment,
                                       num_textures=len(textures) if textures is not None else 0,
-                                      cache_frames=cache_frames)  # fmt: skip
+                                      cache_frames=cache_frames, split=split)  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.builder)
@@ -325,6 +326,7 @@ def make_episode_datasets(
     *,
     textures: TextureBank | str | None = "pool",
     cache_dir: str | Path | None = None,
+    data_split: str | None = None,
 ) -> tuple[EpisodeDataset, EpisodeDataset, Split]:
     """The training and novel-object (test) episode datasets of a dataset folder under ``cfg``'s split.
 
@@ -332,6 +334,8 @@ def make_episode_datasets(
         textures: a ``TextureBank``, ``"pool"`` (the embedded texture pool of ``generator.assets.textures``, built
             only when ``cfg.data.texture_blend_prob > 0``) or None (no texture blending).
         cache_dir: where the pool may write its procedural textures (default ``<root>/.cache``).
+        data_split: for a BOP dataset folder, the split both datasets read (e.g. ``train``: the training objects'
+            episodes for training, the held-out objects' for validation).
 
     Returns:
         ``(train, test, split)``: ``train`` augments (seed ``cfg.seed``), ``test`` does not.
@@ -339,12 +343,13 @@ def make_episode_datasets(
     from .bop import open_any
 
     root = Path(root)
-    split = make_split(open_any(root).objects.keys(), cfg.split)
+    split = make_split(open_any(root, data_split).objects.keys(), cfg.split)
     if isinstance(textures, str):
         if textures != "pool":
             raise ValueError(f"make_episode_datasets: textures must be a TextureBank, 'pool' or None, got {textures!r}")
         textures = (TextureBank.from_pool(cache_dir or root / ".cache", cfg.data.texture_size)
                     if cfg.data.texture_blend_prob > 0 else None)  # fmt: skip
-    train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed)
-    test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed)
+    train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
+                           split=data_split)  # fmt: skip
+    test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split)
     return train, test, split

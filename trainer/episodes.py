@@ -35,11 +35,11 @@ __all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView"]
 IMAGE_KEYS = ("rgb", "depth", "instance", "uv", "normal")
 
 
-def _open(root: Path) -> Dataset:
-    """Our shards, or a BOP dataset folder behind the same interface (``trainer.bop.open_any``)."""
+def _open(root: Path, split: str | None = None) -> Dataset:
+    """Our shards, or one split of a BOP dataset folder behind the same interface (``trainer.bop.open_any``)."""
     from .bop import open_any
 
-    return open_any(root)
+    return open_any(root, split)
 
 
 @dataclass
@@ -144,17 +144,21 @@ class EpisodeBuilder:
         augment: training-time randomness (box jitter, deformation, texture choice); off for evaluation.
         num_textures: size of the texture bank (0 = no texture blending).
         cache_frames: decoded frames kept per process (an LRU; frames are shared between episodes).
+        split: for a BOP dataset folder, the split to read (``train``, ``test``, ...; needed when it has several).
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
-                 augment: bool = True, num_textures: int = 0, cache_frames: int = 8) -> None:  # fmt: skip
+                 augment: bool = True, num_textures: int = 0, cache_frames: int = 8,
+                 split: str | None = None) -> None:  # fmt: skip
         self.root = Path(root)
+        self.split = split
         self.cfg = cfg
         self.obj_ids = tuple(sorted({int(i) for i in obj_ids}))
         self.augment = bool(augment)
         self.num_textures = int(num_textures)
         self.cache_frames = int(cache_frames)
-        ds = _open(self.root)
+        ds = _open(self.root, split)
+        self.split = getattr(ds, "split", None)  # the split actually read (a BOP folder's only one), None for shards
         self.diameters = {int(k): float(o["diameter_m"]) for k, o in ds.objects.items() if o.get("diameter_m")}
         self.index = InstanceIndex.from_dataset(ds)
         self._ds: Dataset | None = None  # opened lazily per process (see __getstate__)
@@ -206,7 +210,7 @@ class EpisodeBuilder:
     @property
     def dataset(self) -> Dataset:
         if self._ds is None:
-            self._ds = _open(self.root)
+            self._ds = _open(self.root, self.split)
         return self._ds
 
     def read_images(self, shard: int, frame: int) -> dict[str, np.ndarray]:

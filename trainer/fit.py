@@ -22,8 +22,16 @@ a resumed run sees exactly the batches the uninterrupted run would have, and CPU
 Several GPUs: ``torchrun --nproc_per_node G -m trainer fit ...`` (DDP; ranks read disjoint slices of each epoch,
 validation is split across ranks and all-reduced, only rank 0 writes). ``train.batch_size`` is per rank.
 
-Validation metrics (``trainer.matching``): match precision and recall on the first ``train.eval_episodes``
-episodes of the held-out objects (no augmentation unless ``train.eval_augment``), a predicted match being correct
+BOP dataset folders (``--data data/bop/lm``, FS6D's fine-tuning, §4.4: "fine-tuned on benchmark datasets for five
+epochs"): one split is read (``--split``; default: the protocol's training images, ``train`` for LineMOD,
+``train_real`` for YCB-V, ``trainer.bop.default_split``). Training episodes come from the training objects' images
+of that split only -- checked before the first step (``check_training_objects``) and on every episode
+(``trainer.episodes``) -- and validation episodes from the held-out objects' images of the same split, never from
+the ``test`` split that ``trainer eval`` queries. BOP data has no UV pass, so no texture blending.
+
+Validation metrics (``trainer.matching``): match precision and recall on a seeded sample of ``train.eval_episodes``
+of the held-out episodes, drawn over all of them (``validation_indices``: every held-out shard or scene can be in it,
+the same sample at every validation), no augmentation unless ``train.eval_augment``; a predicted match being correct
 when it lies within the episode's correspondence radius of the ground truth after ground-truth alignment.
 ``precision`` / ``recall`` use the model's matches (mutual argmax with probability > ``model.match_threshold``);
 ``precision_mnn`` / ``recall_mnn`` every mutual argmax (threshold 0), which still says something while an early
@@ -65,7 +73,8 @@ from .data import Episode, EpisodeDataset, collate, make_episode_datasets, worke
 from .matching import MatchCounts
 from .model import FS6DModel, batch_match_counts, build_model, count_parameters, matching_loss
 
-__all__ = ["DEFAULT_DATA", "FitError", "FitOptions", "FitResult", "epoch_batches", "evaluate", "fit", "get_lr"]
+__all__ = ["DEFAULT_DATA", "FitError", "FitOptions", "FitResult", "check_training_objects", "epoch_batches", "evaluate",
+           "fit", "get_lr", "validation_indices"]  # fmt: skip
 
 DEFAULT_DATA = Path("data/shapenet6d")  # the generator's default output (generator.cli.DEFAULT_OUT)
 
@@ -86,6 +95,7 @@ class FitOptions:
     overrides: list[str] = field(default_factory=list)
     resume: bool = False
     init: Path | None = None
+    split: str | None = None  # BOP folders: the split to train on (None: the protocol's training split)
     steps: int | None = None
     device: str = "auto"
     progress: bool | None = None
@@ -124,6 +134,30 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0,
         perm = np.resize(perm, steps * per_step)  # repeats the permutation
     return [perm[s * per_step + rank * batch_size: s * per_step + (rank + 1) * batch_size].tolist()
             for s in range(steps)]  # fmt: skip
+
+
+def validation_indices(n: int, k: int, seed: int) -> list[int]:
+    """Indices of the validation episodes: a seeded sample of ``min(k, n)`` of the ``n`` held-out episodes, sorted
+    (drawn over all of them, so every held-out shard or scene can be in it -- not the first ``k``, which are the
+    first shard's; the same sample at every validation, so ``best.pt`` compares like with like)."""
+    if k >= n:
+        return list(range(n))
+    return sorted(int(i) for i in make_rng(seed, "fit-validation").choice(n, size=k, replace=False))
+
+
+def check_training_objects(train: EpisodeDataset, split: Any) -> None:
+    """Raise ``FitError`` when a training episode could use a held-out object, as query or as support view: the
+    builder's objects, its query instances and its support candidates must all be training objects."""
+    test = set(int(i) for i in split.test_obj_ids)
+    b = train.builder
+    bad = set(b.obj_ids) & test
+    rows = np.concatenate([b.query_rows] + [r for r in b.support_rows.values()]) if len(b.index) else np.zeros(0, int)
+    used = set(int(o) for o in np.unique(b.index.obj_id[rows])) if len(rows) else set()
+    bad |= used & test
+    bad |= used - set(int(i) for i in split.train_obj_ids)
+    if bad:
+        raise FitError(f"the training episodes would use object(s) {sorted(bad)} outside the training side of the "
+                       f"split ({split.to_dict()}): refusing to train")  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------- distributed
@@ -186,24 +220,49 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
     return cfg, None
 
 
-def open_datasets(root: Path, cfg: TrainerConfig) -> tuple[EpisodeDataset, EpisodeDataset, Any]:
-    """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split."""
-    from generator.shards import ShardFormatError, open_dataset
+def resolve_data_split(root: Path, requested: str | None) -> str | None:
+    """The split ``fit`` reads: None for our shards; for a BOP folder ``requested`` or the protocol's training split
+    (``trainer.bop.default_split``), with a ``FitError`` saying what exists when neither is there."""
+    from .bop import BopFormatError, bop_splits, default_split, is_bop_folder
+    from .paper import protocol_of
+
+    if not is_bop_folder(root):
+        if requested is not None:
+            raise FitError(f"--split {requested}: {root} is not a BOP dataset folder (our shards have no splits)")
+        return None
+    if requested is not None:
+        if requested not in bop_splits(root):
+            raise FitError(f"--split {requested}: {root} has no such split (splits: {bop_splits(root)})")
+        return requested
+    try:
+        return default_split(root, "support", protocol_of(root.name))[0]
+    except BopFormatError as e:
+        raise FitError(str(e)) from e
+
+
+def open_datasets(root: Path, cfg: TrainerConfig,
+                  data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:  # fmt: skip
+    """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
+    ``data_split``: for a BOP folder, the split both read (``resolve_data_split``)."""
+    from generator.shards import ShardFormatError
+
+    from .bop import open_any
 
     hint = (f"render one with `make render OUT={root}` or `python -m generator render --out {root} --shards 2`, "
-            "or pass --data DIR")
+            "download a BOP dataset (README: LineMOD / YCB-V), or pass --data DIR")
     if not root.exists():
         raise FitError(f"dataset folder {root} does not exist: {hint}")
     try:
-        ds = open_dataset(root)
+        ds = open_any(root, data_split)
         objects = sorted(ds.objects)
         shards = list(ds.shards())
     except ShardFormatError as e:
         raise FitError(f"{root} is not a readable dataset folder ({e}): {hint}") from e
     if not shards:
         raise FitError(f"dataset folder {root} has no finished shard yet: {hint}")
+    textures: Any = "pool" if data_split is None else None  # BOP data has no UV pass: no texture blending
     try:
-        train, val, split = make_episode_datasets(root, cfg)
+        train, val, split = make_episode_datasets(root, cfg, textures=textures, data_split=data_split)
     except ConfigError as e:
         raise FitError(f"cannot split the {len(objects)} objects of {root} ({objects}) into training and held-out "
                        f"objects: {e}. Render more objects, or change the split (e.g. --set split.num_groups=2, "
@@ -212,11 +271,13 @@ def open_datasets(root: Path, cfg: TrainerConfig) -> tuple[EpisodeDataset, Episo
         raise FitError(f"the split of {root} leaves no {'training' if not split.train_obj_ids else 'held-out'} "
                        f"objects ({split.to_dict()}); fit needs both (check split.mode / split.test_group)")
     if cfg.train.eval_augment:  # fixed augmented draws (epoch 0 of the held-out side), see TrainConfig
-        val = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=True, textures=train.textures, seed=cfg.seed)
+        val = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=True, textures=train.textures, seed=cfg.seed,
+                             split=data_split)  # fmt: skip
     for name, d in (("training", train), ("held-out", val)):
         if len(d) == 0:
             raise FitError(f"no usable query instance of the {name} objects in {root} (visibility below "
                            f"data.query_visib_min={cfg.data.query_visib_min} or fewer than data.min_px_visib pixels)")
+    check_training_objects(train, split)
     return train, val, split
 
 
@@ -293,10 +354,11 @@ class MetricsLog:
 @torch.no_grad()
 def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist,
              dtype: torch.dtype | None) -> dict[str, float]:  # fmt: skip
-    """Loss and match precision/recall on the first ``train.eval_episodes`` held-out episodes (split over ranks)."""
+    """Loss and match precision/recall on ``train.eval_episodes`` held-out episodes, a seeded sample over all of
+    them (``validation_indices``), split over ranks."""
     was_training = model.training
     model.eval()
-    idx = list(range(min(cfg.train.eval_episodes, len(ds))))[d.rank :: d.world]
+    idx = validation_indices(len(ds), cfg.train.eval_episodes, cfg.seed)[d.rank :: d.world]
     bs = cfg.train.batch_size
     loader = DataLoader(ds, batch_sampler=[idx[i:i + bs] for i in range(0, len(idx), bs)], collate_fn=collate,
                         num_workers=cfg.train.workers, worker_init_fn=worker_init_fn if cfg.train.workers else None)
@@ -339,7 +401,10 @@ def fit(opts: FitOptions) -> FitResult:
     run = Path(opts.out) if opts.out is not None else Path("runs") / cfg.name
     max_steps = cfg.optim.max_steps if opts.steps is None else int(opts.steps)
     data_root = Path(opts.data) if opts.data is not None else Path(ckpt["data"]) if ckpt else DEFAULT_DATA
-    train_ds, val_ds, split = open_datasets(data_root, cfg)
+    want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
+                                                            else None)  # fmt: skip
+    data_split = resolve_data_split(data_root, want_split)
+    train_ds, val_ds, split = open_datasets(data_root, cfg, data_split)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP broadcasts rank 0's anyway)
     if d.device.type == "cuda":
@@ -374,6 +439,15 @@ def fit(opts: FitOptions) -> FitResult:
               f"(objects {list(split.train_obj_ids)}), {len(val_ds)} held-out (objects {list(split.test_obj_ids)}), "
               f"device {d.device}{f' x{d.world}' if d.world > 1 else ''}, amp {dtype}, steps {step} -> {max_steps}",
               file=sys.stderr)  # fmt: skip
+        if data_split is not None:
+            from .paper import FINETUNE_EPOCHS
+
+            per_epoch = len(epoch_batches(len(train_ds), cfg.train.batch_size, cfg.seed, 0, 0, d.world))
+            print(f"fit: BOP folder {data_root}, split {data_split!r}: training on objects {list(split.train_obj_ids)}"
+                  f" only (held-out {list(split.test_obj_ids)}: validation on their {data_split!r} images, never "
+                  f"trained on); one epoch = {per_epoch} steps at batch size {cfg.train.batch_size}"
+                  f"{f' x{d.world}' if d.world > 1 else ''}, the paper fine-tunes for {FINETUNE_EPOCHS} epochs = "
+                  f"{FINETUNE_EPOCHS * per_epoch} steps (--steps / optim.max_steps)", file=sys.stderr)  # fmt: skip
     log = MetricsLog(run, d.main)
 
     def checkpoint_state() -> dict[str, Any]:
@@ -381,7 +455,7 @@ def fit(opts: FitOptions) -> FitResult:
                 "scheduler": {"kind": "warmup_cosine", "step": step, "next_lr": get_lr(step, cfg.optim)},
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {}, "step": step,
                 "best_metric": best and best[0], "best_loss": best and best[1], "best_step": best_step,
-                "rng": get_rng_state(), "split": split.to_dict(), "data": str(data_root),
+                "rng": get_rng_state(), "split": split.to_dict(), "data": str(data_root), "data_split": data_split,
                 "world_size": d.world}  # fmt: skip
 
     def validate() -> dict[str, float]:

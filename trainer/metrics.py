@@ -9,8 +9,12 @@
 * YCB-V reports the area under the accuracy-threshold curve up to 10 cm (``auc_accuracy_threshold``, the exact
   PoseCNN / FFB6D computation, percent); LineMOD reports ADD(-S) < 0.1 x object diameter (``add_01d_recall``).
 
-FS6D (He et al., CVPR 2022) Table 2 (YCB-V) lists, per object, ADD-S AUC and ADD(S) AUC; Table 3 (LineMOD) lists
-ADD-0.1d; ``per_object_table`` builds all three columns plus a mean row (mean over objects, as the papers do).
+FS6D (He et al., CVPR 2022) Table 2 (YCB-V) lists, per object, the ADD-S AUC and the plain ADD AUC (ADD for every
+object, symmetric or not: 024 bowl 74.7 vs 0.9); Table 3 (LineMOD) lists ADD-0.1d with ADD-S for the symmetric
+eggbox and glue, i.e. ADD(S)-0.1d. ``per_object_table`` builds five columns, each named for what it computes --
+ADD-S AUC, ADD AUC (plain), ADD(S) AUC (ADD-S for the symmetric objects), ADD-0.1d (plain), ADD(S)-0.1d -- plus a
+mean row (mean over objects, as the papers do). Which objects are symmetric is the caller's choice
+(``trainer.paper``: LineMOD's and PoseCNN's YCB-V sets; else the dataset's ``models_info`` symmetries).
 
 Units: metres for points, translations and errors (the AUC's 10 cm is ``max_threshold=0.1``).
 """
@@ -25,6 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
+    "METRIC_KEYS",
+    "METRIC_LABELS",
     "PoseErrorRecord",
     "add",
     "add_01d_recall",
@@ -192,9 +198,10 @@ def per_object_table(records: Iterable[PoseErrorRecord | Mapping[str, Any]], max
 
     Returns:
         Rows (dicts) sorted by ``obj_id``, then a row with ``obj_id == "mean"`` (mean over objects, not over
-        predictions, as PoseCNN / FFB6D / FS6D report). Keys: ``obj_id``, ``n`` (predictions), ``symmetric``,
-        ``adds_auc`` (ADD-S AUC, %), ``add_s_auc`` (ADD(S) AUC, %: ADD-S for symmetric objects, ADD otherwise),
-        ``add_01d`` (ADD(-S) < 0.1 d, %, same ADD-S/ADD choice).
+        predictions, as PoseCNN / FFB6D / FS6D report). Keys (percent): ``obj_id``, ``n`` (predictions),
+        ``symmetric``, ``adds_auc`` (ADD-S AUC), ``add_auc`` (plain ADD AUC, every object), ``add_s_auc`` (ADD(S)
+        AUC: ADD-S for symmetric objects, ADD otherwise), ``add_01d`` (plain ADD < 0.1 d), ``add_s_01d`` (ADD(S) <
+        0.1 d, the same ADD-S/ADD choice).
     """
     groups: dict[Any, list[Any]] = {}
     for r in records:
@@ -212,23 +219,33 @@ def per_object_table(records: Iterable[PoseErrorRecord | Mapping[str, Any]], max
             "n": len(rs),
             "symmetric": sym,
             "adds_auc": auc_accuracy_threshold(e_adds, max_threshold),
+            "add_auc": auc_accuracy_threshold(e_add, max_threshold),
             "add_s_auc": auc_accuracy_threshold(e_sel, max_threshold),
-            "add_01d": 100.0 * add_01d_recall(e_sel, dia),
+            "add_01d": 100.0 * add_01d_recall(e_add, dia),
+            "add_s_01d": 100.0 * add_01d_recall(e_sel, dia),
         })
     if rows:
         rows.append({
             "obj_id": "mean",
             "n": int(sum(r["n"] for r in rows)),
             "symmetric": None,
-            **{k: float(np.mean([r[k] for r in rows])) for k in ("adds_auc", "add_s_auc", "add_01d")},
+            **{k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS},
         })
     return rows
 
 
+#: The metric keys of ``per_object_table`` rows and their column labels (percent).
+METRIC_KEYS = ("adds_auc", "add_auc", "add_s_auc", "add_01d", "add_s_01d")
+METRIC_LABELS = {"adds_auc": "ADD-S AUC", "add_auc": "ADD AUC", "add_s_auc": "ADD(S) AUC", "add_01d": "ADD-0.1d",
+                 "add_s_01d": "ADD(S)-0.1d"}  # fmt: skip
+
+
 def format_table(rows: list[dict]) -> str:
-    """Rows of ``per_object_table`` -> a Markdown table (percent, two decimals; symmetric objects starred)."""
-    lines = ["| object | n | ADD-S AUC | ADD(S) AUC | ADD(-S)-0.1d |", "|---|---:|---:|---:|---:|"]
+    """Rows of ``per_object_table`` -> a Markdown table (percent, two decimals; symmetric objects starred: their
+    ADD(S) columns use ADD-S)."""
+    lines = ["| object | n | " + " | ".join(METRIC_LABELS[k] for k in METRIC_KEYS) + " |",
+             "|---|---:|" + "---:|" * len(METRIC_KEYS)]  # fmt: skip
     for r in rows:
         name = f"{r['obj_id']}{'*' if r['symmetric'] else ''}"
-        lines.append(f"| {name} | {r['n']} | {r['adds_auc']:.2f} | {r['add_s_auc']:.2f} | {r['add_01d']:.2f} |")
+        lines.append(f"| {name} | {r['n']} | " + " | ".join(f"{r[k]:.2f}" for k in METRIC_KEYS) + " |")
     return "\n".join(lines)

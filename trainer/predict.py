@@ -6,10 +6,16 @@ Inputs are plain ``.npz`` files (no pickles), one per view:
   ``K`` (3, 3), ``T_cam_obj`` (4, 4) — the object's pose in that view (OpenCV camera, metres).
 * query: ``rgb``, ``depth``, ``K``, and either ``mask`` (H, W) bool or ``box`` ``[x, y, w, h]`` pixels.
 
-Or take both from a dataset (``--from-dataset DIR --object ID --query-ref SHARD:FRAME``): k support views by
-farthest rotation sampling, as ``trainer eval`` does. The pose is printed, saved as JSON (``T_cam_obj``, R
-row-major, t in metres and mm, the winning support view, inliers) and drawn over the query RGB (``overlay.png``:
-the object's axes and its support points placed with the predicted pose).
+Or take both from a dataset (``--from-dataset DIR --object ID --query-ref SCENE:IM``; our shards: shard index and
+frame index, BOP folders: ``scene_id`` and ``im_id``, with ``--support-split`` / ``--query-split`` as in ``trainer
+eval``): k support views by farthest rotation sampling, as ``trainer eval`` does. The pose is printed, saved as JSON
+(``T_cam_obj``, R row-major, t in metres and mm, the winning support view, inliers, the diameter used) and drawn over
+the query RGB (``overlay.png``: the object's axes and its support points placed with the predicted pose).
+
+The object diameter scales the RANSAC inlier threshold (``EvalSettings.ransac_threshold`` is a fraction of it): with
+support views from a dataset that has the object's model it is the model's (``models_info.json`` /
+``dataset.json``), as in ``trainer eval``; ``--diameter M`` gives it for view files; otherwise it is estimated as the
+bounding-box diagonal of the merged support points. ``pose.json`` says which (``diameter_m``, ``diameter_source``).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from .episodes import EpisodeNp, QueryView
 from .support import make_support_view, select_support_views
 from .views import crop_view, relaxed_box, sample_points
 
-__all__ = ["load_view", "predict_pose", "write_overlay"]
+__all__ = ["dataset_diameter", "load_view", "predict_pose", "views_from_dataset", "write_overlay"]
 
 
 def load_view(path: str | Path, *, support: bool) -> dict[str, np.ndarray]:
@@ -77,8 +83,12 @@ def _images(view: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndar
 
 
 def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndarray], matcher, data_cfg: Any,
-                 *, settings: Any = None, seed: int = 0) -> tuple[np.ndarray, dict[str, Any], EpisodeNp]:  # fmt: skip
-    """Pose of the query's object from the matcher's dense matches (batched RANSAC over views, best view wins)."""
+                 *, settings: Any = None, seed: int = 0, diameter: float | None = None,
+                 diameter_source: str = "given") -> tuple[np.ndarray, dict[str, Any], EpisodeNp]:  # fmt: skip
+    """Pose of the query's object from the matcher's dense matches (batched RANSAC over views, best view wins).
+
+    ``diameter`` (metres): the object's, e.g. its CAD model's (``dataset_diameter``); None = the merged support
+    points' bounding-box diagonal. ``info`` reports ``diameter_m`` and ``diameter_source``."""
     from .evaluate import EvalSettings, _solve
 
     settings = settings or EvalSettings()
@@ -99,7 +109,10 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
                    on_obj=crop.mask.reshape(-1)[pix], box=crop.box)  # fmt: skip
     k = len(sv)
     pts = np.concatenate([s.points_obj[s.valid] for s in sv])
-    diameter = float(np.linalg.norm(pts.max(0) - pts.min(0)))  # support cloud's box diagonal: the object's size
+    estimate = float(np.linalg.norm(pts.max(0) - pts.min(0)))  # support cloud's box diagonal: the object's size
+    if diameter is None or not diameter > 0:
+        diameter, diameter_source = estimate, "estimated: bounding-box diagonal of the merged support points"
+    diameter = float(diameter)
     none = -np.ones((k, N), dtype=np.int64)
     ep = EpisodeNp(obj_id=0, query=qv, supports=sv, match_s2q=none, match_q2s=none.copy(),
                    query_ref=np.zeros(3, np.int64), support_ref=np.zeros((k, 3), np.int64), diameter_m=diameter,
@@ -109,7 +122,9 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
         m = matcher(batch)
     gen = torch.Generator().manual_seed(seed)
     T, info = _solve(batch, m, diameter, settings, gen)
-    info["diameter_estimate_m"] = diameter
+    info["diameter_m"] = diameter
+    info["diameter_source"] = diameter_source
+    info["diameter_estimate_m"] = estimate
     return T, info, ep
 
 
@@ -139,33 +154,67 @@ def write_overlay(path: Path, query: dict[str, np.ndarray], T_cam_obj: np.ndarra
 
 
 def views_from_dataset(
-    root: str | Path, obj_id: int, query_ref: tuple[int, int], k: int, data_cfg: Any, seed: int = 0
+    root: str | Path, obj_id: int, query_ref: tuple[int, int], k: int, data_cfg: Any, seed: int = 0, *,
+    support_split: str | None = None, query_split: str | None = None,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray], np.ndarray]:
-    """Support views (farthest rotation sampling over the object's views outside the query's scene) and the query
-    as view dicts from a dataset; also returns the query's ground-truth pose (for reporting the error)."""
+    """Support views (farthest rotation sampling) and the query as view dicts from a dataset; also returns the
+    query's ground-truth pose (for reporting the error).
+
+    ``query_ref``: ``(scene_id, im_id)`` -- our shards: (shard index, frame index); BOP folders: the image's ids in
+    the query split. Supports come from the support split (BOP: ``trainer.evaluate.resolve_sources``' defaults,
+    e.g. LineMOD ``train``) or, from one split, from the object's views outside the query's scene."""
     from .episodes import EpisodeBuilder
+    from .evaluate import EvalSettings, resolve_sources
 
-    b = EpisodeBuilder(root, data_cfg, [obj_id], augment=False)
-    ix = b.index
-    shard, frame = query_ref
-    rows = np.flatnonzero((ix.shard == shard) & (ix.frame == frame) & (ix.obj_id == obj_id))
+    src = resolve_sources(root, EvalSettings(support_split=support_split, query_split=query_split))
+    qb = EpisodeBuilder(root, data_cfg, [obj_id], augment=False, split=src.query_split)
+    sb = qb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, [obj_id], augment=False,
+                                                                 split=src.support_split)  # fmt: skip
+    qix, six = qb.index, sb.index
+    scene, im_id = query_ref
+    try:
+        frame = qb.dataset.shard(int(scene)).frame_of(int(im_id)) if src.kind == "bop" else int(im_id)
+    except KeyError as e:
+        raise ValueError(f"--query-ref {scene}:{im_id}: {e.args[0] if e.args else e}") from e
+    rows = np.flatnonzero((qix.shard == scene) & (qix.frame == frame) & (qix.obj_id == obj_id))
     if len(rows) == 0:
-        raise ValueError(f"object {obj_id} is not annotated in shard {shard} frame {frame}")
+        raise ValueError(f"object {obj_id} is not annotated in scene {scene} image {im_id}"
+                         f"{f' of split {src.query_split!r}' if src.query_split else ''}")  # fmt: skip
     q = int(rows[0])
-    cands = b.support_rows.get(obj_id, np.zeros(0, np.int64))
-    cands = cands[ix.scene[cands] != ix.scene[q]]
+    cands = sb.support_rows.get(obj_id, np.zeros(0, np.int64))
+    if src.rule == "disjoint-scenes":
+        cands = cands[six.scene[cands] != qix.scene[q]]
     if len(cands) == 0:
-        raise ValueError(f"object {obj_id} has no support candidate outside the query's scene")
-    sel = cands[select_support_views(None, k, make_rng(seed, "predict-support", obj_id), quats=b.quats[cands])]
+        where = "outside the query's scene" if src.rule == "disjoint-scenes" else f"in split {src.support_split!r}"
+        raise ValueError(f"object {obj_id} has no support candidate {where}")
+    sel = cands[select_support_views(None, k, make_rng(seed, "predict-support", obj_id), quats=sb.quats[cands])]
 
-    def view(row: int, support: bool) -> dict[str, np.ndarray]:
+    def view(b: EpisodeBuilder, row: int, support: bool) -> dict[str, np.ndarray]:
+        ix = b.index
         im = b.read_images(int(ix.shard[row]), int(ix.frame[row]))
         d = {"rgb": im["rgb"], "depth": im["depth"], "K": ix.K[row], "mask": im["instance"] == ix.inst_id[row]}
         if support:
             d["T_cam_obj"] = ix.T_cam_obj[row]
         return d
 
-    return [view(int(r), True) for r in sel], view(q, False), ix.T_cam_obj[q]
+    return [view(sb, int(r), True) for r in sel], view(qb, q, False), qix.T_cam_obj[q]
+
+
+def dataset_diameter(root: str | Path, obj_id: int, split: str | None = None) -> tuple[float | None, str]:
+    """The object's model diameter in a dataset (metres) and where it comes from: ``models_info.json`` of a BOP
+    folder, ``dataset.json`` of our shards; ``(None, why)`` when the dataset has none for it."""
+    from .bop import BopDataset, open_any
+
+    ds = open_any(root, split)
+    o = ds.objects.get(int(obj_id))
+    if o is None:
+        return None, f"object {obj_id} is not in the dataset"
+    d = o.get("diameter_m")
+    if not d:
+        return None, "the dataset records no diameter"
+    where = f"{Path(root) / ds.models_name / 'models_info.json'}" if isinstance(ds, BopDataset) else \
+        f"{Path(root) / 'dataset.json'}"
+    return float(d), f"CAD model ({where})"
 
 
 def save_prediction(out: Path, T: np.ndarray, info: dict[str, Any], T_gt: np.ndarray | None = None) -> dict[str, Any]:
@@ -190,6 +239,8 @@ def save_prediction(out: Path, T: np.ndarray, info: dict[str, Any], T_gt: np.nda
 def _run_predict(args: Any) -> int:
     import sys
 
+    from generator.shards import ShardFormatError
+
     from .evaluate import EvalSettings, ModelMatcher, resolve_eval_config
 
     if not Path(args.checkpoint).is_file():
@@ -202,28 +253,51 @@ def _run_predict(args: Any) -> int:
             if args.object is None or args.query_ref is None:
                 print("error: --from-dataset needs --object ID and --query-ref SHARD:FRAME", file=sys.stderr)
                 return 2
-            shard, frame = (int(v) for v in args.query_ref.split(":"))
-            supports, query, T_gt = views_from_dataset(args.from_dataset, args.object, (shard, frame), args.k,
-                                                       cfg.data, seed=args.seed)  # fmt: skip
+            try:
+                scene, im_id = (int(v) for v in args.query_ref.split(":"))
+            except ValueError:
+                print(f"error: --query-ref {args.query_ref!r}: expected SCENE:IM (two integers)", file=sys.stderr)
+                return 2
+            supports, query, T_gt = views_from_dataset(args.from_dataset, args.object, (scene, im_id), args.k,
+                                                       cfg.data, seed=args.seed, support_split=args.support_split,
+                                                       query_split=args.query_split)  # fmt: skip
+            diameter, dsrc = dataset_diameter(args.from_dataset, args.object, _bop_query_split(args))
         else:
             if not args.support or not args.query:
                 print("error: give --support FILES... and --query FILE, or --from-dataset", file=sys.stderr)
                 return 2
             supports = [load_view(p, support=True) for p in args.support]
             query = load_view(args.query, support=False)
-    except ValueError as e:
+            diameter, dsrc = None, "estimated"
+        if args.diameter is not None:
+            if not args.diameter > 0:
+                print(f"error: --diameter must be > 0 (metres), got {args.diameter}", file=sys.stderr)
+                return 2
+            diameter, dsrc = float(args.diameter), "--diameter"
+    except (ValueError, ShardFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     matcher = ModelMatcher(model, cfg.model.match_threshold, "cuda" if torch.cuda.is_available() else "cpu")
     T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=EvalSettings(icp=args.icp),
-                               seed=args.seed)  # fmt: skip
+                               seed=args.seed, diameter=diameter, diameter_source=dsrc)  # fmt: skip
+    print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")
     out = Path(args.out)
     res = save_prediction(out, T, info, T_gt)
     pts = np.concatenate([s.points_obj[s.valid] for s in ep.supports])
-    write_overlay(out / "overlay.png", query, T, pts, 0.5 * info["diameter_estimate_m"])
+    write_overlay(out / "overlay.png", query, T, pts, 0.5 * info["diameter_m"])
     print(json.dumps({k: v for k, v in res.items() if k not in ("T_cam_obj", "T_cam_obj_gt")}, indent=1))
     print(f"wrote {out / 'pose.json'} and {out / 'overlay.png'}")
     return 0
+
+
+def _bop_query_split(args: Any) -> str | None:
+    from .bop import is_bop_folder
+    from .evaluate import EvalSettings, resolve_sources
+
+    if not is_bop_folder(args.from_dataset):
+        return None
+    return resolve_sources(args.from_dataset, EvalSettings(support_split=args.support_split,
+                                                           query_split=args.query_split)).query_split  # fmt: skip
 
 
 def add_predict_parser(sub: Any) -> None:
@@ -240,7 +314,13 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--query", help="query .npz (rgb, depth, K, and mask or box)")
     p.add_argument("--from-dataset", help="take support views and the query from this dataset instead")
     p.add_argument("--object", type=int, help="with --from-dataset: the object id")
-    p.add_argument("--query-ref", help="with --from-dataset: SHARD:FRAME of the query")
+    p.add_argument("--query-ref", metavar="SCENE:IM",
+                   help="with --from-dataset: the query image, shard:frame for our shards, scene_id:im_id for BOP")
+    p.add_argument("--support-split", default=None, help="with a BOP --from-dataset: the split of the support views")
+    p.add_argument("--query-split", default=None, help="with a BOP --from-dataset: the split of the query")
+    p.add_argument("--diameter", type=float, default=None, metavar="M",
+                   help="the object's diameter in metres (default: the dataset's model with --from-dataset, else "
+                   "estimated from the support points)")  # fmt: skip
     p.add_argument("--k", type=int, default=16, help="with --from-dataset: support views (farthest rotation sampling)")
     p.add_argument("--icp", action="store_true", help="refine with ICP")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

@@ -18,14 +18,24 @@ from .config import ConfigError, SplitConfig
 
 __all__ = ["GROUP_PRESETS", "Split", "make_groups", "make_split", "split_from_groups"]
 
-#: Named object groups. ``linemod``: the 13 LineMOD objects of the usual evaluation (BOP ids; 3 bowl and 7 cup are
-#: not evaluated) in three groups — {ape, benchvise, camera, can}, {cat, driller, duck, eggbox},
-#: {glue, holepuncher, iron, lamp, phone} — as the project brief gives FS6D's LineMOD protocol. We could not open
-#: the FS6D paper's appendix from here: TO BE CHECKED against it before quoting numbers on this protocol.
-#: ``ycbv``: the 21 YCB-Video objects (BOP ids 1-21) in three groups of seven consecutive ids — likewise TO BE CHECKED
-#: against the paper's appendix; any other grouping is one ``split.groups`` list away.
+#: Named object groups (BOP obj_ids), FS6D's appendix tables (He et al., CVPR 2022, "Grouping information of
+#: benchmark datasets"; one group is the novel test group, the model is fine-tuned on the two others -- for five
+#: epochs in the paper, §4.4 "fine-tuned on benchmark datasets for five epochs", ``trainer.paper.FINETUNE_EPOCHS``):
+#:
+#: ``linemod``, ``tab:linemod_group_info`` ("Group information of the LineMOD dataset"): group 0 = ape, benchvise,
+#: camera, can, cat (BOP ids 1, 2, 4, 5, 6); group 1 = driller, duck, eggbox, glue (8, 9, 10, 11); group 2 =
+#: holepuncher, iron, lamp, phone (12, 13, 14, 15). BOP's 3 bowl and 7 cup are in no group (not evaluated).
+#:
+#: ``ycbv``, ``tab:ycb_group_info`` ("Group information of the YCB-Video dataset"): group 0 = 002 master chef can ..
+#: 008 pudding box (BOP ids 1-7); group 1 = 009 gelatin box, 010 potted meat can, 011 banana, 019 pitcher base,
+#: 021 bleach cleanser, 024 bowl, 025 mug (8-14); group 2 = 035 power drill, 036 wood block, 037 scissors,
+#: 040 large marker, 051 large clamp, 052 extra large clamp, 061 foam brick (15-21).
+#:
+#: Fine-tuning and evaluating on one of them (``split.preset`` alone selects it; ``split.mode`` may stay default):
+#: ``trainer fit --data data/bop/lm --init runs/pretrain/best.pt --set split.preset='"linemod"' --set
+#: split.test_group=0``, then ``trainer eval`` with the run's checkpoint.
 GROUP_PRESETS: dict[str, tuple[tuple[int, ...], ...]] = {
-    "linemod": ((1, 2, 4, 5), (6, 8, 9, 10), (11, 12, 13, 14, 15)),
+    "linemod": ((1, 2, 4, 5, 6), (8, 9, 10, 11), (12, 13, 14, 15)),
     "ycbv": (tuple(range(1, 8)), tuple(range(8, 15)), tuple(range(15, 22))),
 }
 
@@ -128,9 +138,10 @@ def split_from_groups(groups: Sequence[Sequence[int]], test_group: int) -> Split
 def make_split(obj_ids: Iterable[int], cfg: SplitConfig) -> Split:
     """The ``Split`` a ``SplitConfig`` describes for a dataset's objects (raises ``ConfigError`` if empty)."""
     ids = sorted({int(i) for i in obj_ids})
-    if cfg.mode == "all_test":
+    mode = cfg.effective_mode  # a preset name alone selects the preset
+    if mode == "all_test":
         return Split((), tuple(ids))
-    groups = make_groups(ids, cfg.mode, cfg.num_groups, seed=cfg.seed, groups=cfg.groups, preset=cfg.preset,
+    groups = make_groups(ids, mode, cfg.num_groups, seed=cfg.seed, groups=cfg.groups, preset=cfg.preset,
                          unlisted=cfg.unlisted)  # fmt: skip
     if not 0 <= cfg.test_group < len(groups):
         raise ConfigError(f"split.test_group {cfg.test_group} out of range: the split has {len(groups)} groups")
