@@ -418,8 +418,10 @@ def test_open_any_dispatch(src, out, tmp_path):
     assert isinstance(d, BopDataset) and d.root == lm and d.split == "test"
     (lm / "train_pbr" / "000000").mkdir(parents=True)
     (lm / "train_pbr" / "000000" / "scene_camera.json").write_text("{}")
-    assert open_any(lm).split == "train_pbr"  # preferred when present
+    with pytest.raises(BopFormatError, match=r"several splits \['test', 'train_pbr'\]"):
+        open_any(lm)  # never a silent preference (train_pbr is synthetic, test real)
     assert open_any(lm, split="test").split == "test"
+    assert open_any(lm, split="train_pbr").split == "train_pbr"
     with pytest.raises(BopFormatError, match="no split"):
         BopDataset(lm, "train_real")
     with pytest.raises(BopFormatError, match="models_eval"):

@@ -1,6 +1,7 @@
 """The evaluation protocol end to end on fake shards with the ground-truth oracle and the baselines."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -56,3 +57,49 @@ def test_bop_csv_format_and_units(evaluated):
         ann = ds.frame_annotation(int(row["scene_id"]), int(row["im_id"]))
         assert int(row["obj_id"]) in {i.obj_id for i in ann.instances}
         assert float(row["time"]) > 0
+
+
+def test_bop_time_is_the_whole_per_image_time(evaluated):
+    _, out, r = evaluated
+    rows = list(csv.DictReader(open(out / "predictions_bop.csv")))
+    per_image = {}
+    for p in r["predictions"]:
+        key = (p["scene_id"], p["im_id"])
+        per_image[key] = per_image.get(key, 0.0) + p["time_instance"]
+    assert any(sum(1 for p in r["predictions"] if (p["scene_id"], p["im_id"]) == k) > 1 for k in per_image)
+    for row in rows:  # every row of an image carries the image's total, as BOP defines `time`
+        assert float(row["time"]) == pytest.approx(per_image[(int(row["scene_id"]), int(row["im_id"]))], abs=2e-6)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["splits"]["kind"] == "shards" and summary["splits"]["rule"] == "disjoint-scenes"
+
+
+def test_no_refinement_in_compared_rows_icp_reported_apart(evaluated, tmp_path, monkeypatch):
+    import sys
+    import types
+
+    import trainer.baselines as tb
+    from trainer.config import load_config
+    from trainer.evaluate import EvalSettings, evaluate
+
+    root, _, _ = evaluated
+    calls = []
+
+    def spy(src, dst, **kw):
+        calls.append(kw)
+        return tb.RegistrationResult(R=np.eye(3), t=dst.mean(0), fitness=1.0, inlier_rmse=0.0)
+
+    monkeypatch.setattr(tb, "fpfh_ransac_registration", spy)
+    monkeypatch.setitem(sys.modules, "open3d", sys.modules.get("open3d") or types.ModuleType("open3d"))
+    cfg = load_config("tiny")
+    kw = dict(method_name="gt_matches", progress=False)
+    plain = evaluate(root, cfg.data, [1], tmp_path / "a", **kw,
+                     settings=EvalSettings(k_support=4, max_queries_per_object=2, baselines=("fpfh",)))
+    icp = evaluate(root, cfg.data, [1], tmp_path / "b", **kw,
+                   settings=EvalSettings(k_support=4, max_queries_per_object=2, baselines=("fpfh",), icp=True))
+    assert calls and all(c["icp"] is False for c in calls)  # the FPFH baseline never refines
+    assert set(plain["tables"]) == {"gt_matches", "fpfh"} and set(icp["tables"]) == {"gt_matches", "gt_matches+icp",
+                                                                                      "fpfh"}  # fmt: skip
+    assert icp["tables"]["gt_matches"] == plain["tables"]["gt_matches"]  # --icp leaves the compared row alone
+    assert (tmp_path / "b" / "predictions_bop_icp.csv").exists()
+    md = (tmp_path / "b" / "results.md").read_text()
+    assert "gt_matches+icp: the same poses refined by ICP, reported apart" in md

@@ -19,7 +19,7 @@ from generator.testing import make_fake_dataset  # noqa: E402
 from trainer.checkpoint import load_checkpoint, load_model  # noqa: E402
 from trainer.cli import SUBCOMMANDS, build_parser, main  # noqa: E402
 from trainer.config import OptimConfig, config_from_dict, load_config  # noqa: E402
-from trainer.fit import FitOptions, epoch_batches, fit, get_lr  # noqa: E402
+from trainer.fit import FitOptions, epoch_batches, fit, get_lr, validation_indices  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -68,6 +68,32 @@ def test_epoch_batches_partition_ranks():
     assert a == epoch_batches(20, 3, seed=0, epoch=0, rank=0, world=2)  # deterministic
     assert a != epoch_batches(20, 3, seed=0, epoch=1, rank=0, world=2)  # a new order per epoch
     assert epoch_batches(2, 4, seed=0, epoch=0) and len(epoch_batches(2, 4, seed=0, epoch=0)[0]) == 4  # wraps
+
+
+def test_validation_is_a_seeded_sample_over_all_held_out_shards(root):
+    import numpy as np
+
+    from trainer import fit as fit_mod
+    from trainer.data import make_episode_datasets
+    from trainer.model import build_model
+
+    cfg = load_config("tiny", [*FAST, "train.eval_episodes=3"])
+    _, val, _ = make_episode_datasets(root, cfg, textures=None)
+    b = val.builder
+    n = len(val)
+    shard_of = b.index.shard[b.query_rows]
+    assert set(shard_of[:3].tolist()) == {0} and len(set(shard_of.tolist())) == 2  # the first 3 are shard 0's
+    idx = validation_indices(n, 3, cfg.seed)
+    assert idx == sorted(set(idx)) and len(idx) == 3 and idx == validation_indices(n, 3, cfg.seed)
+    assert validation_indices(n, n + 5, 0) == list(range(n))
+    # Over seeds the sample reaches every held-out shard (the old first-N rule never left shard 0).
+    assert set(np.concatenate([shard_of[validation_indices(n, 3, s)] for s in range(4)]).tolist()) == {0, 1}
+
+    seen = []
+    get = type(val).__getitem__
+    val.__class__ = type("Spy", (type(val),), {"__getitem__": lambda self, i: seen.append(i) or get(self, i)})
+    fit_mod.evaluate(build_model(cfg), val, cfg, fit_mod.Dist(), None)
+    assert sorted(seen) == idx  # what fit validates on
 
 
 def test_cli_lists_subcommands_and_explains_fit(capsys):

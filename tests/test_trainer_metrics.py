@@ -185,6 +185,30 @@ def test_per_object_table_rows_and_mean():
     assert "| 2* | 1 | 100.00 | 0.00 | 100.00 | 0.00 | 100.00 |" in text and "| mean | 3 |" in text
 
 
+def test_metric_columns_on_hand_made_poses_of_a_rotated_symmetric_object():
+    # A cylinder (radius 4 cm, height 10 cm), densely sampled on its surface; the predictions are the ground truth
+    # turned about the symmetry axis by 60-180 degrees: the same surface, different points.
+    rng = np.random.default_rng(5)
+    n = 20000
+    phi, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-0.05, 0.05, n)
+    cyl = np.stack([0.04 * np.cos(phi), 0.04 * np.sin(phi), z], axis=1)
+    dia = float(np.hypot(0.08, 0.10))
+    R_gt, t_gt = random_rotation(rng), np.array([0.0, 0.0, 0.7])
+    recs = []
+    for deg in (60.0, 90.0, 120.0, 180.0):
+        R = R_gt @ rot_z(deg)  # rotation about the object's own z (its axis)
+        e_add, e_adds = add(R, t_gt, R_gt, t_gt, cyl), adds(R, t_gt, R_gt, t_gt, cyl)
+        assert e_add >= 0.039 and e_adds < 0.001  # plain ADD is large (the chord 2 r sin(deg / 2)), ADD-S ~0
+        recs.append({"obj_id": 10, "add": e_add, "adds": e_adds, "diameter": dia, "symmetric": True})
+    row = per_object_table(recs)[0]
+    assert row["adds_auc"] > 99.0 and row["add_s_auc"] > 99.0 and row["add_s_01d"] == 100.0  # symmetric-aware
+    assert row["add_auc"] < row["adds_auc"] - 35 and row["add_01d"] == 0.0  # plain ADD: like 024 bowl in Table 2
+    # The same errors for an object not marked symmetric: the ADD(S) columns become the plain ADD ones.
+    plain = per_object_table([{**r, "symmetric": False} for r in recs])[0]
+    assert plain["add_s_auc"] == plain["add_auc"] == row["add_auc"] and plain["add_s_01d"] == 0.0
+    assert plain["adds_auc"] == row["adds_auc"]
+
+
 # ---------------------------------------------------------------------------------------------------- baselines
 def test_tp_ub_picks_closest_rotation_and_centroid_shift():
     rng = np.random.default_rng(2)

@@ -185,6 +185,9 @@ def resolve_sources(root: str | Path, cfg: EvalSettings) -> EvalSources:
     if cfg.targets == "bop19":
         if not tfile.is_file():
             raise EvalError(f"--targets bop19: {tfile} does not exist (--targets all evaluates every instance)")
+        if chosen["query"] != "test":
+            raise EvalError(f"--targets bop19: {TARGETS_BOP19} lists images of the test split, but the queries come "
+                            f"from split {chosen['query']!r} (--query-split test, or --targets all)")  # fmt: skip
         targets = "bop19"
     elif cfg.targets == "all":
         targets = "all"

@@ -31,7 +31,8 @@ def _write_json(path: Path, content: Any) -> None:
 
 
 def make_linemod_like_bop(work: str | Path, *, shards: int = 2, scenes_per_shard: int = 3, views_per_scene: int = 4,
-                          width: int = 64, height: int = 48, seed: int = 2, min_visib: float = 0.3) -> Path:  # fmt: skip
+                          width: int = 64, height: int = 48, seed: int = 2,
+                          min_visib: float = 0.3) -> Path:  # fmt: skip
     """Build ``WORK/lm`` (see the module docstring) and return its path. ``WORK/ds`` (the fake render) and
     ``WORK/export`` (its BOP export) are kept beside it. Instances with ``visib_fract < min_visib`` are left out
     (LineMOD's images show their object)."""
