@@ -202,13 +202,15 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
 
     out = tmp_path / "ft"
     argv = ["fit", "--data", str(lm), "--out", str(out), "--init", str(pretrained), "--config", "tiny", "--device",
-            "cpu", "--no-progress", *_sets([*FAST, 'split.preset="linemod"', "split.test_group=0"])]  # fmt: skip
+            "cpu", "--no-progress", "--epochs", "1",
+            *_sets([*FAST, "train.batch_size=8", 'split.preset="linemod"', "split.test_group=0"])]  # fmt: skip
     assert main(argv) == 0
     err = capsys.readouterr().err
-    assert "split 'train'" in err and "5 epochs" in err
+    assert "split 'train'" in err and "26 training episodes" in err and "5 epochs = 15 steps" in err
     assert json.loads((out / "split.json").read_text()) == {"train_obj_ids": [8, 10, 12, 13], "test_obj_ids": [1, 2]}
     ck = load_checkpoint(out / "last.pt")
-    assert ck["data_split"] == "train" and ck["step"] == 2
+    # --epochs 1: 26 episodes of the training groups in batches of 8 = 3 steps, the schedule's end too.
+    assert ck["data_split"] == "train" and ck["step"] == 3 and ck["config"]["optim"]["max_steps"] == 3
     cfg = load_config("tiny", ['split.preset="linemod"', "split.test_group=0"])
     train, val, split = open_datasets(lm, cfg, "train")
     for ds, want in ((train, {8, 10, 12, 13}), (val, {1, 2})):

@@ -24,14 +24,14 @@ examples:
   python -m trainer fit --out runs/a --resume                         # continue runs/a from runs/a/last.pt
   python -m trainer fit --data other/ --out runs/ft --init runs/a/best.pt --set optim.lr=1e-4   # fine-tune
   torchrun --nproc_per_node 4 -m trainer fit --data data/shapenet6d --out runs/big --config paper
-  python -m trainer fit --data data/bop/lm --out runs/lm-g0 --init runs/pretrain/best.pt \
-      --set split.preset='"linemod"' --set split.test_group=0    # FS6D's fine-tuning on LineMOD groups 1 and 2
+  python -m trainer fit --data data/bop/lm --out runs/lm-g0 --init runs/pretrain/best.pt --epochs 5 \\
+      --set split.preset='"linemod"' --set split.test_group=0    # FS6D's fine-tuning on LineMOD groups 1, 2
 
 writes RUN/config.json (resolved config), RUN/split.json, RUN/last.pt and RUN/best.pt (checkpoints: plain dicts
 with config, model, optimiser, step, RNG states), RUN/metrics.jsonl and TensorBoard logs in RUN/tb
 (tensorboard --logdir RUN/tb). Validation = match precision/recall on the split's held-out objects. On a BOP
 folder fit reads one split (--split; default the protocol's training images: lm train, ycbv train_real) and never
-trains on a held-out object; the paper fine-tunes for 5 epochs (fit prints how many steps that is).
+trains on a held-out object; the paper fine-tunes for 5 epochs (--epochs 5 ends the schedule there).
 """
 
 
@@ -40,7 +40,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     from .fit import FitError, FitOptions, fit
 
     opts = FitOptions(out=args.out, data=args.data, config=args.config, overrides=args.overrides,
-                      resume=args.resume, init=args.init, split=args.split, steps=args.steps, device=args.device,
+                      resume=args.resume, init=args.init, split=args.split, steps=args.steps, epochs=args.epochs,
+                      device=args.device,
                       progress=args.progress)  # fmt: skip
     if args.resume and args.init is not None:
         print("error: --resume and --init exclude each other (resume continues a run; init starts one from weights)",
@@ -94,6 +95,9 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="stop at global step N (default: optim.max_steps); the LR schedule still ends at "
                    "optim.max_steps, so set that for a short complete schedule")  # fmt: skip
+    p.add_argument("--epochs", type=int, default=None, metavar="E",
+                   help="end the LR schedule and training after E epochs of the training episodes (sets "
+                   "optim.max_steps; FS6D fine-tunes on the benchmark for 5)")  # fmt: skip
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto: CUDA when available (with autocast, train.amp), else the CPU")  # fmt: skip
     g = p.add_mutually_exclusive_group()

@@ -86,8 +86,10 @@ class FitError(RuntimeError):
 @dataclass
 class FitOptions:
     """The command line of ``fit`` (see ``trainer.cli``). ``steps``: stop at this global step (default:
-    ``optim.max_steps``, the end of the LR schedule; the schedule itself does not change). ``data``: None = the
-    checkpoint's dataset on ``--resume``, else ``DEFAULT_DATA``. ``progress``: None = a bar on a terminal only."""
+    ``optim.max_steps``, the end of the LR schedule; the schedule itself does not change). ``epochs``: instead, set
+    ``optim.max_steps`` (the schedule's end, and where training stops) to this many epochs of the training episodes
+    (FS6D fine-tunes for 5, ``trainer.paper.FINETUNE_EPOCHS``). ``data``: None = the checkpoint's dataset on
+    ``--resume``, else ``DEFAULT_DATA``. ``progress``: None = a bar on a terminal only."""
 
     out: Path | None = None  # None: runs/<config name>
     data: Path | None = None
@@ -97,6 +99,7 @@ class FitOptions:
     init: Path | None = None
     split: str | None = None  # BOP folders: the split to train on (None: the protocol's training split)
     steps: int | None = None
+    epochs: int | None = None
     device: str = "auto"
     progress: bool | None = None
 
@@ -399,12 +402,23 @@ def fit(opts: FitOptions) -> FitResult:
         raise FitError("--resume needs --out RUN (the run folder to continue)")
     cfg, ckpt = resolve_config(opts, Path(opts.out) if opts.out is not None else None)
     run = Path(opts.out) if opts.out is not None else Path("runs") / cfg.name
-    max_steps = cfg.optim.max_steps if opts.steps is None else int(opts.steps)
+    if opts.steps is not None and opts.epochs is not None:
+        raise FitError("--steps and --epochs exclude each other (--epochs sets optim.max_steps)")
+    if opts.epochs is not None and opts.epochs < 1:
+        raise FitError(f"--epochs must be >= 1, got {opts.epochs}")
     data_root = Path(opts.data) if opts.data is not None else Path(ckpt["data"]) if ckpt else DEFAULT_DATA
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
                                                             else None)  # fmt: skip
     data_split = resolve_data_split(data_root, want_split)
     train_ds, val_ds, split = open_datasets(data_root, cfg, data_split)
+    per_epoch = len(epoch_batches(len(train_ds), cfg.train.batch_size, cfg.seed, 0, d.rank, d.world))
+    if opts.epochs is not None:  # the schedule ends after this many epochs (recorded in config.json)
+        cfg.optim.max_steps = int(opts.epochs) * per_epoch
+        if cfg.optim.warmup_steps >= cfg.optim.max_steps and d.main:
+            print(f"note: optim.warmup_steps {cfg.optim.warmup_steps} >= the {cfg.optim.max_steps} steps of "
+                  f"{opts.epochs} epoch(s): the learning rate only warms up (set optim.warmup_steps lower)",
+                  file=sys.stderr)  # fmt: skip
+    max_steps = cfg.optim.max_steps if opts.steps is None else int(opts.steps)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP broadcasts rank 0's anyway)
     if d.device.type == "cuda":
@@ -442,12 +456,11 @@ def fit(opts: FitOptions) -> FitResult:
         if data_split is not None:
             from .paper import FINETUNE_EPOCHS
 
-            per_epoch = len(epoch_batches(len(train_ds), cfg.train.batch_size, cfg.seed, 0, 0, d.world))
             print(f"fit: BOP folder {data_root}, split {data_split!r}: training on objects {list(split.train_obj_ids)}"
                   f" only (held-out {list(split.test_obj_ids)}: validation on their {data_split!r} images, never "
                   f"trained on); one epoch = {per_epoch} steps at batch size {cfg.train.batch_size}"
                   f"{f' x{d.world}' if d.world > 1 else ''}, the paper fine-tunes for {FINETUNE_EPOCHS} epochs = "
-                  f"{FINETUNE_EPOCHS * per_epoch} steps (--steps / optim.max_steps)", file=sys.stderr)  # fmt: skip
+                  f"{FINETUNE_EPOCHS * per_epoch} steps (--epochs {FINETUNE_EPOCHS})", file=sys.stderr)  # fmt: skip
     log = MetricsLog(run, d.main)
 
     def checkpoint_state() -> dict[str, Any]:
