@@ -6,10 +6,11 @@ posed from them. Where supports and queries come from:
 
 * **BOP dataset folders** (LineMOD ``lm``, YCB-V ``ycbv``, ...): two splits. The appendix: "We select support views
   from the training set" -- ``--support-split`` (LineMOD default ``train``, else ``train_real``; YCB-V
-  ``train_real``) -- and the queries are the test images, ``--query-split`` (default ``test``). On a split with
-  ``test_targets_bop19.json`` the queries are the BOP19 targets (``--targets all``: every annotated instance). A
-  split that is missing is an error, never replaced by another one; the splits used are printed, written in the
-  table's header and in ``summary.json``. A dataset with a single split (our own export) uses the rule below.
+  ``train_real``) -- and the queries are the test images, ``--query-split`` (default ``test``). On the test split
+  of a folder with ``test_targets_bop19.json`` the queries are the BOP19 targets (``--targets all``: every annotated
+  instance). A split that is missing is an error, never replaced by another one; the splits used are printed,
+  written in the table's header and in ``summary.json``. A dataset with a single split (our own export) uses the
+  rule below.
 * **Our shards** (and a BOP folder evaluated on one split): supports and queries from disjoint scenes -- half of
   the object's scenes (seeded) hold the support candidates, every frame of the other scenes that shows the object
   enough is a query.
