@@ -169,16 +169,44 @@ def test_per_object_table_rows_and_mean():
     # Object 1 ADD-S AUC: d = [0.005, 0.05], acc [0.5, 1]: 0.005*0.5 + 0.045*1 + 0.05*1 = 0.0975 -> 97.5 %.
     assert r1["adds_auc"] == pytest.approx(97.5)
     # Object 1 ADD(S) = ADD: [0.01, inf], acc [0.5]: 0.01*0.5 + 0.09*0.5 = 0.05 -> 50 %.
-    assert r1["add_s_auc"] == pytest.approx(50.0)
-    assert r1["add_01d"] == pytest.approx(50.0)  # 0.01 < 0.02 passes, 0.2 fails
-    # Object 2: ADD-S [0.004]: 0.004*1 + 0.096*1 = 0.1 -> 100 % for both AUCs; 0.004 < 0.01 -> 100 %.
+    assert r1["add_s_auc"] == pytest.approx(50.0) and r1["add_auc"] == pytest.approx(50.0)
+    assert r1["add_01d"] == pytest.approx(50.0) and r1["add_s_01d"] == pytest.approx(50.0)  # 0.01 < 0.02, 0.2 fails
+    # Object 2 (symmetric): ADD-S [0.004]: 0.004*1 + 0.096*1 = 0.1 -> 100 % for ADD-S and ADD(S) AUC, 0.004 < 0.01 ->
+    # ADD(S)-0.1d 100 %; its plain ADD 0.3 is beyond 10 cm and 0.1 d: ADD AUC and ADD-0.1d are 0.
     assert r2["adds_auc"] == pytest.approx(100.0) and r2["add_s_auc"] == pytest.approx(100.0)
-    assert r2["add_01d"] == pytest.approx(100.0) and r2["symmetric"] is True
+    assert r2["add_auc"] == 0.0 and r2["add_01d"] == 0.0
+    assert r2["add_s_01d"] == pytest.approx(100.0) and r2["symmetric"] is True
     assert mean["n"] == 3
     assert mean["adds_auc"] == pytest.approx(98.75) and mean["add_s_auc"] == pytest.approx(75.0)
-    assert mean["add_01d"] == pytest.approx(75.0)
+    assert mean["add_auc"] == pytest.approx(25.0)
+    assert mean["add_01d"] == pytest.approx(25.0) and mean["add_s_01d"] == pytest.approx(75.0)
     text = format_table(rows)
-    assert "| 2* | 1 | 100.00 | 100.00 | 100.00 |" in text and "| mean | 3 |" in text
+    assert "| object | n | ADD-S AUC | ADD AUC | ADD(S) AUC | ADD-0.1d | ADD(S)-0.1d |" in text
+    assert "| 2* | 1 | 100.00 | 0.00 | 100.00 | 0.00 | 100.00 |" in text and "| mean | 3 |" in text
+
+
+def test_metric_columns_on_hand_made_poses_of_a_rotated_symmetric_object():
+    # A cylinder (radius 4 cm, height 10 cm), densely sampled on its surface; the predictions are the ground truth
+    # turned about the symmetry axis by 60-180 degrees: the same surface, different points.
+    rng = np.random.default_rng(5)
+    n = 20000
+    phi, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-0.05, 0.05, n)
+    cyl = np.stack([0.04 * np.cos(phi), 0.04 * np.sin(phi), z], axis=1)
+    dia = float(np.hypot(0.08, 0.10))
+    R_gt, t_gt = random_rotation(rng), np.array([0.0, 0.0, 0.7])
+    recs = []
+    for deg in (60.0, 90.0, 120.0, 180.0):
+        R = R_gt @ rot_z(deg)  # rotation about the object's own z (its axis)
+        e_add, e_adds = add(R, t_gt, R_gt, t_gt, cyl), adds(R, t_gt, R_gt, t_gt, cyl)
+        assert e_add >= 0.039 and e_adds < 0.001  # plain ADD is large (the chord 2 r sin(deg / 2)), ADD-S ~0
+        recs.append({"obj_id": 10, "add": e_add, "adds": e_adds, "diameter": dia, "symmetric": True})
+    row = per_object_table(recs)[0]
+    assert row["adds_auc"] > 99.0 and row["add_s_auc"] > 99.0 and row["add_s_01d"] == 100.0  # symmetric-aware
+    assert row["add_auc"] < row["adds_auc"] - 35 and row["add_01d"] == 0.0  # plain ADD: like 024 bowl in Table 2
+    # The same errors for an object not marked symmetric: the ADD(S) columns become the plain ADD ones.
+    plain = per_object_table([{**r, "symmetric": False} for r in recs])[0]
+    assert plain["add_s_auc"] == plain["add_auc"] == row["add_auc"] and plain["add_s_01d"] == 0.0
+    assert plain["adds_auc"] == row["adds_auc"]
 
 
 # ---------------------------------------------------------------------------------------------------- baselines
@@ -223,7 +251,7 @@ def test_fpfh_ransac_registration_recovers_pose():
     R = random_rotation(rng)
     t = np.array([0.02, -0.01, 0.7])
     query = model[rng.permutation(len(model))[:3000]] @ R.T + t + rng.normal(scale=0.0003, size=(3000, 3))
-    res = fpfh_ransac_registration(model, query, voxel_size=0.004, seed=0)
+    res = fpfh_ransac_registration(model, query, voxel_size=0.004, seed=0, icp=True)
     assert rotation_error_deg(res.R, R) < 3.0
     assert np.linalg.norm(res.t - t) < 0.005
     assert 0.0 < res.fitness <= 1.0
