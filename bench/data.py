@@ -21,8 +21,8 @@ __all__ = ["main"]
 
 def _profile(ds, n: int) -> dict[str, float]:
     """Mean seconds per episode of each stage, measured in this process (no loader)."""
-    from generator.conventions import make_rng
-    from trainer.data import episode_to_tensors
+    from generator.core.conventions import make_rng
+    from trainer.data.batch import episode_to_tensors
 
     b = ds.builder
     t_read = t_build = t_tensor = 0.0
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from trainer.config import load_config
-    from trainer.data import make_episode_datasets, make_loader
+    from trainer.data.batch import make_episode_datasets, make_loader
 
     cfg = load_config(args.preset, args.overrides)
     tmp = None

@@ -5,7 +5,8 @@ points in a 10 cm box -> camera-frame query points 0.6-1 m away) of which ``--in
 noise ``--noise`` per axis) and the rest point to random places in a box around the object. The SAME
 correspondences, iteration count and inlier threshold go to
 
-* ours: ``trainer.pose.ransac_umeyama``, all views and hypotheses in one batched call (inputs already tensors on
+* ours: ``trainer.geometry.pose.ransac_umeyama``, all views and hypotheses in one batched call (inputs already tensors
+  on
   ``--device``, as they come out of the matcher), with and without its inlier refit;
 * Open3D: ``registration_ransac_based_on_correspondence`` looped over the views as a user would (building its
   point clouds and correspondence vectors from numpy each time), with ``confidence=1`` so that it runs exactly
@@ -92,7 +93,7 @@ def _time(fn, repeats: int) -> tuple[float, object]:
 def _ours(prob, iters: int, threshold: float, device: str, seed: int, refit_iters: int):
     import torch
 
-    from trainer.pose import ransac_umeyama
+    from trainer.geometry.pose import ransac_umeyama
 
     src = torch.tensor(prob["src"], dtype=torch.float32, device=device)
     dst = torch.tensor(prob["dst"], dtype=torch.float32, device=device)

@@ -30,9 +30,9 @@ def main(argv: list[str] | None = None) -> None:
 
     from generator.cli import make_renderer
     from generator.config import load_config
-    from generator.dataset import open_or_create_dataset
-    from generator.pipeline import render_shard
-    from generator.shards import open_dataset
+    from generator.formats.shards import open_dataset
+    from generator.run.dataset import open_or_create_dataset
+    from generator.run.shard import render_shard
 
     fx = 572.4 * args.width / 640
     cfg = load_config("default", [

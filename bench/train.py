@@ -48,7 +48,7 @@ def _sync(device: torch.device) -> None:
 def _optim_step_fn(cfg, device: torch.device):
     """(model, step(batch) -> loss) as ``trainer.fit`` does one step (AMP per ``train.amp`` on CUDA)."""
     from trainer.fit import amp_dtype, configure_optimizer
-    from trainer.model import build_model, matching_loss
+    from trainer.model.net import build_model, matching_loss
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg).to(device).train()
@@ -73,7 +73,7 @@ def _optim_step_fn(cfg, device: torch.device):
 
 def bench_fixed_batch(cfg, batch, device: torch.device, steps: int, warmup: int) -> dict[str, float]:
     """Optimiser steps on one fixed batch: steps/s, episodes/s, peak memory."""
-    from trainer.model import count_parameters
+    from trainer.model.net import count_parameters
 
     model, step, dtype = _optim_step_fn(cfg, device)
     batch = batch.to(device)
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from trainer.config import load_config
-    from trainer.data import EpisodeDataset, collate, make_episode_datasets
+    from trainer.data.batch import EpisodeDataset, collate, make_episode_datasets
 
     tmp = None
     root = args.data

@@ -9,14 +9,14 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .renderer import BlenderRenderer
+    from blender_scenes.renderer import BlenderRenderer
 
 __all__ = ["BlenderRenderer"]
 
 
 def __getattr__(name: str) -> Any:
     if name == "BlenderRenderer":
-        from .renderer import BlenderRenderer
+        from blender_scenes.renderer import BlenderRenderer
 
         return BlenderRenderer
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

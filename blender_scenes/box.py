@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from generator.spec import BoxSpec
+from generator.core.spec import BoxSpec
 
 __all__ = ["FLOOR", "WALL", "BoxMesh", "box_mesh"]
 

@@ -1,6 +1,6 @@
 """OpenCV pinhole camera -> Blender camera parameters, in pure numpy (no bpy: testable anywhere).
 
-The one place where ``generator.conventions``' camera (OpenCV frame, ``K`` with pixel centres at integer
+The one place where ``generator.core.conventions``' camera (OpenCV frame, ``K`` with pixel centres at integer
 coordinates) is converted to Blender's (OpenGL-like frame, lens / sensor / shift / pixel aspect).
 
 Extrinsics
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from generator.conventions import T_CV_FROM_GL, _check_K
+from generator.core.conventions import T_CV_FROM_GL, _check_K
 
 __all__ = ["SENSOR_WIDTH_MM", "BlenderIntrinsics", "K_from_blender", "blender_intrinsics", "blender_matrix_world"]
 

@@ -15,9 +15,9 @@ import OpenEXR
 import trimesh
 from PIL import Image
 
-from generator.conventions import look_at, make_T
-from generator.meshio import write_obj
-from generator.spec import (
+from generator.core.conventions import look_at, make_T
+from generator.core.meshio import write_obj
+from generator.core.spec import (
     BoxSpec,
     CameraSpec,
     LightSpec,

@@ -15,7 +15,7 @@ Pass layout (one render call per view, both view layers written to one multilaye
              Depth and Object Index from the first sample only and accumulates UV / Normal over samples
              (``kernel/film/data_passes.h``), so with one sample and a pixel filter of width 0.01 px every aux
              value is that of the single ray through the pixel centre: the exact quantity the numpy rasteriser
-             (``generator.raster``) computes. With the emission override the camera ray's hit ends the path, so
+             (``generator.core.raster``) computes. With the emission override the camera ray's hit ends the path, so
              the layer costs ~0.05 s per 640x480 view on 2 CPU cores (~0.45 s with the real materials).
     The EXR is written in the legacy single-part interleaved layout: bpy 5.0.1's default multi-part writer fails
     whenever the pixel aspect is not 1 (fx != fy).
@@ -39,7 +39,7 @@ Colour
     sRGB OETF (``blender_scenes.exr.linear_to_srgb8``), i.e. Blender's 'Standard' view transform, no AgX/Filmic
     tone curve; values above 1 clip.
 
-``px_count_all`` is not rendered: each object's canonical mesh is rasterised alone with ``generator.raster``
+``px_count_all`` is not rendered: each object's canonical mesh is rasterised alone with ``generator.core.raster``
 (milliseconds) using ``T_cam_obj = inv(T_world_cam) @ T_world_obj``.
 """
 
@@ -60,14 +60,13 @@ from collections import OrderedDict
 import bpy
 import numpy as np
 
-from generator.conventions import invert_T, transform_points
-from generator.meshio import load_obj
-from generator.raster import rasterize
-from generator.spec import LightSpec, MaterialSpec, SceneSpec
-
-from .box import box_mesh
-from .camera import SENSOR_WIDTH_MM, blender_intrinsics, blender_matrix_world
-from .exr import cycles_times, linear_to_srgb8, read_multilayer_exr
+from blender_scenes.box import box_mesh
+from blender_scenes.camera import SENSOR_WIDTH_MM, blender_intrinsics, blender_matrix_world
+from blender_scenes.exr import cycles_times, linear_to_srgb8, read_multilayer_exr
+from generator.core.conventions import invert_T, transform_points
+from generator.core.meshio import load_obj
+from generator.core.raster import rasterize
+from generator.core.spec import LightSpec, MaterialSpec, SceneSpec
 
 __all__ = ["EXACT_FILTER_WIDTH", "BlenderRenderer"]
 
@@ -83,7 +82,7 @@ _ACTIVE: weakref.ref | None = None  # the one open renderer of this process
 
 
 class BlenderRenderer:
-    """Cycles renderer implementing the renderer contract of ``generator.spec``.
+    """Cycles renderer implementing the renderer contract of ``generator.core.spec``.
 
     Args:
         device: ``"CPU"`` or a GPU backend (``"CUDA"``, ``"OPTIX"``, ...). A GPU requested here or by
@@ -207,7 +206,7 @@ class BlenderRenderer:
         self._cam, self._cam_obj = cam, cam_obj
 
     def versions(self) -> dict[str, str]:
-        """Software versions for a shard manifest (``generator.pipeline`` records them)."""
+        """Software versions for a shard manifest (``generator.run.shard`` records them)."""
         return {
             "renderer": "blender_scenes.BlenderRenderer (Cycles)",
             "bpy": bpy.app.version_string,

@@ -17,7 +17,7 @@ def make_renderer(cfg):
     CLI is the composition root: the only module of ``generator`` that names ``blender_scenes``, and only here, at
     run time; executors receive this function and send it to their workers."""
     if cfg.render.renderer == "fake":
-        from .fake_renderer import FakeRenderer
+        from generator.testing.fake_renderer import FakeRenderer
 
         return FakeRenderer()
     from blender_scenes import BlenderRenderer
@@ -26,7 +26,7 @@ def make_renderer(cfg):
 
 
 def _resolve_config(args: argparse.Namespace):
-    from .config import load_config
+    from generator.config import load_config
 
     overrides = list(args.set or [])
     if getattr(args, "meshes", None):
@@ -55,7 +55,7 @@ def _check_asset_dirs(args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from .executors import render_dataset
+    from generator.run.executors import render_dataset
 
     _check_asset_dirs(args)
     cfg = _resolve_config(args)
@@ -84,8 +84,8 @@ def _index_from_env() -> int | None:
 def cmd_render_shard(args: argparse.Namespace) -> int:
     """Exit 0 when the shard is complete (rendered now or before), 75 (EX_TEMPFAIL) when another live worker holds
     it, so that array schedulers retry the task later."""
-    from .claims import EX_TEMPFAIL, claim_and_render, clean_stale_tmp
-    from .dataset import load_dataset_config, open_or_create_dataset
+    from generator.run.claims import EX_TEMPFAIL, claim_and_render, clean_stale_tmp
+    from generator.run.dataset import load_dataset_config, open_or_create_dataset
 
     index = args.index if args.index is not None else _index_from_env()
     if index is None:
@@ -118,7 +118,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from .verify import verify_dataset
+    from generator.tools.verify import verify_dataset
 
     rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet)
     for p in rep.problems:
@@ -133,7 +133,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    from .stats import dataset_stats, format_stats
+    from generator.tools.stats import dataset_stats, format_stats
 
     st = dataset_stats(args.dir)
     print(json.dumps(st, indent=1) if args.json else format_stats(st))
@@ -141,7 +141,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def cmd_preview(args: argparse.Namespace) -> int:
-    from .preview import write_preview
+    from generator.tools.preview import write_preview
 
     out = write_preview(args.dir, args.out, max_frames=args.frames, shard=args.shard)
     print(f"wrote {out}")
@@ -149,7 +149,7 @@ def cmd_preview(args: argparse.Namespace) -> int:
 
 
 def cmd_export_bop(args: argparse.Namespace) -> int:
-    from .bop import export_bop
+    from generator.formats.bop_export import export_bop
 
     summary = export_bop(args.dir, args.out, split=args.split, image_format=args.image_format,
                          ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     eb.set_defaults(func=cmd_export_bop)
 
     try:
-        from .assets.cli import add_assets_parser
+        from generator.assets.cli import add_assets_parser
     except ImportError:
         add_assets_parser = None
     if add_assets_parser is not None:
@@ -254,9 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .config import ConfigError
-    from .errors import UserError
-    from .shards import ShardFormatError
+    from generator.config import ConfigError
+    from generator.errors import UserError
+    from generator.formats.shards import ShardFormatError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import typed_config
+from generator import typed_config
 
 PRESET_DIR = Path(__file__).parent / "configs"
 
@@ -140,7 +140,7 @@ class CameraConfig:
     height: int = 480
     fx: float = 572.4  # LineMOD/YCB-like intrinsics for 640x480 (~58 degrees horizontal field of view)
     fy: float = 573.6
-    cx: float | None = None  # None: centred, (W - 1) / 2 under generator.conventions' pixel convention
+    cx: float | None = None  # None: centred, (W - 1) / 2 under generator.core.conventions' pixel convention
     cy: float | None = None
     distance_m: tuple[float, float] = (0.45, 0.9)  # camera to look-at target
     elevation_deg: tuple[float, float] = (30.0, 85.0)

@@ -1,6 +1,7 @@
 """Physics stage: drop a scene's objects into the box and let PyBullet settle them (drop poses in, rest poses out).
 
-Frames and units follow ``generator.conventions``: metres, seconds, kilograms; world z up with the box floor the plane
+Frames and units follow ``generator.core.conventions``: metres, seconds, kilograms; world z up with the box floor the
+plane
 z = 0 centred on the origin; ``ObjectInstance.T_world_obj`` (4, 4) maps canonical-mesh points to world points.
 
 PyBullet's frames, and why we convert
@@ -42,7 +43,7 @@ with quiet_c_output():  # pybullet prints its build banner from C at import
     from pybullet_utils import bullet_client
 
 from generator.config import PhysicsConfig  # the settings: a typed section of the render config, checked at load
-from generator.conventions import (
+from generator.core.conventions import (
     invert_T,
     is_rotation,
     make_T,
@@ -51,7 +52,7 @@ from generator.conventions import (
     quat_wxyz_to_xyzw,
     transform_points,
 )
-from generator.spec import BoxSpec, ObjectInstance, SceneSpec
+from generator.core.spec import BoxSpec, ObjectInstance, SceneSpec
 
 __all__ = ["PhysicsConfig", "SettleResult", "sample_drop_poses", "settle"]
 

@@ -1,69 +1,11 @@
-"""Dataset format v2 (``dataset.json`` v2, shard files v1): writer, reader and checks. See ``docs/FORMAT.md``.
+"""The dataset reader and writer's public names (``docs/FORMAT.md``): what dataset consumers import.
 
-This module is what dataset consumers import. It needs numpy, OpenEXR and the standard library only.
-
-Completeness is recorded, never inferred: a shard is complete iff its folder is ``shards/shard-NNNNNN`` and holds a
-``manifest.json``. The writer builds a shard in ``shards/.tmp-shard-NNNNNN-<token>/``, writes the manifest last
-and then renames the whole folder into place (one atomic ``rename``; if another worker finished the same shard
-first the rename fails because the target exists and is not empty, and the duplicate is discarded). A crash
-leaves only a ``.tmp-*`` folder, which readers ignore and the next render removes.
-
-Everything read from disk is untrusted: JSON files are size-capped and checked key by key for type and range,
-paths in manifests must stay inside their folder (shard folders may not be symlinks out of the dataset), schema
-versions are checked, file sizes are compared with the manifest before any decoder sees the bytes, ``annotations.npz``
-members are checked by name, declared size, dtype and shape before anything is decompressed, and decoder failures
-are re-raised as ``ShardFormatError`` naming the file. A shard whose ``config_hash`` differs from ``dataset.json``'s
-is refused: a dataset never mixes configs.
+``from generator.shards import open_dataset`` is the stable entry point; the code lives in ``generator.formats``
+(``shards``: writer, reader; ``annotations``, ``exr_frames``, ``checks``, ``files``, ``layout``). Needs numpy,
+OpenEXR and the standard library only.
 """
 
-
-from __future__ import annotations
-
-import json
-import os
-import secrets
-import shutil
-import socket
-import time
-from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
-
-import numpy as np
-
-from generator.annotations import (  # noqa: F401
-    FrameAnnotation,
-    InstanceAnnotation,
-    ShardAnnotations,
-    load_annotations,
-)
-from generator.exr_frames import (  # noqa: F401
-    exr_image_size,
-    read_frame_exr,
-    write_frame_exr,
-)
-from generator.files import (  # noqa: F401
-    _sha256_fsync,
-    atomic_write_json,
-    canonical_json_sha256,
-    fsync_dir,
-    read_json,
-    safe_relpath,
-    sha256_file,
-    software_versions,
-)
-from generator.format_checks import (  # noqa: F401
-    check_config_hash,
-    check_dataset_info,
-    check_inside,
-    check_manifest,
-    check_scenes,
-    dataset_files,
-    read_dataset_info,
-    read_manifest,
-)
-from generator.shard_layout import (  # noqa: F401
+from generator.formats.shards import (  # noqa: F401
     ANNOTATIONS_FILE,
     DATASET_FILE,
     DATASET_SCHEMA,
@@ -86,337 +28,91 @@ from generator.shard_layout import (  # noqa: F401
     SHARDS_DIR,
     STALE_PREFIX,
     TMP_PREFIX,
+    Dataset,
+    DatasetAccess,
+    Frame,
+    FrameAnnotation,
+    InstanceAnnotation,
+    Shard,
+    ShardAnnotations,
     ShardFormatError,
-    _short,
+    ShardWriter,
+    atomic_write_json,
+    canonical_json_sha256,
+    check_config_hash,
+    check_dataset_info,
+    check_inside,
+    check_manifest,
+    check_scenes,
+    dataset_files,
+    exr_image_size,
     frame_file,
+    fsync_dir,
+    load_annotations,
+    open_dataset,
+    read_dataset_info,
+    read_frame_exr,
+    read_json,
+    read_manifest,
+    safe_relpath,
+    sha256_file,
     shard_name,
+    software_versions,
+    write_frame_exr,
 )
 
-
-# ------------------------------------------------------------------------------------------------------- writer
-class ShardWriter:
-    """Writes one shard into a temporary folder and publishes it atomically.
-
-    Use as a context manager; an exception inside the block removes the temporary folder::
-
-        with ShardWriter(dataset_dir, index, seed=seed) as w:
-            w.add_frame(images, annotation)
-            w.finalize(software=..., timings=...)
-    """
-
-    def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None) -> None:
-        self.dataset_dir = Path(dataset_dir)
-        self.shard_index = int(shard_index)
-        self.seed = int(seed)
-        # The shard belongs to the dataset's config: by default the one in dataset.json; checked again at publication.
-        self.config_hash = read_dataset_info(self.dataset_dir)["config_hash"] if config_hash is None else config_hash
-        shards = self.dataset_dir / SHARDS_DIR
-        shards.mkdir(parents=True, exist_ok=True)
-        self.final_dir = shards / shard_name(shard_index)
-        # Name: .tmp-shard-<index>-<pid>-<random>-<host>: the host and pid let a later run on the same host tell
-        # a dead writer's leftovers from a live writer's work in progress (see pipeline.clean_stale_tmp).
-        host = "".join(c if c.isalnum() or c in "._" else "_" for c in socket.gethostname())[:64]
-        self.tmp_dir = shards / f"{TMP_PREFIX}{shard_index:06d}-{os.getpid()}-{secrets.token_hex(4)}-{host}"
-        (self.tmp_dir / FRAMES_DIR).mkdir(parents=True)
-        self._frames: list[FrameAnnotation] = []
-        self._scenes: list[dict[str, Any]] = []
-        self._skipped: list[dict[str, Any]] = []
-        self._t0 = time.time()
-        self._done = False
-        self._size: tuple[int, int] | None = None
-
-    def __enter__(self) -> ShardWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if not self._done:
-            self.abort()
-
-    @property
-    def num_frames(self) -> int:
-        return len(self._frames)
-
-    def add_frame(self, images: dict[str, np.ndarray], annotation: FrameAnnotation) -> int:
-        """Write one frame's images now (so memory stays flat) and keep its annotation. Returns its index."""
-        f = len(self._frames)
-        size = tuple(int(v) for v in np.asarray(images["depth"]).shape[:2])
-        if self._size is None:
-            self._size = size
-        elif size != self._size:
-            raise ValueError(f"shard {self.shard_index}: frame {f} is {size}, earlier frames are {self._size}")
-        write_frame_exr(self.tmp_dir / frame_file(f), images)
-        self._frames.append(annotation)
-        return f
-
-    def add_scene(self, spec_dict: dict[str, Any]) -> None:
-        """Record the scene spec a group of frames came from (scenes.json)."""
-        self._scenes.append(spec_dict)
-
-    def record_skip(self, what: str, reason: str, **extra: Any) -> None:
-        """Record something left out (a resampled scene, a dropped object) and why, for the manifest."""
-        self._skipped.append({"what": what, "reason": reason, **extra})
-
-    def abort(self) -> None:
-        shutil.rmtree(self.tmp_dir, ignore_errors=True)
-        self._done = True
-
-    def finalize(self, *, software: dict[str, str] | None = None, timings: dict[str, float] | None = None) -> Path:
-        """Write annotations, scene specs and the manifest (last), then publish the folder atomically.
-
-        Durability (power loss): every file and the ``frames/`` folder are fsynced before the manifest is written,
-        the manifest before the rename, and the ``shards/`` folder after it, so a published manifest never lists
-        data that is not on disk. A shard is published only if ``dataset.json`` still has this shard's config hash.
-
-        Returns the final shard folder. If a complete shard with this index already exists (another worker won
-        the race), this one is discarded and the existing folder is returned untouched.
-        """
-        if self._done:
-            raise RuntimeError("ShardWriter already finalized or aborted")
-        if not self._frames:
-            raise ValueError(f"shard {self.shard_index}: no frames to write")
-        ann = ShardAnnotations.from_frames(self._frames)
-        np.savez_compressed(self.tmp_dir / ANNOTATIONS_FILE, **ann.to_npz_dict())
-        with open(self.tmp_dir / SCENES_FILE, "w") as f:
-            json.dump({"schema_version": SCHEMA_VERSION, "scenes": self._scenes}, f)
-        files = []
-        for p in sorted(self.tmp_dir.rglob("*")):
-            if p.is_file():
-                rel = p.relative_to(self.tmp_dir).as_posix()
-                files.append({"path": rel, "size": p.stat().st_size, "sha256": _sha256_fsync(p)})
-        fsync_dir(self.tmp_dir / FRAMES_DIR)
-        fsync_dir(self.tmp_dir)
-        manifest = {
-            "schema": SHARD_SCHEMA,
-            "schema_version": SCHEMA_VERSION,
-            "shard_index": self.shard_index,
-            "seed": self.seed,
-            "config_hash": self.config_hash,
-            "num_frames": len(self._frames),
-            "num_scenes": len({fr.scene_id for fr in self._frames}),
-            "num_instances": int(len(ann.inst_id)),
-            "image_size": list(self._size),
-            "files": files,
-            "skipped": self._skipped,
-            "software": {**software_versions(), **(software or {})},
-            "timings": {**(timings or {}), "total_s": round(time.time() - self._t0, 3)},
-            "created_unix": time.time(),
-        }
-        try:
-            dataset_hash = read_dataset_info(self.dataset_dir)["config_hash"]
-        except ShardFormatError:
-            self.abort()
-            raise
-        if dataset_hash != self.config_hash:
-            self.abort()
-            raise ShardFormatError(f"{self.dataset_dir / DATASET_FILE}: has config {dataset_hash[:12] or '(none)'}, "
-                                   f"shard {self.shard_index} was rendered with {self.config_hash[:12] or '(none)'} "
-                                   "(was dataset.json replaced meanwhile?); the shard is discarded, never mixed in")
-        atomic_write_json(self.tmp_dir / MANIFEST_FILE, manifest)
-        fsync_dir(self.tmp_dir)
-        self._done = True
-        try:
-            os.rename(self.tmp_dir, self.final_dir)
-        except OSError:
-            if (self.final_dir / MANIFEST_FILE).exists():  # someone else published it first: theirs stands
-                shutil.rmtree(self.tmp_dir, ignore_errors=True)
-                return self.final_dir
-            if self.final_dir.exists() and not (self.final_dir / MANIFEST_FILE).exists():
-                # A manifest-less folder under the final name is not a complete shard (e.g. hand-copied debris):
-                # move it aside rather than delete someone's files, then publish.
-                self.final_dir.rename(self.final_dir.with_name(
-                    f"{STALE_PREFIX}{self.final_dir.name}-{secrets.token_hex(3)}"))
-                os.rename(self.tmp_dir, self.final_dir)
-            else:
-                raise
-        fsync_dir(self.final_dir.parent)
-        return self.final_dir
-
-
-# ------------------------------------------------------------------------------------------------------- reader
-@dataclass
-class Frame:
-    shard: int
-    index: int
-    annotation: FrameAnnotation
-    images: dict[str, np.ndarray]
-
-
-class Shard:
-    """A complete shard: its manifest, annotations (loaded on first use) and frame images (read on demand)."""
-
-    def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None) -> None:
-        self.path = path
-        self.manifest = manifest
-        self.index = int(manifest["shard_index"])
-        self._files = {e["path"]: e for e in manifest["files"]}
-        self._ann: ShardAnnotations | None = None
-        self._known_obj_ids = known_obj_ids
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.manifest["num_frames"])
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        h, w = self.manifest["image_size"]
-        return int(h), int(w)
-
-    def file(self, rel: str, *, verify: bool = False) -> Path:
-        """Path of a listed file after safety, existence and size checks (and the checksum when ``verify``)."""
-        mpath = self.path / MANIFEST_FILE
-        if rel not in self._files:
-            raise ShardFormatError(f"{mpath}: {rel!r} is not listed in the manifest")
-        p = safe_relpath(self.path, rel, mpath)
-        entry = self._files[rel]
-        try:
-            size = p.stat().st_size
-        except FileNotFoundError as e:
-            raise ShardFormatError(f"{p}: missing (listed in {mpath})") from e
-        except OSError as e:
-            raise ShardFormatError(f"{p}: cannot read: {e.strerror or e}") from e
-        if size != entry["size"]:
-            raise ShardFormatError(f"{p}: size {size} B differs from the manifest's {entry['size']} B "
-                                   "(truncated or overwritten)")
-        if verify and sha256_file(p) != entry["sha256"]:
-            raise ShardFormatError(f"{p}: checksum mismatch (corrupted)")
-        return p
-
-    @property
-    def annotations(self) -> ShardAnnotations:
-        if self._ann is None:
-            ann = load_annotations(self.file(ANNOTATIONS_FILE))
-            if ann.num_frames != self.num_frames:
-                raise ShardFormatError(f"{self.path / ANNOTATIONS_FILE}: {ann.num_frames} frames, manifest says "
-                                       f"{self.num_frames}")
-            if self._known_obj_ids is not None:
-                unknown = sorted(set(np.unique(ann.obj_id).tolist()) - self._known_obj_ids)
-                if unknown:
-                    raise ShardFormatError(f"{self.path / ANNOTATIONS_FILE}: obj_id {_short(unknown)} not in "
-                                           "dataset.json")
-            self._ann = ann
-        return self._ann
-
-    def frame_annotation(self, f: int) -> FrameAnnotation:
-        return self.annotations.frame(f)
-
-    def read_images(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> dict[str, Any]:
-        """One file read: the frame's EXR decoded into arrays (see ``IMAGE_CHANNELS``)."""
-        if not 0 <= f < self.num_frames:
-            raise IndexError(f"frame {f} out of range (shard {self.index} has {self.num_frames})")
-        return read_frame_exr(self.file(frame_file(f), verify=verify), keys, image_size=self.image_size)
-
-    def read_frame(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> Frame:
-        return Frame(self.index, f, self.frame_annotation(f), self.read_images(f, keys, verify=verify))
-
-    def scenes(self) -> list[dict[str, Any]]:
-        p = self.file(SCENES_FILE)
-        return check_scenes(read_json(p), p)
-
-
-class DatasetAccess:
-    """Frame-level access shared by every dataset reader (our shards, ``trainer.bop.BopDataset``): subclasses
-    provide ``shards()`` (objects with ``index``, ``num_frames``, ``annotations``, ``read_frame``,
-    ``frame_annotation``) and ``shard(index)``."""
-
-    def shards(self) -> list[Any]:
-        raise NotImplementedError
-
-    def shard(self, index: int) -> Any:
-        raise NotImplementedError
-
-    @property
-    def num_frames(self) -> int:
-        return sum(s.num_frames for s in self.shards())
-
-    def frames(self) -> Iterator[tuple[int, int]]:
-        """All ``(shard_index, frame_index)`` pairs of complete shards, in order."""
-        for s in self.shards():
-            for f in range(s.num_frames):
-                yield s.index, f
-
-    def read_frame(self, shard: int, frame: int, keys: tuple[str, ...] | None = None, *,
-                   verify: bool = False) -> Frame:  # fmt: skip
-        return self.shard(shard).read_frame(frame, keys, verify=verify)
-
-    def frame_annotation(self, shard: int, frame: int) -> FrameAnnotation:
-        return self.shard(shard).frame_annotation(frame)
-
-    def instance_table(self) -> dict[str, np.ndarray]:
-        """All instances of all shards as columns, with ``shard`` and ``frame`` columns added."""
-        cols: dict[str, list[np.ndarray]] = {k: [] for k in ("shard", "frame", *INSTANCE_KEYS[1:])}
-        for s in self.shards():
-            a = s.annotations
-            cols["shard"].append(np.full(len(a.inst_id), s.index, dtype=np.int32))
-            cols["frame"].append(a.inst_frame)
-            for k in INSTANCE_KEYS[1:]:
-                cols[k].append(getattr(a, k))
-        return {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in cols.items()}
-
-
-class Dataset(DatasetAccess):
-    """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible."""
-
-    def __init__(self, root: str | Path) -> None:
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise ShardFormatError(f"{self.root}: not a dataset folder (does not exist)")
-        self.info = read_dataset_info(self.root)
-        self.objects: dict[int, dict[str, Any]] = {}
-        for o in self.info["objects"]:
-            self.objects[int(o["obj_id"])] = o
-        self._shards: dict[int, Shard] | None = None
-
-    # -- objects
-    def object_mesh_path(self, obj_id: int) -> Path:
-        o = self.objects[int(obj_id)]
-        return safe_relpath(self.root, o["mesh"], self.root / DATASET_FILE)
-
-    # -- shards
-    def _scan(self) -> dict[int, Shard]:
-        if self._shards is None:
-            found: dict[int, Shard] = {}
-            sdir = self.root / SHARDS_DIR
-            known = set(self.objects)
-            for p in sorted(sdir.glob("shard-*")) if sdir.is_dir() else []:
-                if not (p / MANIFEST_FILE).exists():
-                    continue
-                check_inside(self.root, p)
-                m = read_manifest(p)
-                if p.name != shard_name(m["shard_index"]):
-                    raise ShardFormatError(f"{p / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
-                                           f"folder name {p.name}")
-                check_config_hash(m, p, self.info["config_hash"], self.root / DATASET_FILE)
-                found[int(m["shard_index"])] = Shard(p, m, known)
-            self._shards = found
-        return self._shards
-
-    def refresh(self) -> None:
-        self._shards = None
-
-    @property
-    def shard_indices(self) -> list[int]:
-        return sorted(self._scan())
-
-    def shards(self) -> list[Shard]:
-        return [self._scan()[i] for i in self.shard_indices]
-
-    def shard(self, index: int) -> Shard:
-        s = self._scan()
-        if index not in s:
-            raise KeyError(f"{self.root}: no complete shard {index} (complete: {sorted(s)})")
-        return s[index]
-
-    def incomplete(self) -> list[Path]:
-        """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest."""
-        sdir = self.root / SHARDS_DIR
-        if not sdir.is_dir():
-            return []
-        out = [p for p in sorted(sdir.glob(f"{TMP_PREFIX}*")) if p.is_dir()]
-        out += [p for p in sorted(sdir.glob("shard-*")) if p.is_dir() and not (p / MANIFEST_FILE).exists()]
-        return out
-
-
-
-def open_dataset(root: str | Path) -> Dataset:
-    """Open a dataset folder for reading (``dataset.json`` is checked; shards are scanned on first use)."""
-    return Dataset(root)
+__all__ = [
+    "ANNOTATIONS_FILE",
+    "DATASET_FILE",
+    "DATASET_SCHEMA",
+    "DATASET_SCHEMA_VERSION",
+    "DATASET_SCHEMA_VERSIONS_READ",
+    "Dataset",
+    "DatasetAccess",
+    "FRAMES_DIR",
+    "FRAME_KEYS",
+    "Frame",
+    "FrameAnnotation",
+    "IMAGE_CHANNELS",
+    "INSTANCE_KEYS",
+    "InstanceAnnotation",
+    "MANIFEST_FILE",
+    "MAX_IMAGE_SIDE",
+    "MAX_JSON_BYTES",
+    "MAX_JSON_DEPTH",
+    "MAX_NPZ_BYTES",
+    "MAX_NPZ_MEMBER_BYTES",
+    "REQUIRED_IMAGES",
+    "SCENES_FILE",
+    "SCHEMA_VERSION",
+    "SHARDS_DIR",
+    "SHARD_SCHEMA",
+    "STALE_PREFIX",
+    "Shard",
+    "ShardAnnotations",
+    "ShardFormatError",
+    "ShardWriter",
+    "TMP_PREFIX",
+    "atomic_write_json",
+    "canonical_json_sha256",
+    "check_config_hash",
+    "check_dataset_info",
+    "check_inside",
+    "check_manifest",
+    "check_scenes",
+    "dataset_files",
+    "exr_image_size",
+    "frame_file",
+    "fsync_dir",
+    "load_annotations",
+    "open_dataset",
+    "read_dataset_info",
+    "read_frame_exr",
+    "read_json",
+    "read_manifest",
+    "safe_relpath",
+    "sha256_file",
+    "shard_name",
+    "software_versions",
+    "write_frame_exr",
+]

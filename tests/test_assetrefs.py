@@ -1,4 +1,4 @@
-"""Portable scenes.json (generator.assetrefs): no absolute path is stored, and every reference resolves back to
+"""Portable scenes.json (generator.formats.assetrefs): no absolute path is stored, and every reference resolves back to
 the same file, also on "another machine" where the dataset and the pools live elsewhere."""
 
 import dataclasses
@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from generator.assetrefs import asset_ref, resolve_asset_ref, scene_from_record
-from generator.dataset import open_or_create_dataset
 from generator.errors import InputError
-from generator.fake_renderer import FakeRenderer
-from generator.pipeline import render_shard
-from generator.shards import open_dataset
+from generator.formats.assetrefs import asset_ref, resolve_asset_ref, scene_from_record
+from generator.formats.shards import open_dataset
+from generator.run.dataset import open_or_create_dataset
+from generator.run.shard import render_shard
 from generator.testing import fake_config, procedural_objects
+from generator.testing.fake_renderer import FakeRenderer
 
 
 def _png(path, seed):

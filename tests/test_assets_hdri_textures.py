@@ -34,7 +34,7 @@ from generator.assets.textures import (
     procedural_texture_paths,
     texture_pool,
 )
-from generator.conventions import make_rng
+from generator.core.conventions import make_rng
 
 
 # ------------------------------------------------------------------------------------------ equirect geometry

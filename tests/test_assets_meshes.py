@@ -30,8 +30,8 @@ from generator.assets.meshes import (
     normalise_category,
     open_source,
 )
-from generator.conventions import make_rng
-from generator.meshio import load_obj, write_obj
+from generator.core.conventions import make_rng
+from generator.core.meshio import load_obj, write_obj
 
 CUBE_OBJ = """# unit cube
 v 0 0 0

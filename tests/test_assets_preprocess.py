@@ -1,4 +1,4 @@
-"""Preprocessing to canonical objects (generator.assets.prepare) and the OBJ subset (generator.meshio).
+"""Preprocessing to canonical objects (generator.assets.prepare) and the OBJ subset (generator.core.meshio).
 
 Order: meshio round trips and the subset's edges, geometry helpers against brute force / hand values, repair and
 rejection rules one by one, the bad-mesh corpus through ``prepare_library``, canonical-object properties
@@ -35,7 +35,7 @@ from generator.assets.prepare import (
     uv_coverage,
 )
 from generator.assets.prepare import library as pp
-from generator.meshio import load_obj, write_obj
+from generator.core.meshio import load_obj, write_obj
 
 HULL = PrepareParams(collision="hull")
 
@@ -527,7 +527,7 @@ def test_a_hanging_or_crashing_mesh_costs_that_mesh_only(tmp_path: Path, mode: s
 
 
 def test_map_with_deadline_outcomes_and_order():
-    from generator.deadlines import map_with_deadline
+    from generator.run.deadlines import map_with_deadline
 
     out = dict(map_with_deadline(_square_or_fail, [1, 2, -1, 3], workers=2, timeout_s=30))
     assert [out[i].status for i in range(4)] == ["ok", "ok", "error", "ok"]

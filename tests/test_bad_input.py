@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from generator.cli import main
-from generator.verify import verify_dataset
+from generator.tools.verify import verify_dataset
 
 pytestmark = pytest.mark.pybullet  # the default mesh source is the embedded pybullet_data library
 
@@ -86,7 +86,7 @@ def test_hdri_folder_without_hdris(capsys, tmp_path, cache):
 
 
 def test_render_shard_on_a_shard_another_worker_holds(capsys, tmp_path, cache):
-    from generator.claims import ShardClaim
+    from generator.run.claims import ShardClaim
 
     out = tmp_path / "ds"
     assert run(capsys, out, cache)[0] == 0
@@ -199,7 +199,7 @@ def test_shard_of_another_config_in_the_folder(capsys, tmp_path, cache):
 
 def test_full_disk_while_openexr_writes_a_frame(capsys, tmpfs, cache, monkeypatch):
     """The disk fills while a frame is written: OpenEXR raises a RuntimeError without errno; same message."""
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     out = tmpfs / "ds"
     assert run(capsys, out, cache)[0] == 0

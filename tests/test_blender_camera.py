@@ -12,8 +12,8 @@ import pytest
 from blender_scenes.box import FLOOR, WALL, box_mesh
 from blender_scenes.camera import K_from_blender, blender_intrinsics, blender_matrix_world
 from blender_scenes.exr import linear_to_srgb8, read_multilayer_exr
-from generator.conventions import T_CV_FROM_GL, look_at
-from generator.spec import BoxSpec
+from generator.core.conventions import T_CV_FROM_GL, look_at
+from generator.core.spec import BoxSpec
 
 
 def test_import_blender_scenes_does_not_import_bpy():

@@ -1,4 +1,4 @@
-"""Real Cycles renders (tiny images, few samples) checked against the numpy z-buffer ``generator.raster``.
+"""Real Cycles renders (tiny images, few samples) checked against the numpy z-buffer ``generator.core.raster``.
 
 One ``BlenderRenderer`` serves the whole module (bpy is one global state; Blender starts in about a second).
 """
@@ -13,10 +13,10 @@ import pytest
 
 from blender_scenes.box import box_mesh
 from blender_scenes.demo import default_K, demo_spec
-from generator.conventions import invert_T, look_at, make_T, project_points, transform_points
-from generator.meshio import load_obj, write_obj
-from generator.raster import interpolate, rasterize, rasterize_many
-from generator.spec import MaterialSpec, ObjectInstance, SceneSpec
+from generator.core.conventions import invert_T, look_at, make_T, project_points, transform_points
+from generator.core.meshio import load_obj, write_obj
+from generator.core.raster import interpolate, rasterize, rasterize_many
+from generator.core.spec import MaterialSpec, ObjectInstance, SceneSpec
 
 pytestmark = pytest.mark.bpy
 

@@ -1,4 +1,5 @@
-"""BOP interoperability: export (generator.bop) -> read back (trainer.bop), checked against the BOP format document.
+"""BOP interoperability: export (generator.formats.bop_export) -> read back (trainer.data.bop), checked against the BOP
+format document.
 
 Reference: https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md ([BOP-fmt]) and how
 bop_toolkit_lib/inout.py and misc.calc_2d_bbox read/compute the files.
@@ -12,8 +13,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from generator import bop as gbop
-from generator.bop import (
+from generator.cli import main as cli_main
+from generator.core.conventions import make_T, project_points, transform_points
+from generator.core.meshio import load_obj
+from generator.errors import UserError
+from generator.formats import bop_export as gbop
+from generator.formats.bop_export import (
     EXPORT_MARKER,
     bbox_to_bop,
     choose_depth_scale,
@@ -22,13 +27,9 @@ from generator.bop import (
     vertex_normals,
     write_ply,
 )
-from generator.cli import main as cli_main
-from generator.conventions import make_T, project_points, transform_points
-from generator.errors import UserError
-from generator.meshio import load_obj
-from generator.shards import Dataset, open_dataset
+from generator.formats.shards import Dataset, open_dataset
 from generator.testing import make_fake_dataset
-from trainer.bop import BopDataset, BopFormatError, bbox_from_bop, load_ply, open_any, read_ply
+from trainer.data.bop import BopDataset, BopFormatError, bbox_from_bop, load_ply, open_any, read_ply
 
 ANN_COLUMNS = ("scene_id", "view_id", "K", "T_world_cam", "inst_frame", "inst_id", "obj_id", "T_cam_obj",
                "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")  # fmt: skip
@@ -223,7 +224,7 @@ def test_depth_scale_rule():
 
 
 def test_symmetries_mm_out_metres_back():
-    from trainer.bop import _symmetry_m
+    from trainer.data.bop import _symmetry_m
 
     T = np.eye(4)
     T[:3, :3] = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]
@@ -454,7 +455,7 @@ def test_same_interface_as_dataset(src, out):
 
 def test_trainer_instance_index_reads_bop(src, out):
     pytest.importorskip("torch")
-    from trainer.episodes import InstanceIndex
+    from trainer.data.episodes import InstanceIndex
 
     a, b = InstanceIndex.from_dataset(open_dataset(src)), InstanceIndex.from_dataset(BopDataset(out))
     for k in a.__dataclass_fields__:

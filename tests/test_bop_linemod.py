@@ -1,4 +1,5 @@
-"""FS6D's LineMOD protocol on a LineMOD-shaped BOP folder (``trainer.testing.make_linemod_like_bop``: an export of a
+"""FS6D's LineMOD protocol on a LineMOD-shaped BOP folder (``generator.testing.linemod.make_linemod_like_bop``: an
+export of a
 tiny fake render, one scene per object, ``train`` / ``test`` splits, ``test_targets_bop19.json``, sparse im_ids).
 
 eval: every object of the test group, supports only from ``train``, queries only the BOP19 targets of ``test``, the
@@ -27,7 +28,7 @@ def _sets(overrides):
 
 @pytest.fixture(scope="module")
 def lm(tmp_path_factory):
-    from trainer.testing import make_linemod_like_bop
+    from generator.testing.linemod import make_linemod_like_bop
 
     return make_linemod_like_bop(tmp_path_factory.mktemp("lm-like"))
 
@@ -64,7 +65,7 @@ def pretrained(lm, tmp_path_factory):
 
 
 def test_fixture_is_shaped_like_bop_linemod(lm):
-    from trainer.bop import BopDataset, bop_splits
+    from trainer.data.bop import BopDataset, bop_splits
 
     assert bop_splits(lm) == ["test", "train"]
     test = BopDataset(lm, "test")
@@ -77,7 +78,7 @@ def test_fixture_is_shaped_like_bop_linemod(lm):
 
 
 def test_eval_runs_every_test_group_object_supports_from_train_queries_from_targets(eval_g0, lm, targets):
-    from trainer.bop import BopDataset
+    from trainer.data.bop import BopDataset
 
     out, stdout = eval_g0
     res = json.loads((out / "results.json").read_text())
@@ -107,8 +108,8 @@ def test_eval_runs_every_test_group_object_supports_from_train_queries_from_targ
 
 
 def test_bop_csv_round_trip_finds_each_rows_ground_truth(eval_g0, lm):
-    from trainer.bop import BopDataset
-    from trainer.metrics import add
+    from trainer.data.bop import BopDataset
+    from trainer.eval.metrics import add
 
     out, _ = eval_g0
     test = BopDataset(lm, "test")
@@ -133,7 +134,7 @@ def test_bop_csv_round_trip_finds_each_rows_ground_truth(eval_g0, lm):
 
 def test_paper_layout_with_all_groups_and_the_symmetric_eggbox(lm, tmp_path):
     from trainer.config import load_config
-    from trainer.evaluate import EvalSettings, evaluate
+    from trainer.eval.protocol import EvalSettings, evaluate
 
     r = evaluate(lm, load_config("tiny").data, [1, 2, 8, 10, 12, 13], tmp_path / "all", method_name="gt_matches",
                  progress=False, settings=EvalSettings(k_support=4, max_queries_per_object=2, baselines=()))
@@ -151,7 +152,7 @@ def test_paper_layout_with_all_groups_and_the_symmetric_eggbox(lm, tmp_path):
 
 def test_max_queries_is_a_seeded_sample_over_all_of_an_objects_queries(lm, tmp_path, targets):
     from trainer.config import load_config
-    from trainer.evaluate import EvalSettings, evaluate
+    from trainer.eval.protocol import EvalSettings, evaluate
 
     first3 = sorted(t[1] for t in targets if t[2] == 1)[:3]
     picked = []
@@ -167,8 +168,8 @@ def test_max_queries_is_a_seeded_sample_over_all_of_an_objects_queries(lm, tmp_p
 
 
 def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
-    from trainer.bop import BopFormatError, open_any
     from trainer.cli import main
+    from trainer.data.bop import BopFormatError, open_any
 
     with pytest.raises(BopFormatError, match="several splits"):
         open_any(lm)  # train and test: no silent choice
@@ -196,9 +197,9 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
     from trainer.checkpoint import load_checkpoint
     from trainer.cli import main
     from trainer.config import load_config
-    from trainer.data import EpisodeDataset
+    from trainer.data.batch import EpisodeDataset
+    from trainer.data.splits import Split
     from trainer.fit import FitError, check_training_objects, open_datasets
-    from trainer.splits import Split
 
     out = tmp_path / "ft"
     argv = ["fit", "--data", str(lm), "--out", str(out), "--init", str(pretrained), "--config", "tiny", "--device",
@@ -240,8 +241,8 @@ def test_predict_uses_the_cad_diameter_and_says_so(lm, pretrained, tmp_path, cap
 
 
 def test_symmetric_set_choice(lm):
-    from trainer.bop import BopDataset
-    from trainer.evaluate import EvalError, _symmetric_ids
+    from trainer.data.bop import BopDataset
+    from trainer.eval.protocol import EvalError, _symmetric_ids
 
     ds = BopDataset(lm, "test")
     assert _symmetric_ids(ds, [1, 10], "auto", "linemod")[0] == {10}  # the paper's set for LineMOD
@@ -252,8 +253,8 @@ def test_symmetric_set_choice(lm):
 
 
 def test_ycbv_table_mirrors_table_2_with_the_papers_numbers():
-    from trainer.evaluate import _paper_table_md
-    from trainer.metrics import per_object_table
+    from trainer.eval.metrics import per_object_table
+    from trainer.eval.protocol import _paper_table_md
 
     recs = [{"obj_id": o, "add": 0.03, "adds": 0.01, "diameter": 0.2, "symmetric": o == 13} for o in range(8, 15)]
     tables = {"fs6d_dpm": per_object_table(recs), "tp_ub": per_object_table(recs)}

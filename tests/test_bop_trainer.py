@@ -8,7 +8,7 @@ pytestmark = pytest.mark.torch
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    from generator.bop import export_bop
+    from generator.formats.bop_export import export_bop
     from generator.testing import make_fake_dataset
 
     d = tmp_path_factory.mktemp("bop")
@@ -20,7 +20,7 @@ def exported(tmp_path_factory):
 
 def test_episodes_from_bop_equal_episodes_from_shards(exported):
     from trainer.config import load_config
-    from trainer.episodes import EpisodeBuilder
+    from trainer.data.episodes import EpisodeBuilder
 
     src, bop = exported
     cfg = load_config("tiny").data
@@ -37,7 +37,7 @@ def test_episodes_from_bop_equal_episodes_from_shards(exported):
 
 def test_eval_on_bop_folder(exported, tmp_path):
     from trainer.config import load_config
-    from trainer.evaluate import EvalSettings, evaluate
+    from trainer.eval.protocol import EvalSettings, evaluate
 
     _, bop = exported
     settings = EvalSettings(k_support=4, max_queries_per_object=3, baselines=())

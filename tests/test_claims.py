@@ -1,4 +1,4 @@
-"""Shard claims (generator.executors): exclusive takeover, liveness across hosts / boots / PID namespaces,
+"""Shard claims (generator.run.executors): exclusive takeover, liveness across hosts / boots / PID namespaces,
 heartbeats while a scene renders."""
 
 import json
@@ -10,11 +10,11 @@ import threading
 import time
 from pathlib import Path
 
-from generator.claims import ShardClaim, claim_and_render, claim_is_stale, clean_stale_tmp, process_space
-from generator.dataset import open_or_create_dataset
-from generator.fake_renderer import FakeRenderer
-from generator.shards import open_dataset
+from generator.formats.shards import open_dataset
+from generator.run.claims import ShardClaim, claim_and_render, claim_is_stale, clean_stale_tmp, process_space
+from generator.run.dataset import open_or_create_dataset
 from generator.testing import fake_config, procedural_objects
+from generator.testing.fake_renderer import FakeRenderer
 
 
 def _dead_pid() -> int:
@@ -229,7 +229,7 @@ def test_watchdog_stops_a_worker_whose_scene_never_finishes(tmp_path):
     """The heartbeat keeps a claim alive however long a scene takes, so it is also the watchdog: no scene boundary
     for ``watchdog_s`` and the worker exits with EX_STALLED (its executor retries); its claim, held by a dead
     process on this host, is taken over at once, although its TTL is an hour."""
-    from generator.claims import EX_STALLED
+    from generator.run.claims import EX_STALLED
 
     ctx = _fake_ctx(tmp_path / "ds", scenes_per_shard=1, views_per_scene=1)
     p = mp.get_context("spawn").Process(target=_hang_worker, args=(str(ctx.root), ctx.config.to_dict(), 1.0))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from generator.conventions import (
+from generator.core.conventions import (
     T_CV_FROM_GL,
     backproject_depth,
     derive_seed,

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from generator.claims import ShardClaim
-from generator.shards import open_dataset
-from generator.verify import verify_dataset
+from generator.formats.shards import open_dataset
+from generator.run.claims import ShardClaim
+from generator.tools.verify import verify_dataset
 
 pytestmark = pytest.mark.pybullet  # the CLI's default mesh source is the embedded pybullet_data library
 

@@ -14,9 +14,9 @@ pybullet = pytest.importorskip("pybullet")
 import trimesh  # noqa: E402
 
 from generator import physics  # noqa: E402
-from generator.conventions import is_rotation, make_rng, make_T, rotation_angle, transform_points  # noqa: E402
+from generator.core.conventions import is_rotation, make_rng, make_T, rotation_angle, transform_points  # noqa: E402
+from generator.core.spec import BoxSpec, CameraSpec, ObjectInstance, SceneSpec, WorldSpec  # noqa: E402
 from generator.physics import PhysicsConfig, sample_drop_poses, settle  # noqa: E402
-from generator.spec import BoxSpec, CameraSpec, ObjectInstance, SceneSpec, WorldSpec  # noqa: E402
 
 pytestmark = pytest.mark.pybullet
 

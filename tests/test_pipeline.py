@@ -5,14 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from generator.conventions import invert_T, is_rotation
-from generator.dataset import DatasetConfigMismatchError, open_or_create_dataset
-from generator.meshio import load_obj
-from generator.pipeline import render_shard
-from generator.raster import rasterize
-from generator.shards import open_dataset
+from generator.core.conventions import invert_T, is_rotation
+from generator.core.meshio import load_obj
+from generator.core.raster import rasterize
+from generator.formats.shards import open_dataset
+from generator.run.dataset import DatasetConfigMismatchError, open_or_create_dataset
+from generator.run.shard import render_shard
 from generator.testing import fake_config, make_fake_dataset, procedural_objects
-from generator.verify import verify_dataset
+from generator.tools.verify import verify_dataset
 
 
 def _all_annotations(root):
@@ -43,7 +43,7 @@ def test_shard_is_function_of_config_and_index(tmp_path):
     cfg = fake_config(seed=2)
     objs = procedural_objects(tmp_path / "solo" / ".procedural", n=6, seed=2)
     ctx = open_or_create_dataset(tmp_path / "solo", cfg, progress=False, prepared=objs, pools=([], []))
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     render_shard(ctx, 1, FakeRenderer())
     A, B = _all_annotations(full)[1], _all_annotations(tmp_path / "solo")[1]
@@ -70,7 +70,7 @@ def test_crash_mid_shard_then_resume(tmp_path):
     cfg = fake_config(seed=3)
     objs = procedural_objects(tmp_path / ".procedural", n=6, seed=3)
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, prepared=objs, pools=([], []))
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     class Dies(FakeRenderer):
         calls = 0
@@ -93,7 +93,7 @@ def test_scene_failure_is_resampled_and_recorded(tmp_path):
     cfg = fake_config(seed=4)
     objs = procedural_objects(tmp_path / ".procedural", n=6, seed=4)
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, prepared=objs, pools=([], []))
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     class Flaky(FakeRenderer):
         calls = 0
@@ -155,8 +155,8 @@ def test_dataset_lock_wait_has_a_deadline(tmp_path):
     instead of waiting forever; a free lock is taken at once."""
     import fcntl
 
-    from generator.dataset import _locked
     from generator.errors import OutputError
+    from generator.run.dataset import _locked
 
     lock = tmp_path / ".dataset.lock"
     with open(lock, "a+") as holder:  # another open file description: flock conflicts as across processes
@@ -172,10 +172,10 @@ def test_dataset_lock_wait_has_a_deadline(tmp_path):
 def test_retries_after_a_post_render_failure_get_their_own_seeds(tmp_path, monkeypatch):
     """A scene that fails after rendering (here: in annotation) is retried with the seed of (scene k, attempt a):
     two failed scenes of one shard get different retry seeds."""
-    import generator.pipeline as pipeline
-    from generator.conventions import derive_seed
-    from generator.fake_renderer import FakeRenderer
-    from generator.pipeline import MAX_SCENE_ATTEMPTS
+    import generator.run.shard as pipeline
+    from generator.core.conventions import derive_seed
+    from generator.run.shard import MAX_SCENE_ATTEMPTS
+    from generator.testing.fake_renderer import FakeRenderer
 
     cfg = fake_config(seed=4, scenes_per_shard=2)
     objs = procedural_objects(tmp_path / ".procedural", n=6, seed=4)
@@ -215,7 +215,7 @@ def test_configuration_errors_are_not_resampled(tmp_path, error):
     """The retry loop resamples scene failures only: a configuration or input error stops the shard at once."""
     from generator.config import ConfigError
     from generator.errors import InputError
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     cfg = fake_config(seed=4)
     objs = procedural_objects(tmp_path / ".procedural", n=6, seed=4)
@@ -264,8 +264,8 @@ def test_shard_of_another_config_is_refused_everywhere(tmp_path):
     """A shard copied in from a dataset of another config: resume, reader and verify refuse it, naming it."""
     import shutil
 
-    from generator.dataset import DatasetConfigMismatchError
-    from generator.shards import ShardFormatError
+    from generator.formats.shards import ShardFormatError
+    from generator.run.dataset import DatasetConfigMismatchError
 
     a, b = _small(tmp_path / "a", 0, 2), _small(tmp_path / "b", 1, 3)
     shutil.copytree(b / "shards" / "shard-000002", a / "shards" / "shard-000002")
@@ -284,8 +284,8 @@ def test_replaced_dataset_json_is_refused(tmp_path):
     the reader."""
     import shutil
 
-    from generator.dataset import DatasetConfigMismatchError
-    from generator.shards import ShardFormatError
+    from generator.formats.shards import ShardFormatError
+    from generator.run.dataset import DatasetConfigMismatchError
 
     a = _small(tmp_path / "a", 0, 1)
     cfg1 = fake_config(seed=1, scenes_per_shard=1, views_per_scene=2)  # another config, the same objects
@@ -327,7 +327,7 @@ def test_deleted_dataset_json_next_to_shards_is_refused(tmp_path):
 
 
 def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
-    from generator.shards import canonical_json_sha256, sha256_file
+    from generator.formats.shards import canonical_json_sha256, sha256_file
 
     root = _small(tmp_path / "ds", 0, 1)
     info = json.loads((root / "dataset.json").read_text())
@@ -347,7 +347,7 @@ def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
     _small(root, 0, 2)
     assert verify_dataset(root).shards_ok == [0, 1] and (root / "dataset.json").read_text() == text
     # The upgrade in docs/FORMAT.md ("Versioning"), step by step: the result verifies as version 2.
-    from generator.shards import atomic_write_json, dataset_files
+    from generator.formats.shards import atomic_write_json, dataset_files
 
     info = json.loads((root / "dataset.json").read_text())
     info.pop("self_sha256", None)
@@ -361,7 +361,7 @@ def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
 def test_torn_shard_is_rendered_again(tmp_path):
     """A manifest whose files fail the size check (a power loss on a file system that reordered writes) is not a
     complete shard: resume moves it aside and renders it again, identically."""
-    from generator.pipeline import is_complete, shard_state
+    from generator.run.shard import is_complete, shard_state
 
     root = _small(tmp_path / "ds", 2, 2)
     before = _all_annotations(root)
@@ -384,9 +384,9 @@ def test_disk_full_without_errno(tmp_path, monkeypatch):
     """OpenEXR reports a full disk as a RuntimeError without errno: the same message as the errno case."""
     import os
 
-    import generator.shards as shards_mod
+    import generator.formats.shards as shards_mod
     from generator.errors import OutputError
-    from generator.fake_renderer import FakeRenderer
+    from generator.testing.fake_renderer import FakeRenderer
 
     cfg = fake_config(seed=0, scenes_per_shard=1, views_per_scene=2)
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False,

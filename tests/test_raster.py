@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from generator.raster import interpolate, rasterize, rasterize_many
+from generator.core.raster import interpolate, rasterize, rasterize_many
 
 
 def K_(f=50.0, W=64, H=48):

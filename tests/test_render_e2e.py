@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from generator.meshio import load_obj
-from generator.raster import rasterize, rasterize_many
-from generator.shards import open_dataset
-from generator.verify import verify_dataset
+from generator.core.meshio import load_obj
+from generator.core.raster import rasterize, rasterize_many
+from generator.formats.shards import open_dataset
+from generator.tools.verify import verify_dataset
 
 pytestmark = [pytest.mark.bpy, pytest.mark.pybullet, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from generator.conventions import is_rotation, make_rng, project_points, transform_points
-from generator.scene import (
+from generator.core.conventions import is_rotation, make_rng, project_points, transform_points
+from generator.core.scene import (
     SceneSamplingError,
     _walls_block,
     kelvin_to_linear_rgb,
@@ -16,7 +16,7 @@ from generator.testing import fake_config, procedural_objects
 
 
 def _objects(tmp_path):
-    from generator.scene import DatasetObject
+    from generator.core.scene import DatasetObject
 
     return [DatasetObject(k + 1, p.object_id, p.category, "procedural", p.mesh_path, p.diameter_m)
             for k, p in enumerate(procedural_objects(tmp_path, n=6))]  # fmt: skip
@@ -60,7 +60,7 @@ def test_scene_sampling_deterministic_and_valid(tmp_path):
         inside = (p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 63) & (uv[:, 1] >= 0) & (uv[:, 1] <= 47)
         assert (inside & ~_walls_block(T[:3, 3], centres, half, spec.box.size[2])).sum() >= 1
     # Round trip through JSON.
-    from generator.spec import SceneSpec
+    from generator.core.spec import SceneSpec
 
     back = SceneSpec.from_dict(spec.to_dict())
     np.testing.assert_array_equal(back.camera.T_world_cam, spec.camera.T_world_cam)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from generator.cli import main as cli_main
-from generator.shards import (
+from generator.formats.shards import (
     DATASET_FILE,
     MANIFEST_FILE,
     FrameAnnotation,
@@ -21,7 +21,7 @@ from generator.shards import (
     write_frame_exr,
 )
 from generator.testing import make_fake_dataset
-from generator.verify import verify_dataset
+from generator.tools.verify import verify_dataset
 
 
 def _images(rng, H=6, W=8):
@@ -187,7 +187,7 @@ def test_pickled_annotations_refused(dataset_dir):
     with ShardWriter(dataset_dir, 0, seed=0) as w:
         w.add_frame(_images(rng), _ann(rng, 1))
         p = w.finalize()
-    from generator.shards import load_annotations
+    from generator.formats.shards import load_annotations
 
     arrays = load_annotations(p / "annotations.npz").to_npz_dict()
     arrays["scene_id"] = np.array([object()], dtype=object)  # a pickle: refused from its header, never unpickled
@@ -265,7 +265,7 @@ def test_verify_catches_escaping_manifest_path(copy_of):
 
 def test_verify_catches_inconsistent_annotation(copy_of):
     # A self-consistent manifest (checksums recomputed) whose annotations disagree with the mask: deep checks.
-    from generator.shards import load_annotations, sha256_file
+    from generator.formats.shards import load_annotations, sha256_file
 
     sdir = copy_of / "shards" / "shard-000000"
     a = load_annotations(sdir / "annotations.npz")
@@ -326,7 +326,7 @@ def test_fsync_order_files_then_manifest_then_parent(dataset_dir, monkeypatch):
 # ---------------------------------------------------------------------------------------------- untrusted input
 def _resign(shard_dir, rel):
     """Make the manifest agree with a modified file, so the reader's decoders (not the size check) see it."""
-    from generator.shards import sha256_file
+    from generator.formats.shards import sha256_file
 
     mpath = shard_dir / MANIFEST_FILE
     m = json.loads(mpath.read_text())
@@ -399,7 +399,7 @@ def _npz_bytes(arrays):
 def test_npz_with_undocumented_member_refused_before_decompressing(copy_of, monkeypatch):
     import zipfile
 
-    from generator.shards import load_annotations
+    from generator.formats.shards import load_annotations
 
     sdir = copy_of / "shards" / "shard-000000"
     arrays = load_annotations(sdir / "annotations.npz").to_npz_dict()
@@ -418,8 +418,8 @@ def test_npz_with_undocumented_member_refused_before_decompressing(copy_of, monk
 def test_npz_size_caps_and_lying_headers(copy_of, monkeypatch):
     import io
 
-    import generator.annotations as annotations_mod
-    from generator.shards import load_annotations
+    import generator.formats.annotations as annotations_mod
+    from generator.formats.shards import load_annotations
 
     sdir = copy_of / "shards" / "shard-000000"
     npz = sdir / "annotations.npz"
@@ -449,7 +449,7 @@ def test_npz_size_caps_and_lying_headers(copy_of, monkeypatch):
     with pytest.raises(ShardFormatError, match="annotations.npz: cannot read annotations"):
         load_annotations(npz)
     # A JSON file over the cap.
-    import generator.files as files_mod
+    import generator.formats.files as files_mod
 
     monkeypatch.setattr(files_mod, "MAX_JSON_BYTES", 200)
     with pytest.raises(ShardFormatError, match=r"dataset.json: \d+ B exceeds the 200 B limit on JSON files"):

@@ -58,11 +58,11 @@ def test_eval_all_objects(run):
 
 
 def test_predict_cli_from_dataset_and_from_files(run, capsys):
-    from generator.shards import open_dataset
+    from generator.formats.shards import open_dataset
     from trainer.cli import main
     from trainer.config import load_config
-    from trainer.episodes import EpisodeBuilder
-    from trainer.predict import views_from_dataset
+    from trainer.data.episodes import EpisodeBuilder
+    from trainer.eval.predict import views_from_dataset
 
     root, d = run
     b = EpisodeBuilder(root, load_config("tiny").data, [1], augment=False)

@@ -8,14 +8,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from generator.conventions import invert_T, make_T, project_points, quat_to_matrix, transform_points  # noqa: E402
-from generator.meshio import load_obj  # noqa: E402
-from generator.shards import open_dataset  # noqa: E402
+from generator.core.conventions import invert_T, make_T, project_points, quat_to_matrix, transform_points  # noqa: E402
+from generator.core.meshio import load_obj  # noqa: E402
+from generator.formats.shards import open_dataset  # noqa: E402
 from generator.testing import make_fake_dataset  # noqa: E402
-from trainer.augment import TextureBank, denormalize_rgb  # noqa: E402
 from trainer.config import load_config  # noqa: E402
-from trainer.correspondence import matches_to_pairs, mutual_nearest_matches  # noqa: E402
-from trainer.data import (  # noqa: E402
+from trainer.data.augment import TextureBank, denormalize_rgb  # noqa: E402
+from trainer.data.batch import (  # noqa: E402
     Episode,
     EpisodeDataset,
     collate,
@@ -23,7 +22,8 @@ from trainer.data import (  # noqa: E402
     make_episode_datasets,
     make_loader,
 )
-from trainer.splits import make_split  # noqa: E402
+from trainer.data.splits import make_split  # noqa: E402
+from trainer.geometry.correspondence import matches_to_pairs, mutual_nearest_matches  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -290,7 +290,7 @@ def test_make_episode_datasets_with_the_texture_pool(root, cfg):
 
 
 def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):
-    from generator.conventions import matrix_to_quat, quat_distance
+    from generator.core.conventions import matrix_to_quat, quat_distance
 
     ds = _dataset(root, cfg, split.train_obj_ids, augment=False)
     b = ds.builder
@@ -313,7 +313,7 @@ def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):
 
 
 def test_batch_blending_equals_item_blending(root, split):
-    from trainer.data import blend_batch_textures
+    from trainer.data.batch import blend_batch_textures
 
     rng = np.random.default_rng(1)
     bank = TextureBank([rng.integers(0, 256, size=(16, 16, 3), dtype=np.uint8) for _ in range(2)], size=16)

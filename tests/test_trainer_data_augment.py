@@ -1,12 +1,12 @@
-"""Online texture blending through the UV pass (FS6D §3.2) and box-cage deformation (``trainer.augment``)."""
+"""Online texture blending through the UV pass (FS6D §3.2) and box-cage deformation (``trainer.data.augment``)."""
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from generator.conventions import make_T, quat_to_matrix, transform_points  # noqa: E402
-from trainer.augment import (  # noqa: E402
+from generator.core.conventions import make_T, quat_to_matrix, transform_points  # noqa: E402
+from trainer.data.augment import (  # noqa: E402
     TextureBank,
     apply_uv_texture,
     blend_episode_textures,
@@ -63,7 +63,7 @@ def test_v_is_up_and_u_wraps():
 
 
 def test_matches_the_fake_renderers_texel_lookup():
-    # generator.fake_renderer looks textures up as texel (floor((1 - v) * Ht), floor(u * Wt)): same convention.
+    # generator.testing.fake_renderer looks textures up as texel (floor((1 - v) * Ht), floor(u * Wt)): same convention.
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, size=(16, 16, 3), dtype=np.uint8)
     bank = TextureBank([img], size=16)

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from trainer.config import ConfigError, DataConfig, TrainerConfig, config_from_dict, load_config, preset_names
-from trainer.splits import GROUP_PRESETS, Split, make_groups, make_split
+from trainer.data.splits import GROUP_PRESETS, Split, make_groups, make_split
 
 
 def test_presets_load_and_differ():

@@ -1,9 +1,9 @@
-"""Mutual-nearest-neighbour ground truth and the assignment NLL (``trainer.correspondence``)."""
+"""Mutual-nearest-neighbour ground truth and the assignment NLL (``trainer.geometry.correspondence``)."""
 
 import numpy as np
 import pytest
 
-from trainer.correspondence import assignment_nll, matches_to_pairs, mutual_nearest_matches, unmatched_masks
+from trainer.geometry.correspondence import assignment_nll, matches_to_pairs, mutual_nearest_matches, unmatched_masks
 
 
 def _brute_force(ps, pq, thr, vs, vq):
@@ -76,7 +76,7 @@ def test_assignment_nll_hand_value():
 
 
 def test_views_variant_equals_per_view_matching():
-    from trainer.correspondence import mutual_nearest_matches_views
+    from trainer.geometry.correspondence import mutual_nearest_matches_views
 
     rng = np.random.default_rng(5)
     pq = rng.uniform(-0.05, 0.05, size=(90, 3))

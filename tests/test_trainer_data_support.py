@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from generator.conventions import make_T, matrix_to_quat, quat_distance, quat_to_matrix
-from trainer.support import farthest_rotation_sampling, select_support_views
+from generator.core.conventions import make_T, matrix_to_quat, quat_distance, quat_to_matrix
+from trainer.data.support import farthest_rotation_sampling, select_support_views
 
 
 def _random_quats(rng, n):

@@ -1,10 +1,10 @@
-"""Crop, resample and back-projection conventions of ``trainer.views`` (hand values, references, round trips)."""
+"""Crop, resample and back-projection conventions of ``trainer.data.views`` (hand values, references, round trips)."""
 
 import numpy as np
 import pytest
 
-from generator.conventions import backproject_depth, project_points
-from trainer.views import CropBox, EpisodeError, backproject_pixels, crop_view, relaxed_box, sample_points
+from generator.core.conventions import backproject_depth, project_points
+from trainer.data.views import CropBox, EpisodeError, backproject_pixels, crop_view, relaxed_box, sample_points
 
 K_SKEW = np.array([[120.0, 0.7, 63.2], [0.0, 118.0, 47.9], [0.0, 0.0, 1.0]])
 

@@ -13,7 +13,7 @@ pytestmark = pytest.mark.torch
 def evaluated(tmp_path_factory):
     from generator.testing import make_fake_dataset
     from trainer.config import load_config
-    from trainer.evaluate import EvalSettings, evaluate
+    from trainer.eval.protocol import EvalSettings, evaluate
 
     d = tmp_path_factory.mktemp("eval")
     root = make_fake_dataset(d / "ds", shards=3, num_objects=3, width=96, height=72, scenes_per_shard=3,
@@ -43,7 +43,7 @@ def test_oracle_matches_give_accurate_poses_and_tp_ub_is_weaker(evaluated):
 
 def test_bop_csv_format_and_units(evaluated):
     root, out, r = evaluated
-    from generator.shards import open_dataset
+    from generator.formats.shards import open_dataset
 
     ds = open_dataset(root)
     rows = list(csv.DictReader(open(out / "predictions_bop.csv")))
@@ -77,9 +77,9 @@ def test_no_refinement_in_compared_rows_icp_reported_apart(evaluated, tmp_path, 
     import sys
     import types
 
-    import trainer.baselines as tb
+    import trainer.eval.baselines as tb
     from trainer.config import load_config
-    from trainer.evaluate import EvalSettings, evaluate
+    from trainer.eval.protocol import EvalSettings, evaluate
 
     root, _, _ = evaluated
     calls = []

@@ -74,8 +74,8 @@ def test_validation_is_a_seeded_sample_over_all_held_out_shards(root):
     import numpy as np
 
     from trainer import fit as fit_mod
-    from trainer.data import make_episode_datasets
-    from trainer.model import build_model
+    from trainer.data.batch import make_episode_datasets
+    from trainer.model.net import build_model
 
     cfg = load_config("tiny", [*FAST, "train.eval_episodes=3"])
     _, val, _ = make_episode_datasets(root, cfg, textures=None)

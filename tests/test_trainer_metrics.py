@@ -1,11 +1,11 @@
-"""Pose metrics (``trainer.metrics``) and baselines (``trainer.baselines``): hand-computed values, brute-force
+"""Pose metrics (``trainer.eval.metrics``) and baselines (``trainer.eval.baselines``): hand-computed values, brute-force
 references, the PoseCNN/FFB6D AUC on lists computed by hand. numpy/scipy only (Open3D test skipped without it)."""
 
 import numpy as np
 import pytest
 
-from trainer.baselines import fpfh_ransac_registration, tp_ub
-from trainer.metrics import (
+from trainer.eval.baselines import fpfh_ransac_registration, tp_ub
+from trainer.eval.metrics import (
     PoseErrorRecord,
     add,
     add_01d_recall,

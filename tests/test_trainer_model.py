@@ -14,11 +14,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from generator.testing import make_fake_dataset  # noqa: E402
-from trainer.attention import DensePrototypeTransformer, linear_attention, naive_linear_attention  # noqa: E402
 from trainer.config import load_config  # noqa: E402
-from trainer.correspondence import mutual_nearest_matches  # noqa: E402
-from trainer.data import EpisodeDataset, collate  # noqa: E402
-from trainer.matching import (  # noqa: E402
+from trainer.data.batch import EpisodeDataset, collate  # noqa: E402
+from trainer.data.splits import make_split  # noqa: E402
+from trainer.geometry.correspondence import mutual_nearest_matches  # noqa: E402
+from trainer.model.attention import DensePrototypeTransformer, linear_attention, naive_linear_attention  # noqa: E402
+from trainer.model.matching import (  # noqa: E402
     NEG,
     invert_matches,
     log_optimal_transport,
@@ -26,7 +27,7 @@ from trainer.matching import (  # noqa: E402
     mutual_nearest_matches_torch,
     predict_matches,
 )
-from trainer.model import (  # noqa: E402
+from trainer.model.net import (  # noqa: E402
     ambiguous_unmatched,
     batch_match_counts,
     build_model,
@@ -35,7 +36,6 @@ from trainer.model import (  # noqa: E402
     matching_loss,
     query_points_object_frame,
 )
-from trainer.splits import make_split  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -49,7 +49,7 @@ def cfg():
 def datasets(tmp_path_factory, cfg):
     root = make_fake_dataset(tmp_path_factory.mktemp("trainer-model") / "fake", shards=2, width=64, height=48,
                              num_objects=6, scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
-    from generator.shards import open_dataset
+    from generator.formats.shards import open_dataset
 
     split = make_split(open_dataset(root).objects.keys(), cfg.split)
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, seed=0)
@@ -122,7 +122,7 @@ def test_parameter_counts_per_preset():
 
 def test_geometry_input_is_frame_agnostic(cfg, episodes):
     """A new object frame (support points and poses re-expressed) or a shifted camera changes nothing: the point net
-    sees each view centred in its own camera's orientation (trainer.model docstring)."""
+    sees each view centred in its own camera's orientation (trainer.model.net docstring)."""
     # float64: in float32 the rounding of the moved coordinates flips exact ties between equidistant neighbours
     # (the fake renderer's flat faces sample a regular grid), which changes features for a reason unrelated to frames.
     batch = collate(episodes[:1])
@@ -282,7 +282,7 @@ def test_subset_ground_truth_and_metrics(cfg, datasets):
 
 
 def test_balanced_loss_weights_matched_and_dustbin_terms(cfg, episodes):
-    from trainer.correspondence import assignment_nll
+    from trainer.geometry.correspondence import assignment_nll
 
     batch = collate(episodes[:2])
     with torch.no_grad():
@@ -305,7 +305,7 @@ def test_unmatched_margin_leaves_the_ignore_band_out_of_the_loss(cfg, episodes):
     """SuperGlue's ignore band, checked against a KD-tree: unmatched points near the other view are no dustbin term."""
     from scipy.spatial import cKDTree
 
-    from trainer.correspondence import assignment_nll
+    from trainer.geometry.correspondence import assignment_nll
 
     batch = collate(episodes[:2])
     with torch.no_grad():

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from trainer import paper
-from trainer.bop import KNOWN_OBJECT_NAMES
 from trainer.config import ConfigError, load_config
-from trainer.splits import GROUP_PRESETS, make_groups, make_split, split_from_groups
+from trainer.data.bop import KNOWN_OBJECT_NAMES
+from trainer.data.splits import GROUP_PRESETS, make_groups, make_split, split_from_groups
+from trainer.eval import paper
 
 # The paper's appendix, "Group information of the LineMOD dataset" (tab:linemod_group_info), word for word.
 LINEMOD_GROUPS_PAPER = [

@@ -1,4 +1,4 @@
-"""Pose solvers (``trainer.pose``), kornia-style: smoke and shapes, hand cases, a numpy reference, properties
+"""Pose solvers (``trainer.geometry.pose``), kornia-style: smoke and shapes, hand cases, a numpy reference, properties
 (det +1, determinism, batched == looped), robustness, degenerate inputs, ICP."""
 
 import math
@@ -8,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from trainer.pose import (  # noqa: E402
+from trainer.geometry.pose import (  # noqa: E402
     PoseResult,
     _sample_minimal_sets,
     correspondences_from_matches,

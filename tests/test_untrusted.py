@@ -14,12 +14,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from generator.dataset import load_dataset_config, open_or_create_dataset
 from generator.errors import UserError
-from generator.pipeline import is_complete
-from generator.shards import ShardFormatError, open_dataset, sha256_file
+from generator.formats.shards import ShardFormatError, open_dataset, sha256_file
+from generator.run.dataset import load_dataset_config, open_or_create_dataset
+from generator.run.shard import is_complete
 from generator.testing import fake_config, make_fake_dataset
-from generator.verify import verify_dataset
+from generator.tools.verify import verify_dataset
 
 PROJECT_ERRORS = (ShardFormatError, UserError)
 N_MUTATIONS = 300

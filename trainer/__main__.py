@@ -1,5 +1,5 @@
 """``python -m trainer``: see ``trainer.cli``."""
 
-from .cli import main
+from trainer.cli import main
 
 raise SystemExit(main())

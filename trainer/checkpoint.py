@@ -91,8 +91,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """``(model, cfg, ckpt)``: the network of a checkpoint rebuilt from its own resolved config, in eval mode."""
-    from .config import config_from_dict
-    from .model import build_model
+    from trainer.config import config_from_dict
+    from trainer.model.net import build_model
 
     ckpt = load_checkpoint(path, map_location)
     cfg = config_from_dict(ckpt["config"])

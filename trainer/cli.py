@@ -36,8 +36,8 @@ trains on a held-out object; the paper fine-tunes for 5 epochs (--epochs 5 ends 
 
 
 def _run_fit(args: argparse.Namespace) -> int:
-    from .config import ConfigError
-    from .fit import FitError, FitOptions, fit
+    from trainer.config import ConfigError
+    from trainer.fit import FitError, FitOptions, fit
 
     opts = FitOptions(out=args.out, data=args.data, config=args.config, overrides=args.overrides,
                       resume=args.resume, init=args.init, split=args.split, steps=args.steps, epochs=args.epochs,
@@ -107,13 +107,13 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_eval(sub: argparse._SubParsersAction) -> None:
-    from .evaluate import add_eval_parser
+    from trainer.eval.protocol import add_eval_parser
 
     add_eval_parser(sub)
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
-    from .predict import add_predict_parser
+    from trainer.eval.predict import add_predict_parser
 
     add_predict_parser(sub)
 

@@ -59,11 +59,11 @@ preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
 # --------------------------------------------------------------------------------------------------- sections
 @dataclass
 class SplitConfig:
-    """Which objects are novel (test) and which are seen in training (``trainer.splits``).
+    """Which objects are novel (test) and which are seen in training (``trainer.data.splits``).
 
     ``mode``: ``"modulo"`` (group = ``obj_id % num_groups``), ``"random"`` (seeded permutation cut into
     ``num_groups`` near-equal groups), ``"lists"`` (explicit ``groups``), ``"preset"`` (a named group list of
-    ``trainer.splits.GROUP_PRESETS``, e.g. ``"linemod"``), ``"all_test"`` (every object is novel: evaluation on a
+    ``trainer.data.splits.GROUP_PRESETS``, e.g. ``"linemod"``), ``"all_test"`` (every object is novel: evaluation on a
     dataset rendered from meshes never trained on). Setting ``preset`` while ``mode`` is left at its default
     ``"modulo"`` selects the preset (``--set split.preset='"linemod"'`` is enough); with ``"random"``, ``"lists"`` or
     ``"all_test"`` it is a contradiction and refused.
@@ -100,7 +100,8 @@ class SplitConfig:
 
 @dataclass
 class DataConfig:
-    """Few-shot episodes (``trainer.episodes`` / ``trainer.data``). Sizes are per view; see the presets' JSON.
+    """Few-shot episodes (``trainer.data.episodes`` / ``trainer.data.batch``). Sizes are per view; see the presets'
+    JSON.
 
     Crops: a square box ``bbox_enlarge`` times the larger side of ``bbox_visib`` around its centre (FS6D §4:
     "relaxed ground-truth box"), optionally jittered in training, resampled to ``crop_size`` x ``crop_size``.
@@ -141,9 +142,10 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
-    """FS6D-DPM network (``trainer.model``): FFB6D-style backbone, dense-prototype transformer, Sinkhorn matching.
+    """FS6D-DPM network (``trainer.model.net``): FFB6D-style backbone, dense-prototype transformer, Sinkhorn matching.
 
-    Backbone (``trainer.backbone``, FFB6D, He et al., CVPR 2021): a ResNet-style CNN encoder-decoder on the RGB crop
+    Backbone (``trainer.model.backbone``, FFB6D, He et al., CVPR 2021): a ResNet-style CNN encoder-decoder on the RGB
+    crop
     (``cnn_widths`` / ``cnn_depths`` per stage; stage s works at stride ``2 ** (s + 1)``) and a RandLA-Net point
     encoder-decoder (``point_widths`` per stage, ``point_ratio`` sub-sampling between stages, ``knn`` neighbours),
     with bidirectional pixel<->point fusion after every encoder and decoder stage (``fusion_knn``: the nearest points
@@ -155,10 +157,10 @@ class ModelConfig:
     dustbin score (``dustbin_init``); ``sinkhorn_checkpoint`` recomputes iterations in backward (memory ~ one
     iteration instead of all; for large point counts). ``match_points``: how many of each view's points (the first
     M, a uniform random subset) go through attention and matching (0 = all; the backbone always sees all).
-    ``match_threshold``: probability threshold of ``trainer.matching.predict_matches``.
+    ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``.
     ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
     assignments); w in (0, 1) = ``w * mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the
-    (often few) matched pairs up (``trainer.model.matching_loss``). ``unmatched_margin``: points without a
+    (often few) matched pairs up (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a
     ground-truth partner but within this many correspondence radii of the other view's points are left out of the
     loss (SuperGlue's ignore band between its matched and unmatched thresholds; 1 = none left out).
     """

@@ -16,7 +16,8 @@ Run folder (``--out RUN``)::
 
 Data order: step s of a run is batch ``s mod E`` of epoch ``s // E`` (E = steps per epoch), an epoch being a seeded
 permutation of the training episodes (``make_rng(seed, "fit-order", epoch)``) cut into ``batch_size * world``
-slices, one ``batch_size`` part per rank. Episode content depends only on (seed, epoch, index) (``trainer.data``), so
+slices, one ``batch_size`` part per rank. Episode content depends only on (seed, epoch, index)
+(``trainer.data.batch``), so
 a resumed run sees exactly the batches the uninterrupted run would have, and CPU runs are bit-for-bit repeatable.
 
 Several GPUs: ``torchrun --nproc_per_node G -m trainer fit ...`` (DDP; ranks read disjoint slices of each epoch,
@@ -24,12 +25,13 @@ validation is split across ranks and all-reduced, only rank 0 writes). ``train.b
 
 BOP dataset folders (``--data data/bop/lm``, FS6D's fine-tuning, §4.4: "fine-tuned on benchmark datasets for five
 epochs"): one split is read (``--split``; default: the protocol's training images, ``train`` for LineMOD,
-``train_real`` for YCB-V, ``trainer.bop.default_split``). Training episodes come from the training objects' images
+``train_real`` for YCB-V, ``trainer.data.bop.default_split``). Training episodes come from the training objects' images
 of that split only -- checked before the first step (``check_training_objects``) and on every episode
-(``trainer.episodes``) -- and validation episodes from the held-out objects' images of the same split, never from
+(``trainer.data.episodes``) -- and validation episodes from the held-out objects' images of the same split, never from
 the ``test`` split that ``trainer eval`` queries. BOP data has no UV pass, so no texture blending.
 
-Validation metrics (``trainer.matching``): match precision and recall on a seeded sample of ``train.eval_episodes``
+Validation metrics (``trainer.model.matching``): match precision and recall on a seeded sample of
+``train.eval_episodes``
 of the held-out episodes, drawn over all of them (``validation_indices``: every held-out shard or scene can be in it,
 the same sample at every validation), no augmentation unless ``train.eval_augment``; a predicted match being correct
 when it lies within the episode's correspondence radius of the ground truth after ground-truth alignment.
@@ -56,10 +58,9 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from generator.conventions import derive_seed, make_rng
-
-from .checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
-from .config import (
+from generator.core.conventions import derive_seed, make_rng
+from trainer.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
+from trainer.config import (
     ConfigError,
     OptimConfig,
     TrainerConfig,
@@ -69,9 +70,9 @@ from .config import (
     parse_override,
     save_config,
 )
-from .data import Episode, EpisodeDataset, collate, make_episode_datasets, worker_init_fn
-from .matching import MatchCounts
-from .model import FS6DModel, batch_match_counts, build_model, count_parameters, matching_loss
+from trainer.data.batch import Episode, EpisodeDataset, collate, make_episode_datasets, worker_init_fn
+from trainer.model.matching import MatchCounts
+from trainer.model.net import FS6DModel, batch_match_counts, build_model, count_parameters, matching_loss
 
 __all__ = ["DEFAULT_DATA", "FitError", "FitOptions", "FitResult", "check_training_objects", "epoch_batches", "evaluate",
            "fit", "get_lr", "validation_indices"]  # fmt: skip
@@ -88,7 +89,7 @@ class FitOptions:
     """The command line of ``fit`` (see ``trainer.cli``). ``steps``: stop at this global step (default:
     ``optim.max_steps``, the end of the LR schedule; the schedule itself does not change). ``epochs``: instead, set
     ``optim.max_steps`` (the schedule's end, and where training stops) to this many epochs of the training episodes
-    (FS6D fine-tunes for 5, ``trainer.paper.FINETUNE_EPOCHS``). ``data``: None = the checkpoint's dataset on
+    (FS6D fine-tunes for 5, ``trainer.eval.paper.FINETUNE_EPOCHS``). ``data``: None = the checkpoint's dataset on
     ``--resume``, else ``DEFAULT_DATA``. ``progress``: None = a bar on a terminal only."""
 
     out: Path | None = None  # None: runs/<config name>
@@ -225,9 +226,9 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
 
 def resolve_data_split(root: Path, requested: str | None) -> str | None:
     """The split ``fit`` reads: None for our shards; for a BOP folder ``requested`` or the protocol's training split
-    (``trainer.bop.default_split``), with a ``FitError`` saying what exists when neither is there."""
-    from .bop import BopFormatError, bop_splits, default_split, is_bop_folder
-    from .paper import protocol_of
+    (``trainer.data.bop.default_split``), with a ``FitError`` saying what exists when neither is there."""
+    from trainer.data.bop import BopFormatError, bop_splits, default_split, is_bop_folder
+    from trainer.eval.paper import protocol_of
 
     if not is_bop_folder(root):
         if requested is not None:
@@ -247,9 +248,8 @@ def open_datasets(root: Path, cfg: TrainerConfig,
                   data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:  # fmt: skip
     """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
     ``data_split``: for a BOP folder, the split both read (``resolve_data_split``)."""
-    from generator.shards import ShardFormatError
-
-    from .bop import open_any
+    from generator.formats.shards import ShardFormatError
+    from trainer.data.bop import open_any
 
     hint = (f"render one with `make render OUT={root}` or `python -m generator render --out {root} --shards 2`, "
             "download a BOP dataset (README: LineMOD / YCB-V), or pass --data DIR")
@@ -454,7 +454,7 @@ def fit(opts: FitOptions) -> FitResult:
               f"device {d.device}{f' x{d.world}' if d.world > 1 else ''}, amp {dtype}, steps {step} -> {max_steps}",
               file=sys.stderr)  # fmt: skip
         if data_split is not None:
-            from .paper import FINETUNE_EPOCHS
+            from trainer.eval.paper import FINETUNE_EPOCHS
 
             print(f"fit: BOP folder {data_root}, split {data_split!r}: training on objects {list(split.train_obj_ids)}"
                   f" only (held-out {list(split.test_obj_ids)}: validation on their {data_split!r} images, never "

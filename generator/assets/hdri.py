@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from generator.conventions import derive_seed, make_rng
+from generator.core.conventions import derive_seed, make_rng
 
 __all__ = [
     "HDRI_EXTENSIONS",

@@ -33,8 +33,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from generator.conventions import derive_seed, make_rng
-from generator.meshio import write_obj
+from generator.core.conventions import derive_seed, make_rng
+from generator.core.meshio import write_obj
 
 __all__ = [
     "MESH_EXTENSIONS",

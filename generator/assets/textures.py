@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from generator.conventions import make_rng
+from generator.core.conventions import make_rng
 
 __all__ = [
     "PROCEDURAL_TEXTURE_KINDS",

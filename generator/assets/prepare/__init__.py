@@ -1,6 +1,6 @@
 """Raw mesh -> canonical object: metres, centred, vertex-aligned UVs, collision shape, cached by content hash.
 
-The canonical object is what every pose in a dataset refers to (``generator.conventions``: the object frame is
+The canonical object is what every pose in a dataset refers to (``generator.core.conventions``: the object frame is
 the frame of the stored mesh after centring and scaling). Steps, for one ``MeshRecord``:
 
 1. **Load** with trimesh (scenes concatenated, as ``force="mesh"`` does) after sniffing the bytes: empty files and
@@ -17,7 +17,7 @@ the frame of the stored mesh after centring and scaling). Steps, for one ``MeshR
    area with non-degenerate UV triangles), else an xatlas unwrap. Appearance the new UVs would lose is re-baked
    into a texture on them (``bake_texture``): a partially textured or colour-only multi-material OBJ (trimesh
    packs its materials into an atlas with degenerate UVs), per-vertex colours (BOP-style PLY) or face colours.
-5. **Write** ``model.obj`` in ``generator.meshio``'s subset (metres, one ``vt`` per ``v``) + ``model.mtl`` and the
+5. **Write** ``model.obj`` in ``generator.core.meshio``'s subset (metres, one ``vt`` per ``v``) + ``model.mtl`` and the
    texture image beside it when the source has one.
 6. **Collision shape**: PyBullet's V-HACD (convex decomposition, one ``o`` per part) or the convex hull; V-HACD
    failures fall back to the hull, a flat mesh's hull to an inflated bounding box. Cached separately, keyed by

@@ -17,7 +17,7 @@ from generator.assets.prepare.params import (
     PrepareParams,
     _obj_sidecars,
 )
-from generator.mesh import max_pairwise_distance, mesh_diameter  # noqa: F401 (re-exported)
+from generator.core.mesh import max_pairwise_distance, mesh_diameter  # noqa: F401 (re-exported)
 
 
 # ---------------------------------------------------------------------------------------------------- geometry

@@ -12,7 +12,7 @@ import numpy as np
 from generator.assets.prepare.params import (
     PrepareParams,
 )
-from generator.meshio import load_obj, write_obj
+from generator.core.meshio import load_obj, write_obj
 
 
 # ---------------------------------------------------------------------------------------------------- collision

@@ -37,8 +37,8 @@ from generator.assets.prepare.params import (
     target_diameter,
 )
 from generator.assets.prepare.uv_bake import _unwrap, bake_texture
-from generator.deadlines import map_with_deadline
-from generator.meshio import write_obj
+from generator.core.meshio import write_obj
+from generator.run.deadlines import map_with_deadline
 
 
 # ---------------------------------------------------------------------------------------------------- one object
@@ -275,7 +275,7 @@ def prepare_library(
     exist raises ``FileNotFoundError`` before any work: that is a configuration error, not a bad mesh).
     Results keep the source's order.
 
-    ``workers >= 1`` prepares in that many spawned worker processes (``generator.deadlines``), each mesh with a
+    ``workers >= 1`` prepares in that many spawned worker processes (``generator.run.deadlines``), each mesh with a
     deadline of ``params.prepare_timeout_s``: a mesh past it is killed with its worker and rejected as
     ``timeout`` (cached, like other rejections), a worker that dies (a native crash) costs its mesh as
     ``worker_crashed`` (not cached: it may be the machine), and the run goes on with a fresh worker.

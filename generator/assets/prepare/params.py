@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from generator.assets.meshes import MeshRecord
-from generator.conventions import derive_seed
+from generator.core.conventions import derive_seed
 
 #: Bump whenever a change here alters the canonical output: every cache entry is then rebuilt.
 PREPROCESS_VERSION = 1

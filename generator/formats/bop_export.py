@@ -1,0 +1,641 @@
+"""Export a dataset (shard format v1, ``docs/FORMAT.md``) to the BOP format (``python -m generator export-bop``).
+
+The target is the BOP-scenewise layout of the BOP toolkit's format document, ``docs/bop_datasets_format.md`` of
+https://github.com/thodan/bop_toolkit (cited below as [BOP-fmt]), written the way ``bop_toolkit_lib/inout.py``
+writes and reads it (cited as [inout]) so that BOP tools read the export as they read ``lm`` or ``ycbv``::
+
+    OUT/
+      camera.json                      cx, cy, fx, fy, width, height, depth_scale (sensor simulation only)
+      models/models_info.json          per obj_id: diameter, min_x/y/z, size_x/y/z (mm)
+      models/obj_000001.ply            canonical mesh in MILLIMETRES: x y z nx ny nz [texture_u texture_v], faces
+      models/obj_000001.png            its texture, when it has one ("comment TextureFile obj_000001.png")
+      train_pbr/000000/                one BOP "scene" per shard (scene_id = shard index)
+        scene_camera.json              per im_id: cam_K, depth_scale, cam_R_w2c, cam_t_w2c (mm)
+        scene_gt.json                  per im_id: list of {cam_R_m2c, cam_t_m2c (mm), obj_id}
+        scene_gt_info.json             per im_id: list of {bbox_obj, bbox_visib, px_count_all, px_count_valid,
+                                                           px_count_visib, visib_fract}
+        rgb/000000.png|jpg             im_id = frame index within the shard
+        depth/000000.png               uint16, depth_mm = stored * depth_scale
+        mask/000000_000000.png         IMID_GTID: amodal silhouette of GT GTID, 0/255
+        mask_visib/000000_000000.png   visible part of it, 0/255
+      bop_export.json                  ours, not BOP: source dataset, id mapping, resume state (BOP tools ignore it)
+
+Mapping (documented here and recorded in ``bop_export.json``):
+
+* BOP ``scene_id`` = our shard index; BOP ``im_id`` = our frame index within the shard. A BOP "scene" folder is
+  therefore a chunk of several of our scenes (``scenes_per_shard`` object arrangements x ``views_per_scene``
+  views), as in BOP's own ``train_pbr`` data, whose scene folders are chunks of BlenderProc arrangements. Our own
+  ``scene_id`` / ``view_id`` of every image are kept in ``bop_export.json`` so ``trainer.data.bop`` restores them.
+* GT id (the ``GTID`` of mask names, the position in the image's ``scene_gt`` list) = rank of the instance's
+  ``inst_id`` in the frame; our inst_ids are 1..n, so ``inst_id = GTID + 1`` (what ``trainer.data.bop`` assumes).
+* ``obj_id`` is unchanged (ours start at 1, as in BOP).
+
+Units and conventions: BOP uses millimetres for translations and models ([BOP-fmt] "Units"); we use metres, so
+``cam_t_m2c``, ``cam_t_w2c`` and the PLY vertices are multiplied by 1000 here and nowhere else. Rotations are
+row-major 9-vectors ("saved row-wise"). The camera frame is OpenCV's in both. Our K already uses the OpenCV/BOP
+pixel-centre convention (pixel centres at integer coordinates, ``generator.core.conventions``), so K is written as is,
+with no half-pixel shift.
+
+Depth: ``depth_mm = stored * depth_scale`` ([BOP-fmt] "depth_scale - Multiply the depth image with this factor to
+get depth in mm"), stored as uint16 PNG ([inout] ``save_depth`` rounds to the nearest integer). The scale is the
+smallest of ``NICE_DEPTH_SCALES`` (0.1 mm — BOP's own PBR convention — 0.25, 0.5, 1, ...) with which the dataset's
+largest depth fits in uint16 without clipping; it is the same for every image and is recorded per image in
+``scene_camera.json`` and in ``camera.json``. Depth round-trips within ``depth_scale / 2`` mm.
+
+``scene_gt_info.json``: BOP computes its entries by rendering each model alone (``scripts/calc_gt_info.py``); we
+export our own annotations, which are defined the same way, with these differences, all documented:
+
+* Boxes: BOP's ``misc.calc_2d_bbox`` returns ``w = x_max - x_min`` (and ``h`` likewise), one less than the pixel
+  count; ours (``docs/FORMAT.md``) is ``x_max - x_min + 1``. We write BOP's: ``[x, y, w - 1, h - 1]``, so our empty
+  box ``[-1, -1, 0, 0]`` becomes BOP's empty box ``[-1, -1, -1, -1]``. ``trainer.data.bop`` converts back.
+* ``bbox_obj`` is our box of the projected mesh vertices (BOP: of the rendered silhouette on an enlarged canvas);
+  ``px_count_all`` counts silhouette pixels inside the image (BOP also counts the truncated part outside it).
+* ``px_count_valid``: pixels of the full mask with non-zero depth, computed here.
+* The visible mask is our exact instance mask (BOP estimates it from depth with a tolerance delta).
+
+``mask`` (amodal) is not stored in our shards: it is the canonical mesh rasterised alone with K and ``T_cam_obj``
+by ``generator.core.raster.rasterize`` — the reference our renderers are tested against and what ``px_count_all`` is
+counted on — united with ``mask_visib`` so that ``mask`` contains ``mask_visib`` as BOP requires.
+
+Crash safety: every top-level file is written to a temporary name and renamed; a scene is built in
+``SPLIT/.tmp-NNNNNN-*`` and renamed into place in one ``rename``, so a crash leaves complete scenes and dot-folders
+(removed by the next export). Re-running the same export skips scenes whose shard, depth scale and image format
+are unchanged (recorded in ``bop_export.json``), so an interrupted export resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from generator.core.conventions import invert_T, transform_points
+from generator.core.mesh import mesh_diameter, vertex_normals
+from generator.core.meshio import load_obj
+from generator.core.raster import rasterize
+from generator.errors import UserError
+from generator.formats.shards import Dataset, Shard, open_dataset, safe_relpath
+
+__all__ = [
+    "BOP_FORMAT_DOC",
+    "EXPORT_MARKER",
+    "NICE_DEPTH_SCALES",
+    "BopExportSummary",
+    "bbox_to_bop",
+    "bop_json_text",
+    "choose_depth_scale",
+    "export_bop",
+    "mesh_diameter",
+    "vertex_normals",
+    "write_ply",
+]
+
+BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
+#: Candidate depth scales in mm per uint16 step, smallest first; 0.1 is the scale of BOP's PBR training images.
+NICE_DEPTH_SCALES = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0)
+UINT16_MAX = 65535
+EXPORT_MARKER = "bop_export.json"
+EXPORT_SCHEMA = "shapenet6d-bop-export"
+EXPORT_SCHEMA_VERSION = 1
+IMAGE_FORMATS = {"png": ".png", "jpg": ".jpg"}
+JPG_QUALITY = 95  # bop_toolkit's save_im default
+DEFAULT_NEAR_M = 1e-3
+
+
+# ------------------------------------------------------------------------------------------------ small helpers
+def choose_depth_scale(max_depth_m: float) -> float:
+    """Smallest scale of ``NICE_DEPTH_SCALES`` (mm per step) at which ``max_depth_m`` fits a uint16 after rounding.
+
+    ``round(max_depth_mm / scale) <= 65535``; raises ``ValueError`` when even the largest scale clips.
+    """
+    d_mm = float(max_depth_m) * 1000.0
+    if not np.isfinite(d_mm) or d_mm < 0:
+        raise ValueError(f"choose_depth_scale: invalid maximum depth {max_depth_m!r} m")
+    for s in NICE_DEPTH_SCALES:
+        if np.rint(d_mm / s) <= UINT16_MAX:
+            return float(s)
+    raise ValueError(f"choose_depth_scale: {max_depth_m} m does not fit uint16 even at {NICE_DEPTH_SCALES[-1]} mm")
+
+
+def bbox_to_bop(b: np.ndarray) -> list[int]:
+    """Our box ``[x, y, w, h]`` (w = pixel count) -> BOP's ``[x, y, w - 1, h - 1]`` (bop_toolkit ``calc_2d_bbox``:
+    ``w = x_max - x_min``). Our empty box ``[-1, -1, 0, 0]`` maps to BOP's ``[-1, -1, -1, -1]``."""
+    x, y, w, h = (int(v) for v in np.asarray(b).reshape(4))
+    if w <= 0 or h <= 0:
+        return [-1, -1, -1, -1]
+    return [x, y, w - 1, h - 1]
+
+
+def bop_json_text(content: Any) -> str:
+    """JSON text laid out like bop_toolkit's ``inout.save_json``: a dict has one top-level entry per line with keys
+    in order (numeric keys numerically: im_ids, obj_ids), each value compact with sorted keys."""
+    if isinstance(content, dict):
+        def order(k: Any) -> tuple[int, Any]:
+            s = str(k)
+            return (0, int(s)) if s.lstrip("-").isdigit() else (1, s)
+
+        items = sorted(content.items(), key=lambda kv: order(kv[0]))
+        body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}" for k, v in items)
+        return "{\n" + body + ("\n" if items else "") + "}"
+    if isinstance(content, list):
+        body = ",\n".join(f"  {json.dumps(e, sort_keys=True)}" for e in content)
+        return "[\n" + body + ("\n" if content else "") + "]"
+    return json.dumps(content, sort_keys=True)
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def _atomic_write_bytes(path: Path, data: bytes, *, fsync: bool = True) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    tmp = _tmp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_bop_json(path: Path, content: Any, *, atomic: bool = True) -> None:
+    data = bop_json_text(content).encode()
+    if atomic:
+        _atomic_write_bytes(path, data)
+    else:
+        path.write_bytes(data)
+
+
+def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY) -> None:
+    """PNG or JPG (from the suffix) with Pillow. uint16 (H, W) -> 16-bit greyscale PNG; uint8 (H, W[, 3])."""
+    from PIL import Image
+
+    im = Image.fromarray(np.ascontiguousarray(a))
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        im.save(path, format="JPEG", quality=quality)
+    else:
+        im.save(path, format="PNG", compress_level=3)  # bop_toolkit's save_im uses compression level 3
+
+
+# -------------------------------------------------------------------------------------------------------- meshes
+def write_ply(
+    path: str | os.PathLike,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    normals: np.ndarray | None = None,
+    uv: np.ndarray | None = None,
+    texture_file: str | None = None,
+    binary: bool = False,
+    comments: tuple[str, ...] = (),
+) -> None:
+    """Write a triangle mesh as PLY in the layout of BOP models (and of bop_toolkit's ``save_ply``), atomically.
+
+    Vertex properties ``float x y z [nx ny nz] [texture_u texture_v]``, faces ``list uchar int vertex_indices``
+    (types bop_toolkit's ``load_ply`` understands in binary files). ``format ascii 1.0`` (BOP's models are ASCII)
+    or ``binary_little_endian 1.0``. ``texture_file`` adds ``comment TextureFile NAME`` (a path relative to the
+    PLY, how BOP models name their texture).
+
+    Args:
+        vertices: (N, 3) in the file's units (the exporter passes millimetres). faces: (M, 3) int, 0-based.
+        normals: optional (N, 3). uv: optional (N, 2) per-vertex texture coordinates (OBJ convention, v up).
+    """
+    V = np.asarray(vertices, dtype=np.float32)
+    F = np.asarray(faces, dtype=np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"write_ply: need vertices (N,3) and faces (M,3), got {V.shape}, {F.shape}")
+    if F.size and (F.min() < 0 or F.max() >= len(V)):
+        raise ValueError(f"write_ply: face index out of range [0, {len(V)})")
+    cols = [("x", V[:, 0]), ("y", V[:, 1]), ("z", V[:, 2])]
+    if normals is not None:
+        Nn = np.asarray(normals, dtype=np.float32).reshape(len(V), 3)
+        cols += [("nx", Nn[:, 0]), ("ny", Nn[:, 1]), ("nz", Nn[:, 2])]
+    if uv is not None:
+        T = np.asarray(uv, dtype=np.float32).reshape(len(V), 2)
+        cols += [("texture_u", T[:, 0]), ("texture_v", T[:, 1])]
+    head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
+    head += [f"comment {c}" for c in comments]
+    if texture_file:
+        head.append(f"comment TextureFile {texture_file}")
+    head.append(f"element vertex {len(V)}")
+    head += [f"property float {name}" for name, _ in cols]
+    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    header = ("\n".join(head) + "\n").encode("ascii")
+    if binary:
+        vdt = np.dtype([(name, "<f4") for name, _ in cols])
+        va = np.empty(len(V), dtype=vdt)
+        for name, c in cols:
+            va[name] = c
+        fa = np.empty(len(F), dtype=np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+        fa["n"] = 3
+        fa["i"] = F.astype(np.int32)
+        body = va.tobytes() + fa.tobytes()
+    else:
+        A = np.stack([c.astype(np.float32) for _, c in cols], axis=1)
+        # %.9g prints a float32 exactly (9 significant digits round-trip any float32).
+        vtxt = "\n".join(" ".join(f"{x:.9g}" for x in row) for row in A.tolist())
+        ftxt = "\n".join(f"3 {a} {b} {c}" for a, b, c in F.tolist())
+        body = (vtxt + ("\n" if len(V) else "") + ftxt + ("\n" if len(F) else "")).encode("ascii")
+    _atomic_write_bytes(Path(path), header + body)
+
+
+def _models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
+    """models_info.json entry ([BOP-fmt] "3D object models"): diameter, min_x/y/z, size_x/y/z in mm. Symmetries
+    (``symmetries_discrete`` / ``symmetries_continuous``) only where known; our dataset.json's ``symmetry`` is null
+    for now, and then the keys are omitted (as BOP does for objects without symmetries). ``V_mm``: (N, 3) mm."""
+    lo, hi = V_mm.min(0), V_mm.max(0)
+    info: dict[str, Any] = {"diameter": mesh_diameter(V_mm)}
+    for k, axis in enumerate("xyz"):
+        info[f"min_{axis}"] = float(lo[k])
+        info[f"size_{axis}"] = float(hi[k] - lo[k])
+    if isinstance(symmetry, dict):
+        # A symmetry table with BOP's keys, in project units (metres): discrete 4x4 transforms (16 row-major values
+        # or nested) and continuous {axis, offset}; translations/offsets become mm, as [BOP-fmt] stores them.
+        if symmetry.get("symmetries_discrete"):
+            mats = []
+            for T in symmetry["symmetries_discrete"]:
+                T = np.asarray(T, dtype=np.float64).reshape(4, 4).copy()
+                T[:3, 3] *= 1000.0
+                mats.append(T.reshape(-1).tolist())
+            info["symmetries_discrete"] = mats
+        if symmetry.get("symmetries_continuous"):
+            info["symmetries_continuous"] = [
+                {"axis": [float(a) for a in c["axis"]],
+                 "offset": [1000.0 * float(o) for o in c.get("offset", (0.0, 0.0, 0.0))]}
+                for c in symmetry["symmetries_continuous"]
+            ]  # fmt: skip
+    return info
+
+
+# -------------------------------------------------------------------------------------------------------- export
+@dataclass
+class BopExportSummary:
+    """What ``export_bop`` wrote. ``depth_scale`` in mm per uint16 step; ``max_depth_m`` the dataset's largest."""
+
+    out_dir: Path
+    split: str
+    scenes: int = 0
+    scenes_skipped: int = 0
+    images: int = 0
+    instances: int = 0
+    objects: int = 0
+    depth_scale: float = 0.0
+    max_depth_m: float = 0.0
+    image_format: str = "png"
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    def line(self) -> str:
+        s = (f"BOP {self.split}: {self.scenes} scene(s) ({self.scenes_skipped} unchanged, skipped), {self.images} "
+             f"image(s), {self.instances} GT instance(s), {self.objects} model(s); depth_scale {self.depth_scale:g} mm "
+             f"(max depth {self.max_depth_m:.3f} m), rgb {self.image_format}, {self.seconds:.1f} s")  # fmt: skip
+        return s
+
+
+def _dataset_identity(ds: Dataset) -> dict[str, Any]:
+    objs = sorted((int(o["obj_id"]), str(o.get("content_hash", ""))) for o in ds.objects.values())
+    h = hashlib.sha256(json.dumps(objs).encode()).hexdigest()
+    return {"name": ds.info.get("name"), "config_hash": ds.info.get("config_hash"), "objects_hash": h}
+
+
+def _same_dataset(marker: dict[str, Any], ident: dict[str, Any]) -> bool:
+    src = marker.get("source") if isinstance(marker.get("source"), dict) else {}
+    return (marker.get("schema") == EXPORT_SCHEMA and src.get("config_hash") == ident["config_hash"]
+            and src.get("objects_hash") == ident["objects_hash"])  # fmt: skip
+
+
+def _read_marker(out: Path) -> dict[str, Any] | None:
+    p = out / EXPORT_MARKER
+    if not p.exists():
+        return None
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{p}: unreadable export record ({e}); remove it or pass --overwrite") from e
+    if not isinstance(d, dict):
+        raise UserError(f"{p}: not an export record (expected a JSON object); remove it or pass --overwrite")
+    return d
+
+
+def _prepare_out(out: Path, ident: dict[str, Any], overwrite: bool) -> dict[str, Any] | None:
+    """Check (and with ``overwrite`` clear) the output folder. Returns the previous export record to resume from."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        return None
+    try:
+        marker = _read_marker(out)
+    except UserError:
+        if not overwrite:
+            raise
+        marker = {}  # a damaged record of ours: the folder is an export, --overwrite replaces it
+    if marker is not None and _same_dataset(marker, ident) and not overwrite:
+        return marker
+    looks_bop = marker is not None or (out / "camera.json").exists() or (out / "models" / "models_info.json").exists()
+    if not overwrite:
+        what = "a BOP export of a different dataset" if marker is not None else (
+            "a BOP dataset we did not write" if looks_bop else "other files")
+        raise UserError(f"{out}: already holds {what}; choose an empty folder or pass --overwrite to replace it")
+    if not looks_bop:
+        raise UserError(f"{out}: not empty and not a BOP dataset folder; refusing to delete it even with --overwrite")
+    for p in sorted(out.iterdir()):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    return None
+
+
+def _shard_token(s: Shard) -> str:
+    return hashlib.sha256((s.path / "manifest.json").read_bytes()).hexdigest()
+
+
+def _clip_near(s: Shard) -> dict[int, float]:
+    """scene_id -> the camera's near clip of that scene (what the renderer rasterised with), from scenes.json."""
+    try:
+        return {int(sc["scene_id"]): float(sc["camera"]["clip_near"]) for sc in s.scenes()}
+    except Exception:
+        return {}
+
+
+def export_bop(
+    src_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    split: str = "train_pbr",
+    image_format: str = "png",
+    ply_format: str = "ascii",
+    depth_scale: float | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> BopExportSummary:
+    """Export every complete shard of the dataset ``src_dir`` into the BOP dataset folder ``out_dir``.
+
+    Args:
+        src_dir: a dataset folder (``dataset.json`` + shards).
+        out_dir: the BOP dataset folder (created). A folder holding an export of another dataset, or anything
+            else, is refused unless ``overwrite``; an export of the same dataset is updated (unchanged scenes are
+            skipped, so an interrupted export resumes).
+        split: the split folder name, e.g. ``train_pbr`` (BOP's name for photorealistic training images), ``val``,
+            ``test``.
+        image_format: ``"png"`` (lossless) or ``"jpg"`` (quality 95, as BOP's PBR images) for ``rgb/``.
+        ply_format: ``"ascii"`` (as BOP's models) or ``"binary"`` (little endian) for ``models/*.ply``.
+        depth_scale: mm per uint16 step; default: the smallest of ``NICE_DEPTH_SCALES`` that does not clip the
+            dataset's largest depth (found by a first pass over the depth maps). A given scale that would clip is
+            refused.
+        progress: tqdm progress bars.
+
+    Returns:
+        a ``BopExportSummary``. Raises ``UserError`` for unusable input/output folders, ``ShardFormatError`` for a
+        corrupt dataset.
+    """
+    from tqdm import tqdm
+
+    t0 = time.time()
+    if image_format not in IMAGE_FORMATS:
+        raise UserError(f"export_bop: image_format must be one of {sorted(IMAGE_FORMATS)}, got {image_format!r}")
+    if ply_format not in ("ascii", "binary"):
+        raise UserError(f"export_bop: ply_format must be 'ascii' or 'binary', got {ply_format!r}")
+    if not split or "/" in split or "\\" in split or split.startswith(".") or split in ("models", "models_eval"):
+        raise UserError(f"export_bop: invalid split name {split!r}")
+    src = Path(src_dir)
+    out = Path(out_dir)
+    if src.resolve() == out.resolve() or src.resolve() in out.resolve().parents:
+        raise UserError(f"export_bop: the output folder {out} must not be inside the dataset folder {src}")
+    ds = open_dataset(src)
+    shards = ds.shards()
+    if not shards:
+        raise UserError(f"{src}: no complete shards to export")
+    ident = _dataset_identity(ds)
+    previous = _prepare_out(out, ident, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    split_dir = out / split
+    split_dir.mkdir(exist_ok=True)
+    for p in split_dir.glob(".tmp-*"):  # leftovers of a crashed export of this dataset
+        shutil.rmtree(p, ignore_errors=True)
+    for p in split_dir.glob(".old-*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+    summary = BopExportSummary(out_dir=out, split=split, image_format=image_format)
+    prev_split = ((previous or {}).get("splits") or {}).get(split) or {}
+    prev_scenes: dict[str, Any] = prev_split.get("scenes") or {}
+    marker: dict[str, Any] = {
+        "schema": EXPORT_SCHEMA,
+        "schema_version": EXPORT_SCHEMA_VERSION,
+        "note": "written by python -m generator export-bop; not part of the BOP format (BOP tools ignore it)",
+        "format_doc": BOP_FORMAT_DOC,
+        "source": {"path": str(src.resolve()), **ident},
+        "mapping": {"scene_id": "shard index", "im_id": "frame index within the shard",
+                    "gt_id": "rank of inst_id in the frame (inst_id = gt_id + 1)",
+                    "units": "mm (BOP); the source dataset is in metres"},  # fmt: skip
+        "objects": {str(k): {"name": o.get("name"), "category": o.get("category"), "source": o.get("source")}
+                    for k, o in sorted(ds.objects.items())},  # fmt: skip
+        "splits": dict((previous or {}).get("splits") or {}),
+    }
+    ext = IMAGE_FORMATS[image_format]
+    split_rec: dict[str, Any] = {"image_format": image_format, "depth_scale": None, "complete": False,
+                                 "scenes": dict(prev_scenes)}  # fmt: skip
+    marker["splits"][split] = split_rec
+    _write_bop_json(out / EXPORT_MARKER, marker)  # first: it claims the folder for this dataset (resume, overwrite)
+
+    # 1. Models (mm), models_info.json.
+    models_dir = out / "models"
+    models_dir.mkdir(exist_ok=True)
+    meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    models_info: dict[str, Any] = {}
+    for obj_id, o in sorted(ds.objects.items()):
+        V, F, uv = load_obj(ds.object_mesh_path(obj_id))
+        meshes[int(obj_id)] = (V, F)
+        V_mm = (V * 1000.0).astype(np.float32)
+        tex_name = None
+        if o.get("texture"):
+            tex_src = safe_relpath(ds.root, o["texture"], ds.root / "dataset.json")
+            if tex_src.exists():
+                tex_name = f"obj_{int(obj_id):06d}{tex_src.suffix.lower()}"
+                _atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
+        write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
+                  texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
+                  comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))  # fmt: skip
+        models_info[str(int(obj_id))] = _models_info_entry(V_mm.astype(np.float64), o.get("symmetry"))
+        if o.get("symmetry") is not None and not isinstance(o.get("symmetry"), dict):
+            summary.notes.append(f"obj {obj_id}: symmetry {o.get('symmetry')!r} not in BOP form, not exported")
+    _write_bop_json(models_dir / "models_info.json", models_info)
+    summary.objects = len(models_info)
+
+    # 2. Depth scale: the dataset's largest depth (first pass over depth maps; cached per shard for re-exports).
+    tokens = {s.index: _shard_token(s) for s in shards}
+    max_depth: dict[int, float] = {}
+    todo = []
+    for s in shards:
+        pe = prev_scenes.get(f"{s.index:06d}") or {}
+        if pe.get("shard_manifest_sha256") == tokens[s.index] and "max_depth_m" in pe:
+            max_depth[s.index] = float(pe["max_depth_m"])
+        else:
+            todo.append(s)
+    if todo:
+        bar = tqdm(total=sum(s.num_frames for s in todo), desc="bop: depth range", unit="img",
+                   disable=not progress, leave=False)  # fmt: skip
+        for s in todo:
+            m = 0.0
+            for f in range(s.num_frames):
+                d = s.read_images(f, ("depth",))["depth"]
+                m = max(m, float(np.max(d, initial=0.0)))
+                bar.update(1)
+            max_depth[s.index] = m
+        bar.close()
+    summary.max_depth_m = max(max_depth.values(), default=0.0)
+    if depth_scale is None:
+        scale = choose_depth_scale(summary.max_depth_m)
+    else:
+        scale = float(depth_scale)
+        if not scale > 0 or np.rint(summary.max_depth_m * 1000.0 / scale) > UINT16_MAX:
+            raise UserError(f"export_bop: depth_scale {depth_scale} mm clips the largest depth "
+                            f"{summary.max_depth_m:.3f} m (needs >= {summary.max_depth_m * 1000.0 / UINT16_MAX:.4g})")
+    summary.depth_scale = scale
+
+    # 3. Scenes.
+    split_rec["depth_scale"] = scale
+    _write_bop_json(out / EXPORT_MARKER, marker)
+    K0 = None
+    bar = tqdm(total=sum(s.num_frames for s in shards), desc=f"bop: {split}", unit="img", disable=not progress)
+    for s in shards:
+        name = f"{s.index:06d}"
+        ann = s.annotations
+        if K0 is None and ann.num_frames:
+            K0 = ann.K[0]
+        pe = prev_scenes.get(name) or {}
+        if ((split_dir / name).is_dir() and pe.get("shard_manifest_sha256") == tokens[s.index]
+                and pe.get("depth_scale") == scale and pe.get("image_format") == image_format):  # fmt: skip
+            summary.scenes_skipped += 1
+            summary.images += s.num_frames
+            summary.instances += len(ann.inst_id)
+            bar.update(s.num_frames)
+            continue
+        n_inst = _export_scene(s, split_dir, name, meshes, scale, ext, bar)
+        summary.scenes += 1
+        summary.images += s.num_frames
+        summary.instances += n_inst
+        split_rec["scenes"][name] = {
+            "shard_index": s.index, "shard_manifest_sha256": tokens[s.index], "num_images": s.num_frames,
+            "depth_scale": scale, "image_format": image_format, "max_depth_m": max_depth[s.index],
+            # Our scene_id / view_id per im_id (BOP has no place for them): trainer.data.bop restores them.
+            "scene_id": ann.scene_id.astype(int).tolist(), "view_id": ann.view_id.astype(int).tolist(),
+        }  # fmt: skip
+        _write_bop_json(out / EXPORT_MARKER, marker)  # progress record: a crash resumes after this scene
+    bar.close()
+    # Scenes of the split that no longer exist in the source (cannot happen for complete shards, but be exact).
+    for name in list(split_rec["scenes"]):
+        if int(name) not in tokens:
+            split_rec["scenes"].pop(name)
+
+    # 4. camera.json ([inout] load_cam_params: cx, cy, fx, fy, width, height, optional depth_scale). Per-image
+    # intrinsics are in scene_camera.json; this file is for sensor simulation only ([BOP-fmt]).
+    H, W = shards[0].image_size
+    K0 = np.eye(3) if K0 is None else K0
+    Ks = np.concatenate([s.annotations.K for s in shards])
+    if not np.allclose(Ks, K0[None], atol=1e-9):
+        summary.notes.append("K differs between images: camera.json holds the first image's K (per-image K is in "
+                             "scene_camera.json)")  # fmt: skip
+    if any(s.image_size != (H, W) for s in shards):
+        summary.notes.append("image sizes differ between shards: camera.json holds shard 0's")
+    camera = {"cx": float(K0[0, 2]), "cy": float(K0[1, 2]), "depth_scale": scale, "fx": float(K0[0, 0]),
+              "fy": float(K0[1, 1]), "height": int(H), "width": int(W)}  # fmt: skip
+    _write_bop_json(out / "camera.json", camera)
+    split_rec["complete"] = True
+    summary.seconds = time.time() - t0
+    split_rec["summary"] = summary.line()
+    _write_bop_json(out / EXPORT_MARKER, marker)
+    return summary
+
+
+def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[np.ndarray, np.ndarray]],
+                  scale: float, ext: str, bar: Any) -> int:  # fmt: skip
+    """Write one shard as BOP scene ``split_dir/name`` (built in a temporary folder, renamed into place)."""
+    tmp = split_dir / f".tmp-{name}-{os.getpid()}-{secrets.token_hex(3)}"
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (tmp / sub).mkdir(parents=True)
+    try:
+        ann = s.annotations
+        H, W = s.image_size
+        near = _clip_near(s)
+        scene_camera: dict[str, Any] = {}
+        scene_gt: dict[str, Any] = {}
+        scene_gt_info: dict[str, Any] = {}
+        n_inst = 0
+        for f in range(s.num_frames):
+            fa = ann.frame(f)
+            im = s.read_images(f, ("rgb", "depth", "instance"))
+            _save_image(tmp / "rgb" / f"{f:06d}{ext}", im["rgb"])
+            depth_mm = im["depth"].astype(np.float64) * 1000.0
+            stored = np.rint(depth_mm / scale)
+            stored[(depth_mm > 0) & (stored < 1)] = 1  # a surface never becomes "no depth" (0) by rounding
+            stored[~(depth_mm > 0)] = 0
+            if stored.max(initial=0) > UINT16_MAX:  # cannot happen with the scale from the depth pass
+                raise ValueError(f"shard {s.index} frame {f}: depth clips at depth_scale {scale}")
+            depth_u16 = stored.astype(np.uint16)
+            _save_image(tmp / "depth" / f"{f:06d}.png", depth_u16)
+            valid = depth_u16 > 0
+            T_cam_world = invert_T(fa.T_world_cam)
+            # Our K already uses BOP's (OpenCV's) pixel-centre convention: written as is, no half-pixel shift.
+            scene_camera[str(f)] = {
+                "cam_K": fa.K.reshape(-1).tolist(),  # row-major ("saved row-wise")
+                "cam_R_w2c": T_cam_world[:3, :3].reshape(-1).tolist(),
+                "cam_t_w2c": (T_cam_world[:3, 3] * 1000.0).tolist(),  # mm
+                "depth_scale": scale,
+            }
+            gts, infos = [], []
+            z_near = near.get(fa.scene_id, DEFAULT_NEAR_M)
+            for gt_id, inst in enumerate(sorted(fa.instances, key=lambda i: i.inst_id)):
+                V, F = meshes[inst.obj_id]
+                visib = im["instance"] == inst.inst_id
+                full = rasterize(transform_points(inst.T_cam_obj, V), F, fa.K, H, W, near=z_near).mask | visib
+                _save_image(tmp / "mask" / f"{f:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
+                _save_image(tmp / "mask_visib" / f"{f:06d}_{gt_id:06d}.png", visib.astype(np.uint8) * 255)
+                gts.append({
+                    "cam_R_m2c": inst.T_cam_obj[:3, :3].reshape(-1).tolist(),  # row-major
+                    "cam_t_m2c": (inst.T_cam_obj[:3, 3] * 1000.0).tolist(),  # mm
+                    "obj_id": int(inst.obj_id),
+                })  # fmt: skip
+                infos.append({
+                    "bbox_obj": bbox_to_bop(inst.bbox_obj),
+                    "bbox_visib": bbox_to_bop(inst.bbox_visib),
+                    "px_count_all": int(inst.px_count_all),
+                    "px_count_valid": int((full & valid).sum()),
+                    "px_count_visib": int(inst.px_count_visib),
+                    "visib_fract": float(inst.visib_fract),
+                })  # fmt: skip
+            scene_gt[str(f)] = gts
+            scene_gt_info[str(f)] = infos
+            n_inst += len(gts)
+            bar.update(1)
+        _write_bop_json(tmp / "scene_camera.json", scene_camera, atomic=False)
+        _write_bop_json(tmp / "scene_gt.json", scene_gt, atomic=False)
+        _write_bop_json(tmp / "scene_gt_info.json", scene_gt_info, atomic=False)
+        _publish_dir(tmp, split_dir / name)
+        return n_inst
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _publish_dir(tmp: Path, final: Path) -> None:
+    """Move the finished folder ``tmp`` to ``final`` (replacing an older copy), so ``final`` is never half-written."""
+    if final.exists():
+        old = final.with_name(f".old-{final.name}-{secrets.token_hex(3)}")
+        os.rename(final, old)
+        os.rename(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, final)

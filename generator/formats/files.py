@@ -1,0 +1,136 @@
+"""File helpers every writer and reader of the project uses: checksums, atomic JSON, fsync, safe relative paths,
+size- and depth-capped JSON reading."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from generator.formats.layout import (
+    MAX_JSON_BYTES,
+    MAX_JSON_DEPTH,
+    ShardFormatError,
+    _short,
+)
+
+
+# ------------------------------------------------------------------------------------------------ small helpers
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    """Write JSON to ``path`` via a temporary file in the same folder, fsync and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a folder's entries (created, renamed files) durable. Skipped where folders cannot be opened."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sha256_fsync(path: Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file just written, and fsync it (one open: the writer reads each file back anyway)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+        os.fsync(f.fileno())
+    return h.hexdigest()
+
+
+def safe_relpath(base: Path, rel: str, what: Path) -> Path:
+    """Resolve ``rel`` under ``base``; raise ``ShardFormatError`` (naming ``what``) if it is absolute or escapes."""
+    if not isinstance(rel, str) or not rel or rel.startswith(("/", "\\")) or "\\" in rel or "\x00" in rel:
+        raise ShardFormatError(f"{what}: unsafe path {rel!r} (must be relative, '/'-separated)")
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise ShardFormatError(f"{what}: unsafe path {rel!r} (no '..', '.' or empty components)")
+    if len(rel) > 1024 or any(len(p.encode("utf-8", "surrogateescape")) > 255 for p in parts):
+        raise ShardFormatError(f"{what}: unsafe path {_short(rel)} (longer than a file system allows)")
+    p = (base / rel).resolve()
+    b = base.resolve()
+    if p != b and b not in p.parents:
+        raise ShardFormatError(f"{what}: path {rel!r} escapes {base}")
+    return base / rel
+
+
+def read_json(path: Path, max_bytes: int | None = None) -> Any:
+    """Parse an untrusted JSON file: at most ``max_bytes`` (``MAX_JSON_BYTES``) and ``MAX_JSON_DEPTH`` levels."""
+    max_bytes = MAX_JSON_BYTES if max_bytes is None else max_bytes
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > max_bytes:
+                raise ShardFormatError(f"{path}: {size} B exceeds the {max_bytes} B limit on JSON files")
+            raw = f.read(max_bytes + 1)
+        if len(raw) > max_bytes:
+            raise ShardFormatError(f"{path}: exceeds the {max_bytes} B limit on JSON files")
+        d = json.loads(raw.decode("utf-8"))
+    except FileNotFoundError as e:
+        raise ShardFormatError(f"{path}: missing") from e
+    except RecursionError as e:
+        raise ShardFormatError(f"{path}: not valid JSON: nested more than {MAX_JSON_DEPTH} levels") from e
+    except (OSError, ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+        raise ShardFormatError(f"{path}: not valid JSON: {e}") from e
+    _check_depth(d, path)
+    return d
+
+
+def _check_depth(d: Any, path: Path) -> None:
+    stack = [(d, 1)]
+    while stack:
+        x, depth = stack.pop()
+        if isinstance(x, dict | list):
+            if depth > MAX_JSON_DEPTH:
+                raise ShardFormatError(f"{path}: not valid JSON: nested more than {MAX_JSON_DEPTH} levels")
+            vals = x.values() if isinstance(x, dict) else x
+            stack.extend((v, depth + 1) for v in vals if isinstance(v, dict | list))
+
+
+def canonical_json_sha256(d: Any) -> str:
+    """SHA-256 of the canonical JSON of ``d`` (sorted keys, no whitespace, ASCII): what ``self_sha256`` records."""
+    return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                                     allow_nan=False).encode()).hexdigest()  # fmt: skip
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of what produced the data (bpy/pybullet are added by the stages that use them)."""
+    import platform
+
+    import OpenEXR
+
+    from generator import __version__
+
+    return {
+        "project": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "OpenEXR": getattr(OpenEXR, "__version__", "unknown"),
+    }
+
+

@@ -1,0 +1,113 @@
+"""``python -m generator preview DIR``: a PNG contact sheet a person can look at to judge the data.
+
+One row per frame: RGB | depth (colour-mapped, near = warm) | instance mask over RGB | RGB with each instance's
+projected object axes (x red, y green, z blue, 0.5 x diameter long), its projected mesh box (``bbox_obj``, thin)
+and its visible box (``bbox_visib``, thick) and ``obj_id:visib_fract`` labels. If the axes do not sit on the
+objects, a pose or intrinsics convention is wrong.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from generator.core.conventions import project_points, transform_points
+from generator.formats.shards import Dataset
+
+__all__ = ["colorize_depth", "write_preview"]
+
+
+def colorize_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8; 0 (no surface) is black. A perceptual-ish blue->yellow->red ramp."""
+    d = np.asarray(depth, dtype=np.float64)
+    valid = d > 0
+    out = np.zeros(d.shape + (3,), np.uint8)
+    if not valid.any():
+        return out
+    lo, hi = np.percentile(d[valid], [1, 99])
+    t = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
+    t = 1.0 - t  # near = warm
+    stops = np.array([[48, 18, 59], [70, 130, 250], [30, 220, 180], [180, 240, 50], [250, 180, 40], [200, 30, 10]],
+                     dtype=np.float64)  # fmt: skip
+    x = t * (len(stops) - 1)
+    i = np.clip(np.floor(x).astype(int), 0, len(stops) - 2)
+    f = (x - i)[..., None]
+    rgb = stops[i] * (1 - f) + stops[i + 1] * f
+    out[valid] = rgb[valid].astype(np.uint8)
+    return out
+
+
+def _palette(n: int) -> np.ndarray:
+    rng = np.random.default_rng(12345)
+    p = rng.integers(60, 256, size=(max(n, 1) + 1, 3))
+    p[0] = 0
+    return p.astype(np.uint8)
+
+
+def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames: int = 8, shard: int | None = None,
+                  min_tile_width: int = 256) -> Path:  # fmt: skip
+    from PIL import Image, ImageDraw
+
+    from generator.core.meshio import load_obj
+
+    ds = Dataset(root)
+    out = Path(out) if out else Path(root) / "preview.png"
+    pairs = [(s, f) for s, f in ds.frames() if shard is None or s == shard]
+    if not pairs:
+        raise SystemExit(f"{root}: no complete shards to preview")
+    step = max(1, len(pairs) // max_frames)
+    pairs = pairs[::step][:max_frames]
+    H, W = ds.shard(pairs[0][0]).image_size
+    scale = max(1, int(np.ceil(min_tile_width / W)))
+    tw, th = W * scale, H * scale
+    sheet = Image.new("RGB", (4 * tw, len(pairs) * th), (0, 0, 0))
+    verts: dict[int, np.ndarray] = {}
+    for row, (s, f) in enumerate(pairs):
+        fr = ds.read_frame(s, f)
+        rgb = fr.images["rgb"]
+        inst = fr.images["instance"].astype(int)
+        pal = _palette(int(inst.max()))
+        overlay = rgb.copy()
+        m = inst > 0
+        overlay[m] = (0.35 * rgb[m] + 0.65 * pal[inst[m]]).astype(np.uint8)
+        tiles = [rgb, colorize_depth(fr.images["depth"]), overlay, rgb]
+        for c, t in enumerate(tiles):
+            im = Image.fromarray(t).resize((tw, th), Image.NEAREST)
+            sheet.paste(im, (c * tw, row * th))
+        draw = ImageDraw.Draw(sheet)
+        ox, oy = 3 * tw, row * th
+        K = fr.annotation.K
+
+        def to_px(uv: np.ndarray, ox: int = ox, oy: int = oy) -> list[tuple[float, float]]:
+            # Continuous image coordinates (pixel centres at integers) -> sheet pixels.
+            return [(ox + (u + 0.5) * scale, oy + (v + 0.5) * scale) for u, v in uv]
+
+        for ia in fr.annotation.instances:
+            if ia.px_count_visib == 0:
+                continue
+            o = ds.objects.get(ia.obj_id, {})
+            L = 0.5 * float(o.get("diameter_m", 0.1))
+            pts = np.array([[0, 0, 0], [L, 0, 0], [0, L, 0], [0, 0, L]], dtype=np.float64)
+            p = transform_points(ia.T_cam_obj, pts)
+            if (p[:, 2] <= 0).any():
+                continue
+            uv = to_px(project_points(K, p))
+            for k, col in zip((1, 2, 3), ((255, 40, 40), (40, 255, 40), (60, 120, 255)), strict=True):
+                draw.line([uv[0], uv[k]], fill=col, width=max(1, scale // 2))
+            if ia.obj_id not in verts and ia.obj_id in ds.objects:
+                try:
+                    verts[ia.obj_id] = load_obj(ds.object_mesh_path(ia.obj_id))[0]
+                except Exception:
+                    verts[ia.obj_id] = np.zeros((0, 3))
+            x, y, w, h = (int(v) for v in ia.bbox_obj)
+            draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
+                           outline=tuple(int(c) for c in pal[ia.inst_id % len(pal)]), width=1)  # fmt: skip
+            x, y, w, h = (int(v) for v in ia.bbox_visib)
+            draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
+                           outline=(255, 255, 255), width=2)  # fmt: skip
+            draw.text((ox + x * scale + 2, oy + y * scale + 2), f"{ia.obj_id}:{ia.visib_fract:.2f}", fill=(255, 255, 0))
+        draw.text((4, row * th + 4), f"shard {s} frame {f}", fill=(255, 255, 255))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out)
+    return out

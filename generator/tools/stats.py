@@ -1,0 +1,84 @@
+"""``python -m generator stats DIR``: dataset counts in the spirit of the FS6D paper's dataset table."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from generator.formats.shards import Dataset
+
+__all__ = ["dataset_stats", "format_stats"]
+
+
+def dataset_stats(root: str | Path) -> dict[str, Any]:
+    ds = Dataset(root)
+    shards = ds.shards()
+    t = ds.instance_table()
+    n_frames = sum(s.num_frames for s in shards)
+    scenes = set()
+    for s in shards:
+        scenes.update((s.index, int(x)) for x in np.unique(s.annotations.scene_id))
+    per_frame = np.zeros(n_frames, dtype=int)
+    visible_per_frame = np.zeros(n_frames, dtype=int)
+    off = 0
+    for s in shards:
+        a = s.annotations
+        np.add.at(per_frame, off + a.inst_frame, 1)
+        np.add.at(visible_per_frame, off + a.inst_frame[a.px_count_visib > 0], 1)
+        off += s.num_frames
+    vf = np.asarray(t["visib_fract"], dtype=float)
+    hist, edges = np.histogram(vf, bins=10, range=(0.0, 1.0))
+    cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
+                   if int(o) in ds.objects)  # fmt: skip
+    size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+    render_s = [s.manifest.get("timings", {}).get("render_s") for s in shards]
+    render_s = [x for x in render_s if x is not None]
+    return {
+        "shards_complete": len(shards),
+        "shards_incomplete": len(ds.incomplete()),
+        "scenes": len(scenes),
+        "frames": n_frames,
+        "image_size": list(shards[0].image_size) if shards else None,
+        "objects_in_table": len(ds.objects),
+        "objects_seen": int(len(np.unique(t["obj_id"]))) if len(t["obj_id"]) else 0,
+        "instances": int(len(vf)),
+        "instances_per_frame": {
+            "mean": float(per_frame.mean()) if n_frames else 0.0,
+            "min": int(per_frame.min()) if n_frames else 0,
+            "max": int(per_frame.max()) if n_frames else 0,
+            "visible_mean": float(visible_per_frame.mean()) if n_frames else 0.0,
+        },
+        "visib_fract_hist": {"edges": edges.tolist(), "counts": hist.tolist()},
+        "categories": dict(cats.most_common()),
+        "bytes_on_disk": int(size),
+        "render_s_per_frame": float(sum(render_s) / n_frames) if n_frames and render_s else None,
+    }
+
+
+def format_stats(st: dict[str, Any]) -> str:
+    lines = [
+        f"shards      {st['shards_complete']} complete, {st['shards_incomplete']} incomplete",
+        f"scenes      {st['scenes']}",
+        f"frames      {st['frames']}  ({st['image_size'][1]}x{st['image_size'][0]})" if st["image_size"]
+        else f"frames      {st['frames']}",
+        f"objects     {st['objects_seen']} seen of {st['objects_in_table']} in the table",
+        f"instances   {st['instances']}  per frame: mean {st['instances_per_frame']['mean']:.2f}, "
+        f"min {st['instances_per_frame']['min']}, max {st['instances_per_frame']['max']}, "
+        f"visible mean {st['instances_per_frame']['visible_mean']:.2f}",
+        f"disk        {st['bytes_on_disk'] / 2**20:.1f} MiB"
+        + (f" ({st['bytes_on_disk'] / max(st['frames'], 1) / 2**10:.0f} KiB/frame)" if st["frames"] else ""),
+    ]
+    if st["render_s_per_frame"] is not None:
+        lines.append(f"render      {st['render_s_per_frame']:.2f} s/frame")
+    lines.append("visible fraction of instances:")
+    counts = st["visib_fract_hist"]["counts"]
+    edges = st["visib_fract_hist"]["edges"]
+    top = max(counts) if counts and max(counts) > 0 else 1
+    for c, a, b in zip(counts, edges[:-1], edges[1:], strict=True):
+        lines.append(f"  [{a:.1f}, {b:.1f}{']' if b == 1.0 else ')'} {c:7d} {'#' * round(40 * c / top)}")
+    if st["categories"]:
+        lines.append("instances by category: " + ", ".join(f"{k} {v}" for k, v in list(st["categories"].items())[:15]))
+    return "\n".join(lines)

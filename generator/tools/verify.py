@@ -1,0 +1,247 @@
+"""``python -m generator verify DIR``: check every complete shard against its manifest and its own content.
+
+Checks, for the dataset: ``dataset.json`` key by key and (version 2) against its own ``self_sha256``; every file
+under ``models/`` against the size and SHA-256 that ``dataset.json`` lists, and no unlisted ones. Per shard: the
+folder lies inside the dataset (no symlink out); the manifest's schema, types and safe paths; its ``config_hash``
+equals ``dataset.json``'s; every listed file exists with the listed size and SHA-256
+(decoders only ever see files whose checksum matched); no unlisted files; the annotations decode with the right
+dtypes/shapes; every frame EXR decodes with the manifest's image size; value ranges (finite non-negative depth,
+UV in [0, 1], instance ids that the frame's annotations know); pose validity (orthonormal R with det +1, finite t,
+objects in front of the camera); pixel counts consistent with the masks; ``obj_id`` values known to ``dataset.json``;
+``scenes.json``'s structure. Incomplete shards are reported. Malformed input is a reported problem, never a crash.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from generator.core.conventions import derive_seed, is_rotation
+from generator.formats.shards import (
+    ANNOTATIONS_FILE,
+    DATASET_FILE,
+    MANIFEST_FILE,
+    SCENES_FILE,
+    Dataset,
+    ShardFormatError,
+    canonical_json_sha256,
+    check_config_hash,
+    check_inside,
+    check_scenes,
+    frame_file,
+    load_annotations,
+    read_frame_exr,
+    read_json,
+    read_manifest,
+    safe_relpath,
+    sha256_file,
+)
+
+__all__ = ["VerifyReport", "verify_dataset"]
+
+
+@dataclass
+class VerifyReport:
+    shards_ok: list[int] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    incomplete: list[str] = field(default_factory=list)
+    frames_checked: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _verify_dataset_files(ds: Dataset, report: VerifyReport) -> None:
+    """``dataset.json`` against its ``self_sha256``; ``models/`` against the files it lists (version 2)."""
+    info, root = ds.info, ds.root
+    dpath = root / DATASET_FILE
+    if info["schema_version"] < 2:
+        return  # version 1 recorded no dataset-level checksums: only the meshes' presence is checked
+    body = {k: v for k, v in info.items() if k != "self_sha256"}
+    try:
+        ok = canonical_json_sha256(body) == info["self_sha256"]
+    except ValueError:  # NaN or infinity: never written by the generator
+        ok = False
+    if not ok:
+        report.problems.append(f"{dpath}: checksum mismatch (self_sha256): edited or corrupted since it was written")
+    listed = set()
+    for e in info["files"]:
+        listed.add(e["path"])
+        p = safe_relpath(root, e["path"], dpath)
+        try:
+            if not p.is_file():
+                report.problems.append(f"{p}: missing (listed in {dpath})")
+            elif p.stat().st_size != e["size"]:
+                report.problems.append(f"{p}: size {p.stat().st_size} B differs from the {e['size']} B listed in "
+                                       f"{dpath}")  # fmt: skip
+            elif sha256_file(p) != e["sha256"]:
+                report.problems.append(f"{p}: checksum mismatch (listed in {dpath}): changed or corrupted")
+        except OSError as err:
+            report.problems.append(f"{p}: cannot read: {err.strerror or err}")
+    models = root / "models"
+    for p in sorted(models.rglob("*")) if models.is_dir() else []:
+        if p.is_file() and p.relative_to(root).as_posix() not in listed:
+            report.problems.append(f"{p}: not listed in {dpath}")
+    for oid, o in ds.objects.items():
+        for k in ("mesh", "collision", "texture"):
+            if o.get(k) and o[k] not in listed:
+                report.problems.append(f"{dpath}: object {oid}'s {k} {o[k]!r} is not among the listed files")
+
+
+def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> bool:
+    try:
+        check_inside(ds.root, path)
+        m = read_manifest(path)
+        check_config_hash(m, path, ds.info["config_hash"], ds.root / DATASET_FILE)
+    except ShardFormatError as e:
+        report.problems.append(str(e))
+        return False
+    mpath = path / MANIFEST_FILE
+    bad: list[str] = []
+    checksum_ok: set[str] = set()
+    listed = set()
+    for e in m["files"]:
+        rel = e["path"]
+        listed.add(rel)
+        p = safe_relpath(path, rel, mpath)
+        try:
+            if not p.is_file():
+                bad.append(f"{p}: missing (listed in {mpath})")
+                continue
+            size = p.stat().st_size
+            if size != e["size"]:
+                bad.append(f"{p}: size {size} B differs from the manifest's {e['size']} B (truncated or overwritten)")
+                continue
+            if sha256_file(p) != e["sha256"]:
+                bad.append(f"{p}: checksum mismatch (corrupted)")
+                continue
+        except OSError as err:
+            bad.append(f"{p}: cannot read: {err.strerror or err}")
+            continue
+        checksum_ok.add(rel)
+    cfg_seed = ds.info["config"].get("seed")
+    if type(cfg_seed) is int and m["seed"] != derive_seed(cfg_seed, m["shard_index"]):
+        bad.append(f"{mpath}: seed {m['seed']} is not derive_seed(config.seed, {m['shard_index']})")
+    for p in sorted(path.rglob("*")):
+        if p.is_file():
+            rel = p.relative_to(path).as_posix()
+            if rel != MANIFEST_FILE and rel not in listed:
+                bad.append(f"{p}: not listed in {mpath}")
+    for required in (ANNOTATIONS_FILE, SCENES_FILE):
+        if required not in listed:
+            bad.append(f"{mpath}: does not list {required}")
+    n = int(m["num_frames"])
+    for f in range(n):
+        if frame_file(f) not in listed:
+            bad.append(f"{mpath}: does not list {frame_file(f)}")
+    if SCENES_FILE in checksum_ok:
+        try:
+            check_scenes(read_json(path / SCENES_FILE), path / SCENES_FILE)
+        except ShardFormatError as e:
+            bad.append(str(e))
+    ann = None
+    if ANNOTATIONS_FILE in checksum_ok:
+        try:
+            ann = load_annotations(path / ANNOTATIONS_FILE)
+        except ShardFormatError as e:
+            bad.append(str(e))
+    if ann is not None:
+        if ann.num_frames != n:
+            bad.append(f"{path / ANNOTATIONS_FILE}: {ann.num_frames} frames, manifest says {n}")
+        counts = {"num_scenes": len(np.unique(ann.scene_id)), "num_instances": len(ann.inst_id)}
+        for k, v in counts.items():
+            if k in m and m[k] != v:
+                bad.append(f"{mpath}: {k} is {m[k]}, the annotations hold {v}")
+        unknown = sorted(set(np.unique(ann.obj_id).tolist()) - set(ds.objects))
+        if unknown:
+            bad.append(f"{path / ANNOTATIONS_FILE}: obj_id {unknown[:10]} not in {ds.root / DATASET_FILE}")
+        for f in range(ann.num_frames):
+            K = ann.K[f]
+            finite = np.all(np.isfinite(K))
+            if not (finite and K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1 and K[2, 0] == K[2, 1] == 0):
+                bad.append(f"{path / ANNOTATIONS_FILE}: frame {f}: invalid K {K.tolist()}")
+            if not is_rotation(ann.T_world_cam[f][:3, :3]):
+                bad.append(f"{path / ANNOTATIONS_FILE}: frame {f}: camera rotation is not a proper rotation")
+        for r in range(len(ann.inst_id)):
+            T = ann.T_cam_obj[r]
+            where = f"{path / ANNOTATIONS_FILE}: instance row {r} (frame {ann.inst_frame[r]}, obj {ann.obj_id[r]})"
+            if not is_rotation(T[:3, :3]) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+                bad.append(f"{where}: T_cam_obj is not a rigid transform (R orthonormal, det +1)")
+            if not 0.0 <= ann.visib_fract[r] <= 1.0:
+                bad.append(f"{where}: visib_fract {ann.visib_fract[r]} outside [0, 1]")
+            if ann.px_count_visib[r] < 0 or ann.px_count_all[r] < 0:
+                bad.append(f"{where}: negative pixel count")
+    if deep:
+        H, W = (int(v) for v in m["image_size"])
+        for f in range(n):
+            rel = frame_file(f)
+            if rel not in checksum_ok:
+                continue
+            p = path / rel
+            try:
+                im = read_frame_exr(p, image_size=(H, W))
+            except ShardFormatError as e:
+                bad.append(str(e))
+                continue
+            report.frames_checked += 1
+            for k, a in im.items():
+                if a.shape[:2] != (H, W):
+                    bad.append(f"{p}: {k} is {a.shape[:2]}, manifest image_size is {(H, W)}")
+            d = im["depth"]
+            if not np.all(np.isfinite(d)) or d.min() < 0:
+                bad.append(f"{p}: depth has negative or non-finite values")
+            uv = im["uv"]
+            if not np.all(np.isfinite(uv)) or uv.min() < -1e-4 or uv.max() > 1 + 1e-4:
+                bad.append(f"{p}: uv outside [0, 1]")
+            if ann is not None and f < ann.num_frames:
+                rows = np.nonzero(ann.inst_frame == f)[0]
+                known = set(ann.inst_id[rows].tolist()) | {0}
+                ids, counts = np.unique(im["instance"], return_counts=True)
+                unknown = sorted(set(ids.tolist()) - known)
+                if unknown:
+                    bad.append(f"{p}: instance ids {unknown} are not annotated for frame {f}")
+                cnt = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+                for r in rows:
+                    if cnt.get(int(ann.inst_id[r]), 0) != int(ann.px_count_visib[r]):
+                        bad.append(f"{p}: instance {ann.inst_id[r]} covers {cnt.get(int(ann.inst_id[r]), 0)} px, "
+                                   f"annotation says px_count_visib={ann.px_count_visib[r]}")
+                    if (d[im["instance"] == ann.inst_id[r]] <= 0).any():
+                        bad.append(f"{p}: instance {ann.inst_id[r]} has pixels without depth")
+    report.problems.extend(bad)
+    if not bad:
+        report.shards_ok.append(int(m["shard_index"]))
+    return not bad
+
+
+def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False) -> VerifyReport:
+    """Verify every complete shard of the dataset at ``root``; never raises for bad data, reports it."""
+    from tqdm import tqdm
+
+    report = VerifyReport()
+    try:
+        ds = Dataset(root)
+    except ShardFormatError as e:
+        report.problems.append(str(e))
+        return report
+    for oid in ds.objects:
+        try:
+            p = ds.object_mesh_path(oid)
+            if not p.is_file():
+                report.problems.append(f"{p}: canonical mesh of object {oid} is missing")
+        except ShardFormatError as e:
+            report.problems.append(str(e))
+    try:
+        _verify_dataset_files(ds, report)
+    except ShardFormatError as e:
+        report.problems.append(str(e))
+    sdir = Path(root) / "shards"
+    dirs = sorted(p for p in sdir.glob("shard-*") if p.is_dir()) if sdir.is_dir() else []
+    report.incomplete = [str(p) for p in ds.incomplete()]
+    for p in tqdm(dirs, desc="verify", unit="shard", disable=not progress):
+        if not (p / MANIFEST_FILE).exists():
+            continue
+        _verify_shard(p, deep, report, ds)
+    return report

@@ -1,0 +1,818 @@
+"""Read BOP dataset folders through the interface of ``generator.formats.shards.Dataset``, so trainer code runs on them.
+
+Reads the BOP-scenewise layout of the BOP toolkit's format document (``docs/bop_datasets_format.md`` of
+https://github.com/thodan/bop_toolkit, cited as [BOP-fmt]): our own export (``python -m generator export-bop``) and
+the datasets as downloaded from the BOP site — ``lm`` (LineMOD), ``lmo`` (LineMOD-Occluded), ``ycbv`` (YCB-Video)
+with splits such as ``test``, ``train_real``, ``train_pbr``, ``train_synt`` and models in ``models/`` or
+``models_eval/``::
+
+    from trainer.data.bop import open_any
+
+    ds = open_any("data/bop/lm", split="test")     # a BopDataset; open_any("data/shapenet6d") -> our Dataset
+    for shard, frame in ds.frames():               # shard = BOP scene_id, frame = rank of the im_id in the scene
+        ann = ds.frame_annotation(shard, frame)    # metres, T_cam_obj 4x4, like our shards
+    fr = ds.read_frame(shard, frame)               # rgb uint8, depth float32 metres, instance uint16
+
+Conversions (BOP -> ours, done here and nowhere else):
+
+* Units: BOP's millimetres ([BOP-fmt] "Units": models and translations in mm) -> metres. ``cam_t_m2c / 1000``,
+  ``cam_t_w2c / 1000``, ``diameter / 1000``, model vertices / 1000 (``load_object_mesh``).
+* Poses: ``T_cam_obj = [[cam_R_m2c (row-major 3x3), cam_t_m2c / 1000], [0, 0, 0, 1]]``; ``T_world_cam`` is the
+  inverse of ``[cam_R_w2c, cam_t_w2c / 1000]`` when ``scene_camera.json`` has them, else the identity.
+* K: ``cam_K`` row-major, unchanged: BOP and we both put pixel centres at integer coordinates (OpenCV).
+* Depth: ``depth_m = stored * depth_scale / 1000`` (float32; [BOP-fmt]: "Multiply the depth image with this factor
+  to get depth in mm"); 0 = no measurement.
+* Instance mask: composed from ``mask_visib/IMID_GTID.png``; ``inst_id = GTID + 1`` (GTID = index in the image's
+  ``scene_gt`` list), as ``inst_id`` in the annotations. Where visible masks of a real dataset overlap, the pixel
+  goes to the lower GT index.
+* Boxes: BOP's ``[x, y, w, h]`` has ``w = x_max - x_min`` (bop_toolkit ``misc.calc_2d_bbox``); ours counts pixels
+  (``w = x_max - x_min + 1``): ``w + 1``, ``h + 1``, and BOP's empty box ``[-1, -1, -1, -1]`` -> ``[-1, -1, 0, 0]``.
+* Frames: a BOP scene folder is one pseudo-shard (``.index`` = scene_id); frame ``f`` is the ``f``-th im_id in
+  sorted order (``.im_ids[f]``; ``.frame_of(im_id)`` goes back). Our ``scene_id`` / ``view_id`` are the BOP
+  scene_id / the frame index, except for our own exports, whose ``bop_export.json`` restores the original ones.
+
+What BOP data does not have: no ``uv`` or ``normal`` images (those keys are simply absent from ``read_images``),
+so the trainer's online texture blending, which needs UV, is skipped for BOP data; no manifests or checksums
+(``verify=`` is accepted and ignored); ``scene_gt_info.json`` missing -> zero pixel counts and empty boxes
+(run bop_toolkit's ``scripts/calc_gt_info.py``); ``scene_gt.json`` missing -> frames without instances.
+
+This module needs numpy, Pillow and ``generator.formats.shards`` only (no torch).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from generator.formats.shards import (
+    INSTANCE_KEYS,
+    Dataset,
+    DatasetAccess,
+    Frame,
+    FrameAnnotation,
+    ShardAnnotations,
+    ShardFormatError,
+    open_dataset,
+)
+
+__all__ = [
+    "BopDataset",
+    "BopFormatError",
+    "BopScene",
+    "PlyMesh",
+    "bbox_from_bop",
+    "load_ply",
+    "TARGETS_BOP19",
+    "bop_splits",
+    "default_split",
+    "image_ids",
+    "is_bop_folder",
+    "open_any",
+    "read_bop19_targets",
+    "read_ply",
+]
+
+BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
+EXPORT_MARKER = "bop_export.json"  # written by generator.formats.bop_export (ours, not BOP's)
+IMAGE_KEYS = ("rgb", "depth", "instance")  # what BOP frames provide; "uv" / "normal" are absent
+_SCENE_DIR = re.compile(r"^\d+$")
+
+#: Object names of the BOP versions of LineMOD (LM, LM-O share ids) and YCB-Video, by BOP obj_id.
+_LM_NAMES = ("ape", "benchvise", "bowl", "camera", "can", "cat", "cup", "driller", "duck", "eggbox", "glue",
+             "holepuncher", "iron", "lamp", "phone")  # fmt: skip
+_YCBV_NAMES = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
+               "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
+               "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl", "025_mug",
+               "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker", "051_large_clamp",
+               "052_extra_large_clamp", "061_foam_brick")  # fmt: skip
+KNOWN_OBJECT_NAMES: dict[str, dict[int, str]] = {
+    "lm": dict(enumerate(_LM_NAMES, start=1)),
+    "lmo": dict(enumerate(_LM_NAMES, start=1)),
+    "ycbv": dict(enumerate(_YCBV_NAMES, start=1)),
+}
+
+
+class BopFormatError(ShardFormatError):
+    """A BOP folder or file is missing or malformed. The message names the file (a ``ShardFormatError``, so the
+    CLIs report it like a bad shard)."""
+
+
+def bbox_from_bop(b: Any) -> np.ndarray:
+    """BOP box ``[x, y, w, h]`` (``w = x_max - x_min``) -> ours (pixel counts): ``[x, y, w + 1, h + 1]`` int32;
+    an empty BOP box (``w < 0`` or ``h < 0``, written ``[-1, -1, -1, -1]``) -> ``[-1, -1, 0, 0]``."""
+    x, y, w, h = (int(round(float(v))) for v in np.asarray(b, dtype=np.float64).reshape(4))
+    if w < 0 or h < 0:
+        return np.array([-1, -1, 0, 0], dtype=np.int32)
+    return np.array([x, y, w + 1, h + 1], dtype=np.int32)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError as e:
+        raise BopFormatError(f"{path}: missing") from e
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise BopFormatError(f"{path}: not valid JSON: {e}") from e
+
+
+# ----------------------------------------------------------------------------------------------------------- PLY
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+    "double": "f8", "float64": "f8",
+}  # fmt: skip
+_UV_NAMES = (("texture_u", "texture_v"), ("u", "v"), ("s", "t"), ("texture_s", "texture_t"))
+
+
+@dataclass
+class PlyMesh:
+    """A triangle mesh read from PLY, in the file's units (mm for BOP models).
+
+    vertices: (N, 3) float64. faces: (M, 3) int64, 0-based (polygons fan-triangulated). normals: (N, 3) float64
+    or None. uv: (N, 2) float64 per-vertex texture coordinates or None (per-face ``texcoord`` is converted to
+    per-vertex by un-welding the vertices). texture_file: the ``comment TextureFile`` name, relative to the PLY.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture_file: str | None = None
+    comments: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _PlyElement:
+    name: str
+    count: int
+    props: list[tuple[str, str, str | None]]  # (name, value dtype, list-count dtype or None)
+
+
+def _parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], list[str], int]:
+    if not data.startswith(b"ply"):
+        raise BopFormatError(f"{path}: not a PLY file")
+    m = re.search(rb"end_header[ \t]*\r?\n", data)
+    if m is None:
+        raise BopFormatError(f"{path}: PLY header has no end_header")
+    lines = data[: m.start()].decode("ascii", errors="replace").splitlines()
+    fmt = ""
+    elements: list[_PlyElement] = []
+    comments: list[str] = []
+    for line in lines[1:]:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format" and len(tok) >= 2:
+            fmt = tok[1]
+        elif tok[0] in ("comment", "obj_info"):
+            comments.append(line.split(None, 1)[1] if len(tok) > 1 else "")
+        elif tok[0] == "element" and len(tok) == 3:
+            elements.append(_PlyElement(tok[1], int(tok[2]), []))
+        elif tok[0] == "property" and elements:
+            try:
+                if tok[1] == "list" and len(tok) == 5:
+                    elements[-1].props.append((tok[4], _PLY_TYPES[tok[3]], _PLY_TYPES[tok[2]]))
+                elif len(tok) == 3:
+                    elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
+                else:
+                    raise KeyError(line)
+            except KeyError as e:
+                raise BopFormatError(f"{path}: unsupported PLY property line {line!r}") from e
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise BopFormatError(f"{path}: unsupported PLY format {fmt!r}")
+    return fmt, elements, comments, m.end()
+
+
+def _read_element_ascii(el: _PlyElement, tok: list[bytes], pos: int, path: Path) -> tuple[dict[str, Any], int]:
+    """Columns of one element from the ASCII token stream starting at ``pos``. List columns are (count, k) arrays
+    when every row has the same length k, else lists of arrays."""
+    n, props = el.count, el.props
+    if all(p[2] is None for p in props):
+        w = len(props)
+        if pos + n * w > len(tok):
+            raise BopFormatError(f"{path}: PLY data ends inside element {el.name!r}")
+        a = np.array(tok[pos:pos + n * w], dtype=np.float64).reshape(n, w)
+        return {p[0]: a[:, i] for i, p in enumerate(props)}, pos + n * w
+    # Fast path: every list has the length of the first row's (triangles); verified, else row by row.
+    if n and all(p[2] is not None for p in props):
+        lens, q = [], pos
+        for _ in props:
+            lens.append(int(tok[q]))
+            q += 1 + lens[-1]
+        w = q - pos
+        if pos + n * w <= len(tok):
+            a = np.array(tok[pos:pos + n * w], dtype=np.float64).reshape(n, w)
+            cols, c, ok = {}, 0, True
+            for (name, _, _), k in zip(props, lens, strict=True):
+                ok &= bool(np.all(a[:, c] == k))
+                cols[name] = a[:, c + 1:c + 1 + k]
+                c += 1 + k
+            if ok:
+                return cols, pos + n * w
+    out: dict[str, list[Any]] = {p[0]: [] for p in props}
+    for _ in range(n):
+        for name, _, cnt in props:
+            if cnt is None:
+                out[name].append(float(tok[pos]))
+                pos += 1
+            else:
+                k = int(tok[pos])
+                out[name].append(np.array(tok[pos + 1:pos + 1 + k], dtype=np.float64))
+                pos += 1 + k
+    return {k: (np.array(v) if v and np.ndim(v[0]) == 0 else v) for k, v in out.items()}, pos
+
+
+def _read_element_binary(el: _PlyElement, data: bytes, pos: int, endian: str,
+                         path: Path) -> tuple[dict[str, Any], int]:  # fmt: skip
+    n, props = el.count, el.props
+    try:
+        if all(p[2] is None for p in props):
+            dt = np.dtype([(p[0], endian + p[1]) for p in props])
+            a = np.frombuffer(data, dtype=dt, count=n, offset=pos)
+            return {p[0]: a[p[0]].astype(np.float64) for p in props}, pos + n * dt.itemsize
+        if n == 0:
+            return {p[0]: np.zeros((0, 0)) for p in props}, pos
+        # Fast path: fixed list lengths taken from the first row, verified on every row.
+        fields, q = [], pos
+        for name, vt, cnt in props:
+            if cnt is None:
+                fields.append((name, endian + vt))
+                q += np.dtype(vt).itemsize
+            else:
+                k = int(np.frombuffer(data, dtype=endian + cnt, count=1, offset=q)[0])
+                fields += [(f"{name}#n", endian + cnt), (name, endian + vt, (k,))]
+                q += np.dtype(cnt).itemsize + k * np.dtype(vt).itemsize
+        dt = np.dtype(fields)
+        if pos + n * dt.itemsize <= len(data):
+            a = np.frombuffer(data, dtype=dt, count=n, offset=pos)
+            ok = all(np.all(a[f"{p[0]}#n"] == a.dtype[p[0]].shape[0]) for p in props if p[2] is not None)
+            if ok:
+                return {p[0]: a[p[0]].astype(np.float64) for p in props}, pos + n * dt.itemsize
+        out: dict[str, list[Any]] = {p[0]: [] for p in props}
+        for _ in range(n):  # general case, row by row
+            for name, vt, cnt in props:
+                if cnt is None:
+                    out[name].append(float(np.frombuffer(data, dtype=endian + vt, count=1, offset=pos)[0]))
+                    pos += np.dtype(vt).itemsize
+                else:
+                    k = int(np.frombuffer(data, dtype=endian + cnt, count=1, offset=pos)[0])
+                    pos += np.dtype(cnt).itemsize
+                    out[name].append(np.frombuffer(data, dtype=endian + vt, count=k, offset=pos).astype(np.float64))
+                    pos += k * np.dtype(vt).itemsize
+        return {k: (np.array(v) if v and np.ndim(v[0]) == 0 else v) for k, v in out.items()}, pos
+    except ValueError as e:  # frombuffer past the end
+        raise BopFormatError(f"{path}: PLY data ends inside element {el.name!r}") from e
+
+
+def _triangulate(polys: Any, path: Path) -> np.ndarray:
+    if isinstance(polys, np.ndarray) and polys.ndim == 2:
+        if polys.shape[1] == 3:
+            return polys.astype(np.int64)
+        if polys.shape[1] < 3:
+            raise BopFormatError(f"{path}: faces with fewer than 3 vertices")
+        k = polys.shape[1]  # fan triangulation of convex polygons
+        return np.concatenate([polys[:, [0, i, i + 1]] for i in range(1, k - 1)]).astype(np.int64)
+    tris = [[p[0], p[i], p[i + 1]] for p in polys for i in range(1, len(p) - 1)]
+    return np.array(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def read_ply(path: str | os.PathLike) -> PlyMesh:
+    """Read a PLY mesh: ASCII or binary (little or big endian); vertex ``x y z`` (+ ``nx ny nz``, + ``texture_u
+    texture_v`` / ``u v`` / ``s t``), faces ``vertex_indices`` (or ``vertex_index``), optional per-face
+    ``texcoord``; other elements and properties are skipped. Units are the file's (mm for BOP models)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as e:
+        raise BopFormatError(f"{path}: missing") from e
+    fmt, elements, comments, pos = _parse_ply_header(data, path)
+    cols: dict[str, dict[str, Any]] = {}
+    if fmt == "ascii":
+        tok = data[pos:].split()
+        p = 0
+        for el in elements:
+            cols[el.name], p = _read_element_ascii(el, tok, p, path)
+    else:
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        for el in elements:
+            cols[el.name], pos = _read_element_binary(el, data, pos, endian, path)
+    v = cols.get("vertex")
+    if v is None or not all(k in v for k in ("x", "y", "z")):
+        raise BopFormatError(f"{path}: PLY has no vertex x, y, z")
+    V = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64).reshape(-1, 3)
+    normals = np.stack([v["nx"], v["ny"], v["nz"]], axis=1).astype(np.float64) if all(
+        k in v for k in ("nx", "ny", "nz")) else None  # fmt: skip
+    uv = next((np.stack([v[a], v[b]], axis=1).astype(np.float64) for a, b in _UV_NAMES if a in v and b in v), None)
+    fc = cols.get("face", {})
+    key = "vertex_indices" if "vertex_indices" in fc else ("vertex_index" if "vertex_index" in fc else None)
+    F = _triangulate(fc[key], path) if key else np.zeros((0, 3), dtype=np.int64)
+    if F.size and (F.min() < 0 or F.max() >= len(V)):
+        raise BopFormatError(f"{path}: face index out of range [0, {len(V)})")
+    tc = fc.get("texcoord")
+    if uv is None and isinstance(tc, np.ndarray) and tc.ndim == 2 and tc.shape[1] == 6 and len(tc) == len(F):
+        # Per-face (wedge) UVs: un-weld so every corner gets its own vertex and the UVs become per-vertex.
+        V, normals = V[F].reshape(-1, 3), (normals[F].reshape(-1, 3) if normals is not None else None)
+        uv = tc.reshape(-1, 2)
+        F = np.arange(len(V), dtype=np.int64).reshape(-1, 3)
+    tex = next((c.split(None, 1)[1].strip() for c in comments if c.startswith("TextureFile") and " " in c), None)
+    return PlyMesh(vertices=V, faces=F, normals=normals, uv=uv, texture_file=tex, comments=comments)
+
+
+def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(vertices (N, 3) float64 in the file's units, faces (M, 3) int64, uv (N, 2) | None)``, like
+    ``generator.core.meshio.load_obj``."""
+    m = read_ply(path)
+    return m.vertices, m.faces, m.uv
+
+
+# --------------------------------------------------------------------------------------------------------- scenes
+def _image_file(folder: Path, stem: str, exts: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".tif")) -> Path | None:
+    for e in exts:
+        p = folder / f"{stem}{e}"
+        if p.exists():
+            return p
+    return None
+
+
+def _load_array(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im)
+    except Exception as e:
+        raise BopFormatError(f"{path}: cannot decode image: {type(e).__name__}: {e}") from e
+
+
+class BopScene:
+    """One BOP scene folder (``SPLIT/NNNNNN``) as a pseudo-shard with the interface of ``generator.formats.shards.Shard``.
+
+    ``index`` is the BOP scene_id; frame ``f`` is ``im_ids[f]`` (im_ids in sorted order). Annotations are read
+    from the scene's JSON files on first use; images are read per frame.
+    """
+
+    def __init__(self, dataset: BopDataset, path: Path, scene_id: int) -> None:
+        self.dataset = dataset
+        self.path = path
+        self.index = int(scene_id)
+        self._ann: ShardAnnotations | None = None
+
+    def __repr__(self) -> str:
+        return f"BopScene({self.path})"
+
+    # -- JSON files
+    @cached_property
+    def scene_camera(self) -> dict[int, dict[str, Any]]:
+        d = _read_json(self.path / "scene_camera.json")
+        if not isinstance(d, dict):
+            raise BopFormatError(f"{self.path / 'scene_camera.json'}: expected a JSON object keyed by im_id")
+        return {int(k): v for k, v in d.items()}
+
+    @cached_property
+    def im_ids(self) -> np.ndarray:
+        """(F,) int64: the BOP im_id of each frame index (sorted)."""
+        return np.array(sorted(self.scene_camera), dtype=np.int64)
+
+    def im_id(self, f: int) -> int:
+        return int(self.im_ids[f])
+
+    def frame_of(self, im_id: int) -> int:
+        """Frame index of a BOP im_id (raises ``KeyError`` when the scene has no such image)."""
+        i = int(np.searchsorted(self.im_ids, int(im_id)))
+        if i >= len(self.im_ids) or self.im_ids[i] != int(im_id):
+            raise KeyError(f"{self.path}: no image with im_id {im_id}")
+        return i
+
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.im_ids))
+
+    @cached_property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W), from the first image's header (or camera.json when the scene has no images)."""
+        from PIL import Image
+
+        if self.num_frames:
+            stem = f"{self.im_id(0):06d}"
+            for sub in ("rgb", "gray", "depth"):
+                p = _image_file(self.path / sub, stem)
+                if p is not None:
+                    with Image.open(p) as im:
+                        w, h = im.size
+                    return int(h), int(w)
+        cam = self.dataset.camera
+        if cam is None:
+            raise BopFormatError(f"{self.path}: no images and no camera.json to tell the image size")
+        return int(cam["height"]), int(cam["width"])
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        """A stand-in for our shard manifest (BOP has none): index, frame count and image size."""
+        return {"shard_index": self.index, "num_frames": self.num_frames, "image_size": list(self.image_size),
+                "files": [], "source": "bop"}  # fmt: skip
+
+    def scenes(self) -> list[dict[str, Any]]:
+        """Scene specs (``generator.core.spec``): BOP has none."""
+        return []
+
+    # -- annotations
+    def _depth_scale(self, im_id: int) -> float:
+        c = self.scene_camera.get(im_id, {})
+        if "depth_scale" in c:
+            return float(c["depth_scale"])
+        cam = self.dataset.camera or {}
+        return float(cam.get("depth_scale", 1.0))
+
+    @property
+    def annotations(self) -> ShardAnnotations:
+        if self._ann is None:
+            self._ann = self._load_annotations()
+        return self._ann
+
+    def _load_annotations(self) -> ShardAnnotations:
+        gt_path, info_path = self.path / "scene_gt.json", self.path / "scene_gt_info.json"
+        gt_all = {int(k): v for k, v in _read_json(gt_path).items()} if gt_path.exists() else {}
+        info_all = {int(k): v for k, v in _read_json(info_path).items()} if info_path.exists() else {}
+        F = self.num_frames
+        K = np.zeros((F, 3, 3))
+        T_wc = np.tile(np.eye(4), (F, 1, 1))
+        rows: dict[str, list[Any]] = {k: [] for k in INSTANCE_KEYS}
+        for f, im_id in enumerate(self.im_ids.tolist()):
+            cam = self.scene_camera[im_id]
+            try:
+                K[f] = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+                if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
+                    T_cw = np.eye(4)
+                    T_cw[:3, :3] = np.asarray(cam["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
+                    T_cw[:3, 3] = np.asarray(cam["cam_t_w2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
+                    T_wc[f] = _invert_rigid(T_cw)
+            except (KeyError, ValueError, TypeError) as e:
+                raise BopFormatError(f"{self.path / 'scene_camera.json'}: im_id {im_id}: {e!r}") from e
+            gts = gt_all.get(im_id, [])
+            infos = info_all.get(im_id, [])
+            for gt_id, gt in enumerate(gts):
+                try:
+                    T = np.eye(4)
+                    T[:3, :3] = np.asarray(gt["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
+                    T[:3, 3] = np.asarray(gt["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
+                    obj_id = int(gt["obj_id"])
+                except (KeyError, ValueError, TypeError) as e:
+                    raise BopFormatError(f"{gt_path}: im_id {im_id} gt {gt_id}: {e!r}") from e
+                info = infos[gt_id] if gt_id < len(infos) else {}
+                rows["inst_frame"].append(f)
+                rows["inst_id"].append(gt_id + 1)
+                rows["obj_id"].append(obj_id)
+                rows["T_cam_obj"].append(T)
+                rows["bbox_obj"].append(bbox_from_bop(info.get("bbox_obj", [-1, -1, -1, -1])))
+                rows["bbox_visib"].append(bbox_from_bop(info.get("bbox_visib", [-1, -1, -1, -1])))
+                rows["px_count_all"].append(int(info.get("px_count_all", 0)))
+                rows["px_count_visib"].append(int(info.get("px_count_visib", 0)))
+                rows["visib_fract"].append(float(info.get("visib_fract", 0.0)))
+        scene_id, view_id = self._our_ids()
+        dt = {"inst_frame": np.int32, "inst_id": np.int32, "obj_id": np.int32, "T_cam_obj": np.float64,
+              "bbox_obj": np.int32, "bbox_visib": np.int32, "px_count_all": np.int32, "px_count_visib": np.int32,
+              "visib_fract": np.float32}  # fmt: skip
+        shapes = {"T_cam_obj": (-1, 4, 4), "bbox_obj": (-1, 4), "bbox_visib": (-1, 4)}
+        cols = {k: np.array(v, dtype=dt[k]).reshape(shapes.get(k, (-1,))) for k, v in rows.items()}
+        return ShardAnnotations(scene_id=scene_id, view_id=view_id, K=K, T_world_cam=T_wc, **cols)
+
+    def _our_ids(self) -> tuple[np.ndarray, np.ndarray]:
+        """(scene_id (F,) int64, view_id (F,) int32): our own ids for our exports, else (BOP scene_id, frame)."""
+        F = self.num_frames
+        rec = self.dataset._export_scene_record(self.path.name)
+        if rec and self.im_ids.tolist() == list(range(F)):
+            s, v = rec.get("scene_id"), rec.get("view_id")
+            if isinstance(s, list) and isinstance(v, list) and len(s) == len(v) == F:
+                return np.array(s, dtype=np.int64), np.array(v, dtype=np.int32)
+        return np.full(F, self.index, dtype=np.int64), np.arange(F, dtype=np.int32)
+
+    def frame_annotation(self, f: int) -> FrameAnnotation:
+        return self.annotations.frame(f)
+
+    # -- images
+    def read_images(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> dict[str, Any]:
+        """The frame's images: ``rgb`` (H, W, 3) uint8 (grey images repeated to 3 channels), ``depth`` (H, W)
+        float32 metres (0 = none), ``instance`` (H, W) uint16 (``GTID + 1``, 0 = no annotated object). Keys other
+        than these (``uv``, ``normal``) are absent. ``verify`` is ignored (BOP has no checksums)."""
+        del verify
+        if not 0 <= f < self.num_frames:
+            raise IndexError(f"frame {f} out of range (scene {self.index} has {self.num_frames})")
+        want = IMAGE_KEYS if keys is None else tuple(k for k in IMAGE_KEYS if k in keys)
+        im_id = self.im_id(f)
+        stem = f"{im_id:06d}"
+        out: dict[str, np.ndarray] = {}
+        if "rgb" in want:
+            p = _image_file(self.path / "rgb", stem) or _image_file(self.path / "gray", stem)
+            if p is None:
+                raise BopFormatError(f"{self.path}: no rgb/{stem}.png|jpg (or gray/) image")
+            a = _load_array(p)
+            if a.ndim == 2:
+                a = np.repeat(a[:, :, None], 3, axis=2)
+            if a.dtype != np.uint8:
+                a = np.clip(a, 0, 255).astype(np.uint8)
+            out["rgb"] = np.ascontiguousarray(a[:, :, :3])
+        if "depth" in want:
+            p = _image_file(self.path / "depth", stem, (".png", ".tif"))
+            if p is None:
+                raise BopFormatError(f"{self.path}: no depth/{stem}.png image")
+            d = _load_array(p).astype(np.float64)
+            out["depth"] = (d * (self._depth_scale(im_id) / 1000.0)).astype(np.float32)  # stored * scale = mm
+        if "instance" in want:
+            out["instance"] = self._instance(f, stem)
+        return out
+
+    def _instance(self, f: int, stem: str) -> np.ndarray:
+        a = self.annotations
+        n_gt = int(np.count_nonzero(a.inst_frame == f))
+        H, W = self.image_size
+        inst = np.zeros((H, W), dtype=np.uint16)
+        for gt_id in range(n_gt):
+            p = self.path / "mask_visib" / f"{stem}_{gt_id:06d}.png"
+            if not p.exists():
+                raise BopFormatError(f"{p}: missing (the instance mask is composed from mask_visib/)")
+            m = _load_array(p)
+            m = (m[..., 0] if m.ndim == 3 else m) > 127
+            if m.shape != (H, W):
+                raise BopFormatError(f"{p}: shape {m.shape} differs from the image's {(H, W)}")
+            inst[m & (inst == 0)] = gt_id + 1  # overlaps (real data) go to the lower GT index
+        return inst
+
+    def read_frame(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> Frame:
+        return Frame(self.index, f, self.frame_annotation(f), self.read_images(f, keys, verify=verify))
+
+
+def _invert_rigid(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+# -------------------------------------------------------------------------------------------------------- dataset
+def _find_camera_file(root: Path) -> Path | None:
+    """``camera.json``; else ``camera_uw.json`` (YCB-V's default sensor in bop_toolkit), else the first
+    ``camera_*.json``."""
+    for name in ("camera.json", "camera_uw.json"):
+        if (root / name).is_file():
+            return root / name
+    others = sorted(root.glob("camera_*.json"))
+    return others[0] if others else None
+
+
+def _list_splits(root: Path) -> list[str]:
+    out = []
+    for p in sorted(root.iterdir()) if root.is_dir() else []:
+        if p.is_dir() and not p.name.startswith(".") and not p.name.startswith("models"):
+            if any(q.is_dir() and _SCENE_DIR.match(q.name) and (q / "scene_camera.json").exists() for q in p.iterdir()):
+                out.append(p.name)
+    return out
+
+
+class BopDataset(DatasetAccess):
+    """A BOP dataset folder (one split, one model set) with the interface of ``generator.formats.shards.Dataset``.
+
+    Args:
+        root: the dataset folder (``lm``, ``lmo``, ``ycbv``, or an export of ours): ``camera*.json``,
+            ``models*/``, split folders.
+        split: the split folder (``train_pbr``, ``test``, ``train_real``, ``train_synt``, ``val``, ...).
+        models: the model folder (``models``, ``models_eval``, ``models_cad``, ...); its ``models_info.json`` fills
+            ``objects`` (metres) and its PLYs are ``object_mesh_path``.
+
+    ``objects``: obj_id -> ``{"obj_id", "name", "diameter_m", "mesh" (path relative to root), "bbox_min",
+    "bbox_max" (m), "symmetry" (None or ``{"symmetries_discrete": [4x4, t in m], "symmetries_continuous":
+    [{"axis", "offset" (m)}]}``), "source"}``. Pseudo-shards are the split's scene folders (``shard(i)`` takes a
+    BOP scene_id).
+    """
+
+    def __init__(self, root: str | os.PathLike, split: str = "train_pbr", *, models: str = "models") -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise BopFormatError(f"{self.root}: not a BOP dataset folder (does not exist)")
+        self.split = str(split)
+        self.split_dir = self.root / self.split
+        if not self.split_dir.is_dir():
+            raise BopFormatError(f"{self.root}: no split {self.split!r} (splits here: {_list_splits(self.root)})")
+        self.models_name = str(models)
+        self.models_dir = self.root / self.models_name
+        info_path = self.models_dir / "models_info.json"
+        if not info_path.is_file():
+            dirs = sorted(p.name for p in self.root.glob("models*") if p.is_dir())
+            raise BopFormatError(f"{info_path}: missing (model folders here: {dirs})")
+        cam_path = _find_camera_file(self.root)
+        self.camera: dict[str, Any] | None = _read_json(cam_path) if cam_path else None
+        self.export_record: dict[str, Any] | None = None
+        if (self.root / EXPORT_MARKER).is_file():
+            try:
+                self.export_record = json.loads((self.root / EXPORT_MARKER).read_text())
+            except (OSError, ValueError):
+                self.export_record = None
+        self.objects: dict[int, dict[str, Any]] = self._objects(_read_json(info_path), info_path)
+        self.info: dict[str, Any] = {
+            "schema": "bop", "name": self.root.name, "split": self.split, "models": self.models_name,
+            "units": "metres (converted from BOP millimetres)", "format_doc": BOP_FORMAT_DOC,
+            "camera": self.camera, "objects": list(self.objects.values()),
+        }  # fmt: skip
+        self._scenes: dict[int, BopScene] | None = None
+
+    def __repr__(self) -> str:
+        return f"BopDataset({str(self.root)!r}, split={self.split!r}, models={self.models_name!r})"
+
+    # -- objects
+    def _objects(self, info: Any, path: Path) -> dict[int, dict[str, Any]]:
+        if not isinstance(info, dict):
+            raise BopFormatError(f"{path}: expected a JSON object keyed by obj_id")
+        names = KNOWN_OBJECT_NAMES.get(self.root.name.lower(), {})
+        ours = (self.export_record or {}).get("objects") or {}
+        out: dict[int, dict[str, Any]] = {}
+        for k, v in sorted(info.items(), key=lambda kv: int(kv[0])):
+            obj_id = int(k)
+            try:
+                lo = np.array([v["min_x"], v["min_y"], v["min_z"]], dtype=np.float64) / 1000.0
+                size = np.array([v["size_x"], v["size_y"], v["size_z"]], dtype=np.float64) / 1000.0
+                diameter_m = float(v["diameter"]) / 1000.0  # mm -> m
+            except (KeyError, TypeError, ValueError) as e:
+                raise BopFormatError(f"{path}: obj {k}: {e!r}") from e
+            mine = ours.get(str(obj_id)) or {}  # our export records names and categories
+            name = mine.get("name") or names.get(obj_id) or f"obj_{obj_id:06d}"
+            out[obj_id] = {
+                "obj_id": obj_id, "name": name, "category": mine.get("category") or "bop",
+                "source": f"bop:{self.root.name}",
+                "mesh": f"{self.models_name}/obj_{obj_id:06d}.ply", "diameter_m": diameter_m,
+                "bbox_min": lo.tolist(), "bbox_max": (lo + size).tolist(), "symmetry": _symmetry_m(v),
+            }  # fmt: skip
+        return out
+
+    def object_mesh_path(self, obj_id: int) -> Path:
+        """The model PLY of ``obj_id`` (BOP units: mm; ``load_object_mesh`` gives metres)."""
+        return self.root / self.objects[int(obj_id)]["mesh"]
+
+    def load_object_mesh(self, obj_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(V (N, 3) float64 metres, F (M, 3) int64, uv (N, 2) | None)`` of the model the poses refer to."""
+        V, F, uv = load_ply(self.object_mesh_path(obj_id))
+        return V / 1000.0, F, uv
+
+    # -- scenes (pseudo-shards)
+    def _export_scene_record(self, name: str) -> dict[str, Any] | None:
+        rec = self.export_record
+        if not isinstance(rec, dict):
+            return None
+        sc = ((rec.get("splits") or {}).get(self.split) or {}).get("scenes") or {}
+        r = sc.get(name)
+        return r if isinstance(r, dict) else None
+
+    def _scan(self) -> dict[int, BopScene]:
+        if self._scenes is None:
+            found: dict[int, BopScene] = {}
+            for p in sorted(self.split_dir.iterdir()):
+                if p.is_dir() and _SCENE_DIR.match(p.name) and (p / "scene_camera.json").is_file():
+                    found[int(p.name)] = BopScene(self, p, int(p.name))
+            self._scenes = found
+        return self._scenes
+
+    def refresh(self) -> None:
+        self._scenes = None
+
+    @property
+    def shard_indices(self) -> list[int]:
+        return sorted(self._scan())
+
+    def shards(self) -> list[BopScene]:
+        return [self._scan()[i] for i in self.shard_indices]
+
+    def shard(self, index: int) -> BopScene:
+        s = self._scan()
+        if int(index) not in s:
+            raise KeyError(f"{self.split_dir}: no scene {index} (scenes: {sorted(s)})")
+        return s[int(index)]
+
+    def incomplete(self) -> list[Path]:
+        """BOP folders record no completeness: always empty."""
+        return []
+
+
+
+def _symmetry_m(v: dict[str, Any]) -> dict[str, Any] | None:
+    """models_info symmetries ([BOP-fmt]; 4x4 row-major with mm translations, continuous ``{axis, offset mm}``)
+    converted to metres, or None when the object has none."""
+    out: dict[str, Any] = {}
+    if v.get("symmetries_discrete"):
+        mats = []
+        for s in v["symmetries_discrete"]:
+            T = np.asarray(s, dtype=np.float64).reshape(4, 4).copy()
+            T[:3, 3] /= 1000.0
+            mats.append(T.tolist())
+        out["symmetries_discrete"] = mats
+    if v.get("symmetries_continuous"):
+        out["symmetries_continuous"] = [
+            {"axis": [float(a) for a in s["axis"]], "offset": [float(o) / 1000.0 for o in s.get("offset", [0, 0, 0])]}
+            for s in v["symmetries_continuous"]
+        ]
+    return out or None
+
+
+def is_bop_folder(path: str | os.PathLike) -> bool:
+    """``path`` is a BOP dataset folder (``camera*.json`` or ``models*/models_info.json``), not our dataset."""
+    p = Path(path)
+    if (p / "dataset.json").is_file() or not p.is_dir():
+        return False
+    return _find_camera_file(p) is not None or any(p.glob("models*/models_info.json"))
+
+
+def bop_splits(root: str | os.PathLike) -> list[str]:
+    """The split folders of a BOP dataset folder (those holding at least one scene with ``scene_camera.json``)."""
+    return _list_splits(Path(root))
+
+
+TARGETS_BOP19 = "test_targets_bop19.json"
+
+
+def read_bop19_targets(root: str | os.PathLike) -> list[dict[str, int]]:
+    """``ROOT/test_targets_bop19.json`` (BOP 2019+ challenges: the test instances to evaluate): a list of
+    ``{"scene_id", "im_id", "obj_id", "inst_count"}`` (ints). Raises ``BopFormatError`` naming the file."""
+    path = Path(root) / TARGETS_BOP19
+    data = _read_json(path)
+    if not isinstance(data, list):
+        raise BopFormatError(f"{path}: expected a JSON list of {{scene_id, im_id, obj_id, inst_count}}")
+    out = []
+    for i, t in enumerate(data):
+        try:
+            out.append({k: int(t[k]) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+        except (KeyError, TypeError, ValueError) as e:
+            raise BopFormatError(f"{path}: entry {i}: {e!r} (need scene_id, im_id, obj_id, inst_count)") from e
+    return out
+
+
+def image_ids(ds: Any, shard: int, frame: int) -> tuple[int, int]:
+    """``(scene_id, im_id)`` of a frame as BOP results files address it: a BOP folder's own ids (``im_id`` is the
+    image's id, not its rank); for our shards ``scene_id`` = shard index and ``im_id`` = frame index (the mapping of
+    ``generator.formats.bop_export``'s export, docs/FORMAT.md)."""
+    if isinstance(ds, BopDataset):
+        return int(shard), ds.shard(int(shard)).im_id(int(frame))
+    return int(shard), int(frame)
+
+
+def default_split(root: str | os.PathLike, role: str, protocol: str | None) -> tuple[str, str]:
+    """The split a BOP folder's ``role`` views come from when none is given: ``(split, why)``.
+
+    ``role``: ``"support"`` (support views; also what ``trainer fit`` trains on: the training images) or ``"query"``.
+    For the paper's protocols (``trainer.eval.paper.DEFAULT_SPLITS``: LineMOD supports from ``train`` or else
+    ``train_real``, YCB-V from ``train_real``, queries from ``test``) the first listed split present; a folder
+    without any of them is an error, never another split. Other datasets: the folder's only split, else an error
+    asking for one.
+    """
+    from trainer.eval.paper import DEFAULT_SPLITS
+
+    root = Path(root)
+    splits = _list_splits(root)
+    if role not in ("support", "query"):
+        raise ValueError(f"default_split: role must be 'support' or 'query', got {role!r}")
+    flag = "--support-split (trainer fit: --split)" if role == "support" else "--query-split"
+    if protocol in DEFAULT_SPLITS:
+        names = DEFAULT_SPLITS[protocol][role]
+        for name in names:
+            if name in splits:
+                return name, f"the {protocol} protocol's {role} split"
+        raise BopFormatError(f"{root}: no {' or '.join(repr(n) for n in names)} split for the {role} views of the "
+                             f"{protocol} protocol (splits here: {splits}); add it or pass {flag}")  # fmt: skip
+    if len(splits) == 1:
+        return splits[0], "the folder's only split"
+    raise BopFormatError(f"{root}: several splits {splits} and no default for this dataset: pass {flag}")
+
+
+def open_any(path: str | os.PathLike, split: str | None = None, *, models: str = "models") -> Dataset | BopDataset:
+    """Open our dataset (``dataset.json`` present: ``generator.formats.shards.open_dataset``) or a BOP folder
+    (``camera*.json`` or ``models*/models_info.json`` present: ``BopDataset``). A BOP split folder itself (e.g.
+    ``lm/test``) is accepted too. ``split`` defaults to the folder's only split; a folder with several splits needs
+    ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones).
+    """
+    p = Path(path)
+    if (p / "dataset.json").is_file():
+        return open_dataset(p)
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such folder")
+    root = p
+    is_bop = lambda d: _find_camera_file(d) is not None or any(d.glob("models*/models_info.json"))  # noqa: E731
+    if not is_bop(p) and is_bop(p.parent) and p.name in _list_splits(p.parent):
+        root, split = p.parent, split or p.name
+    if not is_bop(root):
+        raise BopFormatError(f"{p}: neither our dataset (no dataset.json) nor a BOP dataset (no camera.json or "
+                             f"models/models_info.json); see docs/FORMAT.md or {BOP_FORMAT_DOC}")  # fmt: skip
+    if split is None:
+        splits = _list_splits(root)
+        if len(splits) == 1:
+            split = splits[0]
+        elif not splits:
+            raise BopFormatError(f"{root}: no split folder with scenes (SPLIT/NNNNNN/scene_camera.json)")
+        else:
+            raise BopFormatError(f"{root}: several splits {splits}: say which one (split=; trainer eval: "
+                                 "--support-split / --query-split, trainer fit: --split)")  # fmt: skip
+    return BopDataset(root, split, models=models)

@@ -1,0 +1,127 @@
+"""Support views: choosing k views of an object by farthest rotation sampling, and turning them into samples.
+
+FS6D (He et al., CVPR 2022, §4) picks the k support views of a novel object so that they cover its rotations: start
+from a random view and repeatedly add the view whose rotation is farthest from the chosen set (max over candidates
+of the min distance to the chosen ones), with the quaternion distance ``D(q1, q2) = min(||q1 - q2||, ||q1 + q2||)``
+(``generator.core.conventions.quat_distance``; sign-invariant since q and -q are one rotation). The rotation of a view is
+the rotation of its ``T_cam_obj`` (how the camera sees the object), as a wxyz quaternion (``matrix_to_quat``).
+
+A support view is processed like the query (``trainer.data.views``: relaxed-box crop, resize), but its points come from
+inside the instance mask only and are expressed in the object frame, ``p_obj = inv(T_cam_obj) p_cam``: a support
+set is a posed, partial point cloud of the object (FS6D's few-shot "prototypes" are built on it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
+
+from trainer.data.views import CropBox, ViewCrop, sample_points
+
+__all__ = ["SupportView", "farthest_rotation_sampling", "make_support_view", "select_support_views"]
+
+
+def farthest_rotation_sampling(
+    quats: np.ndarray,
+    k: int,
+    rng: np.random.Generator,
+    *,
+    start: int | None = None,
+) -> np.ndarray:
+    """Greedy farthest-point sampling of rotations.
+
+    Args:
+        quats: (M, 4) unit quaternions (wxyz; the sign does not matter).
+        k: how many to choose.
+        rng: picks the random first view (unless ``start`` is given).
+
+    Returns:
+        (min(k, M),) int64 indices into ``quats``, in the order chosen, all distinct. Step ``i > 0`` chose an index
+        maximising ``min_{j < i} D(q, q_chosen[j])`` over the not yet chosen ones (ties: lowest index).
+    """
+    q = np.asarray(quats, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 4:
+        raise ValueError(f"farthest_rotation_sampling: need (M, 4) quaternions, got {q.shape}")
+    M = len(q)
+    if M == 0 or k <= 0:
+        return np.zeros((0,), dtype=np.int64)
+    first = int(rng.integers(M)) if start is None else int(start)
+    chosen = [first]
+    min_d = quat_distance(q, q[first][None, :])  # (M,) distance of every candidate to the chosen set
+    taken = np.zeros(M, dtype=bool)
+    taken[first] = True
+    for _ in range(min(k, M) - 1):
+        score = np.where(taken, -np.inf, min_d)
+        nxt = int(np.argmax(score))
+        chosen.append(nxt)
+        taken[nxt] = True
+        min_d = np.minimum(min_d, quat_distance(q, q[nxt][None, :]))
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def select_support_views(
+    T_cam_obj: np.ndarray | None,
+    k: int,
+    rng: np.random.Generator,
+    *,
+    quats: np.ndarray | None = None,
+) -> np.ndarray:
+    """Choose k of M candidate views of one object by farthest rotation sampling of their ``T_cam_obj`` rotations.
+
+    Args:
+        T_cam_obj: (M, 4, 4) the candidates' poses (already filtered: visib_fract >= threshold, not the query).
+        quats: instead of ``T_cam_obj``, their rotations as (M, 4) wxyz quaternions (precomputed once per dataset).
+
+    Returns:
+        (k,) int64 indices into the candidates. With M < k every candidate is used and the list is filled by
+        cycling through the chosen order again (repeated views), so batches keep a fixed k.
+    """
+    if quats is None:
+        T = np.asarray(T_cam_obj, dtype=np.float64).reshape(-1, 4, 4)
+        quats = matrix_to_quat(T[:, :3, :3]) if len(T) else np.zeros((0, 4))
+    if len(quats) == 0:
+        raise ValueError("select_support_views: no candidate views")
+    idx = farthest_rotation_sampling(quats, k, rng)
+    if len(idx) < k:
+        idx = np.resize(idx, k)  # cycles: [a, b, c] -> [a, b, c, a, b, ...]
+    return idx
+
+
+@dataclass
+class SupportView:
+    """One processed support view (numpy). S = crop size, N = points per view.
+
+    rgb: (S, S, 3) uint8. mask: (S, S) bool. depth: (S, S) float32. uv: (S, S, 2) float32. K: (3, 3) crop
+    intrinsics. T_cam_obj: (4, 4). points_obj: (N, 3) float64 object frame. normals_obj: (N, 3) float64 object
+    frame (0 if the dataset has no normal pass). pix: (N,) int64 flat crop index. valid: (N,) bool (False = padding).
+    box: the crop box in source pixels.
+    """
+
+    rgb: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray
+    uv: np.ndarray
+    K: np.ndarray
+    T_cam_obj: np.ndarray
+    points_obj: np.ndarray
+    normals_obj: np.ndarray
+    pix: np.ndarray
+    valid: np.ndarray
+    box: CropBox
+
+
+def make_support_view(crop: ViewCrop, T_cam_obj: np.ndarray, num_points: int,
+                      rng: np.random.Generator) -> SupportView:  # fmt: skip
+    """Sample ``num_points`` distinct points inside the instance mask of a crop and map them into the object frame."""
+    pix, valid = sample_points(crop.mask & crop.unique, num_points, rng)
+    T_obj_cam = invert_T(T_cam_obj)
+    p_cam = crop.points_at(pix)
+    n_cam = crop.normals_at(pix)
+    p_obj = p_cam @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
+    n_obj = n_cam @ T_obj_cam[:3, :3].T  # normals rotate only
+    return SupportView(rgb=crop.rgb, mask=crop.mask, depth=crop.depth, uv=crop.uv, K=crop.K,
+                       T_cam_obj=np.asarray(T_cam_obj, dtype=np.float64), points_obj=p_obj, normals_obj=n_obj,
+                       pix=pix, valid=valid, box=crop.box)  # fmt: skip

@@ -1,0 +1,263 @@
+"""Matching support prototypes to query points: masked log-space Sinkhorn with a dustbin, predictions, metrics.
+
+FS6D (He et al., CVPR 2022, §3.3.4) matches the dense prototypes of a support view to the query points by optimal
+transport, as SuperGlue (Sarlin et al., CVPR 2020, §3.2): scores ``C(i, j) = <P_i, Q_j> / sqrt(d)`` (SuperGlue eq. 7)
+are augmented with a dustbin row and column holding one learned score ``alpha`` (eq. 8), and ``sinkhorn_iters``
+log-space Sinkhorn iterations find the soft partial assignment whose rows sum to 1 (valid support points), whose
+columns sum to 1 (valid query points), and whose dustbin row / column absorb ``n`` / ``m`` units (eq. 9; ``m``,
+``n`` = the numbers of valid points). The training loss is the NLL of the ground-truth assignment
+(``trainer.geometry.correspondence.assignment_nll``, SuperGlue eq. 10).
+
+Masks: padding points (``*_valid`` False) get no mass: their rows/columns have marginal "log 0" (a large negative
+finite number, ``NEG``, so that no ``-inf - -inf`` NaN can appear in the forward or the backward pass) and their scores
+are ``NEG``; their entries of the log-assignment come out near ``NEG`` (probability exactly 0 in float32).
+
+Layout: the k support views of an episode are matched to the query one at a time, batched as ``B * k``
+(query, view) pairs (see ``trainer.model.net``); everything here takes any leading batch shape ``(*, M, N)``.
+
+Metrics (``match_counts``): a predicted match (support i -> query j) is *correct* when, after aligning with the ground
+truth (support point in the object frame vs ``inv(T_cam_obj) @ query point``), the two points are within the
+episode's correspondence radius ``corr_threshold_m`` (the radius the ground truth was built with; the exact
+ground-truth partner always qualifies). ``precision = correct predicted / predicted``, ``recall = ground-truth
+matches whose support point got a correct prediction / ground-truth matches``. The ``*_exact`` variants count only
+predictions equal to the ground-truth partner. Counts are summed over a whole set (micro-average).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch.utils.checkpoint import checkpoint
+
+__all__ = [
+    "NEG",
+    "MatchCounts",
+    "invert_matches",
+    "log_optimal_transport",
+    "match_counts",
+    "mutual_nearest_matches_torch",
+    "predict_matches",
+]
+
+#: "log 0" of the masked Sinkhorn: exp(NEG) == 0 in float32, and NEG dominates any score.
+NEG = -1e4
+
+
+def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: torch.Tensor,
+                   log_nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """One log-space Sinkhorn iteration (SuperGlue ``log_sinkhorn_iterations``): rows, then columns."""
+    u = log_mu - torch.logsumexp(Z + v[..., None, :], dim=-1)  # (*, M+1)
+    v = log_nu - torch.logsumexp(Z + u[..., :, None], dim=-2)  # (*, N+1)
+    return u, v
+
+
+def log_optimal_transport(
+    scores: torch.Tensor,
+    alpha: torch.Tensor,
+    iters: int,
+    mask_s: torch.Tensor | None = None,
+    mask_q: torch.Tensor | None = None,
+    *,
+    use_checkpoint: bool = False,
+) -> torch.Tensor:
+    """Masked log-space Sinkhorn with a dustbin (SuperGlue ``log_optimal_transport``, with padding masks).
+
+    Args:
+        scores: (*, M, N) similarity scores (support rows, query columns). alpha: () learned dustbin score.
+        iters: Sinkhorn iterations. mask_s: (*, M) bool, mask_q: (*, N) bool (False = padding; default all valid).
+        use_checkpoint: recompute each iteration in the backward pass (saves the (*, M+1, N+1) intermediates of
+            every iteration; use it for large M, N) -- same values and gradients.
+
+    Returns:
+        (*, M+1, N+1) float32 log-assignment, last row/column = dustbin, scaled as SuperGlue's (``log P + log(m+n)``):
+        ``exp`` of it sums to 1 over each valid row/column, to ``n`` over the dustbin row (without its corner) ...
+        precisely: rows sum to the row marginals ``[1]*m + [n]`` and columns to ``[1]*n + [m]`` (the corner entry
+        belongs to both), invalid rows/columns to 0.
+    """
+    with torch.autocast(device_type=scores.device.type, enabled=False):
+        scores = scores.float()
+        *lead, M, N = scores.shape
+        ms_mask = torch.ones(*lead, M, dtype=torch.bool, device=scores.device) if mask_s is None else mask_s.bool()
+        mq_mask = torch.ones(*lead, N, dtype=torch.bool, device=scores.device) if mask_q is None else mask_q.bool()
+        m = ms_mask.sum(-1).float()  # (*,) valid support points
+        n = mq_mask.sum(-1).float()  # (*,) valid query points
+        one = torch.ones((), dtype=torch.bool, device=scores.device)
+        row_ok = torch.cat([ms_mask, one.expand(*lead, 1)], dim=-1)  # (*, M+1), dustbin row always present
+        col_ok = torch.cat([mq_mask, one.expand(*lead, 1)], dim=-1)  # (*, N+1)
+        a = alpha.float().reshape(()).expand(*lead, 1, 1)
+        Z = torch.cat([torch.cat([scores, a.expand(*lead, M, 1)], dim=-1),
+                       torch.cat([a.expand(*lead, 1, N), a], dim=-1)], dim=-2)  # (*, M+1, N+1)  SuperGlue eq. 8
+        Z = Z.masked_fill(~(row_ok[..., :, None] & col_ok[..., None, :]), NEG)
+
+        # Marginals (SuperGlue eq. 9), normalised to total mass 1 in log space: mu = [1]*m + [n], nu = [1]*n + [m].
+        norm = -torch.log((m + n).clamp(min=1.0))  # (*,)
+        log_n = torch.where(n > 0, torch.log(n.clamp(min=1.0)), torch.full_like(n, NEG))
+        log_m = torch.where(m > 0, torch.log(m.clamp(min=1.0)), torch.full_like(m, NEG))
+        log_mu = torch.cat([torch.where(ms_mask, norm[..., None], torch.full_like(scores[..., 0], NEG)),
+                            (log_n + norm)[..., None]], dim=-1)  # (*, M+1)
+        log_nu = torch.cat([torch.where(mq_mask, norm[..., None], torch.full_like(scores[..., 0, :], NEG)),
+                            (log_m + norm)[..., None]], dim=-1)  # (*, N+1)
+
+        u = torch.zeros_like(log_mu)
+        v = torch.zeros_like(log_nu)
+        ckpt = use_checkpoint and torch.is_grad_enabled() and Z.requires_grad
+        for _ in range(int(iters)):
+            if ckpt:
+                u, v = checkpoint(_sinkhorn_step, Z, u, v, log_mu, log_nu, use_reentrant=False)
+            else:
+                u, v = _sinkhorn_step(Z, u, v, log_mu, log_nu)
+        return Z + u[..., :, None] + v[..., None, :] - norm[..., None, None]  # (*, M+1, N+1): log P + log(m + n)
+
+
+def predict_matches(
+    log_P: torch.Tensor,
+    threshold: float,
+    valid_support: torch.Tensor | None = None,
+    valid_query: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Mutual-argmax matches above a probability threshold (SuperGlue's inference rule, LoFTR ``coarse_matching``).
+
+    Args:
+        log_P: (*, Ns+1, Nq+1) log-assignment (e.g. (B, k, Ns+1, Nq+1): one matrix per query/support-view pair).
+        threshold: minimum assignment probability ``exp(log_P[i, j])`` of a match (in the scale of
+            ``log_optimal_transport``'s output, where a certain match has probability 1).
+        valid_support / valid_query: optional (*, Ns) / (*, Nq) bool; padding points never match.
+
+    Returns:
+        (*, Ns) int64: for support point i of each pair, the query index it matches, -1 = none (the layout of
+        ``match_s2q``). A match ``i -> j`` means j's best support point (over the real points, dustbin excluded) is i
+        and i's best query point is j, and ``P_ij > threshold``.
+    """
+    inner = log_P[..., :-1, :-1]  # (*, Ns, Nq)
+    if valid_support is not None:
+        inner = inner.masked_fill(~valid_support.bool()[..., :, None], NEG * 2)
+    if valid_query is not None:
+        inner = inner.masked_fill(~valid_query.bool()[..., None, :], NEG * 2)
+    best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
+    i_of_q = inner.argmax(dim=-2)  # (*, Nq): best support point of each query point
+    ar = torch.arange(inner.shape[-2], device=log_P.device)
+    mutual = i_of_q.gather(-1, j) == ar  # (*, Ns)
+    ok = mutual & (best_q.exp() > threshold)
+    if valid_support is not None:
+        ok &= valid_support.bool()
+    return torch.where(ok, j, torch.full_like(j, -1))
+
+
+def invert_matches(s2q: torch.Tensor, num_query: int) -> torch.Tensor:
+    """(*, Ns) one-to-one ``s2q`` (-1 = none) -> (*, Nq) ``q2s``."""
+    q2s = torch.full((*s2q.shape[:-1], num_query + 1), -1, dtype=torch.int64, device=s2q.device)
+    src = torch.arange(s2q.shape[-1], device=s2q.device).expand_as(s2q)
+    q2s.scatter_(-1, torch.where(s2q >= 0, s2q, torch.full_like(s2q, num_query)), src)
+    return q2s[..., :num_query]
+
+
+@torch.no_grad()
+def mutual_nearest_matches_torch(
+    p_support: torch.Tensor,
+    p_query: torch.Tensor,
+    threshold: torch.Tensor | float,
+    valid_support: torch.Tensor | None = None,
+    valid_query: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched torch version of ``trainer.geometry.correspondence.mutual_nearest_matches`` (the same rule: mutual
+    nearest
+    neighbours closer than ``threshold``, padding never matches), for ground truth on a subset of the points.
+
+    Args:
+        p_support: (*, Ns, 3), p_query: (*, Nq, 3) in one frame (the object frame). threshold: (*,) or a float, metres.
+
+    Returns:
+        ``match_s2q`` (*, Ns), ``match_q2s`` (*, Nq) int64, -1 = unmatched.
+    """
+    d = torch.cdist(p_support.double(), p_query.double())  # (*, Ns, Nq)
+    big = torch.finfo(d.dtype).max
+    if valid_support is not None:
+        d = d.masked_fill(~valid_support.bool()[..., :, None], big)
+    if valid_query is not None:
+        d = d.masked_fill(~valid_query.bool()[..., None, :], big)
+    dmin, j = d.min(dim=-1)  # (*, Ns)
+    i_of_q = d.argmin(dim=-2)  # (*, Nq)
+    Ns = p_support.shape[-2]
+    thr = torch.as_tensor(threshold, dtype=d.dtype, device=d.device)
+    thr = thr.reshape(*thr.shape, 1) if thr.dim() else thr
+    ok = (i_of_q.gather(-1, j) == torch.arange(Ns, device=d.device)) & (dmin <= thr) & (dmin < big)
+    s2q = torch.where(ok, j, torch.full_like(j, -1))
+    return s2q, invert_matches(s2q, p_query.shape[-2])
+
+
+@dataclass
+class MatchCounts:
+    """Summed match counts over a set of (query, support-view) pairs; ``+`` adds, properties give the rates."""
+
+    predicted: float = 0.0
+    correct: float = 0.0
+    correct_exact: float = 0.0
+    gt: float = 0.0
+    recovered: float = 0.0
+    recovered_exact: float = 0.0
+
+    def __add__(self, other: MatchCounts) -> MatchCounts:
+        return MatchCounts(*(getattr(self, f.name) + getattr(other, f.name) for f in fields(self)))
+
+    def as_tensor(self, device: torch.device | str = "cpu") -> torch.Tensor:
+        return torch.tensor([getattr(self, f.name) for f in fields(self)], dtype=torch.float64, device=device)
+
+    @staticmethod
+    def from_tensor(t: torch.Tensor) -> MatchCounts:
+        return MatchCounts(*(float(x) for x in t.tolist()))
+
+    @property
+    def precision(self) -> float:
+        return self.correct / self.predicted if self.predicted else 0.0
+
+    @property
+    def recall(self) -> float:
+        return self.recovered / self.gt if self.gt else 0.0
+
+    @property
+    def precision_exact(self) -> float:
+        return self.correct_exact / self.predicted if self.predicted else 0.0
+
+    @property
+    def recall_exact(self) -> float:
+        return self.recovered_exact / self.gt if self.gt else 0.0
+
+    @property
+    def f1(self) -> float:
+        p, r = self.precision, self.recall
+        return 2 * p * r / (p + r) if p + r > 0 else 0.0
+
+    def summary(self) -> dict[str, float]:
+        return {"precision": self.precision, "recall": self.recall, "f1": self.f1,
+                "precision_exact": self.precision_exact, "recall_exact": self.recall_exact,
+                "predicted": self.predicted, "gt": self.gt}  # fmt: skip
+
+
+@torch.no_grad()
+def match_counts(
+    pred_s2q: torch.Tensor,
+    gt_s2q: torch.Tensor,
+    support_points_obj: torch.Tensor,
+    query_points_obj: torch.Tensor,
+    threshold_m: torch.Tensor,
+) -> MatchCounts:
+    """Counts of predicted / correct / ground-truth matches (definitions in the module docstring).
+
+    Args:
+        pred_s2q, gt_s2q: (B, k, Ns) int64 (-1 = none). support_points_obj: (B, k, Ns, 3) object frame.
+        query_points_obj: (B, Nq, 3) the query points mapped into the object frame by the ground-truth pose.
+        threshold_m: (B,) correspondence radius of each episode.
+    """
+    B, k, Ns = pred_s2q.shape
+    has = pred_s2q >= 0
+    j = pred_s2q.clamp(min=0)  # (B, k, Ns)
+    q = query_points_obj[:, None].expand(B, k, *query_points_obj.shape[1:])  # (B, k, Nq, 3)
+    pq = q.gather(2, j[..., None].expand(B, k, Ns, 3))  # (B, k, Ns, 3) predicted partner
+    dist = (support_points_obj.double() - pq.double()).norm(dim=-1)  # (B, k, Ns)
+    correct = has & (dist <= threshold_m.double()[:, None, None])
+    exact = has & (pred_s2q == gt_s2q)
+    gt = gt_s2q >= 0
+    return MatchCounts(predicted=float(has.sum()), correct=float(correct.sum()), correct_exact=float(exact.sum()),
+                       gt=float(gt.sum()), recovered=float((gt & correct).sum()),
+                       recovered_exact=float((gt & exact).sum()))  # fmt: skip

@@ -1,0 +1,298 @@
+"""FS6D-DPM: few-shot 6D pose by dense RGB-D prototype matching (He et al., CVPR 2022), the network.
+
+::
+
+    support views (B, k)  ─┐                                                       ┌─ log-assignment (B, k, M+1, M+1)
+                           ├─ FFB6D backbone ─ (B, 1+k, N, C) ─ first M points ─ transformer ─ Sinkhorn (per pair)
+    query (B)             ─┘   (Siamese, one pass over all 1+k views)    self / cross / self (per pair)
+
+``forward_features`` (timm's split) runs the backbone (``trainer.model.backbone``) on the query and the k support views
+of
+every episode in one batch of ``B * (1 + k)`` views -- one set of weights (Siamese, FS6D §3.3). ``forward_head``
+turns the per-point features into dense prototypes and matches (§3.3, §3.3.4):
+
+* **Layout**: each (query, support view) pair is its own matching problem, batched as ``B * k`` pairs: the query's
+  backbone features are shared (computed once) and copied per view, then the transformer (self / cross / self,
+  ``trainer.model.attention``) conditions both sides on the pair, and a ``(M+1) x (M+1)`` Sinkhorn assignment with a
+  dustbin is solved per pair (``trainer.model.matching``). This is the layout of the ground truth (``match_s2q`` /
+  ``match_q2s`` are per view), keeps each assignment a proper partial permutation (a query point may match one
+  point of *each* view: the views overlap), and keeps memory linear in k.
+* **Scores** ``C(i, j) = <P_i, Q_j> / sqrt(d)`` after a final linear projection (SuperGlue eq. 7, ``final_proj``).
+* ``match_points`` M: attention and matching use the first M points of every view (a uniform random subset: the
+  episode's points are a random sample; padding comes last), so that the N x N assignment stays affordable for large
+  N (the paper preset's 12800 points); the backbone always sees all N. With M < N the ground truth is recomputed on
+  the subsets by the same rule (``trainer.model.matching.mutual_nearest_matches_torch``).
+
+**Frame-agnostic geometry** (the point net must not read the pose off its input frames): support points arrive in
+the object frame and query points in the camera frame. Both are given to the point net in *their own camera's*
+orientation -- support points are rotated by their view's known ``R_cam_obj`` (``support_T_cam_obj``; the support
+poses are part of the few-shot input) -- then centred on the mean of the view's valid points (translation removed)
+and divided by the object diameter (``geom_scale="diameter"``; the scale of the object is known from its support
+views), so every cloud is "a view of an object of unit size, centred" and the support side carries no canonical
+orientation that the query side lacks. Normals are rotated likewise (unit length, no centring). RGB at each point's
+pixel (ImageNet-normalised) is the third input group.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from trainer.config import ModelConfig, TrainerConfig
+from trainer.geometry.correspondence import assignment_nll
+from trainer.model.attention import DensePrototypeTransformer
+from trainer.model.backbone import FFB6DBackbone
+from trainer.model.matching import (
+    MatchCounts,
+    log_optimal_transport,
+    match_counts,
+    mutual_nearest_matches_torch,
+    predict_matches,
+)
+
+__all__ = [
+    "FS6DModel",
+    "MatchOutput",
+    "batch_match_counts",
+    "build_model",
+    "count_parameters",
+    "frame_agnostic_geometry",
+    "ground_truth_matches",
+    "matching_loss",
+    "query_points_object_frame",
+]
+
+
+@dataclass
+class MatchOutput:
+    """What the network returns for B episodes with k support views, M matched points of N per view, C = feat_dim.
+
+    log_assign: (B, k, M+1, M+1) float32 log-assignment per (query, support view) pair, dustbin last.
+    support_desc: (B, k, M, C) and query_desc: (B, k, M, C) the final descriptors (the query's per pair).
+    support_valid: (B, k, M) bool, query_valid: (B, M) bool (the masks used). num_points: N.
+    """
+
+    log_assign: torch.Tensor
+    support_desc: torch.Tensor
+    query_desc: torch.Tensor
+    support_valid: torch.Tensor
+    query_valid: torch.Tensor
+    num_points: int
+
+    @property
+    def match_points(self) -> int:
+        return int(self.log_assign.shape[-2] - 1)
+
+    def predict(self, threshold: float) -> torch.Tensor:
+        """(B, k, N) int64 ``match_s2q``-style predictions in the episode's point indices (-1 = none); points
+        beyond the first M are never matched. See ``trainer.model.matching.predict_matches``."""
+        s2q = predict_matches(self.log_assign, threshold, self.support_valid,
+                              self.query_valid[:, None].expand_as(self.support_valid))  # fmt: skip
+        pad = self.num_points - s2q.shape[-1]
+        return torch.nn.functional.pad(s2q, (0, pad), value=-1) if pad else s2q
+
+
+def frame_agnostic_geometry(points: torch.Tensor, valid: torch.Tensor, scale: torch.Tensor | None,
+                            R: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """Rotate (optional), centre on the mean of the valid points, divide by ``scale``.
+
+    Args:
+        points: (*, N, 3). valid: (*, N) bool. scale: (*,) or None (1). R: (*, 3, 3) applied first (``R @ p``).
+
+    Returns:
+        (*, N, 3).
+    """
+    if R is not None:
+        points = torch.einsum("...ij,...nj->...ni", R, points)
+    w = valid.to(points.dtype)[..., None]  # (*, N, 1)
+    mean = (points * w).sum(-2, keepdim=True) / w.sum(-2, keepdim=True).clamp(min=1.0)  # (*, 1, 3)
+    out = points - mean
+    if scale is not None:
+        out = out / scale.clamp(min=1e-6)[..., None, None]
+    return out
+
+
+def query_points_object_frame(batch) -> torch.Tensor:
+    """(B, N, 3): the query points mapped into the object frame by the ground truth, ``inv(T_cam_obj) @ p``."""
+    T = batch.T_cam_obj
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    return torch.einsum("bji,bnj->bni", R, batch.query_points - t[:, None])  # R^T (p - t)
+
+
+class FS6DModel(nn.Module):
+    """The FS6D-DPM network (see the module docstring). ``forward(batch) -> MatchOutput``.
+
+    ``batch`` is a ``trainer.data.batch.Episode`` (collated), of which it reads: ``query_rgb``, ``query_points``,
+    ``query_normals``, ``query_pix``, ``query_valid``, ``support_rgb``, ``support_points``, ``support_normals``,
+    ``support_pix``, ``support_valid``, ``support_T_cam_obj`` and ``diameter_m`` -- all available at inference
+    (no query pose, no query mask).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points
+        self.backbone = FFB6DBackbone(cfg.cnn_widths, cfg.cnn_depths, cfg.point_widths, cfg.point_ratio, cfg.knn,
+                                      cfg.fusion_knn, in_pf)  # fmt: skip
+        d = cfg.feat_dim
+        # FFB6D's dense fusion of the two branches' per-point features into one descriptor.
+        # LayerNorm last: unit-scale descriptors into the transformer whatever the backbone's depth.
+        self.fuse = nn.Sequential(nn.Linear(self.backbone.out_dim, d), nn.LayerNorm(d), nn.ReLU(inplace=True),
+                                  nn.Linear(d, d), nn.LayerNorm(d))  # fmt: skip
+        self.transformer = DensePrototypeTransformer(d, cfg.num_heads, cfg.attention_layers)
+        self.final_proj = nn.Linear(d, d)  # SuperGlue's final projection before the scores
+        # Small initial scores: matching starts near-uniform instead of confidently wrong (similar-looking points have
+        # near-parallel descriptors, and <P, Q> / sqrt(d) of two such grows like sqrt(d): an initial NLL of ~10 for the
+        # paper preset with the default init, ~1 with this one).
+        nn.init.normal_(self.final_proj.weight, std=0.2 * d**-0.5)
+        nn.init.zeros_(self.final_proj.bias)
+        self.bin_score = nn.Parameter(torch.tensor(float(cfg.dustbin_init)))  # SuperGlue eq. 8's alpha
+
+    # -- backbone
+    def forward_features(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point backbone features: support (B, k, N, C), query (B, N, C)."""
+        c = self.cfg
+        B, k, N, _ = batch.support_points.shape
+        S = batch.query_rgb.shape[-1]
+        V = B * (1 + k)
+        rgb = torch.cat([batch.query_rgb[:, None], batch.support_rgb], dim=1).reshape(V, 3, S, S)
+        pix = torch.cat([batch.query_pix[:, None], batch.support_pix], dim=1).reshape(V, N)
+        valid = torch.cat([batch.query_valid[:, None], batch.support_valid], dim=1)  # (B, 1+k, N)
+        # Query: camera frame already. Support: object frame -> its camera's orientation (see the module docstring).
+        eye = torch.eye(3, device=rgb.device, dtype=batch.support_points.dtype).expand(B, 1, 3, 3)
+        R = torch.cat([eye, batch.support_T_cam_obj[..., :3, :3]], dim=1)  # (B, 1+k, 3, 3)
+        pts = torch.cat([batch.query_points[:, None], batch.support_points], dim=1)  # (B, 1+k, N, 3)
+        scale = batch.diameter_m[:, None].expand(B, 1 + k) if c.geom_scale == "diameter" else None
+        with torch.autocast(device_type=rgb.device.type, enabled=False):  # geometry in full precision (mm in m)
+            xyz = frame_agnostic_geometry(pts, valid, scale, R).reshape(V, N, 3)
+            feats = [xyz]
+            if c.use_normals:
+                nrm = torch.cat([batch.query_normals[:, None], batch.support_normals], dim=1)
+                feats.append(torch.einsum("bvij,bvnj->bvni", R, nrm).reshape(V, N, 3))
+        if c.use_rgb_points:
+            feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
+        f = self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid.reshape(V, N))  # (V, N, Cb)
+        f = self.fuse(f).view(B, 1 + k, N, -1)  # (B, 1+k, N, C)
+        return f[:, 1:], f[:, 0]
+
+    # -- dense prototypes + matching
+    def forward_head(self, support_feat: torch.Tensor, query_feat: torch.Tensor, support_valid: torch.Tensor,
+                     query_valid: torch.Tensor) -> MatchOutput:  # fmt: skip
+        """support_feat (B, k, N, C), query_feat (B, N, C), support_valid (B, k, N), query_valid (B, N)."""
+        B, k, N, C = support_feat.shape
+        M = min(self.cfg.match_points or N, N)
+        vs = support_valid[:, :, :M]  # (B, k, M)
+        vq = query_valid[:, :M]  # (B, M)
+        fs = support_feat[:, :, :M].reshape(B * k, M, C)  # (B*k, M, C): one row per (query, view) pair
+        fq = query_feat[:, None, :M].expand(B, k, M, C).reshape(B * k, M, C)
+        ms = vs.reshape(B * k, M)
+        mq = vq[:, None].expand(B, k, M).reshape(B * k, M)
+        fs, fq = self.transformer(fs, fq, ms, mq)  # FS6D §3.3: self / cross / self attention
+        ds, dq = self.final_proj(fs), self.final_proj(fq)  # (B*k, M, C)
+        with torch.autocast(device_type=ds.device.type, enabled=False):  # scores in float32, as the Sinkhorn
+            scores = torch.einsum("bmc,bnc->bmn", ds.float(), dq.float()) / C**0.5  # (B*k, M, M)  SuperGlue eq. 7
+        log_P = log_optimal_transport(scores, self.bin_score, self.cfg.sinkhorn_iters, ms, mq,
+                                      use_checkpoint=self.cfg.sinkhorn_checkpoint)  # (B*k, M+1, M+1)
+        return MatchOutput(log_assign=log_P.view(B, k, M + 1, M + 1), support_desc=ds.view(B, k, M, C),
+                           query_desc=dq.view(B, k, M, C), support_valid=vs, query_valid=vq,
+                           num_points=N)  # fmt: skip
+
+    def forward(self, batch) -> MatchOutput:
+        sup, qry = self.forward_features(batch)
+        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid)
+
+
+def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground-truth ``(match_s2q, match_q2s)`` (B, k, M) of the first M points of every view.
+
+    M == N: the episode's own (``trainer.geometry.correspondence``). M < N: recomputed on the subsets with the same rule
+    (mutual nearest neighbours within ``corr_threshold_m`` in the object frame; only on-object query points).
+    """
+    B, k, N, _ = batch.support_points.shape
+    if M >= N:
+        return batch.match_s2q, batch.match_q2s
+    q_obj = query_points_object_frame(batch)[:, None, :M].expand(B, k, M, 3)
+    vq = (batch.query_valid & batch.query_on_obj)[:, None, :M].expand(B, k, M)
+    thr = batch.corr_threshold_m[:, None].expand(B, k)
+    return mutual_nearest_matches_torch(batch.support_points[:, :, :M], q_obj, thr, batch.support_valid[:, :, :M], vq)
+
+
+def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, margin: float
+                        ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Unmatched points too close to the other view to call unmatched: (B, k, M) bool for support and query.
+
+    A support point without a ground-truth partner whose nearest on-object query point is within ``margin`` times
+    the correspondence radius (and such a query point, towards the nearest valid support point) is neither a match
+    nor clearly a dustbin point: with sparse point samples its partner is often just one sample away. SuperGlue
+    (Sarlin et al. 2020, §5) leaves these out of the loss (matched below 3 px, unmatched above 5 px); so does
+    ``matching_loss`` with ``margin > 1``. ``margin <= 1``: none are ambiguous.
+    """
+    B, k = s2q.shape[:2]
+    if margin <= 1.0:
+        none = torch.zeros_like(s2q, dtype=torch.bool)
+        return none, torch.zeros_like(q2s, dtype=torch.bool)
+    sp = batch.support_points[:, :, :M].float()  # (B, k, M, 3) object frame
+    qp = query_points_object_frame(batch)[:, :M].float()  # (B, M, 3) object frame under the ground-truth pose
+    on_q = (batch.query_valid & batch.query_on_obj)[:, :M]  # (B, M)
+    vs = batch.support_valid[:, :, :M]  # (B, k, M)
+    d = torch.cdist(sp.reshape(B, k * M, 3), qp).view(B, k, M, M)  # (B, k, M_s, M_q)
+    inf = torch.finfo(d.dtype).max
+    d_s = d.masked_fill(~on_q[:, None, None, :], inf).amin(-1)  # (B, k, M) nearest on-object query point
+    d_q = d.masked_fill(~vs[..., None], inf).amin(-2)  # (B, k, M) nearest valid support point of each query point
+    r = margin * batch.corr_threshold_m.float()[:, None, None]
+    return (s2q < 0) & (d_s <= r), (q2s < 0) & on_q[:, None] & (d_q <= r)
+
+
+def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margin: float = 1.0
+                  ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """NLL of the ground-truth assignment over all (query, view) pairs (SuperGlue eq. 10, FS6D §3.3.4).
+
+    Args:
+        balance: 0 = ``assignment_nll`` (one mean over matched pairs, unmatched support points and unmatched query
+            points, per pair), averaged over pairs; w in (0, 1) = ``w * matched + (1 - w) * unmatched``, each a mean
+            over its own terms (``model.match_loss_balance``).
+        unmatched_margin: unmatched points within this many correspondence radii of the other view are left out of
+            the loss (``ambiguous_unmatched``; ``model.unmatched_margin``; 1 = every unmatched point is a dustbin
+            term).
+
+    Returns:
+        ``(loss, gt_s2q)``: the scalar loss and the (B, k, M) ground truth it used.
+    """
+    s2q, q2s = ground_truth_matches(batch, out.match_points)
+    B, k = s2q.shape[:2]
+    amb_s, amb_q = ambiguous_unmatched(batch, s2q, q2s, out.match_points, unmatched_margin)
+    vs = out.support_valid & ~amb_s  # (B, k, M)
+    vq = out.query_valid[:, None].expand(B, k, -1) & ~amb_q  # (B, k, M)
+    if not balance:
+        return assignment_nll(out.log_assign, s2q, q2s, vs, vq).mean(), s2q  # (B, k) -> ()
+    pos = vs & (s2q >= 0)
+    neg_s, neg_q = vs & (s2q < 0), vq & (q2s < 0)
+    n_pos, n_neg = pos.sum(-1), neg_s.sum(-1) + neg_q.sum(-1)  # (B, k) term counts
+    matched = assignment_nll(out.log_assign, s2q, q2s, pos, torch.zeros_like(vq)) * n_pos  # (B, k) sums
+    unmatched = assignment_nll(out.log_assign, s2q, q2s, neg_s, vq) * n_neg
+    return (balance * matched.sum() / n_pos.sum().clamp(min=1)
+            + (1.0 - balance) * unmatched.sum() / n_neg.sum().clamp(min=1)), s2q  # fmt: skip
+
+
+@torch.no_grad()
+def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold: float) -> MatchCounts:
+    """Match counts of one batch against its ground truth ``gt_s2q`` (B, k, M) (``trainer.model.matching.match_counts``:
+    precision / recall definitions there), predictions by ``predict_matches(threshold)`` on the M matched points."""
+    M = out.match_points
+    pred = predict_matches(out.log_assign, threshold, out.support_valid,
+                           out.query_valid[:, None].expand_as(out.support_valid))  # fmt: skip
+    return match_counts(pred, gt_s2q, batch.support_points[:, :, :M], query_points_object_frame(batch)[:, :M],
+                        batch.corr_threshold_m)  # fmt: skip
+
+
+def build_model(cfg: TrainerConfig | ModelConfig) -> FS6DModel:
+    return FS6DModel(cfg.model if isinstance(cfg, TrainerConfig) else cfg)
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    """Trainable parameters per top-level child and in total."""
+    out = {name: sum(p.numel() for p in m.parameters() if p.requires_grad) for name, m in model.named_children()}
+    out["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return out
