@@ -134,7 +134,8 @@ def test_bop_csv_round_trip_finds_each_rows_ground_truth(eval_g0, lm):
 
 def test_paper_layout_with_all_groups_and_the_symmetric_eggbox(lm, tmp_path):
     from trainer.config import load_config
-    from trainer.eval.protocol import EvalSettings, evaluate
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
 
     r = evaluate(lm, load_config("tiny").data, [1, 2, 8, 10, 12, 13], tmp_path / "all", method_name="gt_matches",
                  progress=False, settings=EvalSettings(k_support=4, max_queries_per_object=2, baselines=()))
@@ -152,7 +153,8 @@ def test_paper_layout_with_all_groups_and_the_symmetric_eggbox(lm, tmp_path):
 
 def test_max_queries_is_a_seeded_sample_over_all_of_an_objects_queries(lm, tmp_path, targets):
     from trainer.config import load_config
-    from trainer.eval.protocol import EvalSettings, evaluate
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
 
     first3 = sorted(t[1] for t in targets if t[2] == 1)[:3]
     picked = []
@@ -242,7 +244,8 @@ def test_predict_uses_the_cad_diameter_and_says_so(lm, pretrained, tmp_path, cap
 
 def test_symmetric_set_choice(lm):
     from trainer.data.bop import BopDataset
-    from trainer.eval.protocol import EvalError, _symmetric_ids
+    from trainer.eval.settings import EvalError
+    from trainer.eval.sources import _symmetric_ids
 
     ds = BopDataset(lm, "test")
     assert _symmetric_ids(ds, [1, 10], "auto", "linemod")[0] == {10}  # the paper's set for LineMOD
@@ -254,7 +257,7 @@ def test_symmetric_set_choice(lm):
 
 def test_ycbv_table_mirrors_table_2_with_the_papers_numbers():
     from trainer.eval.metrics import per_object_table
-    from trainer.eval.protocol import _paper_table_md
+    from trainer.eval.report import _paper_table_md
 
     recs = [{"obj_id": o, "add": 0.03, "adds": 0.01, "diameter": 0.2, "symmetric": o == 13} for o in range(8, 15)]
     tables = {"fs6d_dpm": per_object_table(recs), "tp_ub": per_object_table(recs)}

@@ -37,7 +37,8 @@ def test_episodes_from_bop_equal_episodes_from_shards(exported):
 
 def test_eval_on_bop_folder(exported, tmp_path):
     from trainer.config import load_config
-    from trainer.eval.protocol import EvalSettings, evaluate
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
 
     _, bop = exported
     settings = EvalSettings(k_support=4, max_queries_per_object=3, baselines=())

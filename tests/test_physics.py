@@ -14,7 +14,14 @@ pybullet = pytest.importorskip("pybullet")
 import trimesh  # noqa: E402
 
 from generator import physics  # noqa: E402
-from generator.core.conventions import is_rotation, make_rng, make_T, rotation_angle, transform_points  # noqa: E402
+from generator.core.conventions import (  # noqa: E402
+    is_rotation,
+    make_rng,
+    make_T,
+    random_rotation,
+    rotation_angle,
+    transform_points,
+)
 from generator.core.spec import BoxSpec, CameraSpec, ObjectInstance, SceneSpec, WorldSpec  # noqa: E402
 from generator.physics import PhysicsConfig, sample_drop_poses, settle  # noqa: E402
 
@@ -87,7 +94,7 @@ def test_free_fall_matches_semi_implicit_euler(tmp_path):
     # fall only translates the drop pose down.
     offset = make_T(np.eye(3), [0.02, -0.01, 0.03])
     cube = _write(trimesh.creation.box((0.05, 0.05, 0.05), transform=offset), tmp_path / "cube.obj")
-    R = physics._random_rotation(make_rng(0, "fall"))
+    R = random_rotation(make_rng(0, "fall"))
     T0 = make_T(R, [0.05, -0.02, 1.0])
     cfg = PhysicsConfig(
         linear_damping=0.0, angular_damping=0.0, max_sim_time_s=0.25, max_drop_attempts=1, drop_unsettled=False
@@ -202,7 +209,7 @@ def test_random_rotations_are_uniform():
     # Uniform on SO(3): the rotated x axis is uniform on the sphere, so its z component is uniform on [-1, 1]
     # (mean 0, variance 1/3); 4000 samples give standard errors 0.009 and 0.004.
     rng = make_rng(4)
-    z = np.array([physics._random_rotation(rng)[2, 0] for _ in range(4000)])
+    z = np.array([random_rotation(rng)[2, 0] for _ in range(4000)])
     assert abs(z.mean()) < 0.04 and abs(z.var() - 1 / 3) < 0.02
 
 

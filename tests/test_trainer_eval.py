@@ -13,7 +13,8 @@ pytestmark = pytest.mark.torch
 def evaluated(tmp_path_factory):
     from generator.testing import make_fake_dataset
     from trainer.config import load_config
-    from trainer.eval.protocol import EvalSettings, evaluate
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
 
     d = tmp_path_factory.mktemp("eval")
     root = make_fake_dataset(d / "ds", shards=3, num_objects=3, width=96, height=72, scenes_per_shard=3,
@@ -79,7 +80,8 @@ def test_no_refinement_in_compared_rows_icp_reported_apart(evaluated, tmp_path, 
 
     import trainer.eval.baselines as tb
     from trainer.config import load_config
-    from trainer.eval.protocol import EvalSettings, evaluate
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
 
     root, _, _ = evaluated
     calls = []

@@ -43,6 +43,7 @@ import numpy as np
 
 __all__ = [
     "T_CV_FROM_GL",
+    "random_rotation",
     "backproject_depth",
     "derive_seed",
     "invert_T",
@@ -173,6 +174,15 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         axis=-1,
     )  # fmt: skip
     return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniformly random rotation (3, 3): a normalised 4-D Gaussian is uniform on S^3, i.e. a uniform unit quaternion
+    (wxyz; Shoemake 1992). The project's one random rotation (scene sampling, drop poses, augmentations)."""
+    q = rng.standard_normal(4)
+    while np.linalg.norm(q) < 1e-6:  # probability ~0; keeps quat_to_matrix away from the zero quaternion
+        q = rng.standard_normal(4)
+    return quat_to_matrix(q / np.linalg.norm(q))
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -14,7 +14,13 @@ from functools import lru_cache
 import numpy as np
 
 from generator.config import GeneratorConfig
-from generator.core.conventions import look_at, make_T, project_points, quat_to_matrix, transform_points
+from generator.core.conventions import (
+    look_at,
+    make_T,
+    project_points,
+    random_rotation,
+    transform_points,
+)
 from generator.core.spec import (
     BoxSpec,
     CameraSpec,
@@ -72,12 +78,6 @@ def mesh_vertices(path: str) -> np.ndarray:
     import os
 
     return _mesh_vertices_cached(str(path), os.path.getmtime(path))
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniformly random rotation (3, 3): a normalised 4D Gaussian is a uniform unit quaternion (wxyz)."""
-    q = rng.normal(size=4)
-    return quat_to_matrix(q / np.linalg.norm(q))
 
 
 def kelvin_to_linear_rgb(kelvin: float) -> tuple[float, float, float]:

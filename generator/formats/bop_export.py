@@ -82,6 +82,8 @@ from generator.core.mesh import mesh_diameter, vertex_normals
 from generator.core.meshio import load_obj
 from generator.core.raster import rasterize
 from generator.errors import UserError
+from generator.formats.files import atomic_write_bytes
+from generator.formats.ply import write_ply
 from generator.formats.shards import Dataset, Shard, open_dataset, safe_relpath
 
 __all__ = [
@@ -151,29 +153,10 @@ def bop_json_text(content: Any) -> str:
     return json.dumps(content, sort_keys=True)
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-
-
-def _atomic_write_bytes(path: Path, data: bytes, *, fsync: bool = True) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _write_bop_json(path: Path, content: Any, *, atomic: bool = True) -> None:
     data = bop_json_text(content).encode()
     if atomic:
-        _atomic_write_bytes(path, data)
+        atomic_write_bytes(path, data)
     else:
         path.write_bytes(data)
 
@@ -190,67 +173,6 @@ def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY) -> Non
 
 
 # -------------------------------------------------------------------------------------------------------- meshes
-def write_ply(
-    path: str | os.PathLike,
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    *,
-    normals: np.ndarray | None = None,
-    uv: np.ndarray | None = None,
-    texture_file: str | None = None,
-    binary: bool = False,
-    comments: tuple[str, ...] = (),
-) -> None:
-    """Write a triangle mesh as PLY in the layout of BOP models (and of bop_toolkit's ``save_ply``), atomically.
-
-    Vertex properties ``float x y z [nx ny nz] [texture_u texture_v]``, faces ``list uchar int vertex_indices``
-    (types bop_toolkit's ``load_ply`` understands in binary files). ``format ascii 1.0`` (BOP's models are ASCII)
-    or ``binary_little_endian 1.0``. ``texture_file`` adds ``comment TextureFile NAME`` (a path relative to the
-    PLY, how BOP models name their texture).
-
-    Args:
-        vertices: (N, 3) in the file's units (the exporter passes millimetres). faces: (M, 3) int, 0-based.
-        normals: optional (N, 3). uv: optional (N, 2) per-vertex texture coordinates (OBJ convention, v up).
-    """
-    V = np.asarray(vertices, dtype=np.float32)
-    F = np.asarray(faces, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
-        raise ValueError(f"write_ply: need vertices (N,3) and faces (M,3), got {V.shape}, {F.shape}")
-    if F.size and (F.min() < 0 or F.max() >= len(V)):
-        raise ValueError(f"write_ply: face index out of range [0, {len(V)})")
-    cols = [("x", V[:, 0]), ("y", V[:, 1]), ("z", V[:, 2])]
-    if normals is not None:
-        Nn = np.asarray(normals, dtype=np.float32).reshape(len(V), 3)
-        cols += [("nx", Nn[:, 0]), ("ny", Nn[:, 1]), ("nz", Nn[:, 2])]
-    if uv is not None:
-        T = np.asarray(uv, dtype=np.float32).reshape(len(V), 2)
-        cols += [("texture_u", T[:, 0]), ("texture_v", T[:, 1])]
-    head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
-    head += [f"comment {c}" for c in comments]
-    if texture_file:
-        head.append(f"comment TextureFile {texture_file}")
-    head.append(f"element vertex {len(V)}")
-    head += [f"property float {name}" for name, _ in cols]
-    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
-    header = ("\n".join(head) + "\n").encode("ascii")
-    if binary:
-        vdt = np.dtype([(name, "<f4") for name, _ in cols])
-        va = np.empty(len(V), dtype=vdt)
-        for name, c in cols:
-            va[name] = c
-        fa = np.empty(len(F), dtype=np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
-        fa["n"] = 3
-        fa["i"] = F.astype(np.int32)
-        body = va.tobytes() + fa.tobytes()
-    else:
-        A = np.stack([c.astype(np.float32) for _, c in cols], axis=1)
-        # %.9g prints a float32 exactly (9 significant digits round-trip any float32).
-        vtxt = "\n".join(" ".join(f"{x:.9g}" for x in row) for row in A.tolist())
-        ftxt = "\n".join(f"3 {a} {b} {c}" for a, b, c in F.tolist())
-        body = (vtxt + ("\n" if len(V) else "") + ftxt + ("\n" if len(F) else "")).encode("ascii")
-    _atomic_write_bytes(Path(path), header + body)
-
-
 def _models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
     """models_info.json entry ([BOP-fmt] "3D object models"): diameter, min_x/y/z, size_x/y/z in mm. Symmetries
     (``symmetries_discrete`` / ``symmetries_continuous``) only where known; our dataset.json's ``symmetry`` is null
@@ -464,7 +386,7 @@ def export_bop(
             tex_src = safe_relpath(ds.root, o["texture"], ds.root / "dataset.json")
             if tex_src.exists():
                 tex_name = f"obj_{int(obj_id):06d}{tex_src.suffix.lower()}"
-                _atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
+                atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
         write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
                   texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
                   comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))  # fmt: skip

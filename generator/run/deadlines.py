@@ -1,9 +1,9 @@
-"""Run functions in spawned worker processes with a deadline per call: a hang or a crash in native code (xatlas,
+"""Run functions in worker processes with a deadline per call: a hang or a crash in native code (xatlas,
 V-HACD, a mesh loader) costs that one call, never the run.
 
-Why spawned processes: a ``fork``-ed child inherits the parent's threads' locks in whatever state they were in;
+Why fresh interpreters: a ``fork``-ed child inherits the parent's threads' locks in whatever state they were in;
 xatlas' thread pool was seen deadlocked in its destructor (``TaskScheduler::~TaskScheduler`` joining threads) in
-such a child (``make render`` waited forever at "preparing meshes 99/100"). ``spawn`` starts a clean interpreter.
+such a child (``make render`` waited forever at "preparing meshes 99/100"). Each worker is a clean interpreter.
 Why not ``concurrent.futures``: a ``ProcessPoolExecutor`` cannot kill one stuck task; here every call's worker is
 killed (SIGKILL) once the call is past its deadline and replaced by a fresh one, and the pool goes on.
 
@@ -14,12 +14,16 @@ module afresh.
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import os
+import socket
+import subprocess
+import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any
 
 __all__ = ["Outcome", "map_with_deadline"]
@@ -64,15 +68,42 @@ def _worker_main(conn: Connection, fn: Callable[..., Any]) -> None:
                 conn.send((index, False, f"{type(e).__name__} (unpicklable error)"))
 
 
+def _child_env() -> dict[str, str]:
+    """This process's environment with the folder holding ``generator`` and then this process's ``sys.path`` on
+    ``PYTHONPATH`` (as ``multiprocessing``'s spawn passes it), so that a worker runs this very code and can import
+    whatever module ``fn`` comes from."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([root] + [p for p in sys.path if p and os.path.isdir(p)]))
+    return env
+
+
 class _Worker:
-    def __init__(self, ctx: Any, fn: Callable[..., Any]):
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, fn), daemon=True)
-        self.proc.start()
-        child.close()
+    """One worker: a fresh interpreter (``python -m generator.run.deadlines FD``) talking over a socket pair. Not
+    ``multiprocessing``'s spawn: that re-runs the caller's main script in every child, so a script without an
+    ``if __name__ == "__main__"`` guard would crash every worker."""
+
+    def __init__(self, fn: Callable[..., Any]):
+        ours, theirs = socket.socketpair()
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "generator.run.deadlines", str(theirs.fileno())],
+                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=_child_env())
+        finally:
+            theirs.close()
+        self.conn = Connection(ours.detach())
+        self.conn.send(fn)
         self.index: int | None = None  # the call it is running
         self.started = 0.0  # when the call began (or was handed over, until the worker says it began)
         self.fresh = True  # no call has begun in this worker yet: allow for its start-up
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def exitcode(self) -> int | None:
+        try:
+            return self.proc.wait(timeout=_STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            return None
 
     def give(self, index: int, item: Any) -> None:
         self.index, self.started = index, time.monotonic()
@@ -82,9 +113,9 @@ class _Worker:
         return self.started + timeout_s + (STARTUP_ALLOWANCE_S if self.fresh else 0.0)
 
     def kill(self) -> None:
-        if self.proc.is_alive():
+        if self.alive():
             self.proc.kill()
-        self.proc.join(timeout=_STOP_GRACE_S)
+        self.exitcode()
         self.conn.close()
 
     def stop(self) -> None:
@@ -92,7 +123,7 @@ class _Worker:
             self.conn.send(None)
         except (BrokenPipeError, OSError):
             pass
-        self.proc.join(timeout=_STOP_GRACE_S)
+        self.exitcode()
         self.kill()
 
 
@@ -103,7 +134,7 @@ def map_with_deadline(
     workers: int = 1,
     timeout_s: float | None = None,
 ) -> Iterator[tuple[int, Outcome]]:
-    """Call ``fn(item)`` for every item in up to ``workers`` spawned processes; yield ``(index, Outcome)`` in the
+    """Call ``fn(item)`` for every item in up to ``workers`` worker processes; yield ``(index, Outcome)`` in the
     order calls finish. A call running longer than ``timeout_s`` seconds (None: no limit) is killed with its
     worker, reported as ``"timeout"``, and a fresh worker takes the next item. Every worker is gone when the
     iterator is exhausted or closed (also on KeyboardInterrupt)."""
@@ -111,11 +142,10 @@ def map_with_deadline(
     todo.reverse()  # pop() from the end keeps the items' order
     if not todo:
         return
-    ctx = mp.get_context("spawn")
     n = max(1, min(int(workers), len(todo)))
     pool: list[_Worker] = []
     try:
-        pool = [_Worker(ctx, fn) for _ in range(n)]
+        pool = [_Worker(fn) for _ in range(n)]
         for w in pool:
             w.give(*todo.pop())
         while any(w.index is not None for w in pool):
@@ -124,7 +154,7 @@ def map_with_deadline(
             if timeout_s is not None:
                 now = time.monotonic()
                 wait_s = max(0.0, min(w.deadline(timeout_s) - now for w in busy)) + 0.01
-            wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=wait_s)
+            wait([w.conn for w in busy], timeout=wait_s)  # a worker's death makes its socket readable (EOF)
             for k, w in enumerate(pool):
                 if w.index is None:
                     continue
@@ -143,9 +173,8 @@ def map_with_deadline(
                 except (EOFError, OSError):
                     outcome, replace = None, True
                 elapsed = time.monotonic() - w.started
-                if outcome is None and (replace or not w.proc.is_alive()):
-                    w.proc.join(timeout=_STOP_GRACE_S)
-                    code = w.proc.exitcode
+                if outcome is None and (replace or not w.alive()):
+                    code = w.exitcode()
                     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
                     outcome, replace = Outcome("crashed", None, f"worker process died ({how})", elapsed), True
                 if outcome is None and timeout_s is not None and time.monotonic() > w.deadline(timeout_s):
@@ -157,8 +186,8 @@ def map_with_deadline(
                 if replace:
                     w.kill()
                     if todo:
-                        w = pool[k] = _Worker(ctx, fn)
-                if todo and w.proc.is_alive():
+                        w = pool[k] = _Worker(fn)
+                if todo and w.alive():
                     w.give(*todo.pop())
                 yield index, outcome
     finally:
@@ -167,3 +196,8 @@ def map_with_deadline(
                 w.kill()
             else:
                 w.stop()
+
+
+if __name__ == "__main__":  # a worker: python -m generator.run.deadlines FD
+    _conn = Connection(int(sys.argv[1]))
+    _worker_main(_conn, _conn.recv())

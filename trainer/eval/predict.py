@@ -88,7 +88,8 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
 
     ``diameter`` (metres): the object's, e.g. its CAD model's (``dataset_diameter``); None = the merged support
     points' bounding-box diagonal. ``info`` reports ``diameter_m`` and ``diameter_source``."""
-    from trainer.eval.protocol import EvalSettings, _solve
+    from trainer.eval.settings import EvalSettings
+    from trainer.eval.solve import _solve
 
     settings = settings or EvalSettings()
     rng = make_rng(seed, "predict")
@@ -163,7 +164,8 @@ def views_from_dataset(
     the query split. Supports come from the support split (BOP: ``trainer.eval.protocol.resolve_sources``' defaults,
     e.g. LineMOD ``train``) or, from one split, from the object's views outside the query's scene."""
     from trainer.data.episodes import EpisodeBuilder
-    from trainer.eval.protocol import EvalSettings, resolve_sources
+    from trainer.eval.settings import EvalSettings
+    from trainer.eval.sources import resolve_sources
 
     src = resolve_sources(root, EvalSettings(support_split=support_split, query_split=query_split))
     qb = EpisodeBuilder(root, data_cfg, [obj_id], augment=False, split=src.query_split)
@@ -239,7 +241,8 @@ def _run_predict(args: Any) -> int:
     import sys
 
     from generator.formats.shards import ShardFormatError
-    from trainer.eval.protocol import EvalSettings, ModelMatcher, resolve_eval_config
+    from trainer.eval.protocol import ModelMatcher, resolve_eval_config
+    from trainer.eval.settings import EvalSettings
 
     if not Path(args.checkpoint).is_file():
         print(f"error: --checkpoint {args.checkpoint}: no such file", file=sys.stderr)
@@ -290,7 +293,8 @@ def _run_predict(args: Any) -> int:
 
 def _bop_query_split(args: Any) -> str | None:
     from trainer.data.bop import is_bop_folder
-    from trainer.eval.protocol import EvalSettings, resolve_sources
+    from trainer.eval.settings import EvalSettings
+    from trainer.eval.sources import resolve_sources
 
     if not is_bop_folder(args.from_dataset):
         return None

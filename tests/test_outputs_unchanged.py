@@ -1,0 +1,53 @@
+"""Refactors never change what the factory writes: the annotation arrays and decoded images of two tiny renders
+(the fake renderer on floor placement, and the CLI with PyBullet settling on the embedded meshes) hash to the values
+the code produced before the layout redesign (commit 13eaf7f), for the same config and seed. A change that is meant
+to change the data updates these digests in the same commit and says why."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from generator.shards import open_dataset
+
+FLOOR_DIGEST = "0cad8105f18e7fc1c5b5611560a78f4d42befe21ee76ed9a67bb6550dcc6f4fa"
+PHYSICS_DIGEST = "1476e0148d56c59909c863556693a1a312974b1d8daf5aa6ac3f08df8b85c19a"
+
+
+def _digest(root: Path) -> str:
+    """SHA-256 over every shard's annotation arrays (name + bytes, sorted) and every frame's decoded images."""
+    ds = open_dataset(root)
+    h = hashlib.sha256()
+    for i in ds.shard_indices:
+        s = ds.shard(i)
+        with np.load(Path(s.path) / "annotations.npz") as a:
+            for k in sorted(a.files):
+                h.update(k.encode())
+                h.update(np.ascontiguousarray(a[k]).tobytes())
+        for f in range(s.num_frames):
+            images = ds.read_frame(i, f).images
+            for k in sorted(images):
+                h.update(k.encode())
+                h.update(np.ascontiguousarray(images[k]).tobytes())
+    return h.hexdigest()
+
+
+def test_fake_render_is_unchanged(tmp_path: Path):
+    from generator.testing import make_fake_dataset
+
+    assert _digest(make_fake_dataset(tmp_path / "a", shards=2, seed=3)) == FLOOR_DIGEST
+
+
+@pytest.mark.pybullet
+def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys):
+    pytest.importorskip("pybullet")
+    from generator.cli import main
+
+    rc = main(["render", "--config", "fake", "--out", str(tmp_path / "p"), "--shards", "1", "--workers", "0", "--quiet",
+               "--set", f'assets.cache="{tmp_path / "cache"}"', "--set", "assets.max_objects=4",
+               "--set", 'assets.collision="hull"', "--set", 'scene.placement="physics"'])  # fmt: skip
+    assert rc == 0
+    assert _digest(tmp_path / "p") == PHYSICS_DIGEST
