@@ -1,1 +1,1 @@
-"""run."""
+"""Orchestration: the dataset folder, one shard's render loop, claims and the watchdog, executors, deadlines."""

@@ -1,1 +1,1 @@
-"""tools."""
+"""User tools on a finished dataset: ``verify``, ``stats``, ``preview``."""

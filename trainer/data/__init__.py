@@ -1,1 +1,1 @@
-"""data."""
+"""Data: object splits, views and support sets, few-shot episodes, augmentations, batching, BOP folders."""
