@@ -14,15 +14,22 @@ support views of one query, ``(Q, K)`` for Q queries), N the number of correspon
 weights say which are real).
 
 Randomness: RANSAC draws its minimal sets from an explicit ``torch.Generator`` (never the global RNG). The draw is one
-``torch.rand((B, H, 3), dtype=float64)`` on the generator's device, moved to the inputs' device, so a CPU generator
-gives the same hypotheses on the CPU and on a GPU, and view ``b`` of a batch uses draws ``[3 H b, 3 H (b + 1))`` of
-the stream (the tests rely on that to check batched == looped).
+``torch.rand((B, H, 3), dtype=float64)`` on the generator's device (H = ``max_iterations``, drawn whether or not a
+view stops early), moved to the inputs' device, so a CPU generator gives the same hypotheses on the CPU and on a
+GPU, and view ``b`` of a batch uses draws ``[3 H b, 3 H (b + 1))`` of the stream (the tests rely on that to check
+batched == looped).
+
+Precision: RANSAC hypotheses are solved and scored in float32 (also for float64 inputs: the 3-point poses only pick
+the inliers), the final inlier refit runs in float64, and results come back in the inputs' dtype.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -34,9 +41,12 @@ __all__ = [
     "PoseResult",
     "UmeyamaResult",
     "correspondences_from_matches",
+    "free_cpu_threads",
     "icp_point_to_point",
+    "ransac_iterations_needed",
     "ransac_umeyama",
     "select_best_view",
+    "torch_threads",
     "umeyama",
 ]
 
@@ -167,6 +177,7 @@ class PoseResult:
         residual: (*,) mean ``||dst - (R src + t)||`` over the inliers, metres (``inf`` where there are none).
         valid: (*,) bool, a non-degenerate hypothesis was found and ``num_inliers >= min_inliers``.
         inlier_mask: (*, N) bool.
+        iterations: (*,) int64, hypotheses the view drew before its confidence bound (or the cap) stopped it.
         threshold: the inlier threshold used, metres.
     """
 
@@ -178,6 +189,7 @@ class PoseResult:
     residual: Tensor
     valid: Tensor
     inlier_mask: Tensor
+    iterations: Tensor
     threshold: float
 
     @property
@@ -227,8 +239,13 @@ def _sample_minimal_sets(n_valid: Tensor, hypotheses: int, generator: torch.Gene
     """
     B = n_valid.shape[0]
     u = torch.rand((B, hypotheses, 3), generator=generator, dtype=torch.float64, device=generator.device).to(device)
-    n = n_valid.to(device=device, dtype=torch.float64)[:, None]  # (B, 1)
-    top = (n_valid.to(device)[:, None] - 1).clamp_min(0)  # (B, 1) highest legal rank
+    return _ranks_from_uniform(u, n_valid.to(device))
+
+
+def _ranks_from_uniform(u: Tensor, n_valid: Tensor) -> Tensor:
+    """(B, H, 3) uniforms in [0, 1) and (B,) counts -> (B, H, 3) int64 ranks (see ``_sample_minimal_sets``)."""
+    n = n_valid.to(dtype=torch.float64)[:, None]  # (B, 1)
+    top = (n_valid[:, None] - 1).clamp_min(0)  # (B, 1) highest legal rank
     a = torch.minimum(torch.floor(u[..., 0] * n).long(), top)
     b = torch.minimum(torch.floor(u[..., 1] * (n - 1).clamp_min(0)).long(), (top - 1).clamp_min(0))
     c = torch.minimum(torch.floor(u[..., 2] * (n - 2).clamp_min(0)).long(), (top - 2).clamp_min(0))
@@ -263,118 +280,279 @@ def _residuals(R: Tensor, t: Tensor, src: Tensor, dst: Tensor) -> Tensor:
     return (dst - (src @ R.transpose(-1, -2) + t[:, None, :])).norm(dim=-1)
 
 
+def free_cpu_threads() -> int:
+    """How many of this process's CPUs are free right now: a thread count for ``torch.set_num_threads``.
+
+    ``len(os.sched_getaffinity(0))`` CPUs may run this process; the tasks runnable right now, other than the reader
+    itself (the numerator of the 4th field of ``/proc/loadavg``, the largest of three reads), are taken to occupy
+    their share of them (scaled by ``affinity / os.cpu_count()`` when the count is machine-wide). Where
+    ``/proc/loadavg`` is missing, the 1-minute ``os.getloadavg()`` stands in (it lags: it still counts this
+    process's own recent work, so it errs towards fewer threads). At least 1.
+
+    Why: torch's default of one intra-op thread per core oversubscribes a machine where another job already runs;
+    measured on 2 cores with one CPU-bound neighbour, the batched RANSAC ran ~20x slower with 2 threads than idle
+    (issue 16), and only ~2x slower with 1.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    total = max(cpus, os.cpu_count() or cpus)
+    try:
+        busy = 0.0
+        for _ in range(3):
+            with open("/proc/loadavg", encoding="ascii") as f:
+                running = int(f.read().split()[3].split("/")[0])
+            busy = max(busy, float(running - 1))
+    except (OSError, ValueError, IndexError):
+        try:
+            busy = os.getloadavg()[0]
+        except (AttributeError, OSError):
+            busy = 0.0
+    others = busy * cpus / total
+    return max(1, min(cpus, cpus - int(math.floor(others + 0.5))))
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | str | None) -> Iterator[int]:
+    """Run a block with ``torch.set_num_threads(threads)`` and restore the previous count afterwards.
+
+    ``threads``: a positive int, ``"auto"`` (``free_cpu_threads()``) or None (leave torch's setting alone). Yields
+    the count in effect.
+    """
+    prev = torch.get_num_threads()
+    if threads is None:
+        yield prev
+        return
+    if threads == "auto":
+        n = free_cpu_threads()
+    elif isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1:
+        n = threads
+    else:
+        raise ValueError(f"threads must be a positive int, 'auto' or None, got {threads!r}")
+    if n != prev:
+        torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        if n != prev:
+            torch.set_num_threads(prev)
+
+
+def ransac_iterations_needed(inlier_ratio: Tensor, confidence: float, sample_size: int = 3) -> Tensor:
+    """The standard RANSAC bound (Fischler & Bolles 1981; Hartley & Zisserman, eq. 4.18): the number of minimal
+    samples after which at least one all-inlier sample was drawn with probability ``confidence``,
+    ``N = log(1 - confidence) / log(1 - w^s)`` for inlier ratio ``w`` and sample size ``s``.
+
+    (*,) float ratios -> (*,) float64: 0 where ``w = 1``, ``inf`` where ``w = 0`` or ``confidence = 1``.
+    """
+    w = inlier_ratio.to(torch.float64).clamp(0.0, 1.0)
+    ws = w.pow(sample_size)
+    if confidence >= 1.0:
+        return torch.full_like(ws, math.inf)
+    need = math.log1p(-confidence) / torch.log1p(-ws.clamp_max(1.0 - 1e-16))
+    need = torch.where(ws > 0, need, torch.full_like(need, math.inf))
+    return torch.where(ws >= 1.0, torch.zeros_like(need), need)
+
+
+def _valid_matches(src: Tensor, dst: Tensor, mask: Tensor | None, counts: Tensor | None) -> Tensor:
+    """(B, N, 3) x2 + optional mask (B, N) and counts (B,) -> (B, N) bool: the real correspondences."""
+    B, N = src.shape[:2]
+    valid = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)  # NaN / inf padding drops out by itself
+    if mask is not None:
+        mask = mask.to(src.device)
+        valid &= mask if mask.dtype == torch.bool else (mask > 0)  # weights: 0, negative or NaN = no match
+    if counts is not None:
+        valid &= torch.arange(N, device=src.device)[None, :] < counts.to(src.device).reshape(B, 1)
+    return valid
+
+
 def ransac_umeyama(
     src: Tensor,
     dst: Tensor,
     mask: Tensor | None = None,
     *,
-    iters: int = 1000,
+    counts: Tensor | None = None,
+    max_iterations: int = 1000,
+    confidence: float = 0.999,
     threshold: float = 0.01,
     min_inliers: int = 3,
     generator: torch.Generator | None = None,
     refit_iters: int = 2,
+    round_size: int = 32,
+    threads: int | str | None = None,
     max_chunk_elems: int | None = None,
+    iters: int | None = None,
 ) -> PoseResult:
-    """RANSAC over 3D-3D correspondences with minimal 3-point Umeyama, batched over views AND hypotheses.
+    """RANSAC over 3D-3D correspondences with minimal 3-point Umeyama, batched over views AND hypotheses, each view
+    stopping as soon as the confidence bound on its best inlier ratio is met.
 
-    For all B views at once: draw ``iters`` minimal sets per view (one tensor op), solve all B x iters rigid
-    transforms with one batched SVD (``umeyama``), count inliers (residual < ``threshold``) of every hypothesis on
-    every correspondence (one batched matmul per chunk, see ``_hyp_coeffs``), keep per view the hypothesis with the
-    most inliers (ties: the smaller sum of squared inlier residuals), then refit it on its inliers by weighted
-    Umeyama and re-collect inliers, ``refit_iters`` times.
+    The real correspondences of every view are first compacted to the front (width = the largest real count of
+    the batch), so padding never enters the scoring. Then, in rounds of ``round_size`` hypotheses for all views
+    still running at once: draw their minimal sets, solve them by one batched SVD (``umeyama``, float32), count
+    the inliers (residual < ``threshold``) of every hypothesis on every real correspondence (one batched float32
+    matmul per chunk, see ``_hyp_coeffs``) and keep per view the hypothesis with the most inliers (ties: the
+    smaller sum of squared inlier residuals, then the earliest). A view is done once the hypotheses it has drawn
+    reach ``ransac_iterations_needed(best inlier ratio, confidence)`` (s = 3); done views are masked out of the
+    later rounds; the loop ends when every view is done or ``max_iterations`` is reached. Finally the winner is
+    refit on its inliers by weighted Umeyama in float64, re-collecting the inliers, ``refit_iters`` times.
+
+    Results do not depend on the batch: round boundaries are fixed (multiples of ``round_size``), a view's draws
+    are its own part of the generator's stream (module docstring) and its stop depends only on its own inliers.
 
     Args:
         src: (*, N, 3) support points, object frame. dst: (*, N, 3) the matched query points, camera frame.
-        mask: optional (*, N) bool, False = no correspondence (padding; views may have different match counts).
-        iters: hypotheses per view (no early stopping: every view gets exactly ``iters``).
+        mask: optional (*, N) bool (False = no correspondence) or weights (0, negative or NaN = none).
+        counts: optional (*,) int: only the first ``counts`` correspondences of a view are real.
+            Whatever the mask and counts, correspondences with a non-finite coordinate are dropped, so padding
+            written as NaN needs no mask at all.
+        max_iterations: the cap on hypotheses per view (``iters``: the same, the name older callers use).
+        confidence: the probability of having drawn one all-inlier sample at which a view stops; 1 (or more)
+            disables early stopping: every view gets exactly ``max_iterations`` hypotheses.
         threshold: inlier distance, metres.
         min_inliers: a view's result is ``valid`` only with at least this many inliers.
         generator: ``torch.Generator`` for the minimal sets (on any device; see the module docstring). Default: a
             fresh CPU generator seeded with 0, so results are deterministic, never drawn from the global RNG.
         refit_iters: inlier refits after the hypothesis search (0 = return the best minimal-set pose).
+        round_size: hypotheses per view per round when stopping early (the granularity of the stop).
+        threads: torch CPU threads for this call (``torch_threads``: an int, ``"auto"`` = the cores free right
+            now, None = torch's current setting); the previous setting is restored on return.
         max_chunk_elems: at most this many (view, hypothesis, correspondence) residuals are held at once
             (default: 2^20 on the CPU, where cache-sized blocks are fastest; 2^24 on a GPU).
 
     Returns:
-        ``PoseResult`` with batch shape ``*`` (see its docstring). Views with fewer than 3 real correspondences or
-        only degenerate samples get R = I, t = centroid shift and ``valid = False``.
+        ``PoseResult`` with batch shape ``*`` in the inputs' dtype (see its docstring; ``iterations`` says how
+        many hypotheses each view drew). Views with fewer than 3 real correspondences or only degenerate samples
+        get R = I, t = centroid shift and ``valid = False``.
     """
     _check_points("ransac_umeyama", src, dst)
-    if iters < 1:
-        raise ValueError(f"ransac_umeyama: iters must be >= 1, got {iters}")
+    if iters is not None:
+        max_iterations = iters
+    if int(max_iterations) < 1:
+        raise ValueError(f"ransac_umeyama: max_iterations must be >= 1, got {max_iterations}")
+    if not 0.0 < float(confidence):
+        raise ValueError(f"ransac_umeyama: confidence must be in (0, 1], got {confidence}")
+    if int(round_size) < 1:
+        raise ValueError(f"ransac_umeyama: round_size must be >= 1, got {round_size}")
+    batch, N = src.shape[:-2], src.shape[-2]
+    if mask is not None and mask.shape != batch + (N,):
+        raise ValueError(f"ransac_umeyama: mask must be (*, N) = {tuple(batch + (N,))}, got {tuple(mask.shape)}")
+    if counts is not None and tuple(counts.shape) != tuple(batch):
+        raise ValueError(f"ransac_umeyama: counts must be (*,) = {tuple(batch)}, got {tuple(counts.shape)}")
+    with torch_threads(threads):
+        return _ransac(src, dst, mask, counts, int(max_iterations), float(confidence), float(threshold),
+                       int(min_inliers), generator, int(refit_iters), int(round_size), max_chunk_elems)
+
+
+def _ransac(src: Tensor, dst: Tensor, mask: Tensor | None, counts: Tensor | None, H: int, confidence: float,
+            threshold: float, min_inliers: int, generator: torch.Generator | None, refit_iters: int,
+            round_size: int, max_chunk_elems: int | None) -> PoseResult:  # fmt: skip
     batch, N, device, dtype = src.shape[:-2], src.shape[-2], src.device, src.dtype
     src = src.reshape(-1, N, 3)
     dst = dst.reshape(-1, N, 3)
     B = src.shape[0]
-    if mask is None:
-        mask = torch.ones((B, N), dtype=torch.bool, device=device)
-    else:
-        if mask.shape != batch + (N,):
-            raise ValueError(f"ransac_umeyama: mask must be (*, N) = {tuple(batch + (N,))}, got {tuple(mask.shape)}")
-        mask = mask.reshape(B, N).to(device=device, dtype=torch.bool)
+    valid = _valid_matches(src, dst, None if mask is None else mask.reshape(B, N),
+                           None if counts is None else counts.reshape(B))  # fmt: skip
     if generator is None:
         generator = torch.Generator().manual_seed(0)
-    zero = torch.zeros((), dtype=dtype, device=device)
-    src = torch.where(mask[..., None], src, zero)
-    dst = torch.where(mask[..., None], dst, zero)
-    n_valid = mask.sum(-1)  # (B,)
-    # Centre both sets (masked means) so the expanded residual of _hyp_coeffs does not cancel catastrophically in
-    # float32: coordinates become object-sized instead of camera-distance-sized.
-    cnt = n_valid.clamp_min(1).to(dtype)[:, None]
-    c_s = src.sum(1) / cnt  # (B, 3)
-    c_d = dst.sum(1) / cnt
-    src0 = torch.where(mask[..., None], src - c_s[:, None], zero)  # (B, N, 3)
-    dst0 = torch.where(mask[..., None], dst - c_d[:, None], zero)
+    n_valid = valid.sum(-1)  # (B,)
+    f64, f32 = torch.float64, torch.float32
 
-    # 1. Minimal sets for all views and hypotheses: ranks among each view's valid points -> point indices.
-    H = int(iters)
-    ranks = _sample_minimal_sets(n_valid, H, generator, device)  # (B, H, 3)
-    order = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)  # (B, N): valid indices first, ascending
-    idx = torch.gather(order, 1, ranks.reshape(B, H * 3)).reshape(B, H, 3)
-    bidx = torch.arange(B, device=device)[:, None, None]
-    # 2. One batched SVD for all B x H hypotheses.
-    hyp = umeyama(src0[bidx, idx], dst0[bidx, idx])  # R (B, H, 3, 3), t (B, H, 3), valid (B, H)
-    hyp_ok = hyp.valid & (n_valid >= 3)[:, None]
-    # 3. Score all hypotheses on all correspondences, chunked over H.
-    thr2 = float(threshold) ** 2
-    feats = _residual_features(src0, dst0)  # (B, N, 17)
-    # Padding: its features are 0 but for the last one, which adds a constant > thr^2 to every hypothesis'
-    # residual, so padded correspondences are never inliers (no mask op in the hot loop).
-    feats[..., -1] = torch.where(mask, feats[..., -1], torch.full_like(feats[..., -1], 4.0 * thr2 + 1.0))
-    feats = feats.transpose(1, 2).contiguous()  # (B, 17, N)
+    # 0. Compact: the real correspondences of each view first (ascending), width M = the batch's largest count.
+    M = max(1, int(n_valid.max())) if B else 1
+    order = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[:, :M]  # (B, M) original indices
+    cvalid = torch.arange(M, device=device)[None, :] < n_valid[:, None]  # (B, M)
+    zero = torch.zeros((), dtype=f64, device=device)
+    cs = torch.where(cvalid[..., None], torch.gather(src, 1, order[..., None].expand(B, M, 3)).to(f64), zero)
+    cd = torch.where(cvalid[..., None], torch.gather(dst, 1, order[..., None].expand(B, M, 3)).to(f64), zero)
+    # Centre both sets (float64 means) so the expanded residual of _hyp_coeffs does not cancel catastrophically in
+    # float32: coordinates become object-sized instead of camera-distance-sized.
+    cnt = n_valid.clamp_min(1).to(f64)[:, None]
+    c_s = cs.sum(1) / cnt  # (B, 3)
+    c_d = cd.sum(1) / cnt
+    s0 = torch.where(cvalid[..., None], cs - c_s[:, None], zero)  # (B, M, 3) float64, for the refit
+    d0 = torch.where(cvalid[..., None], cd - c_d[:, None], zero)
+    s0f, d0f = s0.to(f32), d0.to(f32)  # hypotheses and scoring
+
+    thr2 = threshold**2
+    feats = _residual_features(s0f, d0f)  # (B, M, 17)
+    # Padding (views with fewer than M matches): features 0 but for the last one, which adds a constant > thr^2 to
+    # every hypothesis' residual: never an inlier, and exactly 0 in the clamped sums below (no mask op in the loop).
+    feats[..., -1] = torch.where(cvalid, feats[..., -1], torch.full_like(feats[..., -1], 4.0 * thr2 + 1.0))
+    feats = feats.transpose(1, 2).contiguous()  # (B, 17, M)
     if max_chunk_elems is None:
         max_chunk_elems = 1 << 20 if device.type == "cpu" else 1 << 24
-    h_chunk = max(1, min(H, max_chunk_elems // max(1, B * N)))
-    best_score = torch.full((B,), -1.0, dtype=torch.float64, device=device)
-    best_idx = torch.zeros((B,), dtype=torch.long, device=device)
-    for h0 in range(0, H, h_chunk):
-        h1 = min(H, h0 + h_chunk)
-        r2 = _hyp_coeffs(hyp.R[:, h0:h1], hyp.t[:, h0:h1]) @ feats  # (B, h, N) squared residuals
-        r2 = r2.clamp_max_(thr2)  # min(r_i^2, thr^2)
-        trunc = r2.sum(-1).to(torch.float64)  # (B, h) truncated cost (MSAC)
-        # Inlier count = #{r_i^2 < thr^2} = -sum sign(min(r_i^2, thr^2) - thr^2), in place: cheaper than a compare
-        # and a bool reduction, and no new (B, h, N) buffer.
-        count = -r2.sub_(thr2).sign_().sum(-1).to(torch.float64)  # (B, h)
-        # Lexicographic (count, -trunc): among equal counts a lower truncated cost is a lower inlier SSE, and
-        # trunc / thr2 <= N keeps the tie-break term below 1.
-        score = count - trunc / thr2 / (N + 1)
-        score = torch.where(hyp_ok[:, h0:h1], score, torch.full_like(score, -1.0))
-        s_max, s_arg = score.max(dim=1)
-        better = s_max > best_score  # strict: the earliest hypothesis wins ties (deterministic)
-        best_score = torch.where(better, s_max, best_score)
-        best_idx = torch.where(better, s_arg + h0, best_idx)
-    found = best_score >= 0  # (B,) some non-degenerate hypothesis exists
-    ar = torch.arange(B, device=device)
-    R = torch.where(found[:, None, None], hyp.R[ar, best_idx], _eye_like(src, (B,)))
-    t = torch.where(found[:, None], hyp.t[ar, best_idx], torch.zeros_like(c_s))
 
-    # 4. Refit on the inliers (weighted Umeyama), re-collecting the inliers after each refit.
-    res = _residuals(R, t, src0, dst0)
-    inl = (res < threshold) & mask
-    for _ in range(max(0, int(refit_iters))):
-        fit = umeyama(src0, dst0, weights=inl)
-        res_new = _residuals(fit.R, fit.t, src0, dst0)
-        inl_new = (res_new < threshold) & mask
+    # 1. Hypothesis rounds over the views still running.
+    u = torch.rand((B, H, 3), generator=generator, dtype=f64, device=generator.device).to(device)
+    adaptive = confidence < 1.0
+    step = min(H, round_size) if adaptive else H
+    best_score = torch.full((B,), -1.0, dtype=f64, device=device)
+    best_count = torch.zeros((B,), dtype=f64, device=device)
+    best_R = _eye_like(s0f, (B,))
+    best_t = torch.zeros((B, 3), dtype=f32, device=device)
+    iterations = torch.zeros((B,), dtype=torch.long, device=device)
+    done = n_valid < 3  # nothing to sample
+    tie_scale = thr2 * (n_valid.to(f64) + 1.0)  # gain / tie_scale < 1: the tie-break never outweighs one inlier
+    for h0 in range(0, H, step):
+        h1 = min(H, h0 + step)
+        act = (~done).nonzero().squeeze(1)
+        Ba = int(act.numel())
+        if Ba == 0:
+            break
+        every = Ba == B
+
+        def sub(x: Tensor, act: Tensor = act, every: bool = every) -> Tensor:
+            return x if every else x[act]
+
+        iterations[act] = h1
+        nv = sub(n_valid)
+        ranks = _ranks_from_uniform(sub(u)[:, h0:h1], nv)  # (Ba, h, 3): indices into the compacted sets
+        bi = torch.arange(Ba, device=device)[:, None, None]
+        hyp = umeyama(sub(s0f)[bi, ranks], sub(d0f)[bi, ranks])  # R (Ba, h, 3, 3), t (Ba, h, 3), float32
+        F = sub(feats)
+        ts = sub(tie_scale)
+        h = h1 - h0
+        h_chunk = max(1, min(h, max_chunk_elems // max(1, Ba * M)))
+        r_best = sub(best_score)
+        c_best = sub(best_count)
+        R_best, t_best = sub(best_R), sub(best_t)
+        ar = torch.arange(Ba, device=device)
+        for c0 in range(0, h, h_chunk):
+            c1 = min(h, c0 + h_chunk)
+            Rc, tc = hyp.R[:, c0:c1], hyp.t[:, c0:c1]
+            r2 = _hyp_coeffs(Rc, tc) @ F  # (Ba, c, M) squared residuals
+            r2 = r2.clamp_max_(thr2).sub_(thr2)  # min(r_i^2, thr^2) - thr^2: < 0 on inliers, 0 elsewhere
+            gain = -r2.sum(-1).to(f64)  # (Ba, c) sum over inliers of (thr^2 - r_i^2)
+            # Inlier count = -sum sign(...), in place: cheaper than a compare and a bool reduction, no new buffer.
+            count = -r2.sign_().sum(-1).to(f64)
+            # Lexicographic (count, gain): among equal counts a larger gain is a lower inlier SSE.
+            score = count + gain / ts[:, None]
+            score = torch.where(hyp.valid[:, c0:c1], score, torch.full_like(score, -1.0))
+            s_max, s_arg = score.max(dim=1)
+            better = s_max > r_best  # strict: the earliest hypothesis wins ties (deterministic)
+            r_best = torch.where(better, s_max, r_best)
+            c_best = torch.where(better, count[ar, s_arg], c_best)
+            R_best = torch.where(better[:, None, None], Rc[ar, s_arg], R_best)
+            t_best = torch.where(better[:, None], tc[ar, s_arg], t_best)
+        if every:
+            best_score, best_count, best_R, best_t = r_best, c_best, R_best, t_best
+        else:
+            best_score[act], best_count[act], best_R[act], best_t[act] = r_best, c_best, R_best, t_best
+        if adaptive:
+            need = ransac_iterations_needed(c_best / nv.clamp_min(1).to(f64), confidence, 3)
+            done[act] = need <= h1
+    found = best_score >= 0  # (B,) some non-degenerate hypothesis exists
+
+    # 2. Refit on the inliers (weighted Umeyama, float64), re-collecting the inliers after each refit.
+    R = torch.where(found[:, None, None], best_R.to(f64), _eye_like(s0, (B,)))
+    t = torch.where(found[:, None], best_t.to(f64), torch.zeros_like(c_s))
+    res = _residuals(R, t, s0, d0)
+    inl = (res < threshold) & cvalid
+    for _ in range(max(0, refit_iters)):
+        fit = umeyama(s0, d0, weights=inl)
+        res_new = _residuals(fit.R, fit.t, s0, d0)
+        inl_new = (res_new < threshold) & cvalid
         # Always keep a valid least-squares refit: it is what averages the noise out. (Keeping it only when it does
         # not lose a single inlier would often keep the noisy minimal-set pose over one boundary point.)
         take = found & fit.valid & (inl_new.sum(-1) >= 3)
@@ -383,24 +561,26 @@ def ransac_umeyama(
         res = torch.where(take[:, None], res_new, res)
         inl = torch.where(take[:, None], inl_new, inl)
 
-    # 5. Statistics, and back from the centred frames: dst - c_d = R (src - c_s) + t0  =>  t = t0 + c_d - R c_s.
+    # 3. Statistics, and back from the centred frames: dst - c_d = R (src - c_s) + t0  =>  t = t0 + c_d - R c_s.
     num = inl.sum(-1)
-    ratio = num.to(dtype) / n_valid.clamp_min(1).to(dtype)
+    ratio = num.to(f64) / n_valid.clamp_min(1).to(f64)
     mean_res = torch.where(
         num > 0,
-        torch.where(inl, res, zero).sum(-1) / num.clamp_min(1).to(dtype),
+        torch.where(inl, res, zero).sum(-1) / num.clamp_min(1).to(f64),
         torch.full_like(ratio, math.inf),
     )
     t_full = t + c_d - (R @ c_s[..., None])[..., 0]
+    inlier_mask = torch.zeros((B, N), dtype=torch.bool, device=device).scatter_(1, order, inl)
     return PoseResult(
-        R=R.reshape(batch + (3, 3)),
-        t=t_full.reshape(batch + (3,)),
+        R=R.to(dtype).reshape(batch + (3, 3)),
+        t=t_full.to(dtype).reshape(batch + (3,)),
         num_inliers=num.reshape(batch),
         num_valid=n_valid.reshape(batch),
-        inlier_ratio=ratio.reshape(batch),
-        residual=mean_res.reshape(batch),
+        inlier_ratio=ratio.to(dtype).reshape(batch),
+        residual=mean_res.to(dtype).reshape(batch),
         valid=(found & (num >= min_inliers)).reshape(batch),
-        inlier_mask=inl.reshape(batch + (N,)),
+        inlier_mask=inlier_mask.reshape(batch + (N,)),
+        iterations=iterations.reshape(batch),
         threshold=float(threshold),
     )
 
