@@ -12,9 +12,12 @@ from trainer.pose import (  # noqa: E402
     PoseResult,
     _sample_minimal_sets,
     correspondences_from_matches,
+    free_cpu_threads,
     icp_point_to_point,
+    ransac_iterations_needed,
     ransac_umeyama,
     select_best_view,
+    torch_threads,
     umeyama,
 )
 
@@ -324,6 +327,130 @@ def test_ransac_leading_batch_dims_and_correspondences_from_matches():
     assert res.R.shape == (Q, K, 3, 3) and res.num_inliers.shape == (Q, K)
     best, sel = select_best_view(res)
     assert best.shape == (Q,) and sel.R.shape == (Q, 3, 3) and sel.t.shape == (Q, 3)
+
+
+# ---------------------------------------------------------------------------------- adaptive termination (issue 16)
+def test_ransac_iterations_needed_is_the_standard_bound():
+    w = torch.tensor([0.5, 0.9, 1.0, 0.0, 0.2], dtype=torch.float64)
+    need = ransac_iterations_needed(w, 0.999, 3)
+    assert need.dtype == torch.float64
+    torch.testing.assert_close(need[:2], torch.tensor([math.log(0.001) / math.log(1 - 0.125),
+                                                       math.log(0.001) / math.log(1 - 0.729)], dtype=torch.float64))
+    assert float(need[0]) == pytest.approx(51.73, abs=0.01)
+    assert float(need[2]) == 0.0 and math.isinf(float(need[3])) and float(need[4]) > 800
+    assert torch.isinf(ransac_iterations_needed(w, 1.0)).all()  # confidence 1: never stop early
+
+
+@pytest.mark.parametrize("ratio", [0.3, 0.5, 0.8])
+def test_adaptive_ransac_recovers_poses_as_well_as_fixed(ratio):
+    src, dst, R, t, _ = make_problem(16, 400, ratio, 0.002, seed=30 + int(10 * ratio), dtype=torch.float32)
+    kw = dict(max_iterations=1000, threshold=0.01)
+    fixed = ransac_umeyama(src, dst, confidence=1.0, generator=torch.Generator().manual_seed(3), **kw)
+    adapt = ransac_umeyama(src, dst, generator=torch.Generator().manual_seed(3), **kw)
+    assert (fixed.iterations == 1000).all()
+    assert (adapt.iterations < 1000).all() and (adapt.iterations % 32 == 0).all()  # rounds of 32, stopped early
+    e_fixed, e_adapt = rot_err_deg(fixed.R.numpy(), R), rot_err_deg(adapt.R.numpy(), R)
+    t_fixed = np.linalg.norm(fixed.t.numpy() - t, axis=1)
+    t_adapt = np.linalg.norm(adapt.t.numpy() - t, axis=1)
+    assert adapt.valid.all() and fixed.valid.all()
+    assert (e_adapt < 1.0).all() and (t_adapt < 0.003).all()  # every view solved
+    # Both refit on (nearly) the same inlier set: the same poses to well below the noise.
+    assert np.abs(e_adapt - e_fixed).max() < 0.1 and np.abs(t_adapt - t_fixed).max() < 3e-4
+    assert (adapt.num_inliers >= fixed.num_inliers - 3).all()
+    # Harder problems draw more hypotheses.
+    need = ransac_iterations_needed(torch.tensor(ratio), 0.999)
+    assert float(adapt.iterations.float().mean()) >= min(float(need), 1000) * 0.5
+
+
+def test_adaptive_stops_early_when_easy_and_runs_to_the_cap_when_hopeless():
+    src, dst, *_ = make_problem(4, 300, 0.9, 0.001, seed=40)
+    easy = ransac_umeyama(src, dst, max_iterations=500, threshold=0.01, round_size=1)
+    # w ~ 0.9 after the first all-inlier sample: the bound asks for ~6 samples (w^3 = 0.73).
+    assert (easy.iterations <= 12).all() and (easy.iterations >= 1).all(), easy.iterations
+    assert easy.valid.all()
+    easy32 = ransac_umeyama(src, dst, max_iterations=500, threshold=0.01)
+    assert easy32.iterations.tolist() == [32] * 4  # one round
+    # Hopeless: the matches point anywhere (no inliers but chance ones): every view runs to the cap.
+    rng = np.random.default_rng(41)
+    s = torch.tensor(rng.uniform(-0.05, 0.05, size=(3, 300, 3)))
+    d = torch.tensor(rng.uniform(-0.05, 0.05, size=(3, 300, 3)) + [0, 0, 0.8])
+    hopeless = ransac_umeyama(s, d, max_iterations=300, threshold=0.002)
+    assert hopeless.iterations.tolist() == [300] * 3
+    assert (hopeless.inlier_ratio < 0.1).all()
+    # A view without 3 matches draws nothing; the others still stop on their own.
+    mask = torch.ones(4, 300, dtype=torch.bool)
+    mask[2, 2:] = False
+    mixed = ransac_umeyama(src, dst, mask, max_iterations=500, threshold=0.01)
+    assert mixed.iterations.tolist() == [32, 32, 0, 32] and mixed.valid.tolist() == [True, True, False, True]
+
+
+def test_padding_and_invalid_matches_do_not_change_the_result():
+    src, dst, R, t, _ = make_problem(3, 200, 0.5, 0.002, seed=42, dtype=torch.float32)
+    n = torch.tensor([200, 150, 90])
+    ref = [ransac_umeyama(src[b, :int(n[b])], dst[b, :int(n[b])], generator=torch.Generator().manual_seed(7))
+           for b in range(3)]
+    pad = 1000  # far more padding slots than matches, as in eval's padded predictions
+    S = torch.zeros(3, pad, 3)
+    D = torch.full((3, pad, 3), 5.0)
+    for b in range(3):
+        S[b, :int(n[b])], D[b, :int(n[b])] = src[b, :int(n[b])], dst[b, :int(n[b])]
+    real = torch.arange(pad)[None] < n[:, None]
+    weights = torch.where(real, torch.rand(3, pad) + 0.5, torch.zeros(3, pad))
+    weights[0, -1] = float("nan")
+    S_nan = torch.where(real[..., None], S, torch.tensor(float("nan")))
+    calls = {
+        "bool mask": dict(src=S, dst=D, mask=real),
+        "weights (0 / NaN = none)": dict(src=S, dst=D, mask=weights),
+        "counts": dict(src=S, dst=D, counts=n),
+        "NaN padding, no mask": dict(src=S_nan, dst=D),
+    }
+    for name, kw in calls.items():
+        for b in range(3):
+            g = torch.Generator().manual_seed(7)
+            one = ransac_umeyama(**{k: v[b:b + 1] for k, v in kw.items()}, generator=g)
+            assert int(one.num_valid[0]) == int(n[b]), name
+            torch.testing.assert_close(one.R[0], ref[b].R, atol=1e-6, rtol=0, msg=name)
+            torch.testing.assert_close(one.t[0], ref[b].t, atol=1e-6, rtol=0, msg=name)
+            assert int(one.iterations[0]) == int(ref[b].iterations), name
+            assert torch.equal(one.inlier_mask[0, :int(n[b])], ref[b].inlier_mask), name
+            assert not one.inlier_mask[0, int(n[b]):].any(), name
+            assert rot_err_deg(one.R[0].numpy(), R[b]) < 1.0, name
+    # Real matches scattered among the padding (not a prefix) are found where they are.
+    perm = torch.randperm(pad, generator=torch.Generator().manual_seed(8))
+    sh = ransac_umeyama(S[:, perm], D[:, perm], real[:, perm])
+    assert sh.num_valid.tolist() == n.tolist() and not (sh.inlier_mask & ~real[:, perm]).any()
+    assert (rot_err_deg(sh.R.numpy(), R) < 1.0).all()
+
+
+def test_float64_inputs_get_float64_results_and_bad_arguments_are_refused():
+    src, dst, *_ = make_problem(2, 100, 0.7, 0.001, seed=43)
+    res = ransac_umeyama(src, dst, iters=50)  # ``iters``: the older name of the cap
+    assert res.R.dtype == torch.float64 and res.t.dtype == torch.float64 and (res.iterations <= 50).all()
+    with pytest.raises(ValueError, match="max_iterations"):
+        ransac_umeyama(src, dst, max_iterations=0)
+    with pytest.raises(ValueError, match="confidence"):
+        ransac_umeyama(src, dst, confidence=0.0)
+    with pytest.raises(ValueError, match="counts"):
+        ransac_umeyama(src, dst, counts=torch.tensor([3]))
+    with pytest.raises(ValueError, match="threads"):
+        ransac_umeyama(src, dst, threads=0)
+
+
+def test_threads_are_set_for_the_call_and_restored():
+    before = torch.get_num_threads()
+    free = free_cpu_threads()
+    assert 1 <= free <= len(__import__("os").sched_getaffinity(0))
+    with torch_threads(1) as n:
+        assert n == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with torch_threads("auto") as n:
+        assert 1 <= n and torch.get_num_threads() == n
+    assert torch.get_num_threads() == before
+    src, dst, *_ = make_problem(2, 100, 0.7, 0.001, seed=44)
+    a = ransac_umeyama(src, dst, threads=1)
+    b = ransac_umeyama(src, dst, threads="auto")
+    assert torch.get_num_threads() == before
+    torch.testing.assert_close(a.R, b.R)
 
 
 # ---------------------------------------------------------------------------------------------- best view (§3.3.5)
