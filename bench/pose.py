@@ -1,33 +1,44 @@
-"""Pose-solver benchmark: ``python -m bench.pose [--views 16] [--n 500] [--inlier-ratio 0.5] [--device cuda]``.
+"""Pose-solver benchmark: ``python -m bench.pose [--views 16] [--n 500] [--inlier-ratio 0.5] [--threads auto]``.
 
 A synthetic few-shot query: ``--views`` support views, each with ``--n`` correspondences (object-frame support
 points in a 10 cm box -> camera-frame query points 0.6-1 m away) of which ``--inlier-ratio`` are true (Gaussian
 noise ``--noise`` per axis) and the rest point to random places in a box around the object. The SAME
-correspondences, iteration count and inlier threshold go to
+correspondences, iteration cap and inlier threshold go to
 
-* ours: ``trainer.pose.ransac_umeyama``, all views and hypotheses in one batched call (inputs already tensors on
-  ``--device``, as they come out of the matcher), with and without its inlier refit;
+* ours: ``trainer.pose.ransac_umeyama``, all views and hypotheses in one batched call (inputs already tensors, as
+  they come out of the matcher), at exactly ``--iters`` hypotheses per view (``confidence=1``) and with its
+  per-view early stopping (``--confidence``, default 0.999), torch threads ``--threads`` (``auto``: the cores free
+  at each call, ``trainer.pose.free_cpu_threads``); the same two rows on the GPU when CUDA is present;
 * Open3D: ``registration_ransac_based_on_correspondence`` looped over the views as a user would (building its
   point clouds and correspondence vectors from numpy each time), with ``confidence=1`` so that it runs exactly
-  ``--iters`` iterations like ours, and, for reference, with its default ``confidence=0.999`` early stopping.
+  ``--iters`` iterations like ours, and with its default ``confidence=0.999`` early stopping (what its users run).
+
+Everything is timed twice in one run: on the machine as found ("as found": nothing started by the benchmark; on
+a shared machine other jobs may be running, see the printed load average) and beside one CPU-bound process that
+the benchmark starts itself ("+1 busy": a spin loop that ends by itself after ``--busy-seconds`` and is stopped as
+soon as that half is timed).
 
 What Open3D 0.20 does differently (its ``registration.cpp``): it samples the 3 correspondences with replacement,
 scores each hypothesis by a KD-tree nearest-neighbour search of ALL transformed source points against the whole
 target cloud (geometric overlap, not the residual of the given correspondences), and returns the best minimal-set
 transform without an inlier refit. Ours scores by the correspondence residuals (inlier count, ties by the
-truncated squared residual) and refits on the inliers; "ours (no refit)" is the like-for-like minimal-set pose.
+truncated squared residual) and refits on the inliers in float64.
 
 Each is timed ``--repeats`` times (median reported, after one warm-up); accuracy is the rotation error (degrees),
-translation error (mm) and the success rate (rotation < 5 deg and translation < 10 mm) over the views. Without
-Open3D (an optional dependency) only ours is timed, and a line says so.
+translation error (mm) and the success rate (rotation < 5 deg and translation < 10 mm) over the views, from the
+first run; ``iters`` is ours' mean hypotheses per view. Without Open3D (an optional dependency) only ours is timed,
+and a line says so.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -89,7 +100,7 @@ def _time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(ts), out
 
 
-def _ours(prob, iters: int, threshold: float, device: str, seed: int, refit_iters: int):
+def _ours(prob, iters: int, threshold: float, device: str, seed: int, confidence: float, threads):
     import torch
 
     from trainer.pose import ransac_umeyama
@@ -101,7 +112,8 @@ def _ours(prob, iters: int, threshold: float, device: str, seed: int, refit_iter
 
     def run():
         g = torch.Generator(device=device).manual_seed(seed)
-        res = ransac_umeyama(src, dst, mask, iters=iters, threshold=threshold, generator=g, refit_iters=refit_iters)
+        res = ransac_umeyama(src, dst, mask, max_iterations=iters, confidence=confidence, threshold=threshold,
+                             generator=g, threads=threads)  # fmt: skip
         sync()
         return res
 
@@ -134,69 +146,147 @@ def _open3d(prob, iters: int, threshold: float, confidence: float, seed: int):
     return run
 
 
+_BURNER = "import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end:\n    pass\n"
+
+
+@contextlib.contextmanager
+def _busy_neighbour(seconds: float):
+    """A CPU-bound child process (a Python spin loop that ends by itself after ``seconds``), stopped on exit."""
+    proc = subprocess.Popen([sys.executable, "-c", _BURNER.format(seconds=float(seconds))])
+    try:
+        time.sleep(0.5)  # let it reach the spin loop
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+def _load() -> str:
+    try:
+        with open("/proc/loadavg", encoding="ascii") as f:
+            fields = f.read().split()
+        return f"load average {fields[0]} {fields[1]} {fields[2]}, runnable now {fields[3]}"
+    except OSError:
+        la = os.getloadavg()
+        return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}"
+
+
+def _solvers(args, have_o3d: bool, cuda: bool):
+    """(label, kind, make-run) for every row: ours on the CPU (and the GPU), Open3D, each at the same iterations
+    and with its own early stopping."""
+    thr = "auto" if args.threads == "auto" else int(args.threads)
+    rows = [
+        (f"ours batched, {args.iters} iterations", "ours", lambda p: _ours(p, args.iters, args.threshold, "cpu",
+                                                                          args.seed, 1.0, thr)),
+        (f"ours batched, early stop (conf {args.confidence:g})", "ours",
+         lambda p: _ours(p, args.iters, args.threshold, "cpu", args.seed, args.confidence, thr)),
+    ]
+    if cuda:
+        rows += [
+            (f"ours on {args.gpu}, {args.iters} iterations", "ours",
+             lambda p: _ours(p, args.iters, args.threshold, args.gpu, args.seed, 1.0, None)),
+            (f"ours on {args.gpu}, early stop (conf {args.confidence:g})", "ours",
+             lambda p: _ours(p, args.iters, args.threshold, args.gpu, args.seed, args.confidence, None)),
+        ]
+    if have_o3d:
+        rows += [
+            (f"open3d loop, {args.iters} iterations (conf 1)", "o3d",
+             lambda p: _open3d(p, args.iters, args.threshold, 1.0, args.seed)),
+            ("open3d loop, early stop (conf 0.999)", "o3d",
+             lambda p: _open3d(p, args.iters, args.threshold, 0.999, args.seed)),
+        ]
+    return rows
+
+
+def _measure(rows, prob, repeats: int) -> dict[str, tuple[float, dict[str, float], float | None]]:
+    out = {}
+    for label, kind, make in rows:
+        sec, res = _time(make(prob), repeats)
+        if kind == "ours":
+            errs = _errors(res.R.double().cpu().numpy(), res.t.double().cpu().numpy(), prob["R"], prob["t"])
+            its = float(res.iterations.double().mean())
+        else:
+            errs = _errors(res[0], res[1], prob["R"], prob["t"])
+            its = None
+        out[label] = (sec, errs, its)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.pose", description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=16, help="support views (k)")
     ap.add_argument("--n", type=int, default=500, help="correspondences per view")
     ap.add_argument("--inlier-ratio", type=float, default=0.5)
     ap.add_argument("--noise", type=float, default=0.002, help="inlier noise per axis, metres")
-    ap.add_argument("--iters", type=int, default=1000, help="RANSAC hypotheses per view (both solvers)")
+    ap.add_argument("--iters", type=int, default=1000, help="RANSAC hypotheses per view, the cap (both solvers)")
+    ap.add_argument("--confidence", type=float, default=0.999, help="ours' early-stopping confidence")
     ap.add_argument("--threshold", type=float, default=0.01, help="inlier distance, metres (both solvers)")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--device", default="cpu", help="cpu or cuda[:i] for ours (Open3D runs on the CPU)")
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    ap.add_argument("--gpu", default="cuda", help="device for the GPU rows (run when CUDA is present)")
+    ap.add_argument("--threads", default="auto", help="torch CPU threads for ours: an int, or auto (free cores)")
+    ap.add_argument("--busy-seconds", type=float, default=180.0,
+                    help="lifetime cap of the CPU-bound neighbour process (it is stopped as soon as the busy half "
+                         "is timed)")  # fmt: skip
+    ap.add_argument("--no-busy", action="store_true", help="skip the run beside a CPU-bound process")
     ap.add_argument("--vary", action="store_true", help="views keep different match counts in [n/2, n]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-open3d", action="store_true", help="time ours only")
     args = ap.parse_args(argv)
+    if args.threads != "auto" and not (args.threads.isdigit() and int(args.threads) >= 1):
+        ap.error(f"--threads: a positive int or auto, got {args.threads!r}")
 
     import torch
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        print(f"--device {args.device}: no CUDA GPU visible to torch {torch.__version__}; nothing timed")
-        return 2
-    prob = make_problem(args.views, args.n, args.inlier_ratio, args.noise, args.seed, args.vary)
-    if args.device.startswith("cuda"):
-        dev_name = torch.cuda.get_device_name(torch.device(args.device))
-    else:
-        dev_name = f"{platform.machine()} ({os.cpu_count()} cores, torch threads {torch.get_num_threads()})"
-    print(f"problem: {args.views} views x {args.n} correspondences ({int(prob['mask'].sum())} real), inlier ratio "
-          f"{args.inlier_ratio:.2f}, noise {1000 * args.noise:.1f} mm, {args.iters} iterations, threshold "
-          f"{1000 * args.threshold:.1f} mm, median of {args.repeats}")
-    print(f"device for ours: {args.device} [{dev_name}]; success = rotation < {SUCCESS_DEG:g} deg and translation "
-          f"< {SUCCESS_MM:g} mm")
+    from trainer.pose import free_cpu_threads
 
-    rows = []
-    for label, refit in (("ours batched (+refit)", 2), ("ours batched (no refit)", 0)):
-        sec, res = _time(_ours(prob, args.iters, args.threshold, args.device, args.seed, refit), args.repeats)
-        rows.append((label, sec, _errors(res.R.double().cpu().numpy(), res.t.double().cpu().numpy(),
-                                         prob["R"], prob["t"])))
-    t_ours = rows[0][1]
-    t_o3d = None
+    prob = make_problem(args.views, args.n, args.inlier_ratio, args.noise, args.seed, args.vary)
+    cuda = torch.cuda.is_available()
+    have_o3d = False
     if not args.no_open3d:
         try:
             import open3d as o3d  # noqa: F401
         except ImportError:
-            print("open3d is not installed (optional: `pip install open3d==0.20.0`, Debian needs libusb-1.0-0): "
-                  "timing ours only")
+            print("open3d is not installed (optional: `make setup-bench`; Debian needs libusb-1.0-0): timing ours "
+                  "only")  # fmt: skip
         else:
-            for label, conf in (("open3d loop, same iters (conf=1)", 1.0), ("open3d loop, early stop (conf=.999)",
-                                                                             0.999)):
-                sec, (R, t) = _time(_open3d(prob, args.iters, args.threshold, conf, args.seed), args.repeats)
-                rows.append((label, sec, _errors(R, t, prob["R"], prob["t"])))
-            t_o3d = rows[2][1]
+            have_o3d = True
+    print(f"problem: {args.views} views x {args.n} correspondences ({int(prob['mask'].sum())} real), inlier ratio "
+          f"{args.inlier_ratio:.2f}, noise {1000 * args.noise:.1f} mm, cap {args.iters} iterations, threshold "
+          f"{1000 * args.threshold:.1f} mm, median of {args.repeats}")
+    print(f"CPU: {platform.machine()}, {os.cpu_count()} cores ({len(os.sched_getaffinity(0))} usable), torch "
+          f"{torch.__version__}, ours' threads: {args.threads}; GPU: "
+          f"{torch.cuda.get_device_name(torch.device(args.gpu)) if cuda else 'none (no GPU rows)'}")
+    print(f"success = rotation < {SUCCESS_DEG:g} deg and translation < {SUCCESS_MM:g} mm")
+    rows = _solvers(args, have_o3d, cuda)
 
-    print(f"{'solver':38s} {'time ms':>9s} {'ms/view':>8s} {'rot deg med/max':>16s} {'t mm med/max':>14s} "
-          f"{'success':>8s}")
-    for label, sec, e in rows:
-        print(f"{label:38s} {1000 * sec:9.1f} {1000 * sec / args.views:8.2f} "
-              f"{e['rot_deg']:7.3f}/{e['rot_deg_max']:<8.3f} {e['t_mm']:6.2f}/{e['t_mm_max']:<7.2f} "
-              f"{100 * e['success']:7.1f}%")
-    if t_o3d is not None:
-        print(f"speed-up ours (+refit) vs open3d at the same iterations: {t_o3d / t_ours:.1f}x; "
-              f"vs open3d with early stopping: {rows[3][1] / t_ours:.1f}x")
+    results = {}
+    print(f"as found (nothing started by the benchmark): {_load()}, threads picked by auto: {free_cpu_threads()}")
+    results["as found"] = _measure(rows, prob, args.repeats)
+    if not args.no_busy:
+        with _busy_neighbour(args.busy_seconds):
+            print(f"+1 busy (one CPU-bound process started by the benchmark): {_load()}, threads picked by auto: "
+                  f"{free_cpu_threads()}")
+            results["+1 busy"] = _measure(rows, prob, args.repeats)
+    conds = list(results)
+
+    head = f"{'solver':44s} " + " ".join(f"{c + " ms":>12s}" for c in conds)
+    print(head + f" {'iters':>7s} {'rot deg med/max':>16s} {'t mm med/max':>14s} {'success':>8s}")
+    for label, _kind, _make in rows:
+        sec0, e, its = results["as found"][label]
+        times = " ".join(f"{1000 * results[c][label][0]:12.1f}" for c in conds)
+        it = f"{its:7.0f}" if its is not None else f"{'-':>7s}"
+        print(f"{label:44s} {times} {it} {e['rot_deg']:7.3f}/{e['rot_deg_max']:<8.3f} "
+              f"{e['t_mm']:6.2f}/{e['t_mm_max']:<7.2f} {100 * e['success']:7.1f}%")
+    if have_o3d:
+        o3d_fixed, o3d_early = rows[-2][0], rows[-1][0]
+        for c in conds:
+            r = results[c]
+            print(f"{c}: speed-up ours vs open3d at the same iterations {r[o3d_fixed][0] / r[rows[0][0]][0]:.1f}x; "
+                  f"each with its own early stop {r[o3d_early][0] / r[rows[1][0]][0]:.1f}x")
     return 0
 
 
