@@ -24,10 +24,10 @@ target cloud (geometric overlap, not the residual of the given correspondences),
 transform without an inlier refit. Ours scores by the correspondence residuals (inlier count, ties by the
 truncated squared residual) and refits on the inliers in float64.
 
-Each is timed ``--repeats`` times (median reported, after one warm-up); accuracy is the rotation error (degrees),
-translation error (mm) and the success rate (rotation < 5 deg and translation < 10 mm) over the views, from the
-first run; ``iters`` is ours' mean hypotheses per view. Without Open3D (an optional dependency) only ours is timed,
-and a line says so.
+Each is timed at least ``--repeats`` times and for at least 1 s (median reported, after one warm-up); accuracy
+is the rotation error (degrees), translation error (mm) and the success rate (rotation < 5 deg and translation
+< 10 mm) over the views, from the first run; ``iters`` is ours' mean hypotheses per view. Without Open3D (an
+optional dependency) only ours is timed, and a line says so.
 """
 
 from __future__ import annotations
@@ -90,10 +90,13 @@ def _errors(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) ->
             "t_mm_max": float(mm.max()), "success": float(ok.mean())}
 
 
-def _time(fn, repeats: int) -> tuple[float, object]:
+def _time(fn, repeats: int, min_seconds: float = 1.0, max_repeats: int = 100) -> tuple[float, object]:
+    """Median wall time of ``fn`` after one warm-up: at least ``repeats`` runs, more (up to ``max_repeats``) until
+    ``min_seconds`` were spent, so that fast solvers get enough samples for the median to shrug off a neighbour's
+    burst on a shared machine."""
     out = fn()  # warm-up (allocations, CUDA context, kernel selection)
-    ts = []
-    for _ in range(repeats):
+    ts: list[float] = []
+    while len(ts) < repeats or (sum(ts) < min_seconds and len(ts) < max_repeats):
         t0 = time.perf_counter()
         out = fn()
         ts.append(time.perf_counter() - t0)
@@ -256,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             have_o3d = True
     print(f"problem: {args.views} views x {args.n} correspondences ({int(prob['mask'].sum())} real), inlier ratio "
           f"{args.inlier_ratio:.2f}, noise {1000 * args.noise:.1f} mm, cap {args.iters} iterations, threshold "
-          f"{1000 * args.threshold:.1f} mm, median of {args.repeats}")
+          f"{1000 * args.threshold:.1f} mm, median of >= {args.repeats} runs and >= 1 s")
     print(f"CPU: {platform.machine()}, {os.cpu_count()} cores ({len(os.sched_getaffinity(0))} usable), torch "
           f"{torch.__version__}, ours' threads: {args.threads}; GPU: "
           f"{torch.cuda.get_device_name(torch.device(args.gpu)) if cuda else 'none (no GPU rows)'}")
@@ -273,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
             results["+1 busy"] = _measure(rows, prob, args.repeats)
     conds = list(results)
 
-    head = f"{'solver':44s} " + " ".join(f"{c + " ms":>12s}" for c in conds)
+    head = f"{'solver':44s} " + " ".join(f"{c + ' ms':>12s}" for c in conds)
     print(head + f" {'iters':>7s} {'rot deg med/max':>16s} {'t mm med/max':>14s} {'success':>8s}")
     for label, _kind, _make in rows:
         sec0, e, its = results["as found"][label]
