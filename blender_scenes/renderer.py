@@ -21,7 +21,8 @@ Pass layout (one render call per view, both view layers written to one multilaye
     whenever the pixel aspect is not 1 (fx != fy).
 
 Anti-aliasing (``filter_width``)
-    Cycles' pixel filter width is a scene setting shared by all view layers. The default ``filter_width = 0.01``
+    Cycles' pixel filter width is a scene setting shared by all view layers. ``filter_width = 0.01`` (this class's
+    default; the generator's config default is ``render.filter_width = 1.5``)
     point-samples the RGB too: every RGB sample goes through the pixel centre, so silhouettes and textures are
     aliased (no sub-pixel coverage blending, visible as stair-steps on edges), but RGB, mask, depth and UV agree
     pixel for pixel, which keeps per-pixel re-texturing through the UV pass exact. A larger width (e.g. 1.5,
@@ -91,7 +92,8 @@ class BlenderRenderer:
             warning; ``last_device`` says what rendered the last scene.
         threads: CPU render threads, 0 = all cores.
         filter_width: pixel filter width in pixels for the RGB (see module docstring). ``EXACT_FILTER_WIDTH``
-            (default): point-sampled RGB, one render call per view. Larger: anti-aliased RGB, two calls per view.
+            (default; 0 means the same): point-sampled RGB, one render call per view. Larger: anti-aliased RGB, two
+            calls per view. The generator passes its config's ``render.filter_width`` (default 1.5).
         tmp_dir: parent folder for the per-view EXR files (a private subfolder is made and removed on close).
         quiet: silence Blender's per-render stdout lines.
 
@@ -118,11 +120,11 @@ class BlenderRenderer:
         other = _ACTIVE() if _ACTIVE is not None else None
         if other is not None and not other._closed:
             raise RuntimeError("another BlenderRenderer is open in this process (bpy is one global state): close it")
-        if filter_width < EXACT_FILTER_WIDTH:
-            raise ValueError(f"filter_width must be >= {EXACT_FILTER_WIDTH} (Blender's minimum), got {filter_width}")
+        if not filter_width >= 0:
+            raise ValueError(f"filter_width must be >= 0 (0: point-sampled RGB), got {filter_width}")
         self.device = _check_device(device)
         self.threads = int(threads)
-        self.filter_width = float(filter_width)
+        self.filter_width = max(EXACT_FILTER_WIDTH, float(filter_width))  # Blender's minimum; 0 means that
         self.quiet = bool(quiet)
         self._tmp = tempfile.mkdtemp(prefix="blender_render_", dir=None if tmp_dir is None else str(tmp_dir))
         # Removes the folder on close(), on garbage collection or at interpreter exit, whichever comes first.

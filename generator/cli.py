@@ -22,7 +22,7 @@ def make_renderer(cfg):
         return FakeRenderer()
     from blender_scenes import BlenderRenderer
 
-    return BlenderRenderer(device=cfg.render.device)
+    return BlenderRenderer(device=cfg.render.device, filter_width=cfg.render.filter_width)
 
 
 def _resolve_config(args: argparse.Namespace):

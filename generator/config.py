@@ -74,6 +74,7 @@ BOUNDS: dict[str, Bound] = {
     "lighting.area_light_fraction": _PROBABILITY,
     "render.samples": _POSITIVE, "render.adaptive_threshold": _UNIT,
     "render.max_bounces": Bound(0, 1024),  # Cycles' own limits
+    "render.filter_width": Bound(0, 10, what="a width in pixels"),  # Cycles' range is 0.01..10; 0 = 0.01
     "render.scene_timeout_s": _POSITIVE,
     "assets.max_objects": _POSITIVE, "assets.num_hdris": _NON_NEGATIVE, "assets.max_faces": _POSITIVE,
     "assets.prepare_timeout_s": _POSITIVE, "assets.vhacd_timeout_s": _POSITIVE,
@@ -189,6 +190,10 @@ class RenderConfig:
     denoise: bool = True
     device: str = "CPU"  # CPU | CUDA | OPTIX
     max_bounces: int = 4
+    # Cycles' Blackman-Harris pixel filter width for the RGB (px): 1.5 (Blender's default) gives anti-aliased,
+    # camera-like edges; 0 point-samples (every RGB sample through the pixel centre). Depth, instance, UV and normal
+    # are exact pixel-centre values either way (the renderer's aux layer, rendered in its own call when > 0.01).
+    filter_width: float = 1.5
     # A worker in which no scene finished for this long (a hung Blender, a deadlocked native call) exits so that
     # its shard is retried (``executors.ShardClaim.start_heartbeat``); a 640x480 scene takes ~1-2 min on 2 cores.
     scene_timeout_s: float = 1800.0

@@ -243,6 +243,39 @@ def test_antialiased_rgb_keeps_exact_aux_passes(renderer, rendered):
     assert not np.array_equal(aa["rgb"], out["rgb"])
 
 
+def test_antialiased_rgb_blends_silhouettes_mask_stays_exact(renderer, tmp_path):
+    """A white object on a near-black box: with the 1.5 px Blackman-Harris filter, pixels just outside the exact
+    silhouette take up some of the object's colour (brighter than any background pixel far from the object, darker
+    than the object); point-sampled (width 0), none does. The instance mask is identical in both."""
+    from scipy import ndimage
+
+    spec = demo_spec(tmp_path, n_objects=1, n_views=1, width=64, height=48, samples=4, hdri=False, textured=False)
+    spec.objects[0].material = MaterialSpec(base_color=(0.9, 0.9, 0.9), roughness=1.0)
+    spec.box.floor_material = spec.box.wall_material = MaterialSpec(base_color=(0.02, 0.02, 0.02))
+    old = renderer.filter_width
+    try:
+        renderer.filter_width = 0.01  # what filter_width=0 becomes
+        point = renderer.render(spec)
+        renderer.filter_width = 1.5
+        aa = renderer.render(spec)
+    finally:
+        renderer.filter_width = old
+    np.testing.assert_array_equal(aa["instance"], point["instance"])
+    np.testing.assert_array_equal(aa["depth"], point["depth"])
+    mask = point["instance"][0] == spec.objects[0].inst_id
+    ring = ndimage.binary_dilation(mask) & ~mask  # background pixels touching the silhouette
+    far = ~ndimage.binary_dilation(mask, iterations=3)
+    assert mask.sum() > 100 and ring.sum() > 30
+    bright = {}
+    for name, out in (("point", point), ("aa", aa)):
+        lum = out["rgb"][0].astype(np.float64).mean(axis=-1)
+        bg_max, obj_median = lum[far].max(), np.median(lum[mask])
+        assert obj_median > bg_max + 50  # a high-contrast silhouette
+        bright[name] = int(((lum[ring] > bg_max + 10) & (lum[ring] < obj_median)).sum())
+    assert bright["point"] == 0, bright
+    assert bright["aa"] >= 0.1 * ring.sum(), (bright, int(ring.sum()))
+
+
 def test_gpu_request_falls_back_to_cpu(renderer, tmp_path):
     spec = demo_spec(tmp_path, n_objects=1, n_views=1, width=32, height=24, samples=2, hdri=False)
     spec.render = dataclasses.replace(spec.render, device="CUDA")

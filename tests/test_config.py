@@ -19,6 +19,15 @@ def test_presets_load_and_hash_stable():
     assert small.assets.collision == load_config("tiny").assets.collision  # base chain; its "comment" is dropped
 
 
+def test_rgb_is_antialiased_by_default():
+    """Every preset renders RGB with Blender's 1.5 px Blackman-Harris filter unless told otherwise; 0 is allowed
+    (point-sampled RGB) and changes the config hash (the RGB bytes differ)."""
+    for name in preset_names():
+        assert load_config(name).render.filter_width == 1.5, name
+    point = load_config("tiny", ["render.filter_width=0"])
+    assert point.render.filter_width == 0 and point.hash() != load_config("tiny").hash()
+
+
 def test_comment_is_dropped_and_not_hashed(tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"base": "tiny", "comment": "why this file exists"}))
@@ -47,6 +56,8 @@ def test_file_with_base_and_overrides(tmp_path):
         ("materials.p_texture=1.5", "probability"),
         ("bogus=1", "unknown config key(s): ['bogus']"),
         ("camera.distance_m=[0.5]", "camera.distance_m must be a list of 2 values"),
+        ("render.filter_width=-0.5", "render.filter_width must be a width in pixels in [0, 10]"),
+        ("render.filter_width=12", "render.filter_width must be a width in pixels in [0, 10]"),
     ],
 )
 def test_bad_values_name_the_key(override, message):

@@ -44,6 +44,7 @@ def test_verify_stats_preview(rendered):
     assert rep.shards_ok == [0, 1]
     m = open_dataset(root).shard(0).manifest
     assert m["software"]["bpy"].startswith("5.0") and "pybullet" in m["software"]
+    assert m["software"]["filter_width"] == "1.5"  # the config's default reaches the renderer: anti-aliased RGB
     assert m["timings"]["render_s"] > 0 and m["timings"]["physics_s"] > 0
     for cmd in (["stats", str(root)], ["preview", str(root), "--frames", "4"]):
         r = subprocess.run([sys.executable, "-m", "generator", *cmd], cwd=REPO, capture_output=True, text=True)
