@@ -10,6 +10,7 @@ import re
 import shutil
 import sys
 import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,8 +157,9 @@ def _objects_from_table(root: Path, table: list[dict[str, Any]]) -> list[Dataset
     return out
 
 
-def prepare_objects(cfg: GeneratorConfig, progress: bool) -> list[Any]:
-    """Prepare the configured mesh library into canonical objects (cached by content hash)."""
+def prepare_objects(cfg: GeneratorConfig, progress: bool) -> tuple[list[Any], dict[str, Any]]:
+    """Prepare the configured mesh library into canonical objects (cached by content hash); also returns
+    ``dataset.json``'s ``library`` record (which meshes ``assets.max_objects`` chose, from how many)."""
     from .assets.prepare import PrepareParams, prepare_library
 
     a = cfg.assets
@@ -171,7 +173,16 @@ def prepare_objects(cfg: GeneratorConfig, progress: bool) -> list[Any]:
         reasons = "; ".join(f"{r}" for r in list(getattr(report, "rejected", []))[:5])
         raise InputError(f"no usable meshes in {a.meshes!r}: {report.n_records if hasattr(report, 'n_records') else 0} "
                          f"candidate file(s), all rejected or none found ({reasons or 'no mesh files'})")
-    return prepared
+    chosen = Counter(c for _, c in report.chosen)
+    library = {
+        "selection": "all" if len(report.chosen) == report.n_candidates else "category-stratified",
+        "candidates": report.n_candidates,
+        "categories": {c: {"candidates": n, "chosen": chosen.get(c, 0)}
+                       for c, n in report.candidate_categories.items()},
+        "chosen": [{"name": name, "category": c} for name, c in report.chosen],
+        "rejected": sorted(r.object_id for r in report.rejected),
+    }
+    return prepared, library
 
 
 def _copy_obj(src: Path, dst: Path, texture_name: str | None) -> None:
@@ -282,7 +293,10 @@ def open_or_create_dataset(
                     f"({existing[0].name}, ...): refusing to write a new dataset.json and models/ under them; "
                     "restore dataset.json, or render into a new --out folder"
                 )
-            table = _build_object_table(root, prepared if prepared is not None else prepare_objects(cfg, progress))
+            library = None
+            if prepared is None:
+                prepared, library = prepare_objects(cfg, progress)
+            table = _build_object_table(root, prepared)
             info = {
                 "schema": DATASET_SCHEMA,
                 "schema_version": DATASET_SCHEMA_VERSION,
@@ -296,6 +310,8 @@ def open_or_create_dataset(
                 "objects": table,
                 "files": dataset_files(root),
             }
+            if library is not None:
+                info["library"] = library
             info["self_sha256"] = canonical_json_sha256(info)
             _fsync_tree(root / "models")  # the files dataset.json vouches for are on disk before it is
             (root / SHARDS_DIR).mkdir(exist_ok=True)

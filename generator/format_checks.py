@@ -113,6 +113,13 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
         _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where, required=False)
         _want(o, "symmetry", lambda x: x is None or isinstance(x, dict), "an object or null", path, where,
               required=False)  # fmt: skip
+    lib = _want(d, "library", lambda x: isinstance(x, dict), "an object", path, required=False)
+    if lib is not None:
+        chosen = _want(lib, "chosen", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x),
+                       "a list of objects", path, "library.", required=False)  # fmt: skip
+        for i, e in enumerate(chosen or []):
+            for k in ("name", "category"):
+                _want(e, k, lambda x: isinstance(x, str), "a string", path, f"library.chosen[{i}].")
     if d["schema_version"] >= 2:
         if "files" not in d:
             raise ShardFormatError(f"{path}: missing key 'files'")

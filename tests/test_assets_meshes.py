@@ -24,6 +24,7 @@ from generator.assets.meshes import (
     MeshRecord,
     ProceduralSource,
     ShapeNetSource,
+    balanced_subset,
     is_shapenet_root,
     list_meshes,
     make_procedural_mesh,
@@ -214,11 +215,40 @@ def test_open_source_errors(tmp_path: Path):
 
 
 def test_list_meshes_max_objects(shapenet_v1: Path):
-    assert [r.object_id for r in list_meshes(str(shapenet_v1), max_objects=2)] == [
-        "02876657/bottle_a",
-        "02876657/bottle_b",
-    ]
+    """Two of the three meshes: a bottle and the mug (every category before a second bottle), in sorted order."""
+    two = [r.object_id for r in list_meshes(str(shapenet_v1), max_objects=2)]
+    assert len(two) == 2 and two[1] == "03797390/mug_a" and two[0] in ("02876657/bottle_a", "02876657/bottle_b")
     assert list_meshes(str(shapenet_v1), max_objects=0) == []
+    assert len(list_meshes(str(shapenet_v1), max_objects=5)) == 3
+
+
+def _records(counts: dict[str, int]) -> list[MeshRecord]:
+    return [MeshRecord(f"{c}/{k:02d}", c, f"/x/{c}/{k:02d}.obj", "folder") for c, n in counts.items() for k in range(n)]
+
+
+def test_balanced_subset_covers_every_category_before_repeats():
+    """A first category (in sorted order) larger than the subset: the first N would be all of it."""
+    recs = _records({"airplane": 12, "bottle": 3, "mug": 1, "can": 2})
+    for n, expected in [(1, None), (4, [1, 1, 1, 1]), (6, [2, 2, 1, 1]), (7, [2, 2, 2, 1]), (9, [3, 3, 2, 1])]:
+        counts = {c: 0 for c in ("airplane", "bottle", "can", "mug")}
+        sub = balanced_subset(recs, n, seed=5)
+        for r in sub:
+            counts[r.category] += 1
+        assert len(sub) == n and len({r.object_id for r in sub}) == n
+        if expected is not None:
+            assert sorted(counts.values(), reverse=True) == expected, (n, counts)
+        assert [r.object_id for r in sub] == [r.object_id for r in recs if r in sub]  # the source's order
+    assert balanced_subset(recs, 100, seed=5) == recs and balanced_subset(recs, None) == recs
+    assert balanced_subset(recs, 0) == []
+
+
+def test_balanced_subset_is_seeded():
+    recs = _records({"airplane": 30, "bottle": 30})
+    picks = {s: tuple(r.object_id for r in balanced_subset(recs, 4, seed=s)) for s in range(6)}
+    assert picks[3] == tuple(r.object_id for r in balanced_subset(recs, 4, seed=3))  # same seed, same subset
+    assert len(set(picks.values())) > 1  # a seeded draw, not the first meshes of each category
+    one = {s: balanced_subset(recs, 1, seed=s)[0].category for s in range(20)}
+    assert set(one.values()) == {"airplane", "bottle"}  # the categories' order is seeded too
 
 
 # --------------------------------------------------------------------------------------------------- procedural
@@ -272,7 +302,7 @@ def test_default_source_lists_pybullet_data_and_procedural(tmp_path: Path):
     assert by_source["pybullet_data"] >= 1000 + 4  # the 1000 random_urdfs and the textured models
     assert {"pybullet/mug", "pybullet/teddy", "pybullet/soccerball", "pybullet/random_urdfs/999"} <= set(ids)
     assert all(Path(r.mesh_path).is_file() for r in recs)
-    # models first, then procedural, then random_urdfs: max_objects keeps a varied mix
+    # models first, then procedural, then random_urdfs
     kinds = [r.meta.get("kind") if r.source == "pybullet_data" else "procedural" for r in recs]
     first_proc, first_rand = kinds.index("procedural"), kinds.index("random_urdf")
     assert set(kinds[:first_proc]) == {"model"} and first_proc < first_rand
@@ -304,9 +334,11 @@ def test_cli_list(shapenet_v1: Path, tmp_path: Path, capsys: pytest.CaptureFixtu
     out = capsys.readouterr().out
     assert "02876657/bottle_a\tbottle\tshapenet_v1" in out
     assert "# 3 meshes in 2 categories" in out and "skipped" in out
-    args = _parser().parse_args(["assets", "list", "--meshes", str(shapenet_v1), "--json", "--max-objects", "1"])
+    args = _parser().parse_args(["assets", "list", "--meshes", str(shapenet_v1), "--json", "--max-objects", "2"])
     args.func(args)
-    assert [r["object_id"] for r in json.loads(capsys.readouterr().out)] == ["02876657/bottle_a"]
+    listed = [r["object_id"] for r in json.loads(capsys.readouterr().out)]
+    assert listed == [r.object_id for r in list_meshes(str(shapenet_v1), tmp_path, max_objects=2)]  # what render uses
+    assert "03797390/mug_a" in listed  # both categories
 
 
 def test_cli_prepare_and_stats(mixed_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture):

@@ -416,3 +416,37 @@ def test_disk_full_without_errno(tmp_path, monkeypatch):
     with pytest.raises(OutputError, match=r"^writing shard 0: disk full \(.*ds\)\. Complete shards are kept"):
         render_shard(ctx, 0, FakeRenderer())
     assert open_dataset(tmp_path / "ds").incomplete() == []  # nothing half-written left behind
+
+
+def test_max_objects_draws_every_category_and_dataset_json_records_it(tmp_path):
+    """A ShapeNet-like folder whose first synset (airplane, sorted first) has more meshes than max_objects: the
+    library holds every category (the first N in sorted order would be airplanes only) and dataset.json says which
+    meshes were chosen from how many."""
+    import trimesh
+
+    from generator.config import load_config
+    from generator.meshio import write_obj
+
+    root = tmp_path / "ShapeNetCore.v2"
+    synsets = {"02691156": ("airplane", 6), "02876657": ("bottle", 2), "03797390": ("mug", 1)}
+    for synset, (_, n) in synsets.items():
+        for k in range(n):
+            m = trimesh.creation.box(extents=(1.0 + 0.1 * k, 0.5, 0.3))
+            p = root / synset / f"model{k}" / "models" / "model_normalized.obj"
+            p.parent.mkdir(parents=True)
+            write_obj(p, m.vertices, m.faces)
+    cfg = load_config("fake", [f'assets.meshes="shapenet:{root}"', "assets.max_objects=4",
+                               f'assets.cache="{tmp_path / "cache"}"', 'assets.collision="hull"'])  # fmt: skip
+    open_or_create_dataset(tmp_path / "ds", cfg, progress=False, pools=([], []))
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    cats = sorted(o["category"] for o in info["objects"])
+    assert len(cats) == 4 and set(cats) == {"airplane", "bottle", "mug"}
+    assert max(cats.count(c) for c in set(cats)) == 2  # one repeat, after every category had one
+    lib = info["library"]
+    assert lib["selection"] == "category-stratified" and lib["candidates"] == 9 and lib["rejected"] == []
+    assert [e["name"] for e in lib["chosen"]] == [o["name"] for o in info["objects"]]
+    assert {e["category"] for e in lib["chosen"]} == {"airplane", "bottle", "mug"}
+    assert lib["categories"]["airplane"]["candidates"] == 6 and lib["categories"]["mug"] == {"candidates": 1,
+                                                                                             "chosen": 1}  # fmt: skip
+    assert sum(c["chosen"] for c in lib["categories"].values()) == 4
+    assert verify_dataset(tmp_path / "ds").ok

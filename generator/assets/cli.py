@@ -34,12 +34,10 @@ def _params(args: argparse.Namespace):
 
 def cmd_list(args: argparse.Namespace) -> int:
     """Print the records of ``--meshes`` (id, category, source, path) and a per-category count."""
-    from generator.assets.meshes import open_source
+    from generator.assets.meshes import balanced_subset, open_source
 
     src = open_source(args.meshes, args.cache, seed=args.seed)
-    recs = src.records()
-    if args.max_objects is not None:
-        recs = recs[: args.max_objects]
+    recs = balanced_subset(src.records(), args.max_objects, args.seed)
     if args.json:
         print(json.dumps([r.to_dict() for r in recs], indent=1))
         return 0
@@ -123,8 +121,9 @@ def add_assets_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
         p.add_argument("--meshes", default="default",
                        help="mesh source: default | pybullet | procedural[:N] | shapenet:PATH | folder:PATH | PATH")
         p.add_argument("--cache", default=DEFAULT_CACHE, help=f"cache folder (default {DEFAULT_CACHE})")
-        p.add_argument("--max-objects", type=int, default=None, help="only the first N meshes of the source")
-        p.add_argument("--seed", type=int, default=0, help="seed for procedural shapes and random sizes")
+        p.add_argument("--max-objects", type=int, default=None,
+                       help="a seeded, category-stratified subset of N meshes (every category before any repeats)")
+        p.add_argument("--seed", type=int, default=0, help="seed: procedural shapes, sizes, --max-objects")
 
     def prep_opts(p: argparse.ArgumentParser) -> None:
         mesh_opts(p)

@@ -6,7 +6,7 @@ A source is selected by a spec string (``open_source`` / ``list_meshes``):
 spec                        meaning
 ==========================  =========================================================================================
 ``"default"``               the embedded library: pybullet_data's textured models, procedural shapes, then the 1000
-                            ``random_urdfs`` shapes (in that order, so ``max_objects`` keeps a varied mix)
+                            ``random_urdfs`` shapes
 ``"pybullet"``              pybullet_data meshes only (textured models + random_urdfs)
 ``"procedural[:N]"``        N procedural shapes only (superquadrics, boxes, cylinders, capsules), default 32
 ``"shapenet:/path"``        a ShapeNetCore root (v1 ``synset/model/model.obj`` or v2
@@ -17,7 +17,8 @@ spec                        meaning
 ==========================  =========================================================================================
 
 Records only point at raw files (any units, any axes); ``generator.assets.prepare`` turns them into canonical
-objects. Listing is deterministic (sorted paths) so ``max_objects`` selects the same subset every time. The only
+objects. Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
+(``balanced_subset``: every category before any repeats), so a seed selects the same subset every time. The only
 files a source writes are the procedural shapes, generated deterministically from the seed into
 ``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size).
 """
@@ -47,6 +48,7 @@ __all__ = [
     "ProceduralSource",
     "PyBulletDataSource",
     "ShapeNetSource",
+    "balanced_subset",
     "is_shapenet_root",
     "list_meshes",
     "make_procedural_mesh",
@@ -502,6 +504,32 @@ def list_meshes(
     seed: int = 0,
     max_objects: int | None = None,
 ) -> list[MeshRecord]:
-    """Records of the source ``spec`` in its deterministic order, the first ``max_objects`` of them if given."""
+    """Records of the source ``spec`` in its deterministic order; ``max_objects`` of them (``balanced_subset``)
+    if given."""
     recs = open_source(spec, cache_dir, seed=seed).records()
-    return recs if max_objects is None else recs[: max(0, int(max_objects))]
+    return balanced_subset(recs, max_objects, seed)
+
+
+def balanced_subset(records: list[MeshRecord], max_objects: int | None, seed: int = 0) -> list[MeshRecord]:
+    """``max_objects`` records drawn category by category: the categories in a seeded order, each category's
+    records in a seeded order, one record per category per round (round-robin), so every category is represented
+    before any has two, and a category that runs out drops out of the rounds. ShapeNetCore with 100 objects gives
+    about 2 of each of its 55 synsets, not 100 airplanes (the first synset in sorted order). The result keeps the
+    source's order; all records (unchanged) when ``max_objects`` is None or covers them. Random draws come from
+    ``make_rng(seed, "max_objects")``."""
+    if max_objects is None or int(max_objects) >= len(records):
+        return list(records)
+    n = max(0, int(max_objects))
+    by_category: dict[str, list[int]] = {}
+    for i, r in enumerate(records):
+        by_category.setdefault(r.category, []).append(i)
+    rng = make_rng(seed, "max_objects")
+    categories = sorted(by_category)
+    queues = [[by_category[c][k] for k in rng.permutation(len(by_category[c]))] for c in categories]
+    queues = [queues[k] for k in rng.permutation(len(queues))]
+    chosen: list[int] = []
+    while len(chosen) < n:  # terminates: n < len(records), and every round takes at least one record
+        for q in queues:
+            if q and len(chosen) < n:
+                chosen.append(q.pop(0))
+    return [records[i] for i in sorted(chosen)]

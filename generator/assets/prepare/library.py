@@ -10,13 +10,14 @@ import os
 import shutil
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from generator.assets.meshes import MeshRecord, open_source
+from generator.assets.meshes import MeshRecord, balanced_subset, open_source
 from generator.assets.prepare.clean import (
     RawMesh,
     _clean,
@@ -273,7 +274,8 @@ def prepare_library(
 
     Bad meshes are rejected with a recorded reason and never stop the run (a spec naming a path that does not
     exist raises ``FileNotFoundError`` before any work: that is a configuration error, not a bad mesh).
-    Results keep the source's order.
+    Results keep the source's order. ``max_objects`` prepares a seeded, category-stratified subset
+    (``generator.assets.meshes.balanced_subset``); the report lists what was chosen from how many.
 
     ``workers >= 1`` prepares in that many spawned worker processes (``generator.deadlines``), each mesh with a
     deadline of ``params.prepare_timeout_s``: a mesh past it is killed with its worker and rejected as
@@ -289,10 +291,11 @@ def prepare_library(
     t0 = time.perf_counter()
     params = params or PrepareParams()
     cache_dir = Path(cache_dir)
-    records = _records_of(source, cache_dir, seed)
-    if max_objects is not None:
-        records = records[: max(0, int(max_objects))]
-    report = PrepareReport(n_records=len(records))
+    candidates = _records_of(source, cache_dir, seed)
+    records = balanced_subset(candidates, max_objects, seed)
+    report = PrepareReport(n_records=len(records), n_candidates=len(candidates),
+                           candidate_categories=dict(sorted(Counter(r.category for r in candidates).items())),
+                           chosen=[(r.object_id, r.category) for r in records])  # fmt: skip
     results: list[tuple[str, Any, bool] | None] = [None] * len(records)
     prep = preparer or _prepare_safe
 

@@ -157,7 +157,10 @@ class MeshRejectedError(Exception):
 class PrepareReport:
     """What ``prepare_library`` did: counts, rejections with reasons, repairs per object, wall time."""
 
-    n_records: int = 0
+    n_records: int = 0  # meshes chosen for preparation (all of the source's, or the max_objects subset)
+    n_candidates: int = 0  # meshes the source listed
+    candidate_categories: dict[str, int] = field(default_factory=dict)  # category -> meshes the source listed
+    chosen: list[tuple[str, str]] = field(default_factory=list)  # (object id, category) of the chosen meshes
     n_prepared: int = 0
     n_cached: int = 0  # prepared objects and rejections served from the cache (no processing)
     rejected: list[RejectedItem] = field(default_factory=list)
