@@ -54,11 +54,35 @@ def _check_asset_dirs(args: argparse.Namespace) -> None:
             raise SystemExit(f"error: --meshes {m}: folder is not readable")
 
 
+#: Mesh sources that are the embedded library (``generator.assets.meshes``), not a user's folder.
+_EMBEDDED_SOURCES = ("default", "pybullet", "procedural")
+
+
+def library_note(cfg) -> str | None:
+    """What ``render`` says when a config meant for ShapeNetCore (``assets.meant_for = "shapenet"``: the
+    ``paper`` preset and configs based on it) renders the embedded library instead; None otherwise."""
+    meshes = str(cfg.assets.meshes).strip()
+    if cfg.assets.meant_for != "shapenet" or meshes.split(":", 1)[0] not in _EMBEDDED_SOURCES:
+        return None
+    return (
+        f"note: this config is meant for ShapeNetCore (assets.meant_for = \"shapenet\", as in the paper preset: "
+        f"ShapeNet6D renders ShapeNet's objects), but it renders assets.meshes = {meshes!r}, the embedded library "
+        "(pybullet_data models, procedural shapes, random_urdfs shapes), which is NOT ShapeNet: the objects, "
+        "categories and sizes differ from the paper's.\n"
+        "  To render ShapeNet: download ShapeNetCore (v1 or v2, https://shapenet.org, free registration) and pass "
+        "--meshes /path/to/ShapeNetCore.v2 (or --set assets.meshes='\"shapenet:/path\"'); "
+        "'assets list --meshes PATH' shows what it finds."
+    )
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from .executors import render_dataset
 
     _check_asset_dirs(args)
     cfg = _resolve_config(args)
+    note = library_note(cfg)
+    if note:
+        print(note, file=sys.stderr)
     if args.shards < 0 or args.start < 0 or args.workers < 0:
         print("error: --shards, --start and --workers must be >= 0", file=sys.stderr)
         return 2

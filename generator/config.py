@@ -204,7 +204,10 @@ class AssetConfig:
     meshes: str = "default"  # default | shapenet:/path | folder:/path | /path
     hdris: str | None = None  # folder of .exr/.hdr; None: procedural
     textures: str | None = None  # folder of images; None: scikit-image/scikit-learn photographs + procedural
-    max_objects: int = 100  # objects in the dataset's library (the embedded default mixes all its kinds)
+    max_objects: int = 100  # objects in the library: a seeded sample, every category before any repeats
+    # The mesh source a preset is meant for: "shapenet" (the paper preset: ShapeNet6D renders ShapeNetCore) makes
+    # `render` with the embedded library say that it is not ShapeNet and how to point it at ShapeNetCore.
+    meant_for: str | None = None
     cache: str = "data/cache"
     num_hdris: int = 16
     min_diameter_m: float = 0.05
@@ -340,6 +343,8 @@ class GeneratorConfig(typed_config.ConfigRoot):
         _choice("render.renderer", self.render.renderer, ("blender", "fake"))
         _choice("render.device", self.render.device, ("CPU", "CUDA", "OPTIX"))
         _choice("assets.collision", a.collision, ("vhacd", "hull"))
+        if a.meant_for is not None:
+            _choice("assets.meant_for", a.meant_for, ("shapenet",))
         _range("assets diameter", (a.min_diameter_m, a.max_diameter_m), lo=1e-3)
         for key, v in (("assets.meshes", a.meshes), ("assets.cache", a.cache)):
             if not v.strip():

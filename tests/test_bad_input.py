@@ -8,8 +8,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import trimesh
 
-from generator.cli import main
+from generator.cli import library_note, main
 from generator.verify import verify_dataset
 
 pytestmark = pytest.mark.pybullet  # the default mesh source is the embedded pybullet_data library
@@ -300,3 +301,30 @@ def _symlink_out(d):
     outside = d.parent / "elsewhere"
     shutil.move(d / "shards" / "shard-000000", outside)
     (d / "shards" / "shard-000000").symlink_to(outside, target_is_directory=True)
+
+
+def test_paper_preset_says_the_embedded_library_is_not_shapenet(capsys, tmp_path, cache):
+    """A tiny config derived from `paper` (fake renderer, 4 objects): without --meshes, `render` says the embedded
+    library is not ShapeNet and how to point it at ShapeNetCore; with a ShapeNet folder, it says nothing of it."""
+    from generator.config import load_config
+
+    cfg_file = tmp_path / "paper_tiny.json"
+    cfg_file.write_text(json.dumps({
+        "base": "paper", "render": {"renderer": "fake"},
+        "camera": {"width": 64, "height": 48, "fx": 60.0, "fy": 60.0},
+        "scene": {"placement": "floor", "scenes_per_shard": 1, "views_per_scene": 1, "objects_per_scene": [1, 2]},
+        "assets": {"max_objects": 4, "num_hdris": 1, "collision": "hull", "cache": str(cache)},
+    }))  # fmt: skip
+    assert load_config(str(cfg_file)).assets.meant_for == "shapenet"  # inherited from paper
+    argv = ["render", "--config", str(cfg_file), "--shards", "1", "--workers", "0", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    assert "NOT ShapeNet" in err and "assets.meshes = 'default'" in err and "--meshes /path/to/ShapeNetCore.v2" in err
+    shapenet = tmp_path / "ShapeNetCore.v2" / "03797390" / "mug1" / "models"
+    shapenet.mkdir(parents=True)
+    box = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
+    box.export(shapenet / "model_normalized.obj")
+    assert main([*argv, "--out", str(tmp_path / "b"), "--meshes", str(tmp_path / "ShapeNetCore.v2")]) == 0
+    assert "ShapeNet" not in capsys.readouterr().err
+    assert "NOT ShapeNet" not in "\n".join(  # the other presets are not meant for ShapeNet: no note
+        library_note(load_config(name)) or "" for name in ("default", "tiny", "small", "fake"))
