@@ -1,7 +1,8 @@
 """Refactors never change what the factory writes: the annotation arrays and decoded images of two tiny renders
-(the fake renderer on floor placement, and the CLI with PyBullet settling on the embedded meshes) hash to the values
-the code produced before the layout redesign (commit 13eaf7f), for the same config and seed. A change that is meant
-to change the data updates these digests in the same commit and says why."""
+(the fake renderer on floor placement, and the CLI with PyBullet settling on a folder of four meshes) hash to the
+values the code produced before the layout redesign (commit 13eaf7f), for the same config and seed. A change that is
+meant to change the data updates these digests in the same commit and says why. (The mesh folder holds exactly
+``assets.max_objects`` meshes, so the library is the same however a subset would be drawn.)"""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import pytest
 from generator.shards import open_dataset
 
 FLOOR_DIGEST = "0cad8105f18e7fc1c5b5611560a78f4d42befe21ee76ed9a67bb6550dcc6f4fa"
-PHYSICS_DIGEST = "1476e0148d56c59909c863556693a1a312974b1d8daf5aa6ac3f08df8b85c19a"
+PHYSICS_DIGEST = "7123c6adc38508e3b73a289ca88e5475caab508b35f9e29466687d2f1d3a9ebc"
 
 
 def _digest(root: Path) -> str:
@@ -44,10 +45,18 @@ def test_fake_render_is_unchanged(tmp_path: Path):
 @pytest.mark.pybullet
 def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys):
     pytest.importorskip("pybullet")
+    import trimesh
+
     from generator.cli import main
 
+    meshes = tmp_path / "meshes"
+    for cat, mesh in [("box", trimesh.creation.box((0.08, 0.05, 0.03))), ("cyl", trimesh.creation.cylinder(0.03, 0.1)),
+                      ("cap", trimesh.creation.capsule(0.06, 0.02)), ("ico", trimesh.creation.icosphere(2, 0.04))]:
+        (meshes / cat).mkdir(parents=True)
+        mesh.export(meshes / cat / f"{cat}.obj")
     rc = main(["render", "--config", "fake", "--out", str(tmp_path / "p"), "--shards", "1", "--workers", "0", "--quiet",
-               "--set", f'assets.cache="{tmp_path / "cache"}"', "--set", "assets.max_objects=4",
-               "--set", 'assets.collision="hull"', "--set", 'scene.placement="physics"'])  # fmt: skip
+               "--meshes", f"folder:{meshes}", "--set", f'assets.cache="{tmp_path / "cache"}"',
+               "--set", "assets.max_objects=4", "--set", 'assets.collision="hull"',
+               "--set", 'scene.placement="physics"'])  # fmt: skip
     assert rc == 0
     assert _digest(tmp_path / "p") == PHYSICS_DIGEST
