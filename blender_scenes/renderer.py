@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import math
 import os
 import shutil
 import sys
@@ -61,13 +60,12 @@ from collections import OrderedDict
 import bpy
 import numpy as np
 
-from blender_scenes.box import box_mesh
+from blender_scenes.build import SceneBuilder, _matrix
 from blender_scenes.camera import SENSOR_WIDTH_MM, blender_intrinsics, blender_matrix_world
 from blender_scenes.exr import cycles_times, linear_to_srgb8, read_multilayer_exr
 from generator.core.conventions import invert_T, transform_points
-from generator.core.meshio import load_obj
 from generator.core.raster import rasterize
-from generator.core.spec import LightSpec, MaterialSpec, SceneSpec
+from generator.core.spec import SceneSpec
 
 __all__ = ["EXACT_FILTER_WIDTH", "BlenderRenderer"]
 
@@ -75,14 +73,11 @@ __all__ = ["EXACT_FILTER_WIDTH", "BlenderRenderer"]
 EXACT_FILTER_WIDTH = 0.01
 #: Cycles' "no surface" value in the Depth pass (checked on bpy 5.0.1).
 _Z_MISS = 1e9
-_UV_MAP = "UVMap"
-_MAX_ENV_MAP_RES = 1024  # world importance map resolution cap (Cycles' default)
-_MESH_CACHE_BYTES = 256 * 2**20  # bound of the numpy mesh cache
 _GPU_KINDS = ("CUDA", "OPTIX", "HIP", "ONEAPI", "METAL")
 _ACTIVE: weakref.ref | None = None  # the one open renderer of this process
 
 
-class BlenderRenderer:
+class BlenderRenderer(SceneBuilder):
     """Cycles renderer implementing the renderer contract of ``generator.core.spec``.
 
     Args:
@@ -362,165 +357,6 @@ class BlenderRenderer:
         return req
 
     # ---------------------------------------------------------------------------------------------------- build
-    def _build_scene(self, spec: SceneSpec) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Box, world, lights and objects; returns each object's canonical (vertices (N,3), faces (F,3))."""
-        scene = self._scene
-        bm = box_mesh(spec.box)
-        box = self._new_mesh("box", bm.vertices, bm.faces, bm.corner_uv, smooth=False)
-        box.polygons.foreach_set("material_index", bm.material_index.astype(np.int32))
-        box.materials.append(self._material("floor", spec.box.floor_material))
-        box.materials.append(self._material("wall", spec.box.wall_material))
-        self._new_object("box", box, np.eye(4), pass_index=0)
-
-        scene.world = self._world(spec)
-        for k, light in enumerate(spec.lights):
-            self._light(k, light)
-
-        meshes = []
-        for o in spec.objects:
-            Vo, Fo, uv = self._load_mesh(o.mesh_path)
-            meshes.append((Vo, Fo))
-            Vw, Fw, corner_uv = _weld(Vo, Fo, uv)
-            me = self._new_mesh(f"obj{o.inst_id}", Vw, Fw, corner_uv, smooth=True)
-            me.materials.append(self._material(f"obj{o.inst_id}", o.material))
-            self._new_object(f"obj{o.inst_id}", me, np.asarray(o.T_world_obj, dtype=np.float64), pass_index=o.inst_id)
-        return meshes
-
-    def _load_mesh(self, path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        st = os.stat(path)
-        key = f"{os.path.abspath(path)}|{st.st_mtime_ns}|{st.st_size}"
-        hit = self._mesh_cache.get(key)
-        if hit is None:
-            hit = load_obj(path)
-            for a in hit:
-                if a is not None:
-                    a.flags.writeable = False  # shared between scenes
-            self._mesh_cache[key] = hit
-            self._mesh_cache_bytes += _nbytes(hit)
-            while self._mesh_cache_bytes > _MESH_CACHE_BYTES and len(self._mesh_cache) > 1:
-                _, old = self._mesh_cache.popitem(last=False)
-                self._mesh_cache_bytes -= _nbytes(old)
-        else:
-            self._mesh_cache.move_to_end(key)
-        return hit
-
-    def _new_mesh(self, name: str, V: np.ndarray, F: np.ndarray, corner_uv: np.ndarray | None, *, smooth: bool
-                  ) -> bpy.types.Mesh:
-        """A mesh from numpy: vertices (N, 3), triangles (F, 3), optional per-corner UVs (F, 3, 2)."""
-        me = bpy.data.meshes.new(name)
-        self._created.append(me)
-        nf = len(F)
-        me.vertices.add(len(V))
-        me.vertices.foreach_set("co", np.ascontiguousarray(V, dtype=np.float32).ravel())
-        me.loops.add(3 * nf)
-        me.loops.foreach_set("vertex_index", np.ascontiguousarray(F, dtype=np.int32).ravel())
-        me.polygons.add(nf)
-        me.polygons.foreach_set("loop_start", np.arange(0, 3 * nf, 3, dtype=np.int32))
-        me.update(calc_edges=True)
-        if corner_uv is not None:
-            layer = me.uv_layers.new(name=_UV_MAP)
-            layer.data.foreach_set("uv", np.ascontiguousarray(corner_uv, dtype=np.float32).ravel())
-        if smooth:
-            # Smooth shading except across edges sharper than 30 degrees (Blender 4.1+ replacement of
-            # "auto smooth"): curved surfaces shade smoothly, flat faces keep their exact plane normal.
-            me.shade_smooth()
-            me.set_sharp_from_angle(angle=math.radians(30.0))
-        else:
-            me.shade_flat()
-        return me
-
-    def _new_object(self, name: str, data: bpy.types.ID, T_world: np.ndarray, pass_index: int) -> bpy.types.Object:
-        ob = bpy.data.objects.new(name, data)
-        self._created.append(ob)
-        self._scene.collection.objects.link(ob)
-        ob.matrix_world = _matrix(T_world)  # our world frame is Blender's: z up, metres
-        ob.pass_index = int(pass_index)  # -> Object Index pass = instance id
-        return ob
-
-    def _image(self, path: str) -> bpy.types.Image:
-        img = self._images.get(path)
-        if img is None:
-            img = bpy.data.images.load(path, check_existing=False)
-            self._images[path] = img
-            self._created.append(img)
-        return img
-
-    def _material(self, name: str, m: MaterialSpec) -> bpy.types.Material:
-        if m.kind not in ("color", "texture", "mesh"):
-            raise ValueError(f"unknown material kind {m.kind!r}")
-        mat = bpy.data.materials.new(name)
-        self._created.append(mat)
-        if mat.node_tree is None:  # bpy < 5.0 made node trees on request only
-            mat.use_nodes = True
-        nt = mat.node_tree
-        bsdf = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
-        bsdf.inputs["Base Color"].default_value = (*(float(c) for c in m.base_color), 1.0)
-        bsdf.inputs["Roughness"].default_value = float(m.roughness)
-        bsdf.inputs["Metallic"].default_value = float(m.metallic)
-        bsdf.inputs["Specular IOR Level"].default_value = float(m.specular)  # bpy 4.0+ name of "Specular"
-        if m.kind in ("texture", "mesh") and m.texture:
-            tex = nt.nodes.new("ShaderNodeTexImage")
-            tex.image = self._image(m.texture)
-            tex.interpolation = "Linear"
-            tex.extension = "REPEAT"
-            uvn = nt.nodes.new("ShaderNodeUVMap")
-            uvn.uv_map = _UV_MAP
-            nt.links.new(uvn.outputs["UV"], tex.inputs["Vector"])
-            nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
-        elif m.kind == "texture":
-            warnings.warn(f"material {name!r}: kind 'texture' without a texture path: using base_color", stacklevel=3)
-        return mat
-
-    def _world(self, spec: SceneSpec) -> bpy.types.World:
-        w = spec.world
-        world = bpy.data.worlds.new("world")
-        self._created.append(world)
-        if world.node_tree is None:  # bpy < 5.0
-            world.use_nodes = True
-        nt = world.node_tree  # bpy 5.0: a new world already has Background -> World Output
-        bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
-        bg.inputs["Strength"].default_value = float(w.strength)
-        if w.hdri:
-            coord = nt.nodes.new("ShaderNodeTexCoord")
-            mapping = nt.nodes.new("ShaderNodeMapping")
-            mapping.vector_type = "POINT"
-            # Looking up direction R(-a) d shows the environment rotated by +a about world z.
-            mapping.inputs["Rotation"].default_value = (0.0, 0.0, -float(w.rotation_z))
-            env = nt.nodes.new("ShaderNodeTexEnvironment")
-            env.image = self._image(w.hdri)
-            env.projection = "EQUIRECTANGULAR"
-            # Cycles' AUTOMATIC importance map is 1024 wide whatever the image (~0.8 s per scene on 2 cores,
-            # measured); half the HDRI's width resolves its brightest texels at a fraction of that for small maps.
-            world.cycles.sampling_method = "MANUAL"
-            world.cycles.sample_map_resolution = int(np.clip(env.image.size[0] // 2, 64, _MAX_ENV_MAP_RES))
-            nt.links.new(coord.outputs["Generated"], mapping.inputs["Vector"])
-            nt.links.new(mapping.outputs["Vector"], env.inputs["Vector"])
-            nt.links.new(env.outputs["Color"], bg.inputs["Color"])
-        else:
-            bg.inputs["Color"].default_value = (*(float(c) for c in w.color), 1.0)
-        return world
-
-    def _light(self, k: int, light: LightSpec) -> None:
-        if light.kind not in ("point", "area"):
-            raise ValueError(f"unknown light kind {light.kind!r}")
-        data = bpy.data.lights.new(f"light{k}", type=light.kind.upper())
-        self._created.append(data)
-        data.energy = float(light.strength_w)
-        data.color = tuple(float(c) for c in light.color)
-        T = np.eye(4)
-        T[:3, 3] = light.position
-        if light.kind == "point":
-            data.shadow_soft_size = float(light.size_m) / 2  # radius of the spherical emitter
-        else:
-            data.shape = "SQUARE"
-            data.size = float(light.size_m)
-            T[:3, :3] = _frame_with_z(-np.asarray(light.direction, dtype=np.float64))  # area lights emit along -z
-        ob = self._new_object(f"light{k}", data, T, pass_index=0)
-        # The emitter itself stays out of the picture: camera rays that would hit an area light's square see
-        # through it, so the RGB never shows a surface that the depth / instance passes do not have.
-        ob.visible_camera = False
-
-    # ----------------------------------------------------------------------------------------- render + passes
     def _render_view(self, v: int) -> dict[str, np.ndarray]:
         """Render the current camera; returns the passes of both view layers (``read_multilayer_exr`` keys)."""
         cyc = self._scene.cycles
@@ -616,8 +452,6 @@ def _check_device(device: str) -> str:
     return d
 
 
-def _nbytes(arrays: tuple) -> int:
-    return sum(a.nbytes for a in arrays if a is not None)
 
 
 def _alive(idb: bpy.types.ID) -> bool:
@@ -628,35 +462,10 @@ def _alive(idb: bpy.types.ID) -> bool:
         return False
 
 
-def _matrix(T: np.ndarray):
-    from mathutils import Matrix  # ships with bpy
-
-    return Matrix(np.asarray(T, dtype=np.float64).tolist())
 
 
-def _frame_with_z(z: np.ndarray) -> np.ndarray:
-    """A rotation (3, 3) whose third column is the unit vector ``z``."""
-    z = z / np.linalg.norm(z)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def _weld(V: np.ndarray, F: np.ndarray, uv: np.ndarray | None
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Merge vertices with identical positions, keeping UVs per face corner.
-
-    Vertex-aligned UVs duplicate vertices along UV seams; Blender stores UVs per face corner, so welding loses
-    nothing and keeps smooth-shading normals continuous across seams (no shading seam in the RGB).
-    Returns vertices (M, 3), faces (F', 3) without collapsed triangles, corner UVs (F', 3, 2) or None.
-    """
-    Vw, inv = np.unique(np.asarray(V, dtype=np.float64), axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    Fw = inv[np.asarray(F, dtype=np.int64)]
-    keep = (Fw[:, 0] != Fw[:, 1]) & (Fw[:, 1] != Fw[:, 2]) & (Fw[:, 0] != Fw[:, 2])
-    corner_uv = None if uv is None else np.asarray(uv, dtype=np.float64)[np.asarray(F)[keep]]
-    return Vw, Fw[keep], corner_uv
 
 
 @contextlib.contextmanager

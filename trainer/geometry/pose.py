@@ -31,10 +31,17 @@ import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from trainer.geometry.icp import IcpResult, icp_point_to_point  # noqa: F401 (part of this module's API)
+from trainer.geometry.umeyama import (  # noqa: F401  # noqa: F401 (part of this module's API)
+    UmeyamaResult,
+    _check_points,
+    _eye_like,
+    umeyama,
+)
 
 __all__ = [
     "IcpResult",
@@ -49,119 +56,6 @@ __all__ = [
     "torch_threads",
     "umeyama",
 ]
-
-
-# ------------------------------------------------------------------------------------------------------- helpers
-def _check_points(name: str, src: Tensor, dst: Tensor) -> None:
-    if src.ndim < 2 or src.shape[-1] != 3 or src.shape != dst.shape:
-        raise ValueError(f"{name}: need src and dst of equal shape (*, N, 3), got {tuple(src.shape)}, "
-                         f"{tuple(dst.shape)}")
-    if not src.is_floating_point() or src.dtype != dst.dtype:
-        raise ValueError(f"{name}: need floating point src and dst of one dtype, got {src.dtype}, {dst.dtype}")
-
-
-def _rel_eps(dtype: torch.dtype) -> float:
-    """Relative tolerance for rank tests: sqrt(machine eps) (float32: 3.5e-4, float64: 1.5e-8)."""
-    return math.sqrt(torch.finfo(dtype).eps)
-
-
-def _det3(M: Tensor) -> Tensor:
-    """(*, 3, 3) -> (*,) determinant by the triple product (cheaper than an LU for many tiny matrices)."""
-    return (torch.linalg.cross(M[..., 0, :], M[..., 1, :], dim=-1) * M[..., 2, :]).sum(-1)
-
-
-def _eye_like(x: Tensor, batch: tuple[int, ...]) -> Tensor:
-    return torch.eye(3, dtype=x.dtype, device=x.device).expand(*batch, 3, 3).clone()
-
-
-# ------------------------------------------------------------------------------------------------------- Umeyama
-class UmeyamaResult(NamedTuple):
-    """Similarity ``dst ≈ s R src + t``. Unpacks as ``R, t, s, valid = umeyama(...)``.
-
-    R: (*, 3, 3) proper rotation (det +1). t: (*, 3). s: (*,) scale (1 unless ``with_scale``).
-    valid: (*,) bool, False where the input was degenerate; there R = I, s = 1 and t is the shift of the weighted
-    centroids (0 when every weight is 0): finite values, never NaN.
-    """
-
-    R: Tensor
-    t: Tensor
-    s: Tensor
-    valid: Tensor
-
-
-def umeyama(
-    src: Tensor, dst: Tensor, weights: Tensor | None = None, with_scale: bool = False
-) -> UmeyamaResult:
-    """Weighted least-squares similarity (Umeyama 1991, "Least-squares estimation of transformation parameters
-    between two point patterns", eqs. 34-42; Kabsch when ``with_scale=False``), batched.
-
-    Minimises ``sum_i w_i ||dst_i - (s R src_i + t)||^2`` over proper rotations R (the ``diag(1, 1, d)`` of eq. 39
-    with ``d = sign(det U det V)`` rules out reflections, also for planar and mirrored configurations).
-
-    Args:
-        src: (*, N, 3) source points (here: support points, object frame).
-        dst: (*, N, 3) destination points (here: matched query points, camera frame), same dtype and device.
-        weights: optional (*, N) non-negative weights or a bool mask; 0 removes a point (padding, outliers).
-            Negative weights are clamped to 0. Default: all ones.
-        with_scale: also estimate the scale s (eq. 42); otherwise s = 1.
-
-    Returns:
-        ``UmeyamaResult(R (*, 3, 3), t (*, 3), s (*,), valid (*,))``. ``valid`` is False when fewer than 3 points
-        have positive weight, or when the weighted cross-covariance has rank < 2 (all points collinear or
-        coincident in src or dst: the rotation about that line is undetermined); see ``UmeyamaResult``.
-    """
-    _check_points("umeyama", src, dst)
-    batch = src.shape[:-2]
-    tiny = torch.finfo(src.dtype).tiny
-    if weights is None:
-        count = torch.full(batch, src.shape[-2], dtype=torch.long, device=src.device)
-        wn = torch.full(src.shape[:-1], 1.0 / max(1, src.shape[-2]), dtype=src.dtype, device=src.device)
-    else:
-        if weights.shape != src.shape[:-1]:
-            raise ValueError(f"umeyama: weights must be (*, N) = {tuple(src.shape[:-1])}, got {tuple(weights.shape)}")
-        w = weights.to(src.dtype).clamp_min(0.0)
-        # Zero-weight points may hold anything (padding, NaN): zero them so they cannot leak through 0 * NaN.
-        keep = w > 0
-        zero = torch.zeros((), dtype=src.dtype, device=src.device)
-        src = torch.where(keep[..., None], src, zero)
-        dst = torch.where(keep[..., None], dst, zero)
-        count = keep.sum(-1)  # (*,)
-        wn = w / w.sum(-1, keepdim=True).clamp_min(tiny)  # (*, N) normalised weights
-    mu_s = (wn[..., None, :] @ src)[..., 0, :]  # (*, 3)
-    mu_d = (wn[..., None, :] @ dst)[..., 0, :]
-    xs = src - mu_s[..., None, :]  # (*, N, 3)
-    yd = dst - mu_d[..., None, :]
-    # Cross-covariance Sigma_xy = sum_i w_i (y_i - mu_y)(x_i - mu_x)^T (Umeyama eq. 38), (*, 3, 3).
-    Sigma = (yd * wn[..., None]).transpose(-1, -2) @ xs
-    U, S, Vh = torch.linalg.svd(Sigma)  # (*, 3, 3), (*, 3), (*, 3, 3)
-    d = torch.sign(_det3(U) * _det3(Vh))
-    d = torch.where(d == 0, torch.ones_like(d), d)
-    D = torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1)  # (*, 3) diagonal of eq. 39's S
-    R = (U * D[..., None, :]) @ Vh  # U diag(D) V^T
-    var_s = (wn * xs.square().sum(-1)).sum(-1)  # (*,) sigma_x^2 (eq. 36)
-    if with_scale:
-        s = (S * D).sum(-1) / var_s.clamp_min(tiny)  # eq. 42: tr(D S) / sigma_x^2
-    else:
-        s = torch.ones_like(var_s)
-    t = mu_d - s[..., None] * (R @ mu_s[..., None])[..., 0]  # eq. 41
-    # Degeneracy: rank(Sigma) < 2. The absolute floor is relative to the points' raw magnitude, where rounding
-    # leaves centred coordinates ~eps * |p| even for coincident points.
-    ms = ((wn * src.square().sum(-1)).sum(-1) * (wn * dst.square().sum(-1)).sum(-1)).sqrt()  # (*,)
-    eps = torch.finfo(src.dtype).eps
-    valid = (
-        (count >= 3)
-        & (S[..., 1] > _rel_eps(src.dtype) * S[..., 0])
-        & (S[..., 0] > 16 * eps * ms)
-        & torch.isfinite(S).all(-1)
-        & torch.isfinite(mu_s).all(-1)
-        & torch.isfinite(mu_d).all(-1)
-        & torch.isfinite(s)
-    )
-    eye = _eye_like(src, batch)
-    R = torch.where(valid[..., None, None], R, eye)
-    s = torch.where(valid, s, torch.ones_like(s))
-    t = torch.where(valid[..., None], t, mu_d - mu_s)
-    return UmeyamaResult(R, t, s, valid)
 
 
 # -------------------------------------------------------------------------------------------------------- RANSAC
@@ -634,113 +528,3 @@ def correspondences_from_matches(
     return support_points, dst, mask
 
 
-# ----------------------------------------------------------------------------------------------------------- ICP
-class IcpResult(NamedTuple):
-    """R: (*, 3, 3), t: (*, 3) refined ``T_cam_obj``; num_pairs: (*,) int64 query points with a partner within
-    ``max_dist`` under the final pose; rmse: (*,) over those pairs (``inf`` where none); iters: iterations run."""
-
-    R: Tensor
-    t: Tensor
-    num_pairs: Tensor
-    rmse: Tensor
-    iters: int
-
-
-def _nearest(q: Tensor, p: Tensor, p_mask: Tensor | None, chunk: int) -> tuple[Tensor, Tensor]:
-    """For each of q (B, N, 3) its nearest valid point of p (B, M, 3) -> (dist (B, N), index (B, N)), chunked.
-
-    The search ranks by ``|p|^2 - 2 q.p`` (one batched matmul per chunk, the ``cdist`` "mm" trick, ``|q|^2`` being
-    constant per row), then the distance to the chosen point is recomputed exactly. Both sets are object-frame
-    (object-sized coordinates), so the expansion does not lose float32 precision that matters.
-    """
-    if p_mask is not None:  # masked points may hold NaN: zero them, then price them out with +inf
-        p = torch.where(p_mask[..., None], p, torch.zeros((), dtype=p.dtype, device=p.device))
-    p2 = p.square().sum(-1)  # (B, M)
-    if p_mask is not None:
-        p2 = torch.where(p_mask, p2, torch.full_like(p2, math.inf))
-    idxs = []
-    for n0 in range(0, q.shape[1], chunk):
-        score = torch.baddbmm(p2[:, None, :], q[:, n0:n0 + chunk], p.transpose(1, 2), alpha=-2.0)  # (B, n, M)
-        idxs.append(score.argmin(dim=-1))
-    idx = torch.cat(idxs, 1)  # (B, N)
-    nearest = torch.gather(p, 1, idx[..., None].expand(*idx.shape, 3))
-    dist = (q - nearest).norm(dim=-1)
-    if p_mask is not None:
-        dist = torch.where(p_mask.any(-1, keepdim=True), dist, torch.full_like(dist, math.inf))
-    return dist, idx
-
-
-def icp_point_to_point(
-    src_points: Tensor,
-    dst_points: Tensor,
-    R0: Tensor,
-    t0: Tensor,
-    iters: int = 30,
-    max_dist: float = 0.01,
-    *,
-    src_mask: Tensor | None = None,
-    dst_mask: Tensor | None = None,
-    tol: float = 1e-7,
-    chunk: int = 2048,
-) -> IcpResult:
-    """Point-to-point ICP (Besl & McKay 1992) refining ``T_cam_obj``, batched, nearest neighbours by ``torch.cdist``.
-
-    Which set moves: the QUERY points. Each iteration maps every query point into the object frame with the
-    inverse of the current pose, ``R^T (q - t)``, pairs it with its nearest support point (the support points stay
-    fixed in the object frame; a query point farther than ``max_dist`` from all of them, e.g. background, gets no
-    partner), and re-solves the pose support -> query on those pairs by Umeyama. Pairing each *query* point (not
-    each support point) suits a partial, cluttered query against a support cloud that covers more of the object.
-
-    Args:
-        src_points: (*, M, 3) support points, object frame. dst_points: (*, N, 3) query points, camera frame.
-        R0: (*, 3, 3), t0: (*, 3) initial ``T_cam_obj`` (e.g. from ``ransac_umeyama``).
-        iters: maximum iterations. max_dist: pairing distance, metres.
-        src_mask: optional (*, M) bool; dst_mask: optional (*, N) bool (False = padding).
-        tol: stop when no element's pose moves more than this (max abs change of R entries and of t in metres).
-        chunk: query points per ``cdist`` block.
-
-    Returns:
-        ``IcpResult``; an element whose pairs become degenerate keeps its previous pose.
-    """
-    if src_points.shape[-1] != 3 or dst_points.shape[-1] != 3 or src_points.shape[:-2] != dst_points.shape[:-2]:
-        raise ValueError(f"icp_point_to_point: need (*, M, 3) and (*, N, 3) with equal batch shapes, got "
-                         f"{tuple(src_points.shape)}, {tuple(dst_points.shape)}")
-    batch, M, N = src_points.shape[:-2], src_points.shape[-2], dst_points.shape[-2]
-    src = src_points.reshape(-1, M, 3)
-    dst = dst_points.reshape(-1, N, 3)
-    B, device, dtype = src.shape[0], src.device, src.dtype
-    sm = None if src_mask is None else src_mask.reshape(B, M).to(device=device, dtype=torch.bool)
-    if dst_mask is None:
-        dm = torch.ones((B, N), dtype=torch.bool, device=device)
-    else:
-        dm = dst_mask.reshape(B, N).to(device=device, dtype=torch.bool)
-    R = R0.reshape(B, 3, 3).to(dtype)
-    t = t0.reshape(B, 3).to(dtype)
-
-    def pairs(R: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        q_obj = (dst - t[:, None, :]) @ R  # (B, N, 3): rows of R^T (q - t)
-        dist, nn = _nearest(q_obj, src, sm, chunk)
-        ok = dm & (dist < max_dist)
-        return nn, ok, dist
-
-    done = 0
-    for _ in range(int(iters)):
-        nn, ok, _ = pairs(R, t)
-        matched = torch.gather(src, 1, nn[..., None].expand(B, N, 3))  # (B, N, 3) support partner of each query pt
-        fit = umeyama(matched, dst, weights=ok)
-        R_new = torch.where(fit.valid[:, None, None], fit.R, R)
-        t_new = torch.where(fit.valid[:, None], fit.t, t)
-        delta = torch.maximum((R_new - R).abs().amax(dim=(-1, -2)), (t_new - t).abs().amax(-1))
-        R, t = R_new, t_new
-        done += 1
-        if bool((delta <= tol).all()):
-            break
-    _, ok, dist = pairs(R, t)
-    num = ok.sum(-1)
-    rmse = torch.where(
-        num > 0,
-        (torch.where(ok, dist.square(), torch.zeros((), dtype=dtype, device=device)).sum(-1)
-         / num.clamp_min(1).to(dtype)).sqrt(),
-        torch.full((B,), math.inf, dtype=dtype, device=device),
-    )
-    return IcpResult(R.reshape(batch + (3, 3)), t.reshape(batch + (3,)), num.reshape(batch), rmse.reshape(batch), done)
