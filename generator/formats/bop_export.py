@@ -1,66 +1,6 @@
-"""Export a dataset (shard format v1, ``docs/FORMAT.md``) to the BOP format (``python -m generator export-bop``).
-
-The target is the BOP-scenewise layout of the BOP toolkit's format document, ``docs/bop_datasets_format.md`` of
-https://github.com/thodan/bop_toolkit (cited below as [BOP-fmt]), written the way ``bop_toolkit_lib/inout.py``
-writes and reads it (cited as [inout]) so that BOP tools read the export as they read ``lm`` or ``ycbv``::
-
-    OUT/
-      camera.json                      cx, cy, fx, fy, width, height, depth_scale (sensor simulation only)
-      models/models_info.json          per obj_id: diameter, min_x/y/z, size_x/y/z (mm)
-      models/obj_000001.ply            canonical mesh in MILLIMETRES: x y z nx ny nz [texture_u texture_v], faces
-      models/obj_000001.png            its texture, when it has one ("comment TextureFile obj_000001.png")
-      train_pbr/000000/                one BOP "scene" per shard (scene_id = shard index)
-        scene_camera.json              per im_id: cam_K, depth_scale, cam_R_w2c, cam_t_w2c (mm)
-        scene_gt.json                  per im_id: list of {cam_R_m2c, cam_t_m2c (mm), obj_id}
-        scene_gt_info.json             per im_id: list of {bbox_obj, bbox_visib, px_count_all, px_count_valid,
-                                                           px_count_visib, visib_fract}
-        rgb/000000.png|jpg             im_id = frame index within the shard
-        depth/000000.png               uint16, depth_mm = stored * depth_scale
-        mask/000000_000000.png         IMID_GTID: amodal silhouette of GT GTID, 0/255
-        mask_visib/000000_000000.png   visible part of it, 0/255
-      bop_export.json                  ours, not BOP: source dataset, id mapping, resume state (BOP tools ignore it)
-
-Mapping (documented here and recorded in ``bop_export.json``):
-
-* BOP ``scene_id`` = our shard index; BOP ``im_id`` = our frame index within the shard. A BOP "scene" folder is
-  therefore a chunk of several of our scenes (``scenes_per_shard`` object arrangements x ``views_per_scene``
-  views), as in BOP's own ``train_pbr`` data, whose scene folders are chunks of BlenderProc arrangements. Our own
-  ``scene_id`` / ``view_id`` of every image are kept in ``bop_export.json`` so ``trainer.data.bop`` restores them.
-* GT id (the ``GTID`` of mask names, the position in the image's ``scene_gt`` list) = rank of the instance's
-  ``inst_id`` in the frame; our inst_ids are 1..n, so ``inst_id = GTID + 1`` (what ``trainer.data.bop`` assumes).
-* ``obj_id`` is unchanged (ours start at 1, as in BOP).
-
-Units and conventions: BOP uses millimetres for translations and models ([BOP-fmt] "Units"); we use metres, so
-``cam_t_m2c``, ``cam_t_w2c`` and the PLY vertices are multiplied by 1000 here and nowhere else. Rotations are
-row-major 9-vectors ("saved row-wise"). The camera frame is OpenCV's in both. Our K already uses the OpenCV/BOP
-pixel-centre convention (pixel centres at integer coordinates, ``generator.core.conventions``), so K is written as is,
-with no half-pixel shift.
-
-Depth: ``depth_mm = stored * depth_scale`` ([BOP-fmt] "depth_scale - Multiply the depth image with this factor to
-get depth in mm"), stored as uint16 PNG ([inout] ``save_depth`` rounds to the nearest integer). The scale is the
-smallest of ``NICE_DEPTH_SCALES`` (0.1 mm — BOP's own PBR convention — 0.25, 0.5, 1, ...) with which the dataset's
-largest depth fits in uint16 without clipping; it is the same for every image and is recorded per image in
-``scene_camera.json`` and in ``camera.json``. Depth round-trips within ``depth_scale / 2`` mm.
-
-``scene_gt_info.json``: BOP computes its entries by rendering each model alone (``scripts/calc_gt_info.py``); we
-export our own annotations, which are defined the same way, with these differences, all documented:
-
-* Boxes: BOP's ``misc.calc_2d_bbox`` returns ``w = x_max - x_min`` (and ``h`` likewise), one less than the pixel
-  count; ours (``docs/FORMAT.md``) is ``x_max - x_min + 1``. We write BOP's: ``[x, y, w - 1, h - 1]``, so our empty
-  box ``[-1, -1, 0, 0]`` becomes BOP's empty box ``[-1, -1, -1, -1]``. ``trainer.data.bop`` converts back.
-* ``bbox_obj`` is our box of the projected mesh vertices (BOP: of the rendered silhouette on an enlarged canvas);
-  ``px_count_all`` counts silhouette pixels inside the image (BOP also counts the truncated part outside it).
-* ``px_count_valid``: pixels of the full mask with non-zero depth, computed here.
-* The visible mask is our exact instance mask (BOP estimates it from depth with a tolerance delta).
-
-``mask`` (amodal) is not stored in our shards: it is the canonical mesh rasterised alone with K and ``T_cam_obj``
-by ``generator.core.raster.rasterize`` — the reference our renderers are tested against and what ``px_count_all`` is
-counted on — united with ``mask_visib`` so that ``mask`` contains ``mask_visib`` as BOP requires.
-
-Crash safety: every top-level file is written to a temporary name and renamed; a scene is built in
-``SPLIT/.tmp-NNNNNN-*`` and renamed into place in one ``rename``, so a crash leaves complete scenes and dot-folders
-(removed by the next export). Re-running the same export skips scenes whose shard, depth scale and image format
-are unchanged (recorded in ``bop_export.json``), so an interrupted export resumes.
+"""Export a dataset to the BOP format (``python -m generator export-bop``): the layout, the id mapping, units, depth
+scale, ``scene_gt_info`` differences and crash safety are specified in ``docs/FORMAT.md`` ("BOP export"); [BOP-fmt]
+below is the BOP toolkit's ``docs/bop_datasets_format.md``, [inout] its ``bop_toolkit_lib/inout.py``.
 """
 
 from __future__ import annotations
