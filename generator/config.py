@@ -78,6 +78,7 @@ BOUNDS: dict[str, Bound] = {
     "render.scene_timeout_s": _POSITIVE,
     "assets.max_objects": _POSITIVE, "assets.num_hdris": _NON_NEGATIVE, "assets.max_faces": _POSITIVE,
     "assets.prepare_timeout_s": _POSITIVE, "assets.vhacd_timeout_s": _POSITIVE,
+    "assets.size_jitter": Bound(0, 0.5, what="a fraction"),  # < 1 keeps every diameter > 0
     "physics.gravity_mps2": _POSITIVE, "physics.timestep_s": _POSITIVE, "physics.substeps": _AT_LEAST_1,
     "physics.solver_iterations": _AT_LEAST_1, "physics.max_sim_time_s": _POSITIVE,
     "physics.rest_lin_vel_mps": _POSITIVE, "physics.rest_ang_vel_radps": _POSITIVE,
@@ -212,6 +213,15 @@ class AssetConfig:
     num_hdris: int = 16
     min_diameter_m: float = 0.05
     max_diameter_m: float = 0.30
+    # How raw units become metres: table (the category's diameter, CATEGORY_DIAMETER_M, else uniform in
+    # [min_diameter_m, max_diameter_m]) | keep (raw units are metres) | auto (metres or millimetres, detected: BOP
+    # models are mm) | null: the source's default (folder: auto; ShapeNet and the embedded library: table).
+    scale: str | None = None
+    # The stored mesh's frame, which every pose refers to: canonical (centred at its bounding-box centre) | source
+    # (the mesh's own origin and axes, in metres: T_cam_obj refers to the user's model) | null: the source's default
+    # (folder: source; ShapeNet and the embedded library: canonical).
+    frame: str | None = None
+    size_jitter: float = 0.1  # table sizes vary by +- this fraction per object (every mug 12 cm +- 10 %)
     collision: str = "vhacd"  # vhacd (convex decomposition, cached) | hull (one convex hull: fast, coarser)
     max_faces: int = 100_000  # larger meshes are decimated
     prepare_timeout_s: float = 120.0  # one mesh's preparation deadline: past it the mesh is rejected as 'timeout'
@@ -345,6 +355,10 @@ class GeneratorConfig(typed_config.ConfigRoot):
         _choice("assets.collision", a.collision, ("vhacd", "hull"))
         if a.meant_for is not None:
             _choice("assets.meant_for", a.meant_for, ("shapenet",))
+        if a.scale is not None:
+            _choice("assets.scale", a.scale, ("table", "keep", "auto"))
+        if a.frame is not None:
+            _choice("assets.frame", a.frame, ("canonical", "source"))
         _range("assets diameter", (a.min_diameter_m, a.max_diameter_m), lo=1e-3)
         for key, v in (("assets.meshes", a.meshes), ("assets.cache", a.cache)):
             if not v.strip():

@@ -2,7 +2,10 @@
 (the fake renderer on floor placement, and the CLI with PyBullet settling on a folder of four meshes) hash to the
 values the code produced before the layout redesign (commit 13eaf7f), for the same config and seed. A change that is
 meant to change the data updates these digests in the same commit and says why. (The mesh folder holds exactly
-``assets.max_objects`` meshes, so the library is the same however a subset would be drawn.)"""
+``assets.max_objects`` meshes, so the library is the same however a subset would be drawn; its command pins
+``assets.scale=table``, ``assets.frame=canonical`` and ``assets.size_jitter=0``, what every source got before a
+folder's default became its meshes' own size and frame, ``auto`` + ``source``, and table sizes got a 10 % jitter: the
+``cap`` folder is a table category.)"""
 
 from __future__ import annotations
 
@@ -57,6 +60,7 @@ def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys):
     rc = main(["render", "--config", "fake", "--out", str(tmp_path / "p"), "--shards", "1", "--workers", "0", "--quiet",
                "--meshes", f"folder:{meshes}", "--set", f'assets.cache="{tmp_path / "cache"}"',
                "--set", "assets.max_objects=4", "--set", 'assets.collision="hull"',
-               "--set", 'scene.placement="physics"'])  # fmt: skip
+               "--set", 'scene.placement="physics"', "--set", 'assets.scale="table"',
+               "--set", 'assets.frame="canonical"', "--set", "assets.size_jitter=0"])  # fmt: skip
     assert rc == 0
     assert _digest(tmp_path / "p") == PHYSICS_DIGEST

@@ -21,10 +21,21 @@ DEFAULT_HDRI_DEST = "data/hdris"
 __all__ = ["add_assets_parser", "cmd_fetch_hdris", "cmd_list", "cmd_prepare", "cmd_stats", "main"]
 
 
-def _params(args: argparse.Namespace):
+def _scale_frame(args: argparse.Namespace, source) -> tuple[str, str]:
+    """(scale, frame): ``--scale`` / ``--frame`` where given, else the source's defaults."""
+    from generator.assets.meshes import source_defaults
+
+    scale, frame = source_defaults(source)
+    return getattr(args, "scale", None) or scale, getattr(args, "frame", None) or frame
+
+
+def _params(args: argparse.Namespace, source=None):
     from generator.assets.prepare import PrepareParams
 
     kw = {"collision": getattr(args, "collision", "vhacd")}
+    kw["scale_mode"], kw["frame"] = _scale_frame(args, source)
+    if getattr(args, "size_jitter", None) is not None:
+        kw["size_jitter"] = args.size_jitter
     if getattr(args, "max_faces", None):
         kw["max_faces"] = args.max_faces
     if getattr(args, "prepare_timeout", None) is not None:
@@ -45,17 +56,23 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(f"{r.object_id}\t{r.category}\t{r.source}\t{r.mesh_path}")
     cats = Counter(r.category for r in recs)
     print(f"# {len(recs)} meshes in {len(cats)} categories: " + ", ".join(f"{c} {n}" for c, n in cats.most_common()))
+    scale, frame = _scale_frame(args, src)
+    given = getattr(args, "scale", None) or getattr(args, "frame", None)
+    origin = "as given" if given else "the source's defaults"
+    print(f"# scale {scale}, frame {frame} ({origin}; config keys assets.scale / assets.frame)")
     for path, why in src.skipped:
         print(f"# skipped {path}: {why}")
     return 0
 
 
 def _prepare(args: argparse.Namespace):
+    from generator.assets.meshes import open_source
     from generator.assets.prepare import prepare_library
 
+    source = open_source(args.meshes, args.cache, seed=args.seed)
     return prepare_library(
-        args.meshes, args.cache, max_objects=args.max_objects, seed=args.seed, workers=args.workers,
-        progress=not args.quiet, params=_params(args),
+        source, args.cache, max_objects=args.max_objects, seed=args.seed, workers=args.workers,
+        progress=not args.quiet, params=_params(args, source),
     )  # fmt: skip
 
 
@@ -124,6 +141,12 @@ def add_assets_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
         p.add_argument("--max-objects", type=int, default=None,
                        help="a seeded, category-stratified subset of N meshes (every category before any repeats)")
         p.add_argument("--seed", type=int, default=0, help="seed: procedural shapes, sizes, --max-objects")
+        p.add_argument("--scale", choices=("table", "keep", "auto"), default=None,
+                       help="raw units -> metres: table (category sizes), keep (metres), auto (m or mm, detected); "
+                            "default: the source's (folder: auto, others: table)")
+        p.add_argument("--frame", choices=("canonical", "source"), default=None,
+                       help="stored mesh frame: canonical (bbox-centred) or source (the mesh's own origin and axes); "
+                            "default: the source's (folder: source, others: canonical)")
 
     def prep_opts(p: argparse.ArgumentParser) -> None:
         mesh_opts(p)
@@ -134,6 +157,8 @@ def add_assets_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
                        help="seconds one mesh may take before it is rejected as 'timeout' (default 120; 0: none)")
         p.add_argument("--collision", choices=("vhacd", "hull"), default="vhacd", help="collision shape method")
         p.add_argument("--max-faces", type=int, default=None, help="decimate meshes above this face count")
+        p.add_argument("--size-jitter", type=float, default=None, metavar="F",
+                       help="table sizes vary by +- this fraction per object (default 0)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = sub.add_parser("list", help="list the meshes of a source")

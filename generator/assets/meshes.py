@@ -55,6 +55,7 @@ __all__ = [
     "normalise_category",
     "open_source",
     "pybullet_data_dir",
+    "source_defaults",
 ]
 
 #: File types a folder source picks up (lower-case suffixes).
@@ -263,6 +264,9 @@ class FolderSource:
     Object id: the path relative to ``root`` without its suffix (the suffix is kept when two files share a stem).
     Category: the parent folder's name (``normalise_category``), so ``root/mug/a.obj`` is a mug.
     """
+
+    #: Folders hold the user's own (often metric, real) objects: physical size and own frame (``source_defaults``).
+    default_scale, default_frame = "auto", "source"
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).expanduser().resolve()
@@ -495,6 +499,13 @@ def open_source(spec: str | os.PathLike | None, cache_dir: str | os.PathLike = "
     if not path.exists():
         raise FileNotFoundError(f"mesh source {s!r} does not exist")
     return ShapeNetSource(path) if is_shapenet_root(path) else FolderSource(path)
+
+
+def source_defaults(source: Any) -> tuple[str, str]:
+    """(``assets.scale``, ``assets.frame``) a source gets when the config leaves them unset (null): ``auto`` +
+    ``source`` for a folder (real objects keep their size and frame), ``table`` + ``canonical`` for ShapeNet, the
+    embedded library and anything else (their raw units and origins mean nothing)."""
+    return getattr(source, "default_scale", "table"), getattr(source, "default_frame", "canonical")
 
 
 def list_meshes(

@@ -108,6 +108,8 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
                 safe_relpath(root, rel, path)
         _want(o, "diameter_m", lambda x: _is_num(x) and x > 0, "a number > 0", path, where)
         _want(o, "scale", lambda x: _is_num(x) and x > 0, "a number > 0", path, where, required=False)
+        _want(o, "frame", lambda x: x in ("canonical", "source"), '"canonical" or "source"', path, where,
+              required=False)  # fmt: skip
         for k in ("bbox_min", "bbox_max"):
             _want(o, k, _is_vec3, "a list of 3 numbers", path, where, required=False)
         _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where, required=False)

@@ -160,14 +160,18 @@ def _objects_from_table(root: Path, table: list[dict[str, Any]]) -> list[Dataset
 def prepare_objects(cfg: GeneratorConfig, progress: bool) -> tuple[list[Any], dict[str, Any]]:
     """Prepare the configured mesh library into canonical objects (cached by content hash); also returns
     ``dataset.json``'s ``library`` record (which meshes ``assets.max_objects`` chose, from how many)."""
+    from generator.assets.meshes import open_source, source_defaults
     from generator.assets.prepare import PrepareParams, prepare_library
 
     a = cfg.assets
+    source = open_source(a.meshes, Path(a.cache), seed=cfg.seed)
+    scale, frame = source_defaults(source)
     params = PrepareParams(size_range_m=(a.min_diameter_m, a.max_diameter_m), collision=a.collision,
                            max_faces=a.max_faces, prepare_timeout_s=a.prepare_timeout_s,
-                           vhacd_timeout_s=a.vhacd_timeout_s)  # fmt: skip
+                           vhacd_timeout_s=a.vhacd_timeout_s, size_jitter=a.size_jitter,
+                           scale_mode=a.scale or scale, frame=a.frame or frame)  # fmt: skip
     workers = max(1, min(4, os.cpu_count() or 1))  # V-HACD is ~1 s per mesh: use the cores, once (cached)
-    prepared, report = prepare_library(a.meshes, Path(a.cache), max_objects=a.max_objects, seed=cfg.seed,
+    prepared, report = prepare_library(source, Path(a.cache), max_objects=a.max_objects, seed=cfg.seed,
                                        progress=progress, params=params, workers=workers)  # fmt: skip
     if not prepared:
         reasons = "; ".join(f"{r}" for r in list(getattr(report, "rejected", []))[:5])
@@ -181,6 +185,8 @@ def prepare_objects(cfg: GeneratorConfig, progress: bool) -> tuple[list[Any], di
                        for c, n in report.candidate_categories.items()},
         "chosen": [{"name": name, "category": c} for name, c in report.chosen],
         "rejected": sorted(r.object_id for r in report.rejected),
+        "scale": params.scale_mode,  # config.assets.scale / frame, or the source's defaults when those are null
+        "frame": params.frame,
     }
     return prepared, library
 
@@ -218,6 +224,7 @@ def _build_object_table(root: Path, prepared: list[Any]) -> list[dict[str, Any]]
             "source": p.source,
             "mesh": f"models/{stem}.obj",
             "scale": float(p.scale),
+            "frame": getattr(p, "frame", "canonical"),
             "diameter_m": float(p.diameter_m),
             "bbox_min": [float(x) for x in p.bbox_min],
             "bbox_max": [float(x) for x in p.bbox_max],

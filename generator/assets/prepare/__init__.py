@@ -10,9 +10,13 @@ the frame of the stored mesh after centring and scaling). Steps, for one ``MeshR
    ``non_finite_vertices``, ``zero_area``), or when its *raw* extent (before any rescaling) is absurd
    (``too_large`` > ``max_raw_extent`` units, ``too_small`` < ``min_raw_extent``). More than ``max_faces`` faces:
    decimated by vertex clustering, rejected (``too_many_faces``) if that cannot get under the limit.
-3. **Centre** at the bounding-box centre and **scale** to a metric diameter: ``CATEGORY_DIAMETER_M`` for known
-   categories, uniform in ``size_range_m`` for the others, drawn from ``make_rng(seed, object_id)`` so an
-   object's size depends only on (seed, object id). ``scale`` is the factor applied to the raw coordinates.
+3. **Centre** at the bounding-box centre (``frame="canonical"``; ``frame="source"`` keeps the source's origin and
+   axes, so poses refer to the user's own model) and **scale** (``scale_mode``): ``table`` to a metric diameter,
+   ``CATEGORY_DIAMETER_M`` for known categories (+- ``size_jitter``), uniform in ``size_range_m`` for the others,
+   drawn from ``make_rng(seed, object_id)`` so an object's size depends only on (seed, object id); ``keep`` takes
+   the raw units as metres; ``auto`` reads them as millimetres when the raw diameter exceeds
+   ``AUTO_MM_ABOVE_UNITS`` (BOP models), else as metres. ``keep`` / ``auto`` reject a physical diameter outside
+   ``PHYSICAL_DIAMETER_RANGE_M`` (misread units). ``scale`` is the factor applied to the raw coordinates.
 4. **UVs**: the source UVs when usable (finite, vertex-aligned, covering >= ``min_uv_coverage`` of the surface
    area with non-degenerate UV triangles), else an xatlas unwrap. Appearance the new UVs would lose is re-baked
    into a texture on them (``bake_texture``): a partially textured or colour-only multi-material OBJ (trimesh
@@ -41,21 +45,31 @@ from generator.assets.prepare.clean import (
 from generator.assets.prepare.collision import make_collision
 from generator.assets.prepare.library import objects_table, prepare_library, prepare_object, record_rejection
 from generator.assets.prepare.params import (
+    AUTO_MM_ABOVE_UNITS,
     CATEGORY_DIAMETER_M,
+    FRAMES,
+    PHYSICAL_DIAMETER_RANGE_M,
     PREPROCESS_VERSION,
+    SCALE_MODES,
     MeshRejectedError,
     PreparedObject,
     PrepareParams,
     PrepareReport,
     RejectedItem,
     content_hash,
+    resolved_target,
+    source_units,
     target_diameter,
 )
 from generator.assets.prepare.uv_bake import bake_texture
 
 __all__ = [
+    "AUTO_MM_ABOVE_UNITS",
     "CATEGORY_DIAMETER_M",
+    "FRAMES",
+    "PHYSICAL_DIAMETER_RANGE_M",
     "PREPROCESS_VERSION",
+    "SCALE_MODES",
     "MeshRejectedError",
     "PrepareParams",
     "PrepareReport",
@@ -73,6 +87,8 @@ __all__ = [
     "prepare_library",
     "prepare_object",
     "record_rejection",
+    "resolved_target",
+    "source_units",
     "target_diameter",
     "uv_coverage",
 ]

@@ -34,8 +34,10 @@ from generator.assets.prepare.params import (
     PrepareParams,
     PrepareReport,
     RejectedItem,
+    PHYSICAL_DIAMETER_RANGE_M,
     content_hash,
-    target_diameter,
+    resolved_target,
+    source_units,
 )
 from generator.assets.prepare.uv_bake import _unwrap, bake_texture
 from generator.core.meshio import write_obj
@@ -83,13 +85,27 @@ def _build_canonical(record: MeshRecord, target_d: float, params: PrepareParams,
             fcol = raw.face_colors[c.face_idx]
     image = np.asarray(raw.image.convert("RGB")) if raw.image is not None and uv is not None else None
 
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    V = V - (lo + hi) / 2.0
+    if params.frame == "canonical":  # the source frame keeps the raw origin and axes: only units change
+        lo, hi = V.min(axis=0), V.max(axis=0)
+        V = V - (lo + hi) / 2.0
     raw_d = mesh_diameter(V)
     if raw_d <= 0:
         raise MeshRejectedError("zero_area", "all vertices coincide")
-    scale = float(target_d / raw_d)
-    V = V * scale
+    units = None
+    if params.scale_mode == "table":
+        scale = float(target_d / raw_d)
+    else:
+        units, scale = source_units(raw_d) if params.scale_mode == "auto" else ("m", 1.0)
+        lo_m, hi_m = PHYSICAL_DIAMETER_RANGE_M
+        d_m = raw_d * scale
+        if not lo_m <= d_m <= hi_m:
+            hint = "is the mesh in millimetres? use assets.scale=auto" if params.scale_mode == "keep" else \
+                f"read as {units} ({raw_d:.4g} raw units); use assets.scale=table to rescale it"
+            raise MeshRejectedError("too_large" if d_m > hi_m else "too_small",
+                                    f"diameter {d_m:.4g} m with assets.scale={params.scale_mode} is outside "
+                                    f"[{lo_m:g}, {hi_m:g}] m ({hint})")  # fmt: skip
+    if scale != 1.0:
+        V = V * scale
 
     out_dir.mkdir(parents=True, exist_ok=True)
     texture_path: Path | None = None
@@ -129,10 +145,14 @@ def _build_canonical(record: MeshRecord, target_d: float, params: PrepareParams,
         (out_dir / "model.mtl").write_text(f"newmtl material_0\nKd 1 1 1\nKs 0 0 0\nmap_Kd {texture_path.name}\n")
     write_obj(
         out_dir / "model.obj", V, F, uv, mtllib=mtllib, material="material_0" if mtllib else None,
-        header=f"canonical mesh of {record.object_id} (metres, bbox-centred, scale {scale:.9g})",
+        header=f"canonical mesh of {record.object_id} (metres, "
+               f"{'bbox-centred' if params.frame == 'canonical' else 'source frame'}, scale {scale:.9g})",
     )  # fmt: skip
 
     meta: dict[str, Any] = {"uv_source": uv_source, "notes": notes, "n_vertices": int(len(V))}
+    if params.scale_mode != "table":  # (table objects keep the facts they had: cached entries stay valid)
+        meta["scale_mode"] = params.scale_mode
+        meta["source_units"] = units
     if raw.base_color is not None and texture_path is None:
         meta["base_color"] = list(raw.base_color)
     if raw.n_geometries > 1:
@@ -177,7 +197,7 @@ def prepare_object(
     cache_dir = Path(cache_dir)
     if not Path(record.mesh_path).is_file():
         raise MeshRejectedError("missing_file", f"{record.mesh_path} does not exist")
-    target_d = target_diameter(record.category, record.object_id, seed, params)
+    target_d = resolved_target(record, seed, params)
     h = content_hash(record, target_d, params)
     d = _obj_dir(cache_dir, h)
     done, rejected = d / "prepared.json", d / "rejected.json"
@@ -222,6 +242,7 @@ def prepare_object(
         area_m2=float(facts["area_m2"]),
         source_path=str(record.mesh_path),
         meta=meta,
+        frame=params.frame,
     )
     return obj, cached and col_cached
 
@@ -251,8 +272,7 @@ def record_rejection(record: MeshRecord, cache_dir: str | os.PathLike, seed: int
                      reason: str, detail: str) -> None:
     """Cache a rejection decided outside ``prepare_object`` (a ``timeout``), so the next run skips the mesh too."""
     try:
-        target_d = target_diameter(record.category, record.object_id, seed, params)
-        d = _obj_dir(Path(cache_dir), content_hash(record, target_d, params))
+        d = _obj_dir(Path(cache_dir), content_hash(record, resolved_target(record, seed, params), params))
         d.mkdir(parents=True, exist_ok=True)
         _write_json(d / "rejected.json", {"reason": reason, "detail": detail, "mesh_path": record.mesh_path})
     except OSError:  # the file vanished or the cache is unwritable: the rejection is still reported

@@ -38,6 +38,19 @@ CATEGORY_DIAMETER_M: dict[str, float] = {
     "block": 0.08, "domino": 0.06, "toy": 0.08,
 }  # fmt: skip
 
+#: ``scale_mode`` values: ``table`` scales to ``target_diameter`` (the category table, else ``size_range_m``), ``keep``
+#: takes the raw units as metres, ``auto`` detects metres vs millimetres (``source_units``) and keeps the size.
+SCALE_MODES = ("table", "keep", "auto")
+#: ``frame`` values: ``canonical`` centres the mesh at its bounding-box centre, ``source`` keeps the source's origin
+#: and axes (poses then refer to the user's own model, in metres).
+FRAMES = ("canonical", "source")
+#: ``auto``: a raw diameter above this many units is read as millimetres (no tabletop object is 3 m across, none is
+#: 3 mm across; BOP models are in mm, YCB / Google Scanned Objects in m). A centimetre mesh reads as mm: use ``keep``
+#: after converting it, or ``table``.
+AUTO_MM_ABOVE_UNITS = 3.0
+#: Physical diameters a ``keep`` / ``auto`` object may have (m): outside it the units were surely misread.
+PHYSICAL_DIAMETER_RANGE_M = (0.002, 2.0)
+
 _TEXT_SUFFIXES = (".obj", ".gltf")
 _IMAGE_COPY_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -49,6 +62,8 @@ class PrepareParams:
     max_faces: int = 100_000
     size_range_m: tuple[float, float] = (0.05, 0.30)  # diameter range for categories not in the table
     size_jitter: float = 0.0  # relative +-jitter on table diameters (0: exactly the table value)
+    scale_mode: str = "table"  # SCALE_MODES: how raw units become metres
+    frame: str = "canonical"  # FRAMES: which origin and axes the stored mesh (and every pose) has
     min_raw_extent: float = 1e-6  # raw units, checked before rescaling
     max_raw_extent: float = 1000.0
     min_uv_coverage: float = 0.95  # fraction of surface area with non-degenerate UV triangles
@@ -61,13 +76,25 @@ class PrepareParams:
     prepare_timeout_s: float = 120.0  # <= 0: no deadline
     vhacd_timeout_s: float = 60.0
 
+    def __post_init__(self) -> None:
+        if self.scale_mode not in SCALE_MODES:
+            raise ValueError(f"scale_mode must be one of {', '.join(SCALE_MODES)}, got {self.scale_mode!r}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
+
     def mesh_key(self) -> dict[str, Any]:
-        return {
+        key: dict[str, Any] = {
             "max_faces": self.max_faces,
             "min_raw_extent": self.min_raw_extent,
             "max_raw_extent": self.max_raw_extent,
             "min_uv_coverage": self.min_uv_coverage,
         }
+        # Only when not the defaults, so that table + canonical objects keep the hashes (cache entries) they had.
+        if self.scale_mode != "table":
+            key["scale_mode"] = self.scale_mode
+        if self.frame != "canonical":
+            key["frame"] = self.frame
+        return key
 
     def collision_key(self) -> dict[str, Any]:
         if self.collision == "hull":
@@ -85,18 +112,23 @@ class PreparedObject:
     """A canonical object, ready for scenes.
 
     Attributes:
-        mesh_path: canonical OBJ (metres, centred at its bounding-box centre, vertex-aligned UVs).
+        mesh_path: canonical OBJ (metres, vertex-aligned UVs; centred at its bounding-box centre in the
+            ``canonical`` frame, the source's own origin and axes in the ``source`` frame).
         collision_path: OBJ of convex parts (one ``o`` each) for physics, same frame and units.
         texture_path: image beside the mesh (PNG/JPG) or None when the source had no usable texture.
-        scale: factor applied to the raw coordinates (after centring): ``p_canonical = scale * (p_raw - c)``.
+        scale: factor applied to the raw coordinates: ``p_canonical = scale * (p_raw - c)`` with ``c`` the raw
+            bounding-box centre (``canonical`` frame) or 0 (``source`` frame).
         diameter_m: max distance between two vertices of the canonical mesh (over its convex hull's vertices).
-        bbox_min, bbox_max: (3,) axis-aligned bounds of the canonical mesh, metres (``bbox_min == -bbox_max``).
+        bbox_min, bbox_max: (3,) axis-aligned bounds of the canonical mesh, metres (``bbox_min == -bbox_max`` in
+            the ``canonical`` frame).
+        frame: ``canonical`` or ``source`` (``PrepareParams.frame``).
         n_faces: triangles in the canonical mesh. area_m2: its surface area.
         content_hash: sha256 (hex) of source bytes + sidecars + parameters: the cache key.
         source_path: the raw mesh file.
         meta: ``uv_source`` (``source``, ``xatlas``, ``planar``, ``+baked`` when the appearance was re-baked),
             ``collision_method`` (``vhacd``, ``hull`` or ``bbox``), ``notes`` (repairs and conversions),
-            ``n_vertices``, and when present ``base_color`` (linear-ish RGB in [0, 1] of an untextured
+            ``n_vertices``, ``scale_mode`` (``table``, ``keep``, ``auto``), ``source_units`` (``m`` / ``mm``, not
+            with ``table``), and when present ``base_color`` (linear-ish RGB in [0, 1] of an untextured
             single-material source) and ``n_source_parts``.
     """
 
@@ -115,6 +147,7 @@ class PreparedObject:
     area_m2: float = 0.0
     source_path: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
+    frame: str = "canonical"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -184,6 +217,17 @@ class PrepareReport:
 
 
 # ---------------------------------------------------------------------------------------------------- sizes, hash
+def source_units(raw_diameter: float) -> tuple[str, float]:
+    """``assets.scale=auto``: (``"mm"``, 0.001) when a raw diameter exceeds ``AUTO_MM_ABOVE_UNITS``, else
+    (``"m"``, 1.0)."""
+    return ("mm", 1e-3) if raw_diameter > AUTO_MM_ABOVE_UNITS else ("m", 1.0)
+
+
+def resolved_target(record: MeshRecord, seed: int, params: PrepareParams) -> float:
+    """The diameter ``table`` scales to (``target_diameter``); 0.0 for ``keep`` / ``auto``, which keep the size."""
+    return target_diameter(record.category, record.object_id, seed, params) if params.scale_mode == "table" else 0.0
+
+
 def target_diameter(category: str, object_id: str, seed: int = 0, params: PrepareParams | None = None) -> float:
     """Metric diameter (m) the object is scaled to: the category's table value (optionally jittered), else
     uniform in ``params.size_range_m``; random draws come from ``Generator(PCG64(derive_seed(seed, object_id)))``."""
