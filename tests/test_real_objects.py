@@ -131,10 +131,10 @@ def test_scale_and_frame_choices(tmp_path: Path):
 
 def test_size_jitter_varies_table_sizes_per_object(tmp_path: Path):
     """assets.size_jitter (default 10 %) reaches preparation: mugs are no longer all 12 cm, each within +-10 %."""
+    import trimesh
+
     from generator.config import load_config
     from generator.run.dataset import prepare_objects
-
-    import trimesh
 
     for k in range(6):
         p = tmp_path / "sn" / "03797390" / f"m{k}" / "model.obj"

@@ -17,7 +17,9 @@ spec                        meaning
 ==========================  =========================================================================================
 
 Records only point at raw files (any units, any axes); ``generator.assets.prepare`` turns them into canonical
-objects. Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
+objects, with the size and frame a source defaults to (``source_defaults``: a folder keeps its meshes' physical size
+and own frame, ``auto`` + ``source``; the others are rescaled and centred, ``table`` + ``canonical``).
+Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
 (``balanced_subset``: every category before any repeats), so a seed selects the same subset every time. The only
 files a source writes are the procedural shapes, generated deterministically from the seed into
 ``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size).

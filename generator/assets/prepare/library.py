@@ -28,13 +28,13 @@ from generator.assets.prepare.clean import (
 )
 from generator.assets.prepare.collision import make_collision
 from generator.assets.prepare.params import (
+    PHYSICAL_DIAMETER_RANGE_M,
     PREPROCESS_VERSION,
     MeshRejectedError,
     PreparedObject,
     PrepareParams,
     PrepareReport,
     RejectedItem,
-    PHYSICAL_DIAMETER_RANGE_M,
     content_hash,
     resolved_target,
     source_units,
