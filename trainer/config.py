@@ -120,15 +120,21 @@ class DataConfig:
     corr_threshold: float = 0.02  # correspondence radius as a fraction of the object diameter
     texture_blend_prob: float = 0.5  # per episode (query and supports share the texture, FS6D §3.2)
     texture_size: int = 256  # textures are resampled to this square size in the bank
+    # Blend textures from this image folder (jpg/png, recursive; e.g. COCO train2017) instead of the built-in pool
+    # (the offline default, None): streamed from disk, each loader worker keeping at most texture_cache_mb of them.
+    texture_dir: str | None = None
+    texture_cache_mb: float = 64.0
     deform_range: float = 0.2  # per-axis scale factors in [1 - r, 1 + r] (FS-Net box-cage deformation)
     deform_prob: float = 0.5
     depth_max_m: float = 10.0  # depths beyond this are treated as invalid
 
     def validate(self) -> None:
-        for name in ("crop_size", "num_points", "k_support", "texture_size", "depth_max_m"):
+        for name in ("crop_size", "num_points", "k_support", "texture_size", "depth_max_m", "texture_cache_mb"):
             _pos(f"data.{name}", getattr(self, name))
         for name in ("support_visib_min", "query_visib_min", "texture_blend_prob", "deform_prob"):
             _prob(f"data.{name}", getattr(self, name))
+        if self.texture_dir is not None and not self.texture_dir.strip():
+            raise ConfigError("data.texture_dir must be a folder or null (the built-in texture pool), got ''")
         if self.min_px_visib < 1:
             raise ConfigError(f"data.min_px_visib must be >= 1, got {self.min_px_visib}")
         if self.bbox_enlarge < 1.0:

@@ -13,7 +13,9 @@ Texture blending
     (y = -1 is the top edge). Coordinates outside [0, 1] wrap (tiling); lookups are bilinear.
 
     All views of one episode (query and supports) get the same texture: the network must still find the same
-    surface in every view. ``trainer.data.batch`` blends per episode in the loader workers (``data.texture_blend_prob``);
+    surface in every view. Textures come from a ``TextureBank`` held in memory (the built-in pool, the offline
+    default) or a ``FolderTextureBank`` streamed from any image folder (``data.texture_dir``: COCO, ImageNet, ...),
+    decoded on demand into a byte-bounded cache per worker process. ``trainer.data.batch`` blends per episode in the loader workers (``data.texture_blend_prob``);
     ``trainer.data.batch.blend_batch_textures`` does the same on a collated batch on its device (GPU) instead.
 
 Shape deformation
@@ -27,6 +29,9 @@ Shape deformation
 
 from __future__ import annotations
 
+import os
+import warnings
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,6 +42,8 @@ import torch.nn.functional as F  # noqa: N812 (the universal torch idiom)
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "TEXTURE_IMAGE_SUFFIXES",
+    "FolderTextureBank",
     "TextureBank",
     "apply_uv_texture",
     "blend_episode_textures",
@@ -133,6 +140,10 @@ class TextureBank:
     def __len__(self) -> int:
         return int(self.textures.shape[0])
 
+    def take(self, ids: torch.Tensor) -> torch.Tensor:
+        """(n, 3, s, s) textures ``ids`` ((n,) int64)."""
+        return self.textures[ids.to(self.textures.device)]
+
     def normalized(self) -> TextureBank:
         """The same textures ImageNet-normalised (``normalize_rgb``), cached: for blending into normalised crops."""
         if getattr(self, "_normalized", None) is None:
@@ -158,6 +169,131 @@ class TextureBank:
         return TextureBank(arrays, size)
 
 
+#: Image files a ``FolderTextureBank`` picks up (lower-case suffixes).
+TEXTURE_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+class _ByteLRU:
+    """Least-recently-used map of tensors whose total ``nbytes`` stays <= ``max_bytes`` (a tensor larger than the
+    bound is never kept)."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = int(max_bytes)
+        self.items: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self.nbytes = 0
+        self.misses = 0  # gets that found nothing (the caller then decodes)
+
+    def get(self, key: int) -> torch.Tensor | None:
+        t = self.items.get(key)
+        if t is not None:
+            self.items.move_to_end(key)
+        else:
+            self.misses += 1
+        return t
+
+    def put(self, key: int, t: torch.Tensor) -> None:
+        n = t.element_size() * t.nelement()
+        if n > self.max_bytes or key in self.items:
+            return
+        while self.items and self.nbytes + n > self.max_bytes:
+            _, old = self.items.popitem(last=False)
+            self.nbytes -= old.element_size() * old.nelement()
+        self.items[key] = t
+        self.nbytes += n
+
+
+class FolderTextureBank:
+    """Textures streamed from an image folder (jpg / png, recursive, hidden files and folders skipped): texture ``i``
+    is the ``i``-th file in sorted order, decoded when first used, resampled to ``size`` x ``size`` and kept as uint8
+    in a least-recently-used cache of at most ``cache_bytes`` (a ``size`` = 256 texture is 192 KiB; 64 MiB holds
+    ~340). Only the file list is pickled: every DataLoader worker fills its own cache. Same interface as
+    ``TextureBank`` for blending (``len``, ``take``, ``normalized``); a texture depends only on its file, never on
+    the cache. A file that cannot be decoded is skipped with a warning (the next file is used in its place).
+
+    Raises:
+        FileNotFoundError: ``root`` is not a folder, or holds no jpg / png file.
+    """
+
+    def __init__(self, root: str | Path, size: int = 256, cache_bytes: int = 64 << 20) -> None:
+        self.root = Path(root).expanduser()
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"data.texture_dir: {self.root} is not a folder")
+        files = []
+        for dirpath, dirnames, filenames in os.walk(self.root):
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+            rel = os.path.relpath(dirpath, self.root)
+            files += [os.path.normpath(os.path.join(rel, f)) for f in filenames
+                      if not f.startswith(".") and f.lower().endswith(TEXTURE_IMAGE_SUFFIXES)]  # fmt: skip
+        if not files:
+            raise FileNotFoundError(f"data.texture_dir: no {'/'.join(TEXTURE_IMAGE_SUFFIXES)} image under {self.root}")
+        self.files = sorted(files)
+        self.size = int(size)
+        self.cache_bytes = int(cache_bytes)
+        self._cache = _ByteLRU(self.cache_bytes)
+        self._norm = False
+        self._normalized: FolderTextureBank | None = None
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_cache": _ByteLRU(self.cache_bytes), "_normalized": None}
+
+    @property
+    def cache(self) -> _ByteLRU:
+        """This process's cache (shared with the ``normalized()`` view)."""
+        return self._cache
+
+    @property
+    def decoded(self) -> int:
+        """Textures this process decoded (cache misses)."""
+        return self._cache.misses
+
+    def _decode(self, i: int) -> torch.Tensor:
+        """(3, s, s) uint8 of file ``i`` (or of the next decodable one, with a warning)."""
+        from PIL import Image
+
+        bad = []
+        for k in range(min(len(self.files), 16)):
+            path = self.root / self.files[(i + k) % len(self.files)]
+            try:
+                with Image.open(path) as im:
+                    im.draft("RGB", (self.size, self.size))  # JPEG: decode at a reduced scale when it is large
+                    im = im.convert("RGB").resize((self.size, self.size), Image.Resampling.BILINEAR)
+                    a = np.asarray(im, dtype=np.uint8)
+            except (OSError, ValueError, Image.DecompressionBombError) as e:
+                bad.append(f"{path}: {e}")
+                continue
+            if bad:
+                warnings.warn(f"data.texture_dir: skipped unreadable image(s) {'; '.join(bad)}", stacklevel=3)
+            return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))
+        raise FileNotFoundError(f"data.texture_dir: no readable image at or after {self.root / self.files[i]}: "
+                                + "; ".join(bad))  # fmt: skip
+
+    def take(self, ids: torch.Tensor) -> torch.Tensor:
+        """(n, 3, s, s) float32 textures ``ids`` ((n,) int64) in [0, 1], ImageNet-normalised for ``normalized()``."""
+        out = []
+        for i in ids.reshape(-1).tolist():
+            if not 0 <= i < len(self.files):
+                raise IndexError(f"texture {i} out of range ({len(self.files)} images in {self.root})")
+            t = self._cache.get(i)
+            if t is None:
+                t = self._decode(i)
+                self._cache.put(i, t)
+            out.append(t)
+        x = torch.stack(out).float() / 255.0
+        return normalize_rgb(x) if self._norm else x
+
+    def normalized(self) -> FolderTextureBank:
+        """A view of the same files and cache whose ``take`` is ImageNet-normalised."""
+        if self._normalized is None:
+            nb = FolderTextureBank.__new__(FolderTextureBank)
+            nb.__dict__.update(self.__dict__)  # (not copy.copy: that goes through __getstate__, a fresh cache)
+            nb._norm, nb._normalized = True, None
+            self._normalized = nb
+        return self._normalized
+
+
 def blend_episode_textures(
     rgb: torch.Tensor,
     uv: torch.Tensor,
@@ -171,7 +307,8 @@ def blend_episode_textures(
     Args:
         rgb: (E, V, 3, H, W) float in [0, 1] (V = 1 query + k supports, or any views of one object).
         uv: (E, V, H, W, 2). mask: (E, V, H, W) bool (the episode object's mask in each view).
-        bank: the texture pool. tex_ids: (E,) int64 indices into it. apply: (E,) bool.
+        bank: the texture pool (``TextureBank`` or ``FolderTextureBank``). tex_ids: (E,) int64 indices into it.
+            apply: (E,) bool.
 
     Returns:
         (E, V, 3, H, W); episodes with ``apply = False`` are returned unchanged.
@@ -179,7 +316,10 @@ def blend_episode_textures(
     E, V = rgb.shape[:2]
     if not bool(apply.any()):
         return rgb
-    tex = bank.textures.to(device=rgb.device, dtype=rgb.dtype)[tex_ids.to(rgb.device)]  # (E, 3, s, s)
+    sel = apply.to(tex_ids.device)
+    picked = bank.take(tex_ids[sel]).to(device=rgb.device, dtype=rgb.dtype)  # only the textures used
+    tex = picked.new_zeros((E, *picked.shape[1:]))  # (E, 3, s, s); rows of unblended episodes are never read
+    tex[sel.to(rgb.device)] = picked
     tex = tex[:, None].expand(E, V, *tex.shape[1:]).reshape(E * V, *tex.shape[1:])
     m = mask & apply.to(mask.device).view(E, 1, 1, 1)
     out = apply_uv_texture(rgb.reshape(E * V, *rgb.shape[2:]), uv.reshape(E * V, *uv.shape[2:]),

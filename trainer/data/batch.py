@@ -59,7 +59,13 @@ from torch.utils.data import Dataset as TorchDataset
 
 from generator.core.conventions import make_rng
 
-from trainer.data.augment import IMAGENET_MEAN, IMAGENET_STD, TextureBank, blend_episode_textures
+from trainer.data.augment import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    FolderTextureBank,
+    TextureBank,
+    blend_episode_textures,
+)
 from trainer.config import DataConfig, TrainerConfig
 from trainer.data.episodes import EpisodeBuilder, EpisodeNp
 from trainer.data.splits import Split, make_split
@@ -135,7 +141,7 @@ def _t(a: Any, dtype: torch.dtype) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(a)).to(dtype)
 
 
-def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | None = None) -> Episode:
+def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | None = None) -> Episode:
     """``EpisodeNp`` -> ``Episode``: stack the views, blend the texture ``ep.texture_id`` (if any) into the object's
     pixels of every view, normalise RGB with ImageNet statistics."""
     sup = ep.supports
@@ -238,7 +244,7 @@ class EpisodeDataset(TorchDataset):
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
-                 augment: bool = True, textures: TextureBank | None = None, seed: int = 0,
+                 augment: bool = True, textures: TextureBank | FolderTextureBank | None = None, seed: int = 0,
                  max_retries: int = 8, cache_frames: int = 8, split: str | None = None) -> None:  # fmt: skip
         self.cfg = cfg
         self.textures = textures
@@ -339,8 +345,9 @@ def make_episode_datasets(
     """The training and novel-object (test) episode datasets of a dataset folder under ``cfg``'s split.
 
     Args:
-        textures: a ``TextureBank``, ``"pool"`` (the embedded texture pool of ``generator.assets.textures``, built
-            only when ``cfg.data.texture_blend_prob > 0``) or None (no texture blending).
+        textures: a ``TextureBank``, ``"pool"`` (the embedded texture pool of ``generator.assets.textures``, or
+            the images of ``cfg.data.texture_dir`` streamed from disk (``FolderTextureBank``) when that is set;
+            built only when ``cfg.data.texture_blend_prob > 0``) or None (no texture blending).
         cache_dir: where the pool may write its procedural textures (default ``<root>/.cache``).
         data_split: for a BOP dataset folder, the split both datasets read (e.g. ``train``: the training objects'
             episodes for training, the held-out objects' for validation).
@@ -355,8 +362,13 @@ def make_episode_datasets(
     if isinstance(textures, str):
         if textures != "pool":
             raise ValueError(f"make_episode_datasets: textures must be a TextureBank, 'pool' or None, got {textures!r}")
-        textures = (TextureBank.from_pool(cache_dir or root / ".cache", cfg.data.texture_size)
-                    if cfg.data.texture_blend_prob > 0 else None)  # fmt: skip
+        d = cfg.data
+        if d.texture_blend_prob <= 0:
+            textures = None
+        elif d.texture_dir is not None:
+            textures = FolderTextureBank(d.texture_dir, d.texture_size, int(d.texture_cache_mb * 2**20))
+        else:
+            textures = TextureBank.from_pool(cache_dir or root / ".cache", d.texture_size)
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
                            split=data_split)  # fmt: skip
     test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split)
