@@ -17,7 +17,9 @@ spec                        meaning
 ==========================  =========================================================================================
 
 Records only point at raw files (any units, any axes); ``generator.assets.prepare`` turns them into canonical
-objects. Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
+objects, with the size and frame a source defaults to (``source_defaults``: a folder keeps its meshes' physical size
+and own frame, ``auto`` + ``source``; the others are rescaled and centred, ``table`` + ``canonical``).
+Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
 (``balanced_subset``: every category before any repeats), so a seed selects the same subset every time. The only
 files a source writes are the procedural shapes, generated deterministically from the seed into
 ``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size).
@@ -55,6 +57,7 @@ __all__ = [
     "normalise_category",
     "open_source",
     "pybullet_data_dir",
+    "source_defaults",
 ]
 
 #: File types a folder source picks up (lower-case suffixes).
@@ -263,6 +266,9 @@ class FolderSource:
     Object id: the path relative to ``root`` without its suffix (the suffix is kept when two files share a stem).
     Category: the parent folder's name (``normalise_category``), so ``root/mug/a.obj`` is a mug.
     """
+
+    #: Folders hold the user's own (often metric, real) objects: physical size and own frame (``source_defaults``).
+    default_scale, default_frame = "auto", "source"
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).expanduser().resolve()
@@ -495,6 +501,13 @@ def open_source(spec: str | os.PathLike | None, cache_dir: str | os.PathLike = "
     if not path.exists():
         raise FileNotFoundError(f"mesh source {s!r} does not exist")
     return ShapeNetSource(path) if is_shapenet_root(path) else FolderSource(path)
+
+
+def source_defaults(source: Any) -> tuple[str, str]:
+    """(``assets.scale``, ``assets.frame``) a source gets when the config leaves them unset (null): ``auto`` +
+    ``source`` for a folder (real objects keep their size and frame), ``table`` + ``canonical`` for ShapeNet, the
+    embedded library and anything else (their raw units and origins mean nothing)."""
+    return getattr(source, "default_scale", "table"), getattr(source, "default_frame", "canonical")
 
 
 def list_meshes(
