@@ -25,8 +25,8 @@ class ConfigError(typed_config.ConfigError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
 
 
-# The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, relative paths
-# are relative to the working directory, no close-match hint; a top-level "comment" explains a preset and is dropped.
+# The render config's wording and path rules (``generator.typed_config``): relative paths are relative to the working
+# directory, no close-match hint; a top-level "comment" explains a preset and is dropped.
 _LOADER = typed_config.ConfigLoader(
     PRESET_DIR,
     ConfigError,
@@ -34,12 +34,11 @@ _LOADER = typed_config.ConfigLoader(
     unknown_where=" in {prefix}",
     close_match_hint=False,
     resolve_paths=False,
-    overlay_defaults=True,
 )
 # The shared machinery under this module's names.
 _range, _choice = _LOADER.check_range, _LOADER.check_choice
-_build, _deep_merge = _LOADER.build, _LOADER.merge
-preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
+preset_names, parse_override, apply_overrides = _LOADER.preset_names, _LOADER.parse_override, _LOADER.apply_overrides
+deep_merge = typed_config.deep_merge
 
 
 @dataclass(frozen=True)
@@ -358,4 +357,4 @@ def load_config(name_or_file: str = "default", overrides: list[str] | None = Non
 
 
 def config_from_dict(d: dict[str, Any]) -> GeneratorConfig:
-    return _build(GeneratorConfig, d).validate()
+    return _LOADER.build(GeneratorConfig, d).validate()

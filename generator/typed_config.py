@@ -3,14 +3,16 @@
 The machinery shared by ``generator.config`` (render config) and ``trainer.config`` (trainer config):
 
 * ``ConfigError``: the base of each config module's own error class (a ``ValueError`` whose message names the key).
-* ``ConfigLoader``: one per config module. It holds the module's preset folder, the error class it raises and the
-  few rules in which the two modules differ (message wording, merge and path rules; the defaults are the trainer's).
-  ``resolve`` reads a preset name or JSON file, follows its ``base`` chain (cycles are an error) and merges
-  overrides on top; ``build`` turns the resulting dict into the dataclass, checking every value against the field's
-  annotation (``coerce``: bool, int, float, str, ``Any``, ``X | None``, fixed-length ``tuple[...]``, ``list[X]``,
-  ``dict[...]``, nested dataclasses) and rejecting unknown keys. ``check_*`` are small validators that raise the
-  module's error.
-* ``ConfigRoot``: a mixin for the top-level dataclass: ``to_dict()`` (JSON-ready) and ``hash()``.
+* ``ConfigLoader``: one per config module. It holds the module's preset folder, the error class it raises and its
+  wording and path rules (the only things in which the generator's and the trainer's loading differ; what differs
+  in content is each module's declared sections). ``resolve`` reads a preset name or JSON file, follows its
+  ``base`` chain (cycles are an error) and applies overrides on top (``apply_overrides``: ``key=value`` strings or
+  a nested dict, merged with ``deep_merge``); ``build`` turns the resulting dict into the dataclass, checking every
+  value against the field's annotation (``coerce``: bool, int, float, str, ``Any``, ``X | None``, fixed-length
+  ``tuple[...]``, ``list[X]``, ``dict[...]``, nested dataclasses) and rejecting unknown keys. ``check_*`` are small
+  validators that raise the module's error.
+* ``ConfigRoot``: a mixin for the top-level dataclass: ``to_dict()`` (JSON-ready), ``hash()`` and
+  ``validate_sections()`` (each section's ``validate()``, in field order).
 
 A config module uses it like this::
 
@@ -24,11 +26,14 @@ A config module uses it like this::
         data: DataConfig = field(default_factory=DataConfig)  # a section: a dataclass with defaults
 
         def validate(self) -> MyConfig:
-            _LOADER.check_positive("data.size", self.data.size)
+            self.validate_sections()  # DataConfig.validate() checks its own keys
             return self
 
     def load_config(name_or_file: str = "default", overrides: list[str] | None = None) -> MyConfig:
         return _LOADER.build(MyConfig, _LOADER.resolve(name_or_file, overrides)).validate()
+
+    def reload_with(saved: dict, overrides: list[str]) -> MyConfig:  # e.g. a run's saved config and --set
+        return _LOADER.build(MyConfig, _LOADER.apply_overrides(saved, overrides)).validate()
 """
 
 from __future__ import annotations
@@ -47,6 +52,14 @@ from typing import Any
 
 class ConfigError(ValueError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
+
+
+def deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """``b`` over ``a``, recursively into dicts present in both; neither input is modified."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def plain(x: Any) -> Any:
@@ -68,6 +81,13 @@ class ConfigRoot:
         """SHA-256 of the canonical JSON (sorted keys) of ``to_dict()``: everything the config determines."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
 
+    def validate_sections(self) -> None:
+        """``validate()`` of every section (a dataclass field) that has one, in field order."""
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            section = getattr(self, f.name)
+            if dataclasses.is_dataclass(section) and hasattr(section, "validate"):
+                section.validate()
+
 
 @dataclass(frozen=True)
 class ConfigLoader:
@@ -80,12 +100,11 @@ class ConfigLoader:
         override_form: the shape a ``key=value`` override is told to have when it has no ``=``.
         unknown_where: where an unknown key of a section is (a format string of ``prefix``, the section's key).
         close_match_hint: unknown keys end with "did you mean 'section.key'?" when one is close.
-        comment_key: a top-level key of files that is dropped (presets' explanations), or None.
         resolve_paths: a relative ``.json`` base is relative to the file naming it and cycles are found on resolved
             paths; False: both as given (relative to the working directory).
-        shallow_merge_keys: dict values under these keys are merged one level deep only (free-form dicts).
-        overlay_defaults: a nested section given as an object is laid over the parent's default section and every
-            field of it is checked again; False: it is built from its class's defaults, checking the given keys.
+
+    A file's top-level ``"comment"`` (a preset's explanation) is dropped. A section given as an object is built from
+    its class's defaults with the given keys checked and set.
     """
 
     preset_dir: Path
@@ -94,10 +113,7 @@ class ConfigLoader:
     override_form: str = "section.key=value"
     unknown_where: str = " in section {prefix!r}"
     close_match_hint: bool = True
-    comment_key: str | None = "comment"
     resolve_paths: bool = True
-    shallow_merge_keys: frozenset[str] = frozenset()
-    overlay_defaults: bool = False
 
     # ------------------------------------------------------------------------------------------ construction
     def coerce(self, tp: Any, value: Any, key: str) -> Any:
@@ -161,30 +177,13 @@ class ConfigLoader:
             close = difflib.get_close_matches(unknown[0], names, n=1) if self.close_match_hint else []
             hint = f"; did you mean {(prefix + '.' if prefix else '') + close[0]!r}?" if close else ""
             raise self.error(f"unknown config key(s){where}: {unknown} (known: {sorted(names)}){hint}")
-        base = cls() if self.overlay_defaults else None
         kwargs = {}
         for name in names:
-            if name not in data:
-                continue
-            key = f"{prefix}.{name}" if prefix else name
-            cur = getattr(base, name, None)
-            if dataclasses.is_dataclass(cur) and isinstance(data[name], dict):
-                kwargs[name] = self.build(type(cur), {**dataclasses.asdict(cur), **data[name]}, key)
-            else:
-                kwargs[name] = self.coerce(hints[name], data[name], key)
-        return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
+            if name in data:
+                kwargs[name] = self.coerce(hints[name], data[name], f"{prefix}.{name}" if prefix else name)
+        return cls(**kwargs)
 
     # ----------------------------------------------------------------------------------------------- layers
-    def merge(self, a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-        """``b`` over ``a``, recursively into dicts present in both (one level under ``shallow_merge_keys``)."""
-        out = dict(a)
-        for k, v in b.items():
-            if isinstance(v, dict) and isinstance(out.get(k), dict):
-                out[k] = {**out[k], **v} if k in self.shallow_merge_keys else self.merge(out[k], v)
-            else:
-                out[k] = v
-        return out
-
     def preset_names(self) -> list[str]:
         """The presets' names (``<name>.json`` in the preset folder), sorted."""
         return sorted(p.stem for p in self.preset_dir.glob("*.json"))
@@ -212,15 +211,14 @@ class ConfigLoader:
             raise self.error(f"config {src}: not valid JSON: {e}") from e
         if not isinstance(data, dict):
             raise self.error(f"config {src}: top level must be an object")
-        if self.comment_key is not None:
-            data.pop(self.comment_key, None)
+        data.pop("comment", None)
         base = data.pop("base", None)
         if base is not None:
             if not isinstance(base, str):
                 raise self.error(f"config {src}: 'base' must be a preset name or file")
             if self.resolve_paths and base.endswith(".json") and not Path(base).is_absolute():
                 base = str(src.parent / base)
-            data = self.merge(self.load_layer(base, (*seen, ident)), data)
+            data = deep_merge(self.load_layer(base, (*seen, ident)), data)
         return data
 
     def parse_override(self, s: str) -> dict[str, Any]:
@@ -244,11 +242,17 @@ class ConfigLoader:
         self, name_or_file: str | Path, overrides: Sequence[str] | dict[str, Any] | None = None
     ) -> dict[str, Any]:
         """A preset name or JSON file (with its ``base`` chain) plus ``key=value`` strings or a nested dict on top."""
-        data = self.load_layer(name_or_file)
+        return self.apply_overrides(self.load_layer(name_or_file), overrides)
+
+    def apply_overrides(
+        self, data: dict[str, Any], overrides: Sequence[str] | dict[str, Any] | None
+    ) -> dict[str, Any]:
+        """``data`` (a resolved config dict, e.g. one saved beside a run) with ``key=value`` strings (in order) or a
+        nested dict merged on top; ``data`` itself is not modified."""
         if isinstance(overrides, dict):
-            return self.merge(data, overrides)
+            return deep_merge(data, overrides)
         for o in overrides or []:
-            data = self.merge(data, self.parse_override(o))
+            data = deep_merge(data, self.parse_override(o))
         return data
 
     # ------------------------------------------------------------------------------------------- validators

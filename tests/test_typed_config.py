@@ -35,6 +35,21 @@ class Root(typed_config.ConfigRoot):
     other: Sec = field(default_factory=lambda: Sec(size=9))
 
 
+@dataclass
+class Checked:
+    size: int = 1
+
+    def validate(self) -> None:
+        if self.size <= 0:
+            raise MyError(f"checked.size must be > 0, got {self.size}")
+
+
+@dataclass
+class WithChecks(typed_config.ConfigRoot):
+    seed: int = 0
+    checked: Checked = field(default_factory=Checked)
+
+
 def _write(path: Path, data: Any) -> Path:
     path.write_text(json.dumps(data))
     return path
@@ -58,16 +73,22 @@ def test_preset_names_and_base_inheritance(loader: ConfigLoader):
     cfg = loader.build(Root, loader.resolve("smaller", ["sec.span=[0.5, 2]", "other.label=x"]))
     assert (cfg.seed, cfg.sec.size, cfg.sec.label, cfg.sec.span) == (1, 1, "s", (0.5, 2.0))
     assert (cfg.sec.scale, cfg.sec.ids, cfg.other.label) == (1.0, [1, 2], "x")
-    assert cfg.other.size == 4  # built from Sec's defaults (overlay_defaults=False)
+    assert cfg.other.size == 4  # a section given as an object is built from its class's defaults
     assert loader.resolve("small", {"sec": {"size": 7}})["sec"] == {"size": 7, "label": "s"}  # dict overrides
 
 
-def test_overlay_defaults_keeps_the_parents_default_section(tmp_path: Path):
-    lay = ConfigLoader(tmp_path, MyError, overlay_defaults=True)
-    cfg = lay.build(Root, {"other": {"label": "x"}})
-    assert (cfg.other.size, cfg.other.label) == (9, "x")  # Root's default other has size 9
-    with pytest.raises(MyError, match=r"other.size must be an integer, got 'big'"):
-        lay.build(Root, {"other": {"size": "big"}})
+def test_apply_overrides_on_a_saved_dict_and_sections_validate(loader: ConfigLoader):
+    saved = loader.build(Root, loader.resolve("smaller")).to_dict()
+    out = loader.apply_overrides(saved, ["sec.size=7", "other.label=y", "sec.size=8"])  # in order: the last wins
+    assert (out["sec"]["size"], out["sec"]["label"], out["other"]["label"], out["other"]["size"]) == (8, "s", "y", 9)
+    assert saved["sec"]["size"] == 1  # the input is not modified
+    assert loader.apply_overrides(saved, {"seed": 3})["seed"] == 3 and loader.apply_overrides(saved, None) == saved
+    with pytest.raises(MyError, match=r"^override 'seed' must look like section\.key=value$"):
+        loader.apply_overrides(saved, ["seed"])
+
+    loader.build(WithChecks, {"checked": {"size": 2}}).validate_sections()
+    with pytest.raises(MyError, match=r"^checked.size must be > 0, got 0$"):
+        loader.build(WithChecks, {"checked": {"size": 0}}).validate_sections()
 
 
 def test_file_base_relative_to_the_file_and_to_the_working_directory(tmp_path: Path, monkeypatch):
@@ -170,9 +191,8 @@ def test_override_parsing_and_merging(tmp_path: Path):
     with pytest.raises(MyError, match=r"must look like key\.sub=value$"):
         ConfigLoader(tmp_path, MyError, override_form="key.sub=value").parse_override("x")
     a, b = {"sec": {"extra": {"p": {"q": 1}}, "size": 1}}, {"sec": {"extra": {"p": {"r": 2}}}}
-    assert lay.merge(a, b) == {"sec": {"extra": {"p": {"q": 1, "r": 2}}, "size": 1}}
-    shallow = ConfigLoader(tmp_path, MyError, shallow_merge_keys=frozenset({"extra"}))
-    assert shallow.merge(a, b) == {"sec": {"extra": {"p": {"r": 2}}, "size": 1}}
+    assert typed_config.deep_merge(a, b) == {"sec": {"extra": {"p": {"q": 1, "r": 2}}, "size": 1}}
+    assert typed_config.deep_merge(a, {"sec": 3}) == {"sec": 3}  # a non-dict replaces
     assert a == {"sec": {"extra": {"p": {"q": 1}}, "size": 1}}  # inputs are not modified
 
 

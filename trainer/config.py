@@ -17,7 +17,6 @@ The resolved config (``TrainerConfig.to_dict()``) is what every output saves bes
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,9 @@ __all__ = [
     "SplitConfig",
     "TrainConfig",
     "TrainerConfig",
+    "apply_overrides",
     "config_from_dict",
+    "deep_merge",
     "load_config",
     "parse_override",
     "preset_names",
@@ -52,8 +53,10 @@ class ConfigError(typed_config.ConfigError):
 _LOADER = typed_config.ConfigLoader(PRESET_DIR, ConfigError, preset_label="trainer config")
 # The shared machinery under this module's names.
 _pos, _prob, _choice = _LOADER.check_positive, _LOADER.check_probability, _LOADER.check_choice
-_build, _deep_merge = _LOADER.build, _LOADER.merge
-preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
+preset_names, parse_override, apply_overrides = _LOADER.preset_names, _LOADER.parse_override, _LOADER.apply_overrides
+deep_merge = typed_config.deep_merge
+_build = _LOADER.build
+_deep_merge = deep_merge  # the old private name, still imported by trainer.fit and trainer.eval.protocol
 
 
 # --------------------------------------------------------------------------------------------------- sections
@@ -289,10 +292,7 @@ class TrainerConfig(typed_config.ConfigRoot):
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> TrainerConfig:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if dataclasses.is_dataclass(v) and hasattr(v, "validate"):
-                v.validate()
+        self.validate_sections()
         return self
 
 
@@ -311,7 +311,7 @@ def load_config(
 
 def config_from_dict(d: dict[str, Any]) -> TrainerConfig:
     """Build and validate a ``TrainerConfig`` from a (resolved) dict, e.g. one saved beside a run."""
-    return _build(TrainerConfig, d).validate()
+    return _LOADER.build(TrainerConfig, d).validate()
 
 
 def save_config(cfg: TrainerConfig, path: str | Path) -> None:
