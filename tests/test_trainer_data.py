@@ -23,7 +23,11 @@ from trainer.data.batch import (  # noqa: E402
     make_loader,
 )
 from trainer.data.splits import make_split  # noqa: E402
-from trainer.geometry.correspondence import matches_to_pairs, mutual_nearest_matches  # noqa: E402
+from trainer.geometry.correspondence import (  # noqa: E402
+    correspondence_radius,
+    matches_to_pairs,
+    mutual_nearest_matches,
+)
 
 pytestmark = pytest.mark.torch
 
@@ -195,6 +199,9 @@ def test_ground_truth_pairs_are_close_and_random_poses_give_far_fewer(root, cfg,
             pairs = matches_to_pairs(ep.match_s2q[v])
             d = np.linalg.norm(s.points_obj[pairs[:, 0]] - q_obj[pairs[:, 1]], axis=1)
             assert np.all(d <= ep.corr_threshold_m + 1e-9)
+            # the radius is data.corr_threshold of the object's diameter, from the one function that computes it
+            assert ep.corr_threshold_m == correspondence_radius(cfg.data.corr_threshold, ep.diameter_m)
+            assert ep.corr_threshold_m == cfg.data.corr_threshold * ep.diameter_m
             n_gt += len(pairs)
             # a random pose hypothesis (rotation ~ 30-180 deg, shift ~ object size) explains far fewer points
             axis = rng.normal(size=3)

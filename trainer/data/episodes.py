@@ -26,7 +26,7 @@ from generator.formats.shards import Dataset
 
 from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
 from trainer.config import DataConfig
-from trainer.geometry.correspondence import mutual_nearest_matches_views
+from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 from trainer.data.support import SupportView, make_support_view, select_support_views
 from trainer.data.views import CropBox, EpisodeError, ViewCrop, crop_view, relaxed_box, sample_points
 
@@ -285,7 +285,7 @@ class EpisodeBuilder:
         T_obj_cam = invert_T(query.T_cam_obj)
         q_obj = query.points @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
         diameter = self.diameter(obj_id, np.concatenate([s.points_obj[s.valid] for s in supports]))
-        thr = c.corr_threshold * diameter
+        thr = correspondence_radius(c.corr_threshold, diameter)
         # Background query points never match: the ground truth of a background point is the dustbin.
         s2q, q2s = mutual_nearest_matches_views(np.stack([s.points_obj for s in supports]), q_obj, thr,
                                                 valid_supports=np.stack([s.valid for s in supports]),

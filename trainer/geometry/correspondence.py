@@ -23,11 +23,19 @@ from scipy.spatial import cKDTree
 
 __all__ = [
     "assignment_nll",
+    "correspondence_radius",
     "matches_to_pairs",
     "mutual_nearest_matches",
     "mutual_nearest_matches_views",
     "unmatched_masks",
 ]
+
+
+def correspondence_radius(corr_threshold: float, diameter_m: float) -> float:
+    """The correspondence radius in metres: ``corr_threshold`` (``data.corr_threshold``, a fraction of the object
+    diameter) times the object's diameter. The one place it is computed; every episode carries it as
+    ``corr_threshold_m`` (the ground truth, the metrics and the loss's ignore band use that value)."""
+    return corr_threshold * diameter_m
 
 
 def mutual_nearest_matches(
