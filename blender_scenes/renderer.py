@@ -64,8 +64,8 @@ from blender_scenes.build import SceneBuilder, _matrix
 from blender_scenes.camera import SENSOR_WIDTH_MM, blender_intrinsics, blender_matrix_world
 from blender_scenes.exr import cycles_times, linear_to_srgb8, read_multilayer_exr
 from generator.core.conventions import invert_T, transform_points
-from generator.core.raster import rasterize
-from generator.core.spec import SceneSpec
+from generator.core.raster import unoccluded_pixel_counts
+from generator.core.spec import SceneSpec, empty_render_output
 
 __all__ = ["EXACT_FILTER_WIDTH", "BlenderRenderer"]
 
@@ -259,14 +259,7 @@ class BlenderRenderer(SceneBuilder):
         intr = blender_intrinsics(K, W, H, SENSOR_WIDTH_MM)
         timings = dict.fromkeys(("build", "render", "extract", "raster", "cleanup"), 0.0)
         self._cycles_stats = {"sync": 0.0, "path_trace": 0.0}
-        out = {
-            "rgb": np.zeros((V, H, W, 3), np.uint8),
-            "depth": np.zeros((V, H, W), np.float32),
-            "instance": np.zeros((V, H, W), np.uint16),
-            "uv": np.zeros((V, H, W, 2), np.float32),
-            "normal": np.zeros((V, H, W, 3), np.float32),
-            "px_count_all": np.zeros((V, n_obj), np.int32),
-        }
+        out = empty_render_output(V, H, W, n_obj)
         try:
             t0 = time.perf_counter()
             self._cleanup()  # in case a previous render raised half-way
@@ -284,10 +277,10 @@ class BlenderRenderer(SceneBuilder):
                 self._extract(passes, T_world_cam[v], out, v)
                 timings["extract"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
-                for i, (o, (Vo, Fo)) in enumerate(zip(spec.objects, meshes, strict=True)):
-                    T_cam_obj = invert_T(T_world_cam[v]) @ np.asarray(o.T_world_obj, dtype=np.float64)
-                    r = rasterize(transform_points(T_cam_obj, Vo), Fo, K, H, W, near=float(cam.clip_near))
-                    out["px_count_all"][v, i] = int(r.mask.sum())
+                T_cam_world = invert_T(T_world_cam[v])
+                alone = [(transform_points(T_cam_world @ np.asarray(o.T_world_obj, dtype=np.float64), Vo), Fo)
+                         for o, (Vo, Fo) in zip(spec.objects, meshes, strict=True)]  # fmt: skip
+                out["px_count_all"][v] = unoccluded_pixel_counts(alone, K, H, W, near=float(cam.clip_near))
                 timings["raster"] += time.perf_counter() - t0
         finally:
             t0 = time.perf_counter()

@@ -18,7 +18,7 @@ from trainer.config import load_config  # noqa: E402
 from trainer.data.batch import EpisodeDataset, collate  # noqa: E402
 from trainer.data.splits import make_split  # noqa: E402
 from trainer.geometry.correspondence import mutual_nearest_matches  # noqa: E402
-from trainer.model.attention import DensePrototypeTransformer, linear_attention, naive_linear_attention  # noqa: E402
+from trainer.model.attention import DensePrototypeTransformer, elu_feature_map, linear_attention  # noqa: E402
 from trainer.model.matching import (  # noqa: E402
     NEG,
     invert_matches,
@@ -38,6 +38,18 @@ from trainer.model.net import (  # noqa: E402
 )
 
 pytestmark = pytest.mark.torch
+
+
+def naive_linear_attention(q, k, v, q_mask=None, kv_mask=None, eps=1e-6):
+    """O(L S) reference of ``linear_attention`` (same feature map and masks): the explicit (B, H, L, S) matrix
+    ``A_ij = phi(q_i) . phi(k_j)``, ``out_i = sum_j A_ij v_j / (sum_j A_ij + eps)``."""
+    A = torch.einsum("blhd,bshd->bhls", elu_feature_map(q), elu_feature_map(k))  # (B, H, L, S)
+    if kv_mask is not None:
+        A = A * kv_mask[:, None, None, :]
+    if q_mask is not None:
+        A = A * q_mask[:, None, :, None]
+    out = torch.einsum("bhls,bshv->blhv", A, v)  # (B, L, H, Dv)
+    return out / (A.sum(-1).permute(0, 2, 1)[..., None] + eps)
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ import numpy as np
 
 from generator.core.conventions import _check_K
 
-__all__ = ["Raster", "interpolate", "rasterize", "rasterize_many"]
+__all__ = ["Raster", "interpolate", "rasterize", "rasterize_many", "unoccluded_pixel_counts"]
 
 
 @dataclass
@@ -147,6 +147,15 @@ def rasterize(
         tri[p] = t[ci[sel]]
         bary[p] = Lp[sel]
     return Raster(depth.reshape(H, W), tri.reshape(H, W), bary.reshape(H, W, 3))
+
+
+def unoccluded_pixel_counts(
+    meshes: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, height: int, width: int, near: float = 1e-3
+) -> np.ndarray:
+    """``px_count_all`` of one view: the pixels each mesh (V_cam (N,3), faces (F,3)) covers rasterised alone
+    (nothing occludes it) -> (len(meshes),) int32. What both renderers report (``generator.core.spec``)."""
+    counts = [int(rasterize(Vc, F, K, height, width, near=near).mask.sum()) for Vc, F in meshes]
+    return np.array(counts, dtype=np.int32).reshape(len(meshes))
 
 
 def rasterize_many(

@@ -224,10 +224,11 @@ def _to_jsonable(x: Any) -> Any:
 class Renderer(Protocol):
     """What the pipeline needs of a renderer (``blender_scenes.BlenderRenderer``, ``generator.testing.fake_renderer``).
 
-    ``render(spec)`` returns, for the V cameras and I objects of a finished spec: ``rgb`` (V, H, W, 3) float32 in
-    [0, 1] (display sRGB), ``depth`` (V, H, W) float32 planar metres (0: no surface), ``instance`` (V, H, W) uint16
-    (``inst_id``, 0: background), ``uv`` (V, H, W, 2) float32, ``normal`` (V, H, W, 3) float16 (camera frame),
-    ``px_count_all`` (V, I) int32 (pixels each object covers rendered alone). ``last_timings`` holds the seconds
+    ``render(spec)`` returns, for the V cameras and I objects of a finished spec, the arrays of the module
+    docstring's table (``empty_render_output`` allocates them): ``rgb`` (V, H, W, 3) uint8 (display sRGB),
+    ``depth`` (V, H, W) float32 planar metres (0: no surface), ``instance`` (V, H, W) uint16 (``inst_id``, 0:
+    background), ``uv`` (V, H, W, 2) float32, ``normal`` (V, H, W, 3) float32 (camera frame), ``px_count_all``
+    (V, I) int32 (pixels each object covers rendered alone). ``last_timings`` holds the seconds
     of the last ``render`` by stage, ``versions()`` the software that rendered (for the manifest), ``close()``
     frees everything (the process may go on)."""
 
@@ -238,6 +239,19 @@ class Renderer(Protocol):
     def versions(self) -> dict[str, str]: ...
 
     def close(self) -> None: ...
+
+
+def empty_render_output(num_views: int, height: int, width: int, num_objects: int) -> dict[str, np.ndarray]:
+    """The zero-filled arrays a ``Renderer.render`` returns (the module docstring's table), for the renderer to fill."""
+    V, H, W = num_views, height, width
+    return {
+        "rgb": np.zeros((V, H, W, 3), np.uint8),
+        "depth": np.zeros((V, H, W), np.float32),
+        "instance": np.zeros((V, H, W), np.uint16),
+        "uv": np.zeros((V, H, W, 2), np.float32),
+        "normal": np.zeros((V, H, W, 3), np.float32),
+        "px_count_all": np.zeros((V, num_objects), np.int32),
+    }
 
 
 #: ``make_renderer(cfg) -> Renderer``: how executors get a renderer without knowing which (picklable: it travels to

@@ -15,8 +15,8 @@ from functools import lru_cache
 import numpy as np
 
 from generator.core.conventions import invert_T, transform_points
-from generator.core.raster import interpolate, rasterize, rasterize_many
-from generator.core.spec import SceneSpec
+from generator.core.raster import interpolate, rasterize_many, unoccluded_pixel_counts
+from generator.core.spec import SceneSpec, empty_render_output
 
 __all__ = ["FakeRenderer", "box_mesh"]
 
@@ -80,14 +80,7 @@ class FakeRenderer:
         cam = spec.camera
         V_n, H, W = spec.num_views, cam.height, cam.width
         I = len(spec.objects)
-        out = {
-            "rgb": np.zeros((V_n, H, W, 3), np.uint8),
-            "depth": np.zeros((V_n, H, W), np.float32),
-            "instance": np.zeros((V_n, H, W), np.uint16),
-            "uv": np.zeros((V_n, H, W, 2), np.float32),
-            "normal": np.zeros((V_n, H, W, 3), np.float32),
-            "px_count_all": np.zeros((V_n, I), np.int32),
-        }
+        out = empty_render_output(V_n, H, W, I)
         meshes = [_load(o.mesh_path) for o in spec.objects]
         box_V, box_F = box_mesh(spec.box.size, spec.box.walls_visible)
         for v in range(V_n):
@@ -139,8 +132,7 @@ class FakeRenderer:
             out["rgb"][v][hit] = np.rint(_srgb(lin) * 255).astype(np.uint8)
             out["rgb"][v][~hit] = 20
             # Unoccluded pixel counts: each object alone (what Cycles would need a second render for).
-            for k, (Vc, Fm) in enumerate(parts[:I]):
-                out["px_count_all"][v, k] = int(rasterize(Vc, Fm, cam.K, H, W, near=cam.clip_near).mask.sum())
+            out["px_count_all"][v] = unoccluded_pixel_counts(parts[:I], cam.K, H, W, near=cam.clip_near)
             del offs
         self.last_timings = {"render_s": time.perf_counter() - t0}
         return out

@@ -27,7 +27,7 @@ from generator.formats.shards import Dataset
 from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
 from trainer.config import DataConfig
 from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
-from trainer.data.support import SupportView, make_support_view, select_support_views
+from trainer.data.support import CroppedView, SupportView, make_support_view, select_support_views
 from trainer.data.views import CropBox, EpisodeError, ViewCrop, crop_view, relaxed_box, sample_points
 
 __all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView"]
@@ -87,21 +87,12 @@ class InstanceIndex:
 
 
 @dataclass
-class QueryView:
-    """The processed query (numpy). S = crop size, N = points.
-
-    rgb: (S, S, 3) uint8. mask: (S, S) bool (the object). depth: (S, S) float32. uv: (S, S, 2) float32.
-    K: (3, 3) crop intrinsics. T_cam_obj: (4, 4) ground truth. points: (N, 3) float64 camera frame. normals:
-    (N, 3) float64 camera frame (0 without a normal pass). pix: (N,) int64 flat crop index. valid: (N,) bool
-    (False = padding). on_obj: (N,) bool, the point is on the object (instance mask). box: crop box.
+class QueryView(CroppedView):
+    """The processed query (numpy): the ``CroppedView`` fields, then (N = points) points: (N, 3) float64 camera
+    frame. normals: (N, 3) float64 camera frame (0 without a normal pass). pix: (N,) int64 flat crop index. valid:
+    (N,) bool (False = padding). on_obj: (N,) bool, the point is on the object (instance mask). box: crop box.
     """
 
-    rgb: np.ndarray
-    mask: np.ndarray
-    depth: np.ndarray
-    uv: np.ndarray
-    K: np.ndarray
-    T_cam_obj: np.ndarray
     points: np.ndarray
     normals: np.ndarray
     pix: np.ndarray

@@ -91,13 +91,11 @@ def select_support_views(
 
 
 @dataclass
-class SupportView:
-    """One processed support view (numpy). S = crop size, N = points per view.
+class CroppedView:
+    """What a processed support view and a query view share (numpy). S = crop size.
 
-    rgb: (S, S, 3) uint8. mask: (S, S) bool. depth: (S, S) float32. uv: (S, S, 2) float32. K: (3, 3) crop
-    intrinsics. T_cam_obj: (4, 4). points_obj: (N, 3) float64 object frame. normals_obj: (N, 3) float64 object
-    frame (0 if the dataset has no normal pass). pix: (N,) int64 flat crop index. valid: (N,) bool (False = padding).
-    box: the crop box in source pixels.
+    rgb: (S, S, 3) uint8. mask: (S, S) bool (the object). depth: (S, S) float32. uv: (S, S, 2) float32. K: (3, 3)
+    crop intrinsics. T_cam_obj: (4, 4) the ground-truth pose.
     """
 
     rgb: np.ndarray
@@ -106,6 +104,16 @@ class SupportView:
     uv: np.ndarray
     K: np.ndarray
     T_cam_obj: np.ndarray
+
+
+@dataclass
+class SupportView(CroppedView):
+    """One processed support view (numpy): the ``CroppedView`` fields, then (N = points per view)
+    points_obj: (N, 3) float64 object frame. normals_obj: (N, 3) float64 object frame (0 if the dataset has no
+    normal pass). pix: (N,) int64 flat crop index. valid: (N,) bool (False = padding). box: the crop box in source
+    pixels.
+    """
+
     points_obj: np.ndarray
     normals_obj: np.ndarray
     pix: np.ndarray

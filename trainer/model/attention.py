@@ -26,7 +26,6 @@ __all__ = [
     "LinearAttentionLayer",
     "elu_feature_map",
     "linear_attention",
-    "naive_linear_attention",
 ]
 
 
@@ -71,25 +70,6 @@ def linear_attention(
         Z = 1.0 / (torch.einsum("blhd,bhd->blh", Q, K.sum(dim=1)) + eps)  # (B, L, H): 1 / phi(q_i)^T sum_j phi(k_j)
         out = torch.einsum("blhd,bhdv,blh->blhv", Q, KV, Z) * v_length  # (B, L, H, Dv)
     return out.to(dtype)
-
-
-def naive_linear_attention(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    q_mask: torch.Tensor | None = None,
-    kv_mask: torch.Tensor | None = None,
-    eps: float = 1e-6,
-) -> torch.Tensor:
-    """O(L S) reference of ``linear_attention`` (same feature map and masks): the explicit (B, H, L, S) matrix
-    ``A_ij = phi(q_i) . phi(k_j)``, ``out_i = sum_j A_ij v_j / (sum_j A_ij + eps)``. For tests."""
-    A = torch.einsum("blhd,bshd->bhls", elu_feature_map(q), elu_feature_map(k))  # (B, H, L, S)
-    if kv_mask is not None:
-        A = A * kv_mask[:, None, None, :]
-    if q_mask is not None:
-        A = A * q_mask[:, None, :, None]
-    out = torch.einsum("bhls,bshv->blhv", A, v)  # (B, L, H, Dv)
-    return out / (A.sum(-1).permute(0, 2, 1)[..., None] + eps)
 
 
 class LinearAttentionLayer(nn.Module):
