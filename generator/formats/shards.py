@@ -314,15 +314,35 @@ class Shard:
 
 
 class DatasetAccess:
-    """Frame-level access shared by every dataset reader (our shards, ``trainer.data.bop.BopDataset``): subclasses
-    provide ``shards()`` (objects with ``index``, ``num_frames``, ``annotations``, ``read_frame``,
-    ``frame_annotation``) and ``shard(index)``."""
+    """Shard- and frame-level access shared by every dataset reader (our shards, ``trainer.data.bop.BopDataset``):
+    subclasses provide ``_scan()`` (index -> shard, objects with ``index``, ``num_frames``, ``annotations``,
+    ``read_frame``, ``frame_annotation``; cached in ``self._shards`` until ``refresh()``) and ``_no_shard(index,
+    known)`` (the ``KeyError`` message of a missing shard)."""
+
+    _shards: dict[int, Any] | None = None
+
+    def _scan(self) -> dict[int, Any]:
+        raise NotImplementedError
+
+    def _no_shard(self, index: int, known: list[int]) -> str:
+        raise NotImplementedError
+
+    def refresh(self) -> None:
+        """Forget the scanned shards (the next access scans again)."""
+        self._shards = None
+
+    @property
+    def shard_indices(self) -> list[int]:
+        return sorted(self._scan())
 
     def shards(self) -> list[Any]:
-        raise NotImplementedError
+        return [self._scan()[i] for i in self.shard_indices]
 
     def shard(self, index: int) -> Any:
-        raise NotImplementedError
+        s = self._scan()
+        if index not in s:
+            raise KeyError(self._no_shard(index, sorted(s)))
+        return s[index]
 
     @property
     def num_frames(self) -> int:
@@ -390,21 +410,8 @@ class Dataset(DatasetAccess):
             self._shards = found
         return self._shards
 
-    def refresh(self) -> None:
-        self._shards = None
-
-    @property
-    def shard_indices(self) -> list[int]:
-        return sorted(self._scan())
-
-    def shards(self) -> list[Shard]:
-        return [self._scan()[i] for i in self.shard_indices]
-
-    def shard(self, index: int) -> Shard:
-        s = self._scan()
-        if index not in s:
-            raise KeyError(f"{self.root}: no complete shard {index} (complete: {sorted(s)})")
-        return s[index]
+    def _no_shard(self, index: int, known: list[int]) -> str:
+        return f"{self.root}: no complete shard {index} (complete: {known})"
 
     def incomplete(self) -> list[Path]:
         """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest."""

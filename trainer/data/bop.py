@@ -401,7 +401,7 @@ class BopDataset(DatasetAccess):
             "units": "metres (converted from BOP millimetres)", "format_doc": BOP_FORMAT_DOC,
             "camera": self.camera, "objects": list(self.objects.values()),
         }  # fmt: skip
-        self._scenes: dict[int, BopScene] | None = None
+        self._shards: dict[int, BopScene] | None = None
 
     def __repr__(self) -> str:
         return f"BopDataset({str(self.root)!r}, split={self.split!r}, models={self.models_name!r})"
@@ -450,29 +450,19 @@ class BopDataset(DatasetAccess):
         return r if isinstance(r, dict) else None
 
     def _scan(self) -> dict[int, BopScene]:
-        if self._scenes is None:
+        if self._shards is None:
             found: dict[int, BopScene] = {}
             for p in sorted(self.split_dir.iterdir()):
                 if p.is_dir() and _SCENE_DIR.match(p.name) and (p / "scene_camera.json").is_file():
                     found[int(p.name)] = BopScene(self, p, int(p.name))
-            self._scenes = found
-        return self._scenes
+            self._shards = found
+        return self._shards
 
-    def refresh(self) -> None:
-        self._scenes = None
-
-    @property
-    def shard_indices(self) -> list[int]:
-        return sorted(self._scan())
-
-    def shards(self) -> list[BopScene]:
-        return [self._scan()[i] for i in self.shard_indices]
+    def _no_shard(self, index: int, known: list[int]) -> str:
+        return f"{self.split_dir}: no scene {index} (scenes: {known})"
 
     def shard(self, index: int) -> BopScene:
-        s = self._scan()
-        if int(index) not in s:
-            raise KeyError(f"{self.split_dir}: no scene {index} (scenes: {sorted(s)})")
-        return s[int(index)]
+        return super().shard(int(index))  # scene folders are named by number: "7" finds scene 7
 
     def incomplete(self) -> list[Path]:
         """BOP folders record no completeness: always empty."""
