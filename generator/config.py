@@ -330,10 +330,12 @@ class GeneratorConfig(typed_config.ConfigRoot):
     assets: AssetConfig = field(default_factory=AssetConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
+    def check_section(self, name: str, section: Any) -> None:
+        _check_section(name, section)  # every section's numbers against BOUNDS
+
     def validate(self) -> GeneratorConfig:
         """Check every value (``BOUNDS``, choices, cross-field rules); raise ``ConfigError`` naming the key."""
-        for name in ("camera", "scene", "materials", "lighting", "render", "assets", "physics"):
-            _check_section(name, getattr(self, name))
+        self.validate_sections()
         c, s, a = self.camera, self.scene, self.assets
         for key, v, size in (("camera.cx", c.cx, c.width), ("camera.cy", c.cy, c.height)):
             if v is not None and not -0.5 <= v <= size - 0.5:

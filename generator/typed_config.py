@@ -12,7 +12,8 @@ The machinery shared by ``generator.config`` (render config) and ``trainer.confi
   ``tuple[...]``, ``list[X]``, ``dict[...]``, nested dataclasses) and rejecting unknown keys. ``check_*`` are small
   validators that raise the module's error.
 * ``ConfigRoot``: a mixin for the top-level dataclass: ``to_dict()`` (JSON-ready), ``hash()`` and
-  ``validate_sections()`` (each section's ``validate()``, in field order).
+  ``validate_sections()`` (``check_section`` of each section in field order: the section's own ``validate()``, or
+  the config's rule for every section, e.g. the render config's table of bounds).
 
 A config module uses it like this::
 
@@ -82,11 +83,16 @@ class ConfigRoot:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
 
     def validate_sections(self) -> None:
-        """``validate()`` of every section (a dataclass field) that has one, in field order."""
+        """``check_section`` of every section (a dataclass field), in field order."""
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             section = getattr(self, f.name)
-            if dataclasses.is_dataclass(section) and hasattr(section, "validate"):
-                section.validate()
+            if dataclasses.is_dataclass(section):
+                self.check_section(f.name, section)
+
+    def check_section(self, name: str, section: Any) -> None:
+        """One section's checks: its own ``validate()`` where it has one (a config may declare a rule for all)."""
+        if hasattr(section, "validate"):
+            section.validate()
 
 
 @dataclass(frozen=True)

@@ -89,6 +89,15 @@ def test_apply_overrides_on_a_saved_dict_and_sections_validate(loader: ConfigLoa
     loader.build(WithChecks, {"checked": {"size": 2}}).validate_sections()
     with pytest.raises(MyError, match=r"^checked.size must be > 0, got 0$"):
         loader.build(WithChecks, {"checked": {"size": 0}}).validate_sections()
+    seen = []
+
+    @dataclass
+    class OneRule(WithChecks):
+        def check_section(self, name: str, section: Any) -> None:  # a rule for every section instead
+            seen.append((name, section.size))
+
+    OneRule(checked=Checked(size=0)).validate_sections()
+    assert seen == [("checked", 0)]
 
 
 def test_file_base_relative_to_the_file_and_to_the_working_directory(tmp_path: Path, monkeypatch):

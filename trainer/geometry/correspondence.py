@@ -60,9 +60,7 @@ def mutual_nearest_matches(
     pq = np.asarray(p_query, dtype=np.float64)
     if ps.ndim != 2 or ps.shape[1] != 3 or pq.ndim != 2 or pq.shape[1] != 3:
         raise ValueError(f"mutual_nearest_matches: need (N_s,3) and (N_q,3), got {ps.shape}, {pq.shape}")
-    vq = np.ones(len(pq), bool) if valid_query is None else np.asarray(valid_query, bool)
-    iq = np.flatnonzero(vq)
-    tree = cKDTree(pq[iq]) if len(iq) else None
+    iq, tree = _query_tree(pq, valid_query)
     return _match(ps, pq, threshold, valid_support, iq, tree)
 
 
@@ -86,14 +84,18 @@ def mutual_nearest_matches_views(
     pq = np.asarray(p_query, dtype=np.float64)
     if ps.ndim != 3 or ps.shape[2] != 3 or pq.ndim != 2 or pq.shape[1] != 3:
         raise ValueError(f"mutual_nearest_matches_views: need (k,N_s,3) and (N_q,3), got {ps.shape}, {pq.shape}")
-    vq = np.ones(len(pq), bool) if valid_query is None else np.asarray(valid_query, bool)
-    iq = np.flatnonzero(vq)
-    tree = cKDTree(pq[iq]) if len(iq) else None
+    iq, tree = _query_tree(pq, valid_query)
     out = [_match(ps[v], pq, threshold, None if valid_supports is None else valid_supports[v], iq, tree)
            for v in range(len(ps))]  # fmt: skip
     if not out:
         return np.zeros((0, ps.shape[1]), np.int64), np.zeros((0, len(pq)), np.int64)
     return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+
+
+def _query_tree(pq: np.ndarray, valid_query: np.ndarray | None) -> tuple[np.ndarray, cKDTree | None]:
+    """The valid query points' indices and a KD-tree over them (None when there are none)."""
+    iq = np.flatnonzero(np.ones(len(pq), bool) if valid_query is None else np.asarray(valid_query, bool))
+    return iq, cKDTree(pq[iq]) if len(iq) else None
 
 
 def _match(ps: np.ndarray, pq: np.ndarray, threshold: float, valid_support: np.ndarray | None, iq: np.ndarray,
