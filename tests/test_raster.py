@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from generator.core.raster import interpolate, rasterize, rasterize_many
+from generator.core.raster import interpolate, rasterize, rasterize_many, unoccluded_pixel_counts
 
 
 def K_(f=50.0, W=64, H=48):
@@ -45,6 +45,16 @@ def test_occlusion_nearest_wins_and_owner():
     assert owner[24, 32] == 1 and r.depth[24, 32] == pytest.approx(0.8)
     assert owner[15, 23] == 0 and r.depth[15, 23] == pytest.approx(1.0)
     assert list(offs) == [0, 2, 4]
+
+
+def test_unoccluded_pixel_counts_ignore_occluders():
+    # B in front of A hides A's centre, but px_count_all counts each square alone: 400 and 12.5 px squared.
+    A, B = square(0.2, 1.0), square(0.1, 0.8)
+    counts = unoccluded_pixel_counts([A, B], K_(), 48, 64)
+    assert counts.dtype == np.int32 and counts.tolist() == [400, int(rasterize(*B, K_(), 48, 64).mask.sum())]
+    r, owner, _ = rasterize_many([A, B], K_(), 48, 64)
+    assert int(((owner == 0) & r.mask).sum()) < 400  # occluded in the joint raster
+    assert unoccluded_pixel_counts([], K_(), 48, 64).shape == (0,)
 
 
 def test_sphere_area_matches_analytic():
