@@ -25,8 +25,8 @@ class ConfigError(typed_config.ConfigError):
     """A config value is unknown, of the wrong type or out of range. The message names the key."""
 
 
-# The render config's rules (``generator.typed_config``): a nested section is laid over its defaults, relative paths
-# are relative to the working directory, no close-match hint; a top-level "comment" explains a preset and is dropped.
+# The render config's wording and path rules (``generator.typed_config``): relative paths are relative to the working
+# directory, no close-match hint; a top-level "comment" explains a preset and is dropped.
 _LOADER = typed_config.ConfigLoader(
     PRESET_DIR,
     ConfigError,
@@ -34,12 +34,11 @@ _LOADER = typed_config.ConfigLoader(
     unknown_where=" in {prefix}",
     close_match_hint=False,
     resolve_paths=False,
-    overlay_defaults=True,
 )
 # The shared machinery under this module's names.
 _range, _choice = _LOADER.check_range, _LOADER.check_choice
-_build, _deep_merge = _LOADER.build, _LOADER.merge
-preset_names, parse_override = _LOADER.preset_names, _LOADER.parse_override
+preset_names, parse_override, apply_overrides = _LOADER.preset_names, _LOADER.parse_override, _LOADER.apply_overrides
+deep_merge = typed_config.deep_merge
 
 
 @dataclass(frozen=True)
@@ -341,10 +340,12 @@ class GeneratorConfig(typed_config.ConfigRoot):
     assets: AssetConfig = field(default_factory=AssetConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
+    def check_section(self, name: str, section: Any) -> None:
+        _check_section(name, section)  # every section's numbers against BOUNDS
+
     def validate(self) -> GeneratorConfig:
         """Check every value (``BOUNDS``, choices, cross-field rules); raise ``ConfigError`` naming the key."""
-        for name in ("camera", "scene", "materials", "lighting", "render", "assets", "physics"):
-            _check_section(name, getattr(self, name))
+        self.validate_sections()
         c, s, a = self.camera, self.scene, self.assets
         for key, v, size in (("camera.cx", c.cx, c.width), ("camera.cy", c.cy, c.height)):
             if v is not None and not -0.5 <= v <= size - 0.5:
@@ -372,4 +373,4 @@ def load_config(name_or_file: str = "default", overrides: list[str] | None = Non
 
 
 def config_from_dict(d: dict[str, Any]) -> GeneratorConfig:
-    return _build(GeneratorConfig, d).validate()
+    return _LOADER.build(GeneratorConfig, d).validate()
