@@ -100,6 +100,49 @@ def test_batch_items_are_independent(cfg, episodes):
     torch.testing.assert_close(one, two, atol=1e-4, rtol=1e-4)
 
 
+def _shared_supports(episodes):
+    """A batch of the episodes' queries, all with the first episode's support views (one object's eval batch)."""
+    b = collate(episodes)
+    names = [f.name for f in dataclasses.fields(b) if f.name.startswith("support_")] + ["diameter_m"]
+    return dataclasses.replace(b, **{n: getattr(b, n)[:1].expand_as(getattr(b, n)).clone() for n in names})
+
+
+def test_cached_supports_give_the_same_matches(cfg, episodes):
+    """Eval / predict encode an object's support views once (``encode_supports``) and reuse them for every batch of
+    its queries: the same log-assignment and matches as the Siamese pass over all B * (1 + k) views."""
+    batch = _shared_supports(episodes[:3])
+    model = _model(cfg).eval()
+    k, N, C = cfg.data.k_support, cfg.data.num_points, cfg.model.feat_dim
+    with torch.no_grad():
+        full = model(batch)
+        cache = model.encode_supports(batch)
+        cached = model(batch, cache)
+        sup_full, _ = model.forward_features(batch)
+    assert cache.feat.shape == (k, N, C)
+    torch.testing.assert_close(cache.feat, sup_full[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(cached.log_assign, full.log_assign, atol=1e-4, rtol=1e-4)
+    assert torch.equal(model.predict(batch, cache), model.predict(batch))
+    with pytest.raises(ValueError, match="cached features"):
+        model(collate(episodes[:1]), dataclasses.replace(cache, feat=cache.feat[:1]))
+
+
+def test_the_model_applies_its_own_match_threshold(cfg, episodes):
+    """``match_threshold`` lives in the model's config (as SuperGlue's): ``predict`` applies it, nobody passes it."""
+    batch = collate(episodes[:2])
+    outs = {}
+    for thr in (0.0, 1.0):
+        c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, match_threshold=thr))
+        model = _model(c).eval()
+        with torch.no_grad():
+            out = model(batch)
+            outs[thr] = model.predict(batch)
+        assert out.threshold == thr
+        assert torch.equal(outs[thr], out.predict(thr))
+        gt = torch.full_like(out.predict(), -1)[..., : out.match_points]
+        assert batch_match_counts(out, batch, gt).predicted == float((outs[thr] >= 0).sum())
+    assert (outs[0.0] >= 0).any() and (outs[1.0] < 0).all()  # probability > 1 never happens: no match at all
+
+
 def test_every_parameter_gets_a_gradient(cfg, episodes):
     model = _model(cfg).train()
     batch = collate(episodes[:2])

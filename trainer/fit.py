@@ -371,8 +371,8 @@ def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist,
         with torch.autocast(d.device.type, dtype=dtype, enabled=dtype is not None):
             out = model(batch)
             loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
-        counts = counts + batch_match_counts(out, batch, gt, cfg.model.match_threshold)
-        mnn = mnn + batch_match_counts(out, batch, gt, 0.0)  # every mutual argmax, no probability threshold
+        counts = counts + batch_match_counts(out, batch, gt)
+        mnn = mnn + batch_match_counts(out, batch, gt, threshold=0.0)  # every mutual argmax, no probability threshold
         loss_sum += float(loss) * len(batch.obj_id)
         n += len(batch.obj_id)
     tot = _all_reduce(torch.cat([counts.as_tensor(), mnn.as_tensor(), torch.tensor([loss_sum, n], dtype=torch.float64)])
@@ -525,7 +525,7 @@ def fit(opts: FitOptions) -> FitResult:
                 pending.clear()
                 dt = time.perf_counter() - t_log
                 eps = (step - step_log) * cfg.train.batch_size * d.world / max(dt, 1e-9)
-                c = batch_match_counts(out, batch, gt, cfg.model.match_threshold)
+                c = batch_match_counts(out, batch, gt)
                 log.log(step, "train", {"loss": sum(new) / len(new), "lr": lr, "precision": c.precision,
                                         "recall": c.recall, "episodes_per_s": eps})  # fmt: skip
                 bar.set_postfix(loss=f"{new[-1]:.4f}", ep_s=f"{eps:.1f}", lr=f"{lr:.2e}")

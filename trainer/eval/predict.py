@@ -119,7 +119,7 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
                    corr_threshold_m=data_cfg.corr_threshold * diameter)  # fmt: skip
     batch = collate([episode_to_tensors(ep)])
     with torch.no_grad():
-        m = matcher(batch)
+        m = matcher(batch, matcher.prepare(batch))
     gen = torch.Generator().manual_seed(seed)
     T, info = _solve(batch, m, diameter, settings, gen)
     info["diameter_m"] = diameter
@@ -247,7 +247,13 @@ def _run_predict(args: Any) -> int:
     if not Path(args.checkpoint).is_file():
         print(f"error: --checkpoint {args.checkpoint}: no such file", file=sys.stderr)
         return 2
-    model, cfg = resolve_eval_config(Path(args.checkpoint), args.overrides)
+    from trainer.config import ConfigError
+
+    try:
+        model, cfg = resolve_eval_config(Path(args.checkpoint), args.overrides)
+    except ConfigError as e:
+        print(f"error: config: {e}", file=sys.stderr)
+        return 2
     T_gt = None
     try:
         if args.from_dataset:
@@ -278,7 +284,7 @@ def _run_predict(args: Any) -> int:
     except (ValueError, ShardFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    matcher = ModelMatcher(model, cfg.model.match_threshold, "cuda" if torch.cuda.is_available() else "cpu")
+    matcher = ModelMatcher(model, "cuda" if torch.cuda.is_available() else "cpu")
     T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=EvalSettings(icp=args.icp),
                                seed=args.seed, diameter=diameter, diameter_source=dsrc)  # fmt: skip
     print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")

@@ -47,7 +47,6 @@ the pose (crop, network, pose solver; not the image decoding nor the per-object 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,12 +68,13 @@ from trainer.eval.settings import (
     EvalError,
     EvalSettings,
     GroundTruthMatcher,
+    Matcher,
 )
 from trainer.eval.solve import (
     _errors,
     _icp_refine,
     _model_points,
-    _ransac,
+    _ransac_batch,
 )
 from trainer.eval.sources import (
     EvalSources,  # noqa: F401 (part of this module's API)
@@ -84,10 +84,9 @@ from trainer.eval.sources import (
 )
 from trainer.geometry.correspondence import mutual_nearest_matches_views
 
-__all__ = ["EvalError", "EvalSettings", "EvalSources", "GroundTruthMatcher", "evaluate", "resolve_sources",
-           "write_bop_csv"]  # fmt: skip
+__all__ = ["EvalError", "EvalSettings", "EvalSources", "GroundTruthMatcher", "Matcher", "ModelMatcher", "evaluate",
+           "resolve_sources", "write_bop_csv"]  # fmt: skip
 
-Matcher = Callable[[Episode], torch.Tensor]  # collated episode (B = 1) -> match_s2q (B, k, N) int64, -1 = none
 
 
 def _sample_queries(q: np.ndarray, n: int | None, seed: int, oid: int) -> np.ndarray:
@@ -122,6 +121,8 @@ def evaluate(
     from trainer.data.bop import image_ids
 
     cfg = settings or EvalSettings()
+    if cfg.batch_size < 1:
+        raise EvalError(f"--batch-size must be >= 1, got {cfg.batch_size}")
     if cfg.max_queries_per_object is not None and cfg.max_queries_per_object < 1:
         raise EvalError(f"--max-queries must be >= 1, got {cfg.max_queries_per_object}")
     out = Path(out_dir)
@@ -189,6 +190,9 @@ def evaluate(
         plan.append((oid, sup, _sample_queries(q, cfg.max_queries_per_object, cfg.seed, oid)))
     total = sum(len(q) for _, _, q in plan)
     support_views: dict[int, list[dict[str, Any]]] = {}
+    support_s: list[float] = []  # per object: the matcher's support preparation (not in the per-query times)
+    bs = int(cfg.batch_size)
+    gt_base = "gt_matches" in methods and method_name != "gt_matches"
     bar = tqdm(total=total, unit="query", desc=f"eval {len(plan)} object(s)", disable=not progress)
     for oid, sup, queries in plan:
         rng = make_rng(cfg.seed, "eval-views", oid)
@@ -206,69 +210,84 @@ def evaluate(
         sup_obj = np.stack([s.points_obj for s in supports])
         sup_valid = np.stack([s.valid for s in supports])
         sup_ref = np.stack([sb.ref(int(r)) for r in sup])
-        for q_row in queries:
-            q_row = int(q_row)
-            shard, frame = int(qix.shard[q_row]), int(qix.frame[q_row])
-            scene_id, im_id = image_ids(ds, shard, frame)
-            qb.read_images(shard, frame)  # decoded before the clock starts (BOP's time excludes image loading)
-            t0 = time.perf_counter()
-            query = qb.query_view(q_row, rng)
-            t_pre = time.perf_counter() - t0
-            T_gt = query.T_cam_obj
-            T_obj_cam = invert_T(T_gt)
-            q_obj = query.points @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
-            thr = data_cfg.corr_threshold * diameter
-            on = query.valid & query.on_obj
-            # Ground-truth correspondences (for the episode and the gt_matches baseline): not part of the timing.
-            s2q, q2s = mutual_nearest_matches_views(sup_obj, q_obj, thr, valid_supports=sup_valid, valid_query=on)
-            ep = EpisodeNp(obj_id=oid, query=query, supports=supports, match_s2q=s2q, match_q2s=q2s,
-                           query_ref=qb.ref(q_row), support_ref=sup_ref, diameter_m=diameter,
-                           corr_threshold_m=thr)  # fmt: skip
+        thr = data_cfg.corr_threshold * diameter
+        prepared, t_sup = None, 0.0
+        for c0 in range(0, len(queries), bs):
+            # One batch of this object's queries: the network and the solver run once for all of them.
+            items, eps = [], []
+            for q_row in queries[c0: c0 + bs]:
+                q_row = int(q_row)
+                shard, frame = int(qix.shard[q_row]), int(qix.frame[q_row])
+                qb.read_images(shard, frame)  # decoded before the clock starts (BOP's time excludes image loading)
+                t0 = time.perf_counter()
+                query = qb.query_view(q_row, rng)
+                t_pre = time.perf_counter() - t0
+                T_gt = query.T_cam_obj
+                T_obj_cam = invert_T(T_gt)
+                q_obj = query.points @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
+                on = query.valid & query.on_obj
+                # Ground-truth correspondences (for the episode and the gt_matches baseline): not part of the timing.
+                s2q, q2s = mutual_nearest_matches_views(sup_obj, q_obj, thr, valid_supports=sup_valid, valid_query=on)
+                eps.append(EpisodeNp(obj_id=oid, query=query, supports=supports, match_s2q=s2q, match_q2s=q2s,
+                                     query_ref=qb.ref(q_row), support_ref=sup_ref, diameter_m=diameter,
+                                     corr_threshold_m=thr))  # fmt: skip
+                items.append((shard, frame, *image_ids(ds, shard, frame), query, T_gt, on, t_pre))
+            nb = len(eps)
             t1 = time.perf_counter()
-            batch = collate([episode_to_tensors(ep)])
+            batch = collate([episode_to_tensors(ep) for ep in eps])
+            if c0 == 0:
+                ts = time.perf_counter()
+                prepared = matcher.prepare(batch)  # once per object: what depends only on its support views
+                t_sup = time.perf_counter() - ts
             with torch.no_grad():
-                m = matcher(batch)
+                m = matcher(batch, prepared)
             t2 = time.perf_counter()
-            T, sinfo = _ransac(batch, m, diameter, cfg, gen)
+            # The gt_matches oracle rides in the same solver call (its views are part of pose_s).
+            sets = [m] + ([batch.match_s2q] if gt_base else [])
+            solved = _ransac_batch(batch, sets, diameter, cfg, gen)
             t3 = time.perf_counter()
-            t_inst = t_pre + (t3 - t1)
-            timing["preprocess_s"].append(t_pre)
-            timing["network_s"].append(t2 - t1)
-            timing["pose_s"].append(t3 - t2)
-            timing["total_s"].append(t_inst)
-            base = {"obj_id": oid, "scene_id": scene_id, "im_id": im_id, "shard": shard, "frame": frame,
-                    "diameter": diameter, "symmetric": symmetric}  # fmt: skip
-            records[method_name].append({**base, **_errors(T, T_gt, pts)})
-            pred = {"scene_id": scene_id, "im_id": im_id, "obj_id": oid, "score": sinfo["score"], "R": T[:3, :3],
-                    "t": T[:3, 3], "time_instance": t_inst, "method": method_name}  # fmt: skip
-            predictions.append(pred)
-            if cfg.icp:
-                t4 = time.perf_counter()
-                Ti = _icp_refine(batch, T, diameter, cfg)
-                t_icp = time.perf_counter() - t4
-                timing["icp_s"].append(t_icp)
-                records[icp_name].append({**base, **_errors(Ti, T_gt, pts)})
-                icp_predictions.append({**pred, "R": Ti[:3, :3], "t": Ti[:3, 3], "time_instance": t_inst + t_icp,
-                                        "method": icp_name})  # fmt: skip
+            t_net = (t2 - t1 - (t_sup if c0 == 0 else 0.0)) / nb
+            t_pose = (t3 - t2) / nb
+            for b, (shard, frame, scene_id, im_id, query, T_gt, on, t_pre) in enumerate(items):
+                T, sinfo = solved[0][b]
+                t_inst = t_pre + t_net + t_pose
+                timing["preprocess_s"].append(t_pre)
+                timing["network_s"].append(t_net)
+                timing["pose_s"].append(t_pose)
+                timing["total_s"].append(t_inst)
+                base = {"obj_id": oid, "scene_id": scene_id, "im_id": im_id, "shard": shard, "frame": frame,
+                        "diameter": diameter, "symmetric": symmetric}  # fmt: skip
+                records[method_name].append({**base, **_errors(T, T_gt, pts)})
+                pred = {"scene_id": scene_id, "im_id": im_id, "obj_id": oid, "score": sinfo["score"],
+                        "R": T[:3, :3], "t": T[:3, 3], "time_instance": t_inst, "method": method_name}  # fmt: skip
+                predictions.append(pred)
+                if cfg.icp:
+                    t4 = time.perf_counter()
+                    Ti = _icp_refine(batch, T, diameter, cfg, b=b)
+                    t_icp = time.perf_counter() - t4
+                    timing["icp_s"].append(t_icp)
+                    records[icp_name].append({**base, **_errors(Ti, T_gt, pts)})
+                    icp_predictions.append({**pred, "R": Ti[:3, :3], "t": Ti[:3, 3], "time_instance": t_inst + t_icp,
+                                            "method": icp_name})  # fmt: skip
+                if gt_base:
+                    records["gt_matches"].append({**base, **_errors(solved[1][b][0], T_gt, pts)})
+                if "tp_ub" in methods:
+                    tm = tp_ub(sup_R, sup_centroids, T_gt[:3, :3], query.points, on)
+                    Tt = np.eye(4)
+                    Tt[:3, :3], Tt[:3, 3] = tm.R, tm.t
+                    records["tp_ub"].append({**base, **_errors(Tt, T_gt, pts)})
+                if "fpfh" in methods:
+                    from trainer.eval.baselines import fpfh_ransac_registration
 
-            if "gt_matches" in methods and method_name != "gt_matches":
-                Tg, _ = _ransac(batch, batch.match_s2q, diameter, cfg, gen)
-                records["gt_matches"].append({**base, **_errors(Tg, T_gt, pts)})
-            if "tp_ub" in methods:
-                tm = tp_ub(sup_R, sup_centroids, T_gt[:3, :3], query.points, on)
-                Tt = np.eye(4)
-                Tt[:3, :3], Tt[:3, 3] = tm.R, tm.t
-                records["tp_ub"].append({**base, **_errors(Tt, T_gt, pts)})
-            if "fpfh" in methods:
-                from trainer.eval.baselines import fpfh_ransac_registration
-
-                # No ICP: FS6D §4.3 compares every method without iterative refinement.
-                r = fpfh_ransac_registration(merged_support, query.points[on], voxel_size=max(0.002, diameter / 40),
-                                             icp=False, seed=cfg.seed)  # fmt: skip
-                Tf = np.eye(4)
-                Tf[:3, :3], Tf[:3, 3] = r.R, r.t
-                records["fpfh"].append({**base, **_errors(Tf, T_gt, pts)})
-            bar.update(1)
+                    # No ICP: FS6D §4.3 compares every method without iterative refinement.
+                    r = fpfh_ransac_registration(merged_support, query.points[on],
+                                                 voxel_size=max(0.002, diameter / 40), icp=False,
+                                                 seed=cfg.seed)  # fmt: skip
+                    Tf = np.eye(4)
+                    Tf[:3, :3], Tf[:3, 3] = r.R, r.t
+                    records["fpfh"].append({**base, **_errors(Tf, T_gt, pts)})
+                bar.update(1)
+        support_s.append(t_sup)
     bar.close()
     for preds in (predictions, icp_predictions):
         _per_image_time(preds)
@@ -285,6 +304,7 @@ def evaluate(
         "skipped": skipped,
         "timing_ms": {k: {"mean": 1000 * float(np.mean(v)), "median": 1000 * float(np.median(v))}
                       for k, v in timing.items() if v},  # fmt: skip
+        "support_prepare_ms_per_object": 1000 * float(np.mean(support_s)) if support_s else 0.0,
         "support_views": {str(k): v for k, v in support_views.items()},
         "method": method_name,
         "tables": tables,
@@ -297,25 +317,32 @@ def evaluate(
 
 # ----------------------------------------------------------------------------------------------------------- CLI
 class ModelMatcher:
-    """The trained FS6D-DPM as a matcher: ``MatchOutput.predict`` (mutual argmax above the probability threshold)."""
+    """The trained FS6D-DPM as a matcher: ``FS6DModel.predict`` (mutual argmax above the model's own
+    ``match_threshold``). ``prepare`` encodes an object's support views once (``FS6DModel.encode_supports``);
+    ``cache_supports=False`` runs them through the backbone again with every batch (the reference the cache is
+    checked and benchmarked against)."""
 
     name = "fs6d_dpm"
 
-    def __init__(self, model: Any, threshold: float, device: str | torch.device = "cpu") -> None:
+    def __init__(self, model: Any, device: str | torch.device = "cpu", *, cache_supports: bool = True) -> None:
         self.model = model.to(device).eval()
-        self.threshold = float(threshold)
         self.device = torch.device(device)
+        self.cache_supports = bool(cache_supports)
 
-    def __call__(self, batch: Episode) -> torch.Tensor:
-        out = self.model(batch.to(self.device))
-        return out.predict(self.threshold).cpu()
+    def prepare(self, batch: Episode) -> Any:
+        return self.model.encode_supports(batch.to(self.device)) if self.cache_supports else None
+
+    def __call__(self, batch: Episode, prepared: Any = None) -> torch.Tensor:
+        return self.model.predict(batch.to(self.device), prepared).cpu()
 
 
 def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, Any]:
     """The checkpoint's own resolved config (the model's crop size, point count...) with ``--set`` overrides
-    (e.g. another split), and the model rebuilt from it."""
+    (e.g. another split, or ``model.match_threshold``), and the model rebuilt from it: the overridden ``model``
+    section is the model's own config (it applies ``match_threshold`` itself)."""
     from trainer.checkpoint import load_model
-    from trainer.config import _deep_merge, config_from_dict, parse_override
+    from trainer.config import ConfigError, _deep_merge, config_from_dict, parse_override
+    from trainer.model.net import build_model
 
     model, cfg, ckpt = load_model(checkpoint)
     if overrides:
@@ -323,9 +350,15 @@ def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, An
         for o in overrides:
             data = _deep_merge(data, parse_override(o))
         cfg = config_from_dict(data)
+        if cfg.model != model.cfg:
+            rebuilt = build_model(cfg).eval()
+            try:
+                rebuilt.load_state_dict(ckpt["model"])
+            except RuntimeError as e:
+                raise ConfigError(f"{checkpoint}: the --set model.* overrides change the network's shape; its "
+                                  f"weights do not fit ({str(e).splitlines()[0]})") from e  # fmt: skip
+            model = rebuilt
     return model, cfg
-
-
 
 
 def _run_eval(args: Any) -> int:
@@ -357,7 +390,7 @@ def _run_eval(args: Any) -> int:
     settings = EvalSettings(k_support=args.k, icp=args.icp, max_queries_per_object=args.max_queries,
                             baselines=baselines, seed=args.seed, support_split=args.support_split,
                             query_split=args.query_split, targets=args.targets, symmetric_from=args.symmetric_from,
-                            protocol=args.protocol)  # fmt: skip
+                            protocol=args.protocol, batch_size=args.batch_size)  # fmt: skip
     try:
         if not data.exists():
             raise FileNotFoundError(f"{data}: no such folder")
@@ -380,7 +413,7 @@ def _run_eval(args: Any) -> int:
         return 2
     device = "cuda" if args.device == "auto" and torch.cuda.is_available() else ("cpu" if args.device == "auto"
                                                                                   else args.device)  # fmt: skip
-    matcher = GroundTruthMatcher() if model is None else ModelMatcher(model, cfg.model.match_threshold, device)
+    matcher = GroundTruthMatcher() if model is None else ModelMatcher(model, device)
     name = "gt_matches" if model is None else "fs6d_dpm"
     try:
         r = evaluate(data, cfg.data, obj_ids, args.out, matcher=matcher, method_name=name, settings=settings,
@@ -449,6 +482,9 @@ def add_eval_parser(sub: Any) -> None:
                    help="at most N queries per object: a seeded sample over all of the object's query images")
     p.add_argument("--baselines", default="tp_ub,gt_matches,fpfh",
                    help="comma-separated: tp_ub, gt_matches, fpfh (fpfh needs open3d: make setup-bench)")  # fmt: skip
+    p.add_argument("--batch-size", type=int, default=EvalSettings.batch_size, metavar="B",
+                   help="queries of one object per network and solver call (default %(default)s); the support views' "
+                   "features are computed once per object")  # fmt: skip
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import torch
 
@@ -25,6 +26,7 @@ class EvalSettings:
     max_queries_per_object: int | None = None  # a seeded sample of this many of the object's queries
     max_model_points: int = 2000
     seed: int = 0
+    batch_size: int = 4  # queries of one object per network / solver call (``--batch-size``)
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None
     targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"
@@ -33,12 +35,25 @@ class EvalSettings:
     protocol: str = "auto"  # "auto" (from the BOP folder's name: lm, ycbv), "linemod", "ycbv", "none"
 
 
+class Matcher(Protocol):
+    """Dense matches for a batch of queries of ONE object: ``prepare`` once per object on a batch holding its
+    support views (whatever depends only on them, e.g. the network's support features), then ``__call__`` per
+    batch of that object's queries with what ``prepare`` returned. -> (B, k, N) int64 ``match_s2q``, -1 = none."""
+
+    name: str
+
+    def prepare(self, batch: Episode) -> Any: ...
+
+    def __call__(self, batch: Episode, prepared: Any = None) -> torch.Tensor: ...
+
+
 class GroundTruthMatcher:
     """The oracle: the episode's ground-truth matches (an upper bound; also what tests use without a model)."""
 
     name = "gt_matches"
 
-    def __call__(self, batch: Episode) -> torch.Tensor:
+    def prepare(self, batch: Episode) -> None:
+        return None  # nothing to compute per object
+
+    def __call__(self, batch: Episode, prepared: Any = None) -> torch.Tensor:
         return batch.match_s2q
-
-

@@ -28,32 +28,53 @@ def _model_points(ds: Any, obj_id: int, n: int, rng: np.random.Generator) -> np.
     return np.asarray(V, dtype=np.float64)
 
 
+def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, cfg: EvalSettings,
+                  gen: torch.Generator) -> list[list[tuple[np.ndarray, dict[str, Any]]]]:  # fmt: skip
+    """B queries of one object, G match sets each (e.g. the method's and the ground-truth oracle's), all in ONE
+    batched RANSAC call over ``B * G * k`` views; per query and set the best view wins (no refinement).
+
+    Args:
+        matches: G tensors (B, k, N) int64 (-1 = none). diameter: the object's (scales ``cfg.ransac_threshold``).
+
+    Returns:
+        ``out[g][b] = (T (4, 4), info)``.
+    """
+    B, k, N, _ = batch.support_points.shape
+    G = len(matches)
+    sp = batch.support_points.double()[:, None].expand(B, G, k, N, 3)  # object frame
+    qp = batch.query_points.double()[:, None].expand(B, G, N, 3)  # camera frame
+    sv = batch.support_valid[:, None].expand(B, G, k, N)
+    src, dst, mask = correspondences_from_matches(sp, qp, torch.stack([m.cpu() for m in matches], 1), sv)
+    res = ransac_umeyama(src, dst, mask, iters=cfg.ransac_iters, threshold=cfg.ransac_threshold * diameter,
+                         generator=gen)  # (B, G, k)  # fmt: skip
+    best, pose = select_best_view(res)  # (B, G)
+    R, t = pose.R.cpu().numpy(), pose.t.cpu().numpy()
+    out: list[list[tuple[np.ndarray, dict[str, Any]]]] = [[] for _ in range(G)]
+    for g in range(G):
+        for b in range(B):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R[b, g], t[b, g]
+            info = {"view": int(best[b, g]), "inliers": int(pose.num_inliers[b, g]),
+                    "score": float(pose.inlier_ratio[b, g]), "valid": bool(pose.valid[b, g])}  # fmt: skip
+            out[g].append((T, info))
+    return out
+
+
 def _ransac(batch: Episode, s2q: torch.Tensor, diameter: float, cfg: EvalSettings,
             gen: torch.Generator) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
-    """Matches (k, N) -> pose (4, 4) via batched RANSAC over the k views, the best view wins (no refinement)."""
-    sp = batch.support_points[0].double()  # (k, N, 3) object frame
-    qp = batch.query_points[0].double()  # (N, 3) camera frame
-    src, dst, mask = correspondences_from_matches(sp, qp, s2q[0], batch.support_valid[0])
-    res = ransac_umeyama(src, dst, mask, iters=cfg.ransac_iters, threshold=cfg.ransac_threshold * diameter,
-                         generator=gen)  # fmt: skip
-    best, pose = select_best_view(res)
-    T = np.eye(4)
-    T[:3, :3] = pose.R.cpu().numpy()
-    T[:3, 3] = pose.t.cpu().numpy()
-    info = {"view": int(best), "inliers": int(pose.num_inliers), "score": float(pose.inlier_ratio),
-            "valid": bool(pose.valid)}  # fmt: skip
-    return T, info
+    """Matches (1, k, N) of a one-query batch -> pose (4, 4) via batched RANSAC over the k views (``_ransac_batch``)."""
+    return _ransac_batch(batch, [s2q], diameter, cfg, gen)[0][0]
 
 
 def _icp_refine(batch: Episode, T: np.ndarray, diameter: float, cfg: EvalSettings,
-                query_mask: torch.Tensor | None = None) -> np.ndarray:  # fmt: skip
-    """Point-to-point ICP from the support points to the query points, starting at ``T``."""
-    sp = batch.support_points[0].double()
-    qp = batch.query_points[0].double()
-    qm = batch.query_valid[0] if query_mask is None else query_mask
+                query_mask: torch.Tensor | None = None, b: int = 0) -> np.ndarray:  # fmt: skip
+    """Point-to-point ICP from the support points to the query points of episode ``b``, starting at ``T``."""
+    sp = batch.support_points[b].double()
+    qp = batch.query_points[b].double()
+    qm = batch.query_valid[b] if query_mask is None else query_mask
     icp = icp_point_to_point(sp.reshape(-1, 3), qp, torch.as_tensor(T[:3, :3], dtype=sp.dtype),
                              torch.as_tensor(T[:3, 3], dtype=sp.dtype), max_dist=cfg.icp_max_dist * diameter,
-                             src_mask=batch.support_valid[0].reshape(-1), dst_mask=qm)  # fmt: skip
+                             src_mask=batch.support_valid[b].reshape(-1), dst_mask=qm)  # fmt: skip
     out = np.eye(4)
     out[:3, :3] = icp.R.cpu().numpy()
     out[:3, 3] = icp.t.cpu().numpy()

@@ -55,6 +55,7 @@ from trainer.model.matching import (
 __all__ = [
     "FS6DModel",
     "MatchOutput",
+    "SupportCache",
     "batch_match_counts",
     "build_model",
     "count_parameters",
@@ -66,12 +67,23 @@ __all__ = [
 
 
 @dataclass
+class SupportCache:
+    """What depends only on an object's k support views (``FS6DModel.encode_supports``), computed once per object:
+    feat (k, N, C) their backbone features after the fusion, valid (k, N)."""
+
+    feat: torch.Tensor
+    valid: torch.Tensor
+
+
+@dataclass
 class MatchOutput:
     """What the network returns for B episodes with k support views, M matched points of N per view, C = feat_dim.
 
     log_assign: (B, k, M+1, M+1) float32 log-assignment per (query, support view) pair, dustbin last.
     support_desc: (B, k, M, C) and query_desc: (B, k, M, C) the final descriptors (the query's per pair).
     support_valid: (B, k, M) bool, query_valid: (B, M) bool (the masks used). num_points: N.
+    threshold: the model's ``match_threshold`` (``ModelConfig``), the probability rule of ``predict`` -- the model
+    owns it, as SuperGlue's config does; callers never pass it around.
     """
 
     log_assign: torch.Tensor
@@ -80,14 +92,17 @@ class MatchOutput:
     support_valid: torch.Tensor
     query_valid: torch.Tensor
     num_points: int
+    threshold: float = 0.0
 
     @property
     def match_points(self) -> int:
         return int(self.log_assign.shape[-2] - 1)
 
-    def predict(self, threshold: float) -> torch.Tensor:
+    def predict(self, threshold: float | None = None) -> torch.Tensor:
         """(B, k, N) int64 ``match_s2q``-style predictions in the episode's point indices (-1 = none); points
-        beyond the first M are never matched. See ``trainer.model.matching.predict_matches``."""
+        beyond the first M are never matched. See ``trainer.model.matching.predict_matches``. ``threshold``:
+        default the model's ``match_threshold`` (``self.threshold``); pass one only to measure another rule."""
+        threshold = self.threshold if threshold is None else threshold
         s2q = predict_matches(self.log_assign, threshold, self.support_valid,
                               self.query_valid[:, None].expand_as(self.support_valid))  # fmt: skip
         pad = self.num_points - s2q.shape[-1]
@@ -151,31 +166,63 @@ class FS6DModel(nn.Module):
         self.bin_score = nn.Parameter(torch.tensor(float(cfg.dustbin_init)))  # SuperGlue eq. 8's alpha
 
     # -- backbone
-    def forward_features(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-point backbone features: support (B, k, N, C), query (B, N, C)."""
+    def _encode_views(self, rgb: torch.Tensor, pix: torch.Tensor, valid: torch.Tensor, pts: torch.Tensor,
+                      nrm: torch.Tensor, R: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:  # fmt: skip
+        """Backbone + fusion of V independent views: rgb (V, 3, S, S), pix / valid (V, N), pts / nrm (V, N, 3),
+        R (V, 3, 3) each view's rotation into its camera's orientation, scale (V,) or None -> (V, N, C)."""
         c = self.cfg
+        V, N = pix.shape
+        with torch.autocast(device_type=rgb.device.type, enabled=False):  # geometry in full precision (mm in m)
+            xyz = frame_agnostic_geometry(pts, valid, scale, R)
+            feats = [xyz]
+            if c.use_normals:
+                feats.append(torch.einsum("vij,vnj->vni", R, nrm))
+        if c.use_rgb_points:
+            feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
+        return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid))  # (V, N, C)
+
+    def _scale(self, batch, n: int) -> torch.Tensor | None:
+        return batch.diameter_m[:, None].expand(-1, n).reshape(-1) if self.cfg.geom_scale == "diameter" else None
+
+    def forward_features(self, batch, supports: SupportCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point backbone features: support (B, k, N, C), query (B, N, C).
+
+        Without ``supports``: one Siamese pass over the ``B * (1 + k)`` views. With ``supports``
+        (``encode_supports`` of the same k views, computed once per object): only the B query views go through the
+        backbone, every episode of the batch shares the cached support features. The views are independent
+        (GroupNorm / LayerNorm), so both give the same features (up to float rounding).
+        """
         B, k, N, _ = batch.support_points.shape
         S = batch.query_rgb.shape[-1]
+        eye = torch.eye(3, device=batch.query_points.device, dtype=batch.support_points.dtype)
+        if supports is not None:
+            q = self._encode_views(batch.query_rgb, batch.query_pix, batch.query_valid, batch.query_points,
+                                   batch.query_normals, eye.expand(B, 3, 3), self._scale(batch, 1))  # fmt: skip
+            if supports.feat.shape[:2] != (k, N):
+                raise ValueError(f"supports: cached features of {tuple(supports.feat.shape[:2])} (views, points), "
+                                 f"the batch has {(k, N)}")  # fmt: skip
+            return supports.feat[None].expand(B, *supports.feat.shape), q
         V = B * (1 + k)
         rgb = torch.cat([batch.query_rgb[:, None], batch.support_rgb], dim=1).reshape(V, 3, S, S)
         pix = torch.cat([batch.query_pix[:, None], batch.support_pix], dim=1).reshape(V, N)
-        valid = torch.cat([batch.query_valid[:, None], batch.support_valid], dim=1)  # (B, 1+k, N)
+        valid = torch.cat([batch.query_valid[:, None], batch.support_valid], dim=1).reshape(V, N)
         # Query: camera frame already. Support: object frame -> its camera's orientation (see the module docstring).
-        eye = torch.eye(3, device=rgb.device, dtype=batch.support_points.dtype).expand(B, 1, 3, 3)
-        R = torch.cat([eye, batch.support_T_cam_obj[..., :3, :3]], dim=1)  # (B, 1+k, 3, 3)
-        pts = torch.cat([batch.query_points[:, None], batch.support_points], dim=1)  # (B, 1+k, N, 3)
-        scale = batch.diameter_m[:, None].expand(B, 1 + k) if c.geom_scale == "diameter" else None
-        with torch.autocast(device_type=rgb.device.type, enabled=False):  # geometry in full precision (mm in m)
-            xyz = frame_agnostic_geometry(pts, valid, scale, R).reshape(V, N, 3)
-            feats = [xyz]
-            if c.use_normals:
-                nrm = torch.cat([batch.query_normals[:, None], batch.support_normals], dim=1)
-                feats.append(torch.einsum("bvij,bvnj->bvni", R, nrm).reshape(V, N, 3))
-        if c.use_rgb_points:
-            feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
-        f = self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid.reshape(V, N))  # (V, N, Cb)
-        f = self.fuse(f).view(B, 1 + k, N, -1)  # (B, 1+k, N, C)
+        R = torch.cat([eye.expand(B, 1, 3, 3), batch.support_T_cam_obj[..., :3, :3]], dim=1).reshape(V, 3, 3)
+        pts = torch.cat([batch.query_points[:, None], batch.support_points], dim=1).reshape(V, N, 3)
+        nrm = torch.cat([batch.query_normals[:, None], batch.support_normals], dim=1).reshape(V, N, 3)
+        f = self._encode_views(rgb, pix, valid, pts, nrm, R, self._scale(batch, 1 + k)).view(B, 1 + k, N, -1)
         return f[:, 1:], f[:, 0]
+
+    @torch.no_grad()
+    def encode_supports(self, batch) -> SupportCache:
+        """What depends only on the support views of the batch's first episode: their backbone features, computed
+        once per object and passed to ``forward`` / ``predict`` for every query of that object (eval, predict)."""
+        k, N = batch.support_points.shape[1:3]
+        scale = batch.diameter_m[:1].expand(k) if self.cfg.geom_scale == "diameter" else None
+        f = self._encode_views(batch.support_rgb[0], batch.support_pix[0], batch.support_valid[0],
+                               batch.support_points[0], batch.support_normals[0],
+                               batch.support_T_cam_obj[0, :, :3, :3], scale)  # fmt: skip
+        return SupportCache(feat=f, valid=batch.support_valid[0])
 
     # -- dense prototypes + matching
     def forward_head(self, support_feat: torch.Tensor, query_feat: torch.Tensor, support_valid: torch.Tensor,
@@ -197,11 +244,17 @@ class FS6DModel(nn.Module):
                                       use_checkpoint=self.cfg.sinkhorn_checkpoint)  # (B*k, M+1, M+1)
         return MatchOutput(log_assign=log_P.view(B, k, M + 1, M + 1), support_desc=ds.view(B, k, M, C),
                            query_desc=dq.view(B, k, M, C), support_valid=vs, query_valid=vq,
-                           num_points=N)  # fmt: skip
+                           num_points=N, threshold=float(self.cfg.match_threshold))  # fmt: skip
 
-    def forward(self, batch) -> MatchOutput:
-        sup, qry = self.forward_features(batch)
+    def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
+        sup, qry = self.forward_features(batch, supports)
         return self.forward_head(sup, qry, batch.support_valid, batch.query_valid)
+
+    @torch.no_grad()
+    def predict(self, batch, supports: SupportCache | None = None) -> torch.Tensor:
+        """(B, k, N) int64 matches of the batch (-1 = none) by the model's own ``cfg.match_threshold``: what eval and
+        predict use. ``supports``: ``encode_supports`` of the batch's support views (cached per object)."""
+        return self(batch, supports).predict()
 
 
 def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -277,10 +330,13 @@ def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margi
 
 
 @torch.no_grad()
-def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold: float) -> MatchCounts:
+def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold: float | None = None
+                       ) -> MatchCounts:  # fmt: skip
     """Match counts of one batch against its ground truth ``gt_s2q`` (B, k, M) (``trainer.model.matching.match_counts``:
-    precision / recall definitions there), predictions by ``predict_matches(threshold)`` on the M matched points."""
+    precision / recall definitions there), predictions by ``predict_matches`` on the M matched points with the
+    model's threshold (``out.threshold``); ``threshold`` only for another rule (0 = every mutual argmax)."""
     M = out.match_points
+    threshold = out.threshold if threshold is None else threshold
     pred = predict_matches(out.log_assign, threshold, out.support_valid,
                            out.query_valid[:, None].expand_as(out.support_valid))  # fmt: skip
     return match_counts(pred, gt_s2q, batch.support_points[:, :, :M], query_points_object_frame(batch)[:, :M],
