@@ -8,7 +8,7 @@ OUT     ?= data/shapenet6d
 CONFIG  ?= default
 WORKERS ?= 1
 
-.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-pose bench-train setup-bench clean
+.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-pose bench-train bench-eval setup-bench clean
 
 setup: $(STAMP)
 
@@ -47,7 +47,7 @@ demo: $(STAMP)
 	  --set model.match_threshold=0.0
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
-bench: bench-render bench-data bench-pose bench-train
+bench: bench-render bench-data bench-pose bench-train bench-eval
 
 bench-render: $(STAMP)
 	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2
@@ -64,6 +64,10 @@ bench-pose: setup-bench
 
 bench-train: $(STAMP)
 	$(BIN)/python -m bench.train
+
+# Eval per query at 16 support views: network and pose time with and without the per-object support cache.
+bench-eval: $(STAMP)
+	$(BIN)/python -m bench.eval
 
 clean:
 	rm -rf $(VENV) .pytest_cache

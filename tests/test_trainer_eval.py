@@ -105,3 +105,46 @@ def test_no_refinement_in_compared_rows_icp_reported_apart(evaluated, tmp_path, 
     assert (tmp_path / "b" / "predictions_bop_icp.csv").exists()
     md = (tmp_path / "b" / "results.md").read_text()
     assert "gt_matches+icp: the same poses refined by ICP, reported apart" in md
+
+
+def _poses(r, method):
+    return np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in r["predictions"] if p["method"] == method]), \
+        [(rec["obj_id"], rec["scene_id"], rec["im_id"]) for rec in r["records"][method]]
+
+
+def test_cached_supports_and_batched_queries_give_the_same_poses(evaluated, tmp_path):
+    """Issue 16: the support views' backbone features are computed once per object and queries go through the
+    network and the solver in batches, the oracle in the same solver call; the poses are those of the uncached,
+    one-query-at-a-time run with the same seed."""
+    import dataclasses
+
+    import torch
+
+    from trainer.config import load_config
+    from trainer.eval.protocol import ModelMatcher, evaluate
+    from trainer.eval.settings import EvalSettings
+    from trainer.model.net import build_model
+
+    root, _, _ = evaluated
+    cfg = load_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, match_threshold=0.0))
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    runs = {}
+    for cache, bs in ((False, 1), (True, 1), (True, 3)):
+        s = EvalSettings(k_support=4, max_queries_per_object=3, baselines=("gt_matches",), batch_size=bs)
+        runs[cache, bs] = evaluate(root, cfg.data, [1, 2], tmp_path / f"{cache}-{bs}", progress=False, settings=s,
+                                   matcher=ModelMatcher(model, cache_supports=cache))  # fmt: skip
+    ref, ref_ids = _poses(runs[False, 1], "fs6d_dpm")
+    assert len(ref) == 6
+    for key in ((True, 1), (True, 3)):
+        got, ids = _poses(runs[key], "fs6d_dpm")
+        assert ids == ref_ids
+        np.testing.assert_allclose(got, ref, atol=1e-6, err_msg=str(key))
+        assert runs[key]["tables"]["gt_matches"] == runs[False, 1]["tables"]["gt_matches"]
+    summary = json.loads((tmp_path / "True-3" / "summary.json").read_text())
+    assert summary["support_prepare_ms_per_object"] > 0 and summary["settings"]["batch_size"] == 3
+    from trainer.eval.protocol import EvalError
+
+    with pytest.raises(EvalError, match="--batch-size"):
+        evaluate(root, cfg.data, [1], tmp_path / "bad", progress=False, settings=EvalSettings(batch_size=0))

@@ -17,9 +17,13 @@ posed from them. Where supports and queries come from:
 
 Per query: the matcher (the trained FS6D-DPM, or the ground-truth oracle) gives dense support<->query matches for
 each of the k support views; batched RANSAC-Umeyama (``trainer.geometry.pose``) fits one pose per view and the view
-with the
-lowest alignment loss wins (§3.3.5). No iterative refinement in any compared row (§4.3: "all baselines and the
-proposed one are not equipped with iterative refinement, e.g., ICP"); ``--icp`` adds a separate row
+with the lowest alignment loss wins (§3.3.5). What depends only on the support views (the network's backbone
+features, ``FS6DModel.encode_supports``) is computed once per object (``Matcher.prepare``, timed apart as
+``support_prepare_ms_per_object``); an object's queries go through the network and the solver ``--batch-size`` at a
+time, and the ``gt_matches`` oracle's views ride in the same solver call as the method's. Per-query network and
+pose times are the batch's divided by its size (``pose_s`` includes the oracle's views when that baseline is on).
+No iterative refinement in any compared row (§4.3: "all baselines and the proposed one are not equipped with
+iterative refinement, e.g., ICP"); ``--icp`` adds a separate row
 ``<method>+icp`` (the same poses refined by point-to-point ICP), as the appendix's ``tab:lm_gt_seg`` reports
 "Ours+ICP" apart. Errors are ADD / ADD-S on the model's vertices (``trainer.eval.metrics``): per object and mean, ADD-S
 AUC, plain ADD AUC, ADD(S) AUC, ADD-0.1d and ADD(S)-0.1d. Symmetric objects (ADD-S in the ADD(S) columns):
@@ -41,7 +45,8 @@ object itself, as in the paper, which crops with the ground-truth box).
 BOP results CSV (``predictions_bop.csv``): one row per (image, object instance) with the source's own ``scene_id``
 and ``im_id`` (BOP folders: theirs; our shards: shard index and frame index, docs/FORMAT.md) and ``time`` = the
 whole time spent on that image, the sum over its instances (BOP's definition), counted from the decoded image to
-the pose (crop, network, pose solver; not the image decoding nor the per-object support-view preparation).
+the pose (crop, network, pose solver; not the image decoding nor the per-object support-view preparation); with
+``--batch-size`` > 1 the batch's network and solver time is shared equally by its queries.
 """
 
 from __future__ import annotations
@@ -235,6 +240,8 @@ def evaluate(
             nb = len(eps)
             t1 = time.perf_counter()
             batch = collate([episode_to_tensors(ep) for ep in eps])
+            t_col = (time.perf_counter() - t1) / nb  # preprocessing, shared by the batch
+            t1 = time.perf_counter()
             if c0 == 0:
                 ts = time.perf_counter()
                 prepared = matcher.prepare(batch)  # once per object: what depends only on its support views
@@ -250,6 +257,7 @@ def evaluate(
             t_pose = (t3 - t2) / nb
             for b, (shard, frame, scene_id, im_id, query, T_gt, on, t_pre) in enumerate(items):
                 T, sinfo = solved[0][b]
+                t_pre += t_col
                 t_inst = t_pre + t_net + t_pose
                 timing["preprocess_s"].append(t_pre)
                 timing["network_s"].append(t_net)

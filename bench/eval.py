@@ -1,0 +1,122 @@
+"""Eval throughput: ``python -m bench.eval [--views 16] [--queries 8] [--batch-size 4] [--device auto]``.
+
+Per-query network and pose time of ``trainer eval`` at ``--views`` support views, measured in one run on the same
+model and queries (``trainer.eval.protocol.evaluate`` with a ``ModelMatcher``; the ``gt_matches`` oracle on, so the
+pose time includes its views in the same solver call):
+
+* ``no cache, B=1``: every query runs the Siamese backbone over its 1 + k views (the code before the cache);
+* ``no cache, B=--batch-size``: the same, queries batched;
+* ``cache, B=1`` and ``cache, B=--batch-size``: the support views' backbone features computed once per object
+  (``FS6DModel.encode_supports``), only the queries go through the backbone.
+
+Next to them: one view's forward pass (backbone + fusion on a single view, the unit of the goal "per-query network
+time within 2x of one view's forward pass") and the cached runs' poses compared with the uncached ones (they must
+be the same). The model is the ``tiny`` preset's, randomly initialised (seeded; speed does not depend on training)
+and its match threshold 0 (every mutual argmax: a realistic number of matches for the solver). The dataset is a
+fake one rendered into a temporary folder (``generator.testing.make_fake_dataset``), 128 x 96 as ``make demo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["main"]
+
+
+def _one_view_ms(model, batch, device: torch.device, repeats: int) -> float:
+    """Median time of backbone + fusion on the first support view alone (ms)."""
+    eye = batch.support_T_cam_obj[0, :1, :3, :3]
+    args = (batch.support_rgb[0, :1], batch.support_pix[0, :1], batch.support_valid[0, :1],
+            batch.support_points[0, :1], batch.support_normals[0, :1], eye, batch.diameter_m[:1])  # fmt: skip
+    args = tuple(a.to(device) for a in args)
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + 1):
+            t = time.perf_counter()
+            model._encode_views(*args)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            if i:
+                times.append(1000 * (time.perf_counter() - t))
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from generator.testing import make_fake_dataset
+    from trainer.config import load_config
+    from trainer.data.batch import collate
+    from trainer.data.batch import EpisodeDataset
+    from trainer.eval.protocol import ModelMatcher, evaluate
+    from trainer.eval.settings import EvalSettings
+    from trainer.model.net import build_model
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--views", type=int, default=16, help="support views per object (paper: 16)")
+    ap.add_argument("--queries", type=int, default=8, help="queries per object")
+    ap.add_argument("--objects", type=int, default=2, help="objects evaluated")
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    ap.add_argument("--data", default=None, help="an existing dataset folder (default: a fake one, made here)")
+    args = ap.parse_args(argv)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))  # fmt: skip
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU(s), torch threads "
+          f"{torch.get_num_threads()}, device {device}, load average {load[0]:.2f} (other jobs running make every "
+          f"number slower)", flush=True)  # fmt: skip
+    cfg = load_config("tiny", ["model.match_threshold=0.0", f"data.k_support={args.views}"])
+    with tempfile.TemporaryDirectory(prefix="bench-eval-") as tmp:
+        if args.data is None:
+            t = time.perf_counter()
+            root = make_fake_dataset(Path(tmp) / "ds", shards=2, width=128, height=96, num_objects=args.objects,
+                                     scenes_per_shard=4, views_per_scene=max(8, args.views // 2),
+                                     objects_per_scene=(args.objects, args.objects), seed=0)  # fmt: skip
+            print(f"fake dataset: {time.perf_counter() - t:.1f} s", flush=True)
+        else:
+            root = Path(args.data)
+        obj_ids = list(range(1, args.objects + 1))
+        torch.manual_seed(0)
+        model = build_model(cfg).eval().to(device)
+        ep = EpisodeDataset(root, cfg.data, obj_ids[:1], augment=False, seed=0)
+        one_ms = _one_view_ms(model, collate([ep[0]]), device, repeats=10)
+        rows = []
+        for cache in (False, True):
+            for bs in sorted({1, int(args.batch_size)}):
+                s = EvalSettings(k_support=args.views, max_queries_per_object=args.queries, baselines=("gt_matches",),
+                                 batch_size=bs)  # fmt: skip
+                r = evaluate(root, cfg.data, obj_ids, Path(tmp) / f"out-{cache}-{bs}",
+                             matcher=ModelMatcher(model, device, cache_supports=cache), settings=s,
+                             progress=False)  # fmt: skip
+                summary = json.loads((Path(tmp) / f"out-{cache}-{bs}" / "summary.json").read_text())
+                rows.append((cache, bs, r, summary.get("support_prepare_ms_per_object", 0.0)))
+    print(f"\n{args.views} support views, {args.queries} queries x {args.objects} objects, tiny preset "
+          f"(crop {cfg.data.crop_size}, {cfg.data.num_points} points), ms per query (median over queries)")
+    print(f"one view's forward pass (backbone + fusion): {one_ms:.1f} ms")
+    print("| run | network | pose (+ gt oracle) | network / one view | supports, once per object |")
+    print("|---|---:|---:|---:|---:|")
+    for cache, bs, r, sup in rows:
+        net, pose = r["timing"]["network_s"]["median"], r["timing"]["pose_s"]["median"]
+        print(f"| {'cache' if cache else 'no cache'}, B={bs} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | "
+              f"{f'{sup:.1f}' if cache else '-'} |")
+    ref = {bs: r for cache, bs, r, _ in rows if not cache}
+    for cache, bs, r, _ in rows:
+        if cache:
+            a = np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in r["predictions"]])
+            b = np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in ref[bs]["predictions"]])
+            print(f"cache vs no cache, B={bs}: max |pose difference| {np.abs(a - b).max():.2e} "
+                  f"({len(a)} queries)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
