@@ -54,8 +54,7 @@ def _one_view_ms(model, batch, device: torch.device, repeats: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     from generator.testing import make_fake_dataset
     from trainer.config import load_config
-    from trainer.data.batch import collate
-    from trainer.data.batch import EpisodeDataset
+    from trainer.data.batch import EpisodeDataset, collate
     from trainer.eval.protocol import ModelMatcher, evaluate
     from trainer.eval.settings import EvalSettings
     from trainer.model.net import build_model

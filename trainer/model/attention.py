@@ -142,10 +142,27 @@ class DensePrototypeTransformer(nn.Module):
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
+    @property
+    def num_leading_self(self) -> int:
+        """How many layers come before the first ``"cross"``: they see one side only, so they can run once per
+        support view / query rather than once per (query, view) pair (``encode_side``)."""
+        n = 0
+        while n < len(self.layer_names) and self.layer_names[n] == "self":
+            n += 1
+        return n
+
+    def encode_side(self, feat: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The leading self layers on one side alone: feat (B, N, C), mask (B, N) -> (B, N, C)."""
+        for layer in self.layers[: self.num_leading_self]:
+            feat = layer(feat, feat, mask, mask)
+        return feat
+
     def forward(self, feat_s: torch.Tensor, feat_q: torch.Tensor, mask_s: torch.Tensor | None = None,
-                mask_q: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-        """feat_s: (B, Ns, C), feat_q: (B, Nq, C), masks (B, Ns) / (B, Nq) bool -> the updated pair."""
-        for layer, name in zip(self.layers, self.layer_names, strict=True):
+                mask_q: torch.Tensor | None = None, *, start: int = 0
+                ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """feat_s: (B, Ns, C), feat_q: (B, Nq, C), masks (B, Ns) / (B, Nq) bool -> the updated pair.
+        ``start``: skip the first ``start`` layers (leading self layers already applied by ``encode_side``)."""
+        for layer, name in list(zip(self.layers, self.layer_names, strict=True))[start:]:
             if name == "self":
                 feat_s = layer(feat_s, feat_s, mask_s, mask_s)
                 feat_q = layer(feat_q, feat_q, mask_q, mask_q)

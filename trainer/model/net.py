@@ -69,10 +69,12 @@ __all__ = [
 @dataclass
 class SupportCache:
     """What depends only on an object's k support views (``FS6DModel.encode_supports``), computed once per object:
-    feat (k, N, C) their backbone features after the fusion, valid (k, N)."""
+    feat (k, N, C) their backbone features after the fusion, valid (k, N), side (k, M, C) the first M points after
+    the transformer's leading self layers (``DensePrototypeTransformer.encode_side``)."""
 
     feat: torch.Tensor
     valid: torch.Tensor
+    side: torch.Tensor
 
 
 @dataclass
@@ -222,21 +224,31 @@ class FS6DModel(nn.Module):
         f = self._encode_views(batch.support_rgb[0], batch.support_pix[0], batch.support_valid[0],
                                batch.support_points[0], batch.support_normals[0],
                                batch.support_T_cam_obj[0, :, :3, :3], scale)  # fmt: skip
-        return SupportCache(feat=f, valid=batch.support_valid[0])
+        M = min(self.cfg.match_points or N, N)
+        side = self.transformer.encode_side(f[:, :M], batch.support_valid[0, :, :M])
+        return SupportCache(feat=f, valid=batch.support_valid[0], side=side)
 
     # -- dense prototypes + matching
     def forward_head(self, support_feat: torch.Tensor, query_feat: torch.Tensor, support_valid: torch.Tensor,
-                     query_valid: torch.Tensor) -> MatchOutput:  # fmt: skip
-        """support_feat (B, k, N, C), query_feat (B, N, C), support_valid (B, k, N), query_valid (B, N)."""
+                     query_valid: torch.Tensor, support_side: torch.Tensor | None = None) -> MatchOutput:  # fmt: skip
+        """support_feat (B, k, N, C), query_feat (B, N, C), support_valid (B, k, N), query_valid (B, N).
+
+        The transformer's leading self layers see one side only: they run once per support view and once per query
+        (then the query's result is shared by its k pairs), not once per pair. ``support_side`` (k, M, C): the
+        support views' result of those layers, cached per object (``SupportCache.side``)."""
         B, k, N, C = support_feat.shape
         M = min(self.cfg.match_points or N, N)
         vs = support_valid[:, :, :M]  # (B, k, M)
         vq = query_valid[:, :M]  # (B, M)
-        fs = support_feat[:, :, :M].reshape(B * k, M, C)  # (B*k, M, C): one row per (query, view) pair
-        fq = query_feat[:, None, :M].expand(B, k, M, C).reshape(B * k, M, C)
         ms = vs.reshape(B * k, M)
         mq = vq[:, None].expand(B, k, M).reshape(B * k, M)
-        fs, fq = self.transformer(fs, fq, ms, mq)  # FS6D §3.3: self / cross / self attention
+        tr = self.transformer
+        if support_side is None:
+            fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)  # (B*k, M, C): one row per pair
+        else:
+            fs = support_side[None].expand(B, k, M, C).reshape(B * k, M, C)
+        fq = tr.encode_side(query_feat[:, :M], vq)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
+        fs, fq = tr(fs, fq, ms, mq, start=tr.num_leading_self)  # FS6D §3.3: self / cross / self attention
         ds, dq = self.final_proj(fs), self.final_proj(fq)  # (B*k, M, C)
         with torch.autocast(device_type=ds.device.type, enabled=False):  # scores in float32, as the Sinkhorn
             scores = torch.einsum("bmc,bnc->bmn", ds.float(), dq.float()) / C**0.5  # (B*k, M, M)  SuperGlue eq. 7
@@ -248,7 +260,8 @@ class FS6DModel(nn.Module):
 
     def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
         sup, qry = self.forward_features(batch, supports)
-        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid)
+        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid,
+                                 None if supports is None else supports.side)  # fmt: skip
 
     @torch.no_grad()
     def predict(self, batch, supports: SupportCache | None = None) -> torch.Tensor:
