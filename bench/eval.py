@@ -87,10 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         torch.manual_seed(0)
         model = build_model(cfg).eval().to(device)
         ep = EpisodeDataset(root, cfg.data, obj_ids[:1], augment=False, seed=0)
-        one_ms = _one_view_ms(model, collate([ep[0]]), device, repeats=10)
+        one = collate([ep[0]])
+        one_samples = []
         rows = []
         for cache in (False, True):
             for bs in sorted({1, int(args.batch_size)}):
+                one_samples.append(_one_view_ms(model, one, device, repeats=5))  # beside every run: a busy machine
                 s = EvalSettings(k_support=args.views, max_queries_per_object=args.queries, baselines=("gt_matches",),
                                  batch_size=bs)  # fmt: skip
                 r = evaluate(root, cfg.data, obj_ids, Path(tmp) / f"out-{cache}-{bs}",
@@ -100,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((cache, bs, r, summary.get("support_prepare_ms_per_object", 0.0)))
     print(f"\n{args.views} support views, {args.queries} queries x {args.objects} objects, tiny preset "
           f"(crop {cfg.data.crop_size}, {cfg.data.num_points} points), ms per query (median over queries)")
-    print(f"one view's forward pass (backbone + fusion): {one_ms:.1f} ms")
+    one_ms = statistics.median(one_samples)
+    print(f"one view's forward pass (backbone + fusion): {one_ms:.1f} ms (median; before each run: "
+          f"{', '.join(f'{v:.1f}' for v in one_samples)})")
     print("| run | network | pose (+ gt oracle) | network / one view | supports, once per object |")
     print("|---|---:|---:|---:|---:|")
     for cache, bs, r, sup in rows:

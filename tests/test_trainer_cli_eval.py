@@ -92,3 +92,23 @@ def test_predict_cli_from_dataset_and_from_files(run, capsys):
                  "--out", str(d / "pred3")]) == 2  # fmt: skip
     assert "missing" in capsys.readouterr().err
     del open_dataset
+
+
+def test_eval_overrides_reach_the_model_that_applies_match_threshold(run):
+    """``--set model.match_threshold=...`` is the model's own config after loading (one route: the model applies
+    it in ``predict``); an override that changes the network's shape is a clear config error."""
+    import torch
+
+    from trainer.checkpoint import load_model
+    from trainer.config import ConfigError
+    from trainer.eval.protocol import resolve_eval_config
+
+    _, d = run
+    ckpt = d / "run" / "best.pt"
+    base, _, _ = load_model(ckpt)
+    model, cfg = resolve_eval_config(ckpt, ["model.match_threshold=1.0"])
+    assert model.cfg.match_threshold == 1.0 == cfg.model.match_threshold != base.cfg.match_threshold
+    for (n, a), (_, b) in zip(base.state_dict().items(), model.state_dict().items(), strict=True):
+        assert torch.equal(a, b), n
+    with pytest.raises(ConfigError, match="weights do not fit"):
+        resolve_eval_config(ckpt, ["model.feat_dim=32", "model.num_heads=4"])

@@ -143,7 +143,8 @@ def test_cached_supports_and_batched_queries_give_the_same_poses(evaluated, tmp_
         np.testing.assert_allclose(got, ref, atol=1e-6, err_msg=str(key))
         assert runs[key]["tables"]["gt_matches"] == runs[False, 1]["tables"]["gt_matches"]
     summary = json.loads((tmp_path / "True-3" / "summary.json").read_text())
-    assert summary["support_prepare_ms_per_object"] > 0 and summary["settings"]["batch_size"] == 3
+    full = json.loads((tmp_path / "True-3" / "results.json").read_text())
+    assert summary["support_prepare_ms_per_object"] > 0 and full["settings"]["batch_size"] == 3
     from trainer.eval.protocol import EvalError
 
     with pytest.raises(EvalError, match="--batch-size"):

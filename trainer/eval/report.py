@@ -208,7 +208,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], records: dict[str, list[d
     (out / "results.md").write_text("\n".join(md) + "\n")
     (out / "results.json").write_text(json.dumps(summary, indent=1, default=float))
     brief = {k: summary[k] for k in ("dataset", "protocol", "splits", "objects", "queries", "symmetric", "skipped",
-                                     "timing_ms", "method")}  # fmt: skip
+                                     "timing_ms", "support_prepare_ms_per_object", "method")}  # fmt: skip
     brief["means"] = {m: {k: r[-1][k] for k in METRIC_KEYS} for m, r in tables.items() if r}
     if paper_shown is not None:
         brief["paper"] = paper_shown
