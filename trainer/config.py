@@ -56,7 +56,6 @@ _pos, _prob, _choice = _LOADER.check_positive, _LOADER.check_probability, _LOADE
 preset_names, parse_override, apply_overrides = _LOADER.preset_names, _LOADER.parse_override, _LOADER.apply_overrides
 deep_merge = typed_config.deep_merge
 _build = _LOADER.build
-_deep_merge = deep_merge  # the old private name, still imported by trainer.fit and trainer.eval.protocol
 
 
 # --------------------------------------------------------------------------------------------------- sections

@@ -64,10 +64,9 @@ from trainer.config import (
     ConfigError,
     OptimConfig,
     TrainerConfig,
-    _deep_merge,
+    apply_overrides,
     config_from_dict,
     load_config,
-    parse_override,
     save_config,
 )
 from trainer.data.batch import Episode, EpisodeDataset, collate, make_episode_datasets, worker_init_fn
@@ -214,8 +213,7 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
             raise FitError(f"--resume: {last} does not exist (start the run without --resume first)")
         ckpt = load_checkpoint(last)
         data = ckpt["config"]
-        for o in opts.overrides:  # e.g. a longer schedule or another eval interval
-            data = _deep_merge(data, parse_override(o))
+        data = apply_overrides(data, opts.overrides)  # e.g. a longer schedule or another eval interval
         return config_from_dict(data), ckpt
     cfg = load_config(opts.config or "default", opts.overrides)
     run = run if run is not None else Path("runs") / cfg.name

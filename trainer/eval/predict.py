@@ -32,6 +32,7 @@ from trainer.data.batch import collate, episode_to_tensors
 from trainer.data.episodes import EpisodeNp, QueryView
 from trainer.data.support import make_support_view, select_support_views
 from trainer.data.views import crop_view, relaxed_box, sample_points
+from trainer.geometry.correspondence import correspondence_radius
 
 __all__ = ["dataset_diameter", "load_view", "predict_pose", "views_from_dataset", "write_overlay"]
 
@@ -116,7 +117,7 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
     none = -np.ones((k, N), dtype=np.int64)
     ep = EpisodeNp(obj_id=0, query=qv, supports=sv, match_s2q=none, match_q2s=none.copy(),
                    query_ref=np.zeros(3, np.int64), support_ref=np.zeros((k, 3), np.int64), diameter_m=diameter,
-                   corr_threshold_m=data_cfg.corr_threshold * diameter)  # fmt: skip
+                   corr_threshold_m=correspondence_radius(data_cfg.corr_threshold, diameter))  # fmt: skip
     batch = collate([episode_to_tensors(ep)])
     with torch.no_grad():
         m = matcher(batch, matcher.prepare(batch))

@@ -87,7 +87,7 @@ from trainer.eval.sources import (
     _symmetric_ids,
     resolve_sources,
 )
-from trainer.geometry.correspondence import mutual_nearest_matches_views
+from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
 __all__ = ["EvalError", "EvalSettings", "EvalSources", "GroundTruthMatcher", "Matcher", "ModelMatcher", "evaluate",
            "resolve_sources", "write_bop_csv"]  # fmt: skip
@@ -215,7 +215,7 @@ def evaluate(
         sup_obj = np.stack([s.points_obj for s in supports])
         sup_valid = np.stack([s.valid for s in supports])
         sup_ref = np.stack([sb.ref(int(r)) for r in sup])
-        thr = data_cfg.corr_threshold * diameter
+        thr = correspondence_radius(data_cfg.corr_threshold, diameter)
         prepared, t_sup = None, 0.0
         for c0 in range(0, len(queries), bs):
             # One batch of this object's queries: the network and the solver run once for all of them.
@@ -349,15 +349,12 @@ def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, An
     (e.g. another split, or ``model.match_threshold``), and the model rebuilt from it: the overridden ``model``
     section is the model's own config (it applies ``match_threshold`` itself)."""
     from trainer.checkpoint import load_model
-    from trainer.config import ConfigError, _deep_merge, config_from_dict, parse_override
+    from trainer.config import ConfigError, apply_overrides, config_from_dict
     from trainer.model.net import build_model
 
     model, cfg, ckpt = load_model(checkpoint)
     if overrides:
-        data = cfg.to_dict()
-        for o in overrides:
-            data = _deep_merge(data, parse_override(o))
-        cfg = config_from_dict(data)
+        cfg = config_from_dict(apply_overrides(cfg.to_dict(), overrides))
         if cfg.model != model.cfg:
             rebuilt = build_model(cfg).eval()
             try:
