@@ -112,3 +112,28 @@ def test_eval_overrides_reach_the_model_that_applies_match_threshold(run):
         assert torch.equal(a, b), n
     with pytest.raises(ConfigError, match="weights do not fit"):
         resolve_eval_config(ckpt, ["model.feat_dim=32", "model.num_heads=4"])
+
+
+def test_predict_chooses_a_query_when_none_is_given(run, capsys):
+    """``predict --from-dataset`` alone works on any dataset (the README's command cannot know which objects a
+    render holds): it picks the best-visible query that has support views, says which, and the choice is one the
+    explicit form accepts; a named object that has no usable query is a clear error."""
+    from trainer.cli import main
+
+    root, d = run
+    ckpt = str(d / "run" / "best.pt")
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--k", "4",
+                 "--out", str(d / "pred-auto")]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("predict: object "))
+    obj, ref = line.split()[2].rstrip(","), line.split()[4].rstrip(":")
+    assert (d / "pred-auto" / "pose.json").exists()
+    assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", obj, "--query-ref", ref,
+                 "--k", "4", "--out", str(d / "pred-explicit")]) == 0  # fmt: skip
+    a = json.loads((d / "pred-auto" / "pose.json").read_text())
+    b = json.loads((d / "pred-explicit" / "pose.json").read_text())
+    assert a["T_cam_obj"] == b["T_cam_obj"]
+    assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", "999",
+                 "--out", str(d / "pred-none")]) == 2  # fmt: skip
+    assert "no query of object 999" in capsys.readouterr().err

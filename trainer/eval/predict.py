@@ -202,6 +202,42 @@ def views_from_dataset(
     return [view(sb, int(r), True) for r in sel], view(qb, q, False), qix.T_cam_obj[q]
 
 
+def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *, support_split: str | None = None,
+                  query_split: str | None = None) -> tuple[int, tuple[int, int], str]:
+    """A query for ``predict --from-dataset`` when ``--object`` / ``--query-ref`` are not given: among the object's
+    (or every object's) query candidates, the best-visible instance that has the most support candidates (up to
+    ``k``) under the same rule ``views_from_dataset`` applies. Returns ``(obj_id, (scene_id, im_id), why)``."""
+    from trainer.data.bop import image_ids, open_any
+    from trainer.data.episodes import EpisodeBuilder
+    from trainer.eval.settings import EvalSettings
+    from trainer.eval.sources import resolve_sources
+
+    src = resolve_sources(root, EvalSettings(support_split=support_split, query_split=query_split))
+    objs = [int(obj_id)] if obj_id is not None else sorted(int(o) for o in open_any(root, src.query_split).objects)
+    qb = EpisodeBuilder(root, data_cfg, objs, augment=False, split=src.query_split)
+    sb = qb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, objs, augment=False,
+                                                                 split=src.support_split)  # fmt: skip
+    qix, six, c = qb.index, sb.index, data_cfg
+    ok = np.isin(qix.obj_id, objs) & (qix.px_count_visib >= c.min_px_visib) & (qix.visib_fract >= c.query_visib_min)
+    best: tuple[int, float, int] | None = None
+    for q in np.flatnonzero(ok):
+        cands = sb.support_rows.get(int(qix.obj_id[q]), np.zeros(0, np.int64))
+        if src.rule == "disjoint-scenes":
+            cands = cands[six.scene[cands] != qix.scene[q]]
+        key = (min(len(cands), k), float(qix.visib_fract[q]), -int(q))
+        if len(cands) and (best is None or key > best):
+            best = key
+    if best is None:
+        what = f"object {obj_id}" if obj_id is not None else "any object"
+        raise ValueError(f"no query of {what} in {root} has a support view under the protocol's rule "
+                         f"({src.rule}); pass --object and --query-ref explicitly")  # fmt: skip
+    q = -best[2]
+    ref = image_ids(qb.dataset, int(qix.shard[q]), int(qix.frame[q]))
+    why = (f"the best-visible query (visible fraction {best[1]:.2f}) with {best[0]} support candidate(s)"
+           f"{'' if obj_id is not None else ' among all objects'}")
+    return int(qix.obj_id[q]), ref, why
+
+
 def dataset_diameter(root: str | Path, obj_id: int, split: str | None = None) -> tuple[float | None, str]:
     """The object's model diameter in a dataset (metres) and where it comes from: ``models_info.json`` of a BOP
     folder, ``dataset.json`` of our shards; ``(None, why)`` when the dataset has none for it."""
@@ -258,14 +294,20 @@ def _run_predict(args: Any) -> int:
     T_gt = None
     try:
         if args.from_dataset:
-            if args.object is None or args.query_ref is None:
-                print("error: --from-dataset needs --object ID and --query-ref SHARD:FRAME", file=sys.stderr)
-                return 2
-            try:
-                scene, im_id = (int(v) for v in args.query_ref.split(":"))
-            except ValueError:
-                print(f"error: --query-ref {args.query_ref!r}: expected SCENE:IM (two integers)", file=sys.stderr)
-                return 2
+            if args.query_ref is None:
+                args.object, (scene, im_id), why = default_query(
+                    args.from_dataset, cfg.data, args.object, args.k, support_split=args.support_split,
+                    query_split=args.query_split)  # fmt: skip
+                print(f"predict: object {args.object}, --query-ref {scene}:{im_id}: {why}")
+            else:
+                if args.object is None:
+                    print("error: --query-ref needs --object ID", file=sys.stderr)
+                    return 2
+                try:
+                    scene, im_id = (int(v) for v in args.query_ref.split(":"))
+                except ValueError:
+                    print(f"error: --query-ref {args.query_ref!r}: expected SCENE:IM (two integers)", file=sys.stderr)
+                    return 2
             supports, query, T_gt = views_from_dataset(args.from_dataset, args.object, (scene, im_id), args.k,
                                                        cfg.data, seed=args.seed, support_split=args.support_split,
                                                        query_split=args.query_split)  # fmt: skip
@@ -322,9 +364,11 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--support", nargs="+", help="support view .npz files (rgb, depth, mask, K, T_cam_obj)")
     p.add_argument("--query", help="query .npz (rgb, depth, K, and mask or box)")
     p.add_argument("--from-dataset", help="take support views and the query from this dataset instead")
-    p.add_argument("--object", type=int, help="with --from-dataset: the object id")
+    p.add_argument("--object", type=int,
+                   help="with --from-dataset: the object id (default: the object of the chosen query)")
     p.add_argument("--query-ref", metavar="SCENE:IM",
-                   help="with --from-dataset: the query image, shard:frame for our shards, scene_id:im_id for BOP")
+                   help="with --from-dataset: the query image, shard:frame for our shards, scene_id:im_id for BOP "
+                        "(default: the best-visible query of --object, or of any object, that has support views)")
     p.add_argument("--support-split", default=None, help="with a BOP --from-dataset: the split of the support views")
     p.add_argument("--query-split", default=None, help="with a BOP --from-dataset: the split of the query")
     p.add_argument("--diameter", type=float, default=None, metavar="M",
