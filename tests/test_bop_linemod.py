@@ -59,7 +59,7 @@ def pretrained(lm, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("pretrain") / "run"
     argv = ["fit", "--data", str(lm.parent / "ds"), "--out", str(out), "--config", "tiny", "--device", "cpu",
-            "--no-progress", *_sets(FAST)]  # fmt: skip
+            "--quiet", *_sets(FAST)]  # fmt: skip
     assert main(argv) == 0
     return out / "best.pt"
 
@@ -191,7 +191,7 @@ def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no 'train' or 'train_real' split" in err and "['test']" in err
     assert main(["fit", "--data", str(no_train), "--out", str(tmp_path / "f"), "--config", "tiny", "--device", "cpu",
-                 "--no-progress"]) == 2  # fmt: skip
+                 "--quiet"]) == 2  # fmt: skip
     assert "no 'train' or 'train_real' split" in capsys.readouterr().err
 
 
@@ -205,7 +205,7 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
 
     out = tmp_path / "ft"
     argv = ["fit", "--data", str(lm), "--out", str(out), "--init", str(pretrained), "--config", "tiny", "--device",
-            "cpu", "--no-progress", "--epochs", "1",
+            "cpu", "--quiet", "--epochs", "1",
             *_sets([*FAST, "train.batch_size=8", 'split.preset="linemod"', "split.test_group=0"])]  # fmt: skip
     assert main(argv) == 0
     err = capsys.readouterr().err

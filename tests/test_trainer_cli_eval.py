@@ -21,7 +21,7 @@ def run(tmp_path_factory):
     root = make_fake_dataset(d / "ds", shards=2, width=64, height=48, num_objects=6, scenes_per_shard=3,
                              views_per_scene=4, seed=1)  # fmt: skip
     argv = ["fit", "--data", str(root), "--out", str(d / "run"), "--config", "tiny", "--device", "cpu",
-            "--no-progress"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+            "--quiet"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
     assert main(argv) == 0
     return root, d
 

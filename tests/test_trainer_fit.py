@@ -222,7 +222,7 @@ def test_objects_that_cannot_be_split(tmp_path, capsys):
 def test_python_m_trainer_fit_subprocess(root, tmp_path):
     run = tmp_path / "sub"
     cmd = [sys.executable, "-m", "trainer", "fit", "--data", str(root), "--out", str(run), "--config", "tiny",
-           "--steps", "1", "--no-progress", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+           "--steps", "1", "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
                        env={**os.environ, "PYTHONPATH": str(REPO)})  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
@@ -235,7 +235,7 @@ def test_torchrun_two_cpu_ranks(root, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
            "-m", "trainer", "fit", "--data", str(root), "--out", str(run), "--config", "tiny", "--steps", "2",
-           "--no-progress", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+           "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
                        env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"})  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]

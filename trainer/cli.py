@@ -102,7 +102,7 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
                    help="auto: CUDA when available (with autocast, train.amp), else the CPU")  # fmt: skip
     g = p.add_mutually_exclusive_group()
     g.add_argument("--progress", dest="progress", action="store_true", default=None, help="always show a progress bar")
-    g.add_argument("--no-progress", dest="progress", action="store_false", help="never show a progress bar")
+    g.add_argument("--quiet", dest="progress", action="store_false", help="no progress bar (as every --quiet)")
     p.set_defaults(func=_run_fit)
 
 
