@@ -12,8 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from blender_scenes.box import box_mesh
+from generator.core.conventions import invert_T
 from generator.core.meshio import load_obj
 from generator.core.raster import rasterize, rasterize_many
+from generator.core.spec import SceneSpec
 from generator.formats.shards import open_dataset
 from generator.tools.verify import verify_dataset
 
@@ -64,14 +67,19 @@ def test_geometry_agrees_with_pixels(rendered):
             V, F, _ = load_obj(ds.object_mesh_path(ia.obj_id))
             meshes.append((V @ ia.T_cam_obj[:3, :3].T + ia.T_cam_obj[:3, 3], F))
             ids.append(ia.inst_id)
-        # All objects together (the box is left out: it can only hide objects, never add object pixels).
+        # All objects together with the box's floor and walls (they hide parts of objects near a wall: an object
+        # 90 % visible may be 10 % behind a wall), every surface in the camera frame.
+        scene = next(sc for sc in ds.shard(s).scenes() if sc["scene_id"] == fr.annotation.scene_id)
+        bm = box_mesh(SceneSpec.from_dict(scene).box)
+        T_cam_world = invert_T(fr.annotation.T_world_cam)
+        meshes.append((bm.vertices @ T_cam_world[:3, :3].T + T_cam_world[:3, 3], bm.faces))
         r, owner, _ = rasterize_many(meshes, K, H, W)
         for k, ia in enumerate(fr.annotation.instances):
             alone = rasterize(*meshes[k], K, H, W)
             assert alone.mask.sum() == ia.px_count_all
             rendered_mask = fr.images["instance"] == ia.inst_id
             assert rendered_mask.sum() == ia.px_count_visib
-            if ia.visib_fract < 0.9 or ia.px_count_visib < 30:
+            if ia.px_count_visib < 30:  # with the box in the raster, partly hidden objects are checked too
                 continue
             proj = owner == k
             iou = (proj & rendered_mask).sum() / (proj | rendered_mask).sum()
