@@ -116,8 +116,8 @@ def test_eval_overrides_reach_the_model_that_applies_match_threshold(run):
 
 def test_predict_chooses_a_query_when_none_is_given(run, capsys):
     """``predict --from-dataset`` alone works on any dataset (the README's command cannot know which objects a
-    render holds): it picks the best-visible query that has support views, says which, and the choice is one the
-    explicit form accepts; a named object that has no usable query is a clear error."""
+    render holds): it picks the best-visible query of a held-out object that has support views, says which, and
+    the choice is one the explicit form accepts; a named object that has no usable query is a clear error."""
     from trainer.cli import main
 
     root, d = run
@@ -128,6 +128,7 @@ def test_predict_chooses_a_query_when_none_is_given(run, capsys):
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if ln.startswith("predict: object "))
     obj, ref = line.split()[2].rstrip(","), line.split()[4].rstrip(":")
+    assert "among the checkpoint's novel (held-out) objects" in line  # predicting a training object shows little
     assert (d / "pred-auto" / "pose.json").exists()
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", obj, "--query-ref", ref,
                  "--k", "4", "--out", str(d / "pred-explicit")]) == 0  # fmt: skip

@@ -21,6 +21,7 @@ bounding-box diagonal of the merged support points. ``pose.json`` says which (``
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -203,10 +204,11 @@ def views_from_dataset(
 
 
 def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *, support_split: str | None = None,
-                  query_split: str | None = None) -> tuple[int, tuple[int, int], str]:
+                  query_split: str | None = None, prefer: Sequence[int] = ()) -> tuple[int, tuple[int, int], str]:
     """A query for ``predict --from-dataset`` when ``--object`` / ``--query-ref`` are not given: among the object's
     (or every object's) query candidates, the best-visible instance that has the most support candidates (up to
-    ``k``) under the same rule ``views_from_dataset`` applies. Returns ``(obj_id, (scene_id, im_id), why)``."""
+    ``k``) under the same rule ``views_from_dataset`` applies; objects in ``prefer`` (the checkpoint's novel ones)
+    first. Returns ``(obj_id, (scene_id, im_id), why)``."""
     from trainer.data.bop import image_ids, open_any
     from trainer.data.episodes import EpisodeBuilder
     from trainer.eval.settings import EvalSettings
@@ -224,17 +226,18 @@ def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *
         cands = sb.support_rows.get(int(qix.obj_id[q]), np.zeros(0, np.int64))
         if src.rule == "disjoint-scenes":
             cands = cands[six.scene[cands] != qix.scene[q]]
-        key = (min(len(cands), k), float(qix.visib_fract[q]), -int(q))
+        key = (int(int(qix.obj_id[q]) in prefer), min(len(cands), k), float(qix.visib_fract[q]), -int(q))
         if len(cands) and (best is None or key > best):
             best = key
     if best is None:
         what = f"object {obj_id}" if obj_id is not None else "any object"
         raise ValueError(f"no query of {what} in {root} has a support view under the protocol's rule "
                          f"({src.rule}); pass --object and --query-ref explicitly")  # fmt: skip
-    q = -best[2]
+    q = -best[3]
     ref = image_ids(qb.dataset, int(qix.shard[q]), int(qix.frame[q]))
-    why = (f"the best-visible query (visible fraction {best[1]:.2f}) with {best[0]} support candidate(s)"
-           f"{'' if obj_id is not None else ' among all objects'}")
+    among = "" if obj_id is not None else (" among the checkpoint's novel (held-out) objects" if best[0] else
+                                           " among all objects")  # fmt: skip
+    why = f"the best-visible query (visible fraction {best[2]:.2f}) with {best[1]} support candidate(s){among}"
     return int(qix.obj_id[q]), ref, why
 
 
@@ -297,7 +300,7 @@ def _run_predict(args: Any) -> int:
             if args.query_ref is None:
                 args.object, (scene, im_id), why = default_query(
                     args.from_dataset, cfg.data, args.object, args.k, support_split=args.support_split,
-                    query_split=args.query_split)  # fmt: skip
+                    query_split=args.query_split, prefer=_novel_objects(args.from_dataset, cfg))  # fmt: skip
                 print(f"predict: object {args.object}, --query-ref {scene}:{im_id}: {why}")
             else:
                 if args.object is None:
@@ -338,6 +341,18 @@ def _run_predict(args: Any) -> int:
     print(json.dumps({k: v for k, v in res.items() if k not in ("T_cam_obj", "T_cam_obj_gt")}, indent=1))
     print(f"wrote {out / 'pose.json'} and {out / 'overlay.png'}")
     return 0
+
+
+def _novel_objects(root: str | Path, cfg: Any) -> list[int]:
+    """The checkpoint's held-out objects in this dataset (its split's test objects); [] when that cannot be said."""
+    from trainer.data.bop import open_any
+    from trainer.data.splits import make_split
+
+    try:
+        ids = sorted(int(i) for i in open_any(root).objects)
+        return [int(o) for o in make_split(ids, cfg.split).test_obj_ids]
+    except Exception:  # a BOP folder with several splits, a split config that does not fit: no preference
+        return []
 
 
 def _bop_query_split(args: Any) -> str | None:
