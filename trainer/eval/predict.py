@@ -6,8 +6,9 @@ Inputs are plain ``.npz`` files (no pickles), one per view:
   ``K`` (3, 3), ``T_cam_obj`` (4, 4) — the object's pose in that view (OpenCV camera, metres).
 * query: ``rgb``, ``depth``, ``K``, and either ``mask`` (H, W) bool or ``box`` ``[x, y, w, h]`` pixels.
 
-Or take both from a dataset (``--from-dataset DIR --object ID --query-ref SCENE:IM``; our shards: shard index and
-frame index, BOP folders: ``scene_id`` and ``im_id``, with ``--support-split`` / ``--query-split`` as in ``trainer
+Or take both from a dataset (``--from-dataset DIR [--object ID] [--query-ref SCENE:IM]``, by default the
+best-visible query of a held-out object that has support views; our shards: shard index and frame index, BOP
+folders: ``scene_id`` and ``im_id``, with ``--support-split`` / ``--query-split`` as in ``trainer
 eval``): k support views by farthest rotation sampling, as ``trainer eval`` does. The pose is printed, saved as JSON
 (``T_cam_obj``, R row-major, t in metres and mm, the winning support view, inliers, the diameter used) and drawn over
 the query RGB (``overlay.png``: the object's axes and its support points placed with the predicted pose).
