@@ -18,7 +18,7 @@ import pytest
 from generator.shards import open_dataset
 
 FLOOR_DIGEST = "0cad8105f18e7fc1c5b5611560a78f4d42befe21ee76ed9a67bb6550dcc6f4fa"
-PHYSICS_DIGEST = "7123c6adc38508e3b73a289ca88e5475caab508b35f9e29466687d2f1d3a9ebc"
+PHYSICS_DIGEST = "388efcd7ccb9ff4f16c999795a15722b724e0422887e119b674f00d424c3f5f2"
 
 
 def _digest(root: Path) -> str:
@@ -46,21 +46,25 @@ def test_fake_render_is_unchanged(tmp_path: Path):
 
 
 @pytest.mark.pybullet
-def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys):
+def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys, monkeypatch):
+    """The asset cache is a relative path, as the presets' ``data/cache``: the texture pool is ordered by path
+    string, so an absolute cache would order its procedural textures before or after the photographs inside the
+    venv depending on where both live (a known portability gap: the order should not depend on paths)."""
     pytest.importorskip("pybullet")
     import trimesh
 
     from generator.cli import main
 
-    meshes = tmp_path / "meshes"
+    monkeypatch.chdir(tmp_path)
+    meshes = Path("meshes")
     for cat, mesh in [("box", trimesh.creation.box((0.08, 0.05, 0.03))), ("cyl", trimesh.creation.cylinder(0.03, 0.1)),
                       ("cap", trimesh.creation.capsule(0.06, 0.02)), ("ico", trimesh.creation.icosphere(2, 0.04))]:
         (meshes / cat).mkdir(parents=True)
         mesh.export(meshes / cat / f"{cat}.obj")
-    rc = main(["render", "--config", "fake", "--out", str(tmp_path / "p"), "--shards", "1", "--workers", "0", "--quiet",
-               "--meshes", f"folder:{meshes}", "--set", f'assets.cache="{tmp_path / "cache"}"',
+    rc = main(["render", "--config", "fake", "--out", "p", "--shards", "1", "--workers", "0", "--quiet",
+               "--meshes", f"folder:{meshes}", "--set", 'assets.cache="cache"',
                "--set", "assets.max_objects=4", "--set", 'assets.collision="hull"',
                "--set", 'scene.placement="physics"', "--set", 'assets.scale="table"',
                "--set", 'assets.frame="canonical"', "--set", "assets.size_jitter=0"])  # fmt: skip
     assert rc == 0
-    assert _digest(tmp_path / "p") == PHYSICS_DIGEST
+    assert _digest(Path("p")) == PHYSICS_DIGEST
