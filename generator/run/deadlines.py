@@ -68,7 +68,7 @@ def _worker_main(conn: Connection, fn: Callable[..., Any]) -> None:
                 conn.send((index, False, f"{type(e).__name__} (unpicklable error)"))
 
 
-def _child_env() -> dict[str, str]:
+def child_env() -> dict[str, str]:
     """This process's environment with the folder holding ``generator`` and then this process's ``sys.path`` on
     ``PYTHONPATH`` (as ``multiprocessing``'s spawn passes it), so that a worker runs this very code and can import
     whatever module ``fn`` comes from."""
@@ -87,7 +87,7 @@ class _Worker:
         ours, theirs = socket.socketpair()
         try:
             self.proc = subprocess.Popen([sys.executable, "-m", "generator.run.deadlines", str(theirs.fileno())],
-                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=_child_env())
+                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=child_env())
         finally:
             theirs.close()
         self.conn = Connection(ours.detach())

@@ -13,6 +13,7 @@ from generator.assets.prepare.params import (
     PrepareParams,
 )
 from generator.core.meshio import load_obj, write_obj
+from generator.run.deadlines import child_env
 
 
 # ---------------------------------------------------------------------------------------------------- collision
@@ -52,7 +53,7 @@ def make_collision(mesh_path: str | os.PathLike, out_path: str | os.PathLike, pa
                    str(int(params.vhacd_max_vertices_per_hull))]  # fmt: skip
             timeout = params.vhacd_timeout_s if params.vhacd_timeout_s > 0 else None
             subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                           timeout=timeout, check=True, env=_child_env())  # fmt: skip
+                           timeout=timeout, check=True, env=child_env())  # fmt: skip
             if tmp.is_file():
                 Vc, Fc, _ = load_obj(tmp)
                 if len(Vc) >= 4 and len(Fc) >= 4:
@@ -64,14 +65,3 @@ def make_collision(mesh_path: str | os.PathLike, out_path: str | os.PathLike, pa
             for p in (tmp, log):
                 p.unlink(missing_ok=True)
     return _write_hull(V, out)
-
-
-def _child_env() -> dict[str, str]:
-    """The environment for a child Python: this process's, with the directory holding ``generator`` first on
-    ``PYTHONPATH`` (so the child runs this very code, also from a checkout that is not installed)."""
-    root = str(Path(__file__).resolve().parents[3])
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-    return env
-
-
