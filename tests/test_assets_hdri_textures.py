@@ -303,3 +303,24 @@ def test_load_texture_conversions(tmp_path: Path):
     Image.fromarray(g16).save(tmp_path / "g16.png")
     img16 = load_texture(tmp_path / "g16.png")
     assert img16.dtype == np.uint8 and img16[1, 1].tolist() == [255, 255, 255] and img16[0, 0].tolist() == [0, 0, 0]
+
+
+def test_pool_order_ignores_locations(tmp_path: Path, monkeypatch):
+    """The pools a dataset samples from are ordered the same wherever the venv and the asset cache live: two caches
+    at different absolute paths (one sorting before site-packages, one after) give the same sequence of file names,
+    so workers on machines with other paths draw the same textures for the same (config, shard)."""
+    from generator.config import load_config
+    from generator.run.dataset import _pools, pool_order
+
+    names = []
+    for cache in (tmp_path / "a" / "cache", tmp_path / "zzz" / "cache", Path("rel") / "cache"):
+        monkeypatch.chdir(tmp_path)
+        cfg = load_config("fake", [f'assets.cache="{cache}"'])
+        textures, hdris = _pools(cfg)
+        names.append(([Path(p).name for p in textures], [Path(p).name for p in hdris]))
+    assert names[0] == names[1] == names[2]
+    assert len(names[0][0]) > 12 and len(names[0][1]) >= 1
+    # a user folder: the nearest parent breaks ties between equal file names (the ambientCG layout).
+    paths = ["/mnt/x/wood/Color.jpg", "/data/brick/Color.jpg", "/data/brick/Roughness.jpg"]
+    expected = ["/data/brick/Color.jpg", "/mnt/x/wood/Color.jpg", "/data/brick/Roughness.jpg"]
+    assert sorted(paths, key=pool_order) == expected

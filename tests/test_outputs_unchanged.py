@@ -5,7 +5,11 @@ meant to change the data updates these digests in the same commit and says why. 
 ``assets.max_objects`` meshes, so the library is the same however a subset would be drawn; its command pins
 ``assets.scale=table``, ``assets.frame=canonical`` and ``assets.size_jitter=0``, what every source got before a
 folder's default became its meshes' own size and frame, ``auto`` + ``source``, and table sizes got a 10 % jitter: the
-``cap`` folder is a table category.)"""
+``cap`` folder is a table category.)
+
+Digest history: 13eaf7f's values held through the layout redesign; they changed once since, on purpose, when the
+texture and HDRI pools got a path-independent order (``generator.run.dataset.pool_order``: file name, then parents,
+instead of the whole path string), which re-orders every preset's texture draws."""
 
 from __future__ import annotations
 
@@ -17,8 +21,8 @@ import pytest
 
 from generator.shards import open_dataset
 
-FLOOR_DIGEST = "0cad8105f18e7fc1c5b5611560a78f4d42befe21ee76ed9a67bb6550dcc6f4fa"
-PHYSICS_DIGEST = "388efcd7ccb9ff4f16c999795a15722b724e0422887e119b674f00d424c3f5f2"
+FLOOR_DIGEST = "8c35111e40239016b363ad5a89cd2841272de896d64f16972e2204bc20134c2b"
+PHYSICS_DIGEST = "d6e3d4618aea693b98baf9f4dec7b36db2d4eff17f4edddc85673c12c91fde71"
 
 
 def _digest(root: Path) -> str:
@@ -47,9 +51,8 @@ def test_fake_render_is_unchanged(tmp_path: Path):
 
 @pytest.mark.pybullet
 def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys, monkeypatch):
-    """The asset cache is a relative path, as the presets' ``data/cache``: the texture pool is ordered by path
-    string, so an absolute cache would order its procedural textures before or after the photographs inside the
-    venv depending on where both live (a known portability gap: the order should not depend on paths)."""
+    """The asset cache is a relative path, as the presets' ``data/cache`` (``test_pool_order_ignores_locations``
+    checks that an absolute one gives the same order)."""
     pytest.importorskip("pybullet")
     import trimesh
 

@@ -242,17 +242,25 @@ def _build_object_table(root: Path, prepared: list[Any]) -> list[dict[str, Any]]
     return table
 
 
+def pool_order(path: str) -> tuple[str, ...]:
+    """Sort key of a texture/HDRI pool that does not depend on where the files live: the file name, then its
+    parents from the nearest up. Built-in photographs (inside the venv) and procedural images (in the cache) then
+    interleave the same way on every machine, and a user folder keeps one order wherever it is mounted."""
+    parts = Path(path).parts
+    return (parts[-1].lower(), parts[-1], *reversed(parts[:-1]))
+
+
 def _pools(cfg: GeneratorConfig) -> tuple[list[str], list[str]]:
     from generator.assets.hdri import hdri_pool
     from generator.assets.textures import texture_pool
 
     cache = Path(cfg.assets.cache)
     try:
-        textures = sorted(texture_pool(cfg.assets.textures, cache))
+        textures = sorted(texture_pool(cfg.assets.textures, cache), key=pool_order)
     except FileNotFoundError as e:
         raise InputError(f"textures: {e}") from e
     try:
-        hdris = sorted(hdri_pool(cfg.assets.hdris, cache, n=cfg.assets.num_hdris))
+        hdris = sorted(hdri_pool(cfg.assets.hdris, cache, n=cfg.assets.num_hdris), key=pool_order)
     except FileNotFoundError as e:
         raise InputError(f"HDRIs: {e}") from e
     return textures, hdris
