@@ -149,3 +149,24 @@ def test_cached_supports_and_batched_queries_give_the_same_poses(evaluated, tmp_
 
     with pytest.raises(EvalError, match="--batch-size"):
         evaluate(root, cfg.data, [1], tmp_path / "bad", progress=False, settings=EvalSettings(batch_size=0))
+
+
+def test_pooled_views_solve_one_set_per_query(evaluated, tmp_path):
+    """``views="pooled"``: the k views' matches are one correspondence set (every support point is in the object
+    frame), so the oracle's pooled poses are as accurate as the per-view ones and no view is named; an unknown
+    rule is refused."""
+    from trainer.config import load_config
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
+
+    root, _, per_view = evaluated
+    cfg = load_config("tiny")
+    s = EvalSettings(k_support=4, max_queries_per_object=4, baselines=(), views="pooled")
+    r = evaluate(root, cfg.data, [1, 2, 3], tmp_path / "pooled", method_name="gt_matches", progress=False, settings=s)
+    pooled = r["tables"]["gt_matches"][-1]
+    assert pooled["adds_auc"] > 85.0
+    assert abs(pooled["adds_auc"] - per_view["tables"]["gt_matches"][-1]["adds_auc"]) < 5.0
+    assert json.loads((tmp_path / "pooled" / "results.json").read_text())["settings"]["views"] == "pooled"
+    with pytest.raises(ValueError, match="views must be"):
+        evaluate(root, cfg.data, [1], tmp_path / "bad", method_name="gt_matches", progress=False,
+                 settings=EvalSettings(k_support=4, max_queries_per_object=1, baselines=(), views="all"))

@@ -395,7 +395,7 @@ def _run_eval(args: Any) -> int:
     settings = EvalSettings(k_support=args.k, icp=args.icp, max_queries_per_object=args.max_queries,
                             baselines=baselines, seed=args.seed, support_split=args.support_split,
                             query_split=args.query_split, targets=args.targets, symmetric_from=args.symmetric_from,
-                            protocol=args.protocol, batch_size=args.batch_size)  # fmt: skip
+                            protocol=args.protocol, batch_size=args.batch_size, views=args.views)  # fmt: skip
     try:
         if not data.exists():
             raise FileNotFoundError(f"{data}: no such folder")
@@ -480,6 +480,9 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--protocol", choices=("auto", "linemod", "ycbv", "none"), default="auto",
                    help="the paper layout and numbers to compare with (auto: from the BOP folder name, lm / ycbv)")
     p.add_argument("--k", type=int, default=16, help="support views per object (paper: 16)")
+    p.add_argument("--views", choices=("best", "pooled"), default="best",
+                   help="best: a RANSAC pose per support view, the least alignment loss wins (the paper, §3.3.5); "
+                   "pooled: one RANSAC over the matches of all views (not the paper's rule; every method row)")
     p.add_argument("--icp", action="store_true",
                    help="also report the method's poses refined by point-to-point ICP, as a separate '+icp' row (the "
                    "paper compares every method without refinement)")  # fmt: skip

@@ -27,6 +27,11 @@ class EvalSettings:
     max_model_points: int = 2000
     seed: int = 0
     batch_size: int = 4  # queries of one object per network / solver call (``--batch-size``)
+    # "best": one RANSAC pose per support view, the one of minimum alignment loss wins (FS6D §3.3.5, "Pose
+    # Parameters Estimation": "we can obtain K predicted pose parameters along with their losses. We select the one
+    # with minimum loss"); "pooled": one RANSAC over the matches of all K views together (every support point is in
+    # the object frame, so the K sets are one correspondence set), an alternative the paper does not use.
+    views: str = "best"
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None
     targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"

@@ -31,7 +31,8 @@ def _model_points(ds: Any, obj_id: int, n: int, rng: np.random.Generator) -> np.
 def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, cfg: EvalSettings,
                   gen: torch.Generator) -> list[list[tuple[np.ndarray, dict[str, Any]]]]:  # fmt: skip
     """B queries of one object, G match sets each (e.g. the method's and the ground-truth oracle's), all in ONE
-    batched RANSAC call over ``B * G * k`` views; per query and set the best view wins (no refinement).
+    batched RANSAC call over ``B * G * k`` views; per query and set the best view wins (no refinement). With
+    ``cfg.views == "pooled"`` the k views' matches form one set per query (``info["view"]`` is then -1).
 
     Args:
         matches: G tensors (B, k, N) int64 (-1 = none). diameter: the object's (scales ``cfg.ransac_threshold``).
@@ -45,6 +46,10 @@ def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, 
     qp = batch.query_points.double()[:, None].expand(B, G, N, 3)  # camera frame
     sv = batch.support_valid[:, None].expand(B, G, k, N)
     src, dst, mask = correspondences_from_matches(sp, qp, torch.stack([m.cpu() for m in matches], 1), sv)
+    if cfg.views == "pooled":  # one correspondence set per query and match set: (B, G, 1, k * N)
+        src, dst, mask = src.reshape(B, G, 1, k * N, 3), dst.reshape(B, G, 1, k * N, 3), mask.reshape(B, G, 1, k * N)
+    elif cfg.views != "best":
+        raise ValueError(f"views must be 'best' or 'pooled', got {cfg.views!r}")
     res = ransac_umeyama(src, dst, mask, iters=cfg.ransac_iters, threshold=cfg.ransac_threshold * diameter,
                          generator=gen)  # (B, G, k)  # fmt: skip
     best, pose = select_best_view(res)  # (B, G)
@@ -54,7 +59,7 @@ def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, 
         for b in range(B):
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R[b, g], t[b, g]
-            info = {"view": int(best[b, g]), "inliers": int(pose.num_inliers[b, g]),
+            info = {"view": int(best[b, g]) if cfg.views == "best" else -1, "inliers": int(pose.num_inliers[b, g]),
                     "score": float(pose.inlier_ratio[b, g]), "valid": bool(pose.valid[b, g])}  # fmt: skip
             out[g].append((T, info))
     return out
