@@ -298,6 +298,10 @@ def test_predict_matches_mutual_and_threshold():
     assert predict_matches(P.log(), 0.2, valid_support=torch.tensor([False, True, True])).tolist() == [-1, -1, 2]
     assert invert_matches(pred, 3).tolist() == [-1, 0, 2]
     assert predict_matches(torch.full((4, 4), NEG), 0.1).tolist() == [-1, -1, -1]
+    # top_k keeps the most probable of the matches that pass the rule, per pair (here per batch row).
+    assert predict_matches(P.log(), 0.2, top_k=1).tolist() == [1, -1, -1]
+    assert predict_matches(P.log(), 0.2, top_k=5).tolist() == [1, -1, 2]
+    assert predict_matches(torch.stack([P, P.flip(0)]).log(), 0.0, top_k=1).tolist() == [[1, -1, -1], [-1, 2, -1]]
 
 
 def test_torch_ground_truth_equals_numpy_matcher():

@@ -165,7 +165,8 @@ class ModelConfig:
     dustbin score (``dustbin_init``); ``sinkhorn_checkpoint`` recomputes iterations in backward (memory ~ one
     iteration instead of all; for large point counts). ``match_points``: how many of each view's points (the first
     M, a uniform random subset) go through attention and matching (0 = all; the backbone always sees all).
-    ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``.
+    ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
+    keeps, per (query, support view) pair, only the k most probable of the matches that pass it (0 = all).
     ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
     assignments); w in (0, 1) = ``w * mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the
     (often few) matched pairs up (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a
@@ -190,6 +191,7 @@ class ModelConfig:
     dustbin_init: float = 1.0
     match_points: int = 0
     match_threshold: float = 0.2
+    match_top_k: int = 0
     match_loss_balance: float = 0.0
     unmatched_margin: float = 1.0
 
@@ -219,6 +221,9 @@ class ModelConfig:
         if self.match_points < 0:
             raise ConfigError(f"model.match_points must be >= 0 (0 = all points), got {self.match_points}")
         _prob("model.match_threshold", self.match_threshold)
+        if self.match_top_k < 0:
+            raise ConfigError(f"model.match_top_k must be >= 0 (0 = every match above the threshold), got "
+                              f"{self.match_top_k}")
         if not 0.0 <= self.match_loss_balance < 1.0:
             raise ConfigError(f"model.match_loss_balance must be in [0, 1), got {self.match_loss_balance}")
         if not self.unmatched_margin >= 1.0:

@@ -115,6 +115,7 @@ def predict_matches(
     threshold: float,
     valid_support: torch.Tensor | None = None,
     valid_query: torch.Tensor | None = None,
+    top_k: int = 0,
 ) -> torch.Tensor:
     """Mutual-argmax matches above a probability threshold (SuperGlue's inference rule, LoFTR ``coarse_matching``).
 
@@ -123,6 +124,7 @@ def predict_matches(
         threshold: minimum assignment probability ``exp(log_P[i, j])`` of a match (in the scale of
             ``log_optimal_transport``'s output, where a certain match has probability 1).
         valid_support / valid_query: optional (*, Ns) / (*, Nq) bool; padding points never match.
+        top_k: > 0 keeps, per pair, only the ``top_k`` most probable of those matches (ties at the cut are kept).
 
     Returns:
         (*, Ns) int64: for support point i of each pair, the query index it matches, -1 = none (the layout of
@@ -141,6 +143,9 @@ def predict_matches(
     ok = mutual & (best_q.exp() > threshold)
     if valid_support is not None:
         ok &= valid_support.bool()
+    if 0 < top_k < ok.shape[-1]:
+        score = best_q.masked_fill(~ok, float("-inf"))
+        ok &= score >= score.topk(int(top_k), dim=-1).values[..., -1:]
     return torch.where(ok, j, torch.full_like(j, -1))
 
 

@@ -85,7 +85,8 @@ class MatchOutput:
     support_desc: (B, k, M, C) and query_desc: (B, k, M, C) the final descriptors (the query's per pair).
     support_valid: (B, k, M) bool, query_valid: (B, M) bool (the masks used). num_points: N.
     threshold: the model's ``match_threshold`` (``ModelConfig``), the probability rule of ``predict`` -- the model
-    owns it, as SuperGlue's config does; callers never pass it around.
+    owns it, as SuperGlue's config does; callers never pass it around. top_k: the model's ``match_top_k`` (0 = every
+    match that passes the threshold; else the k most probable per pair).
     """
 
     log_assign: torch.Tensor
@@ -95,6 +96,7 @@ class MatchOutput:
     query_valid: torch.Tensor
     num_points: int
     threshold: float = 0.0
+    top_k: int = 0
 
     @property
     def match_points(self) -> int:
@@ -106,7 +108,7 @@ class MatchOutput:
         default the model's ``match_threshold`` (``self.threshold``); pass one only to measure another rule."""
         threshold = self.threshold if threshold is None else threshold
         s2q = predict_matches(self.log_assign, threshold, self.support_valid,
-                              self.query_valid[:, None].expand_as(self.support_valid))  # fmt: skip
+                              self.query_valid[:, None].expand_as(self.support_valid), self.top_k)  # fmt: skip
         pad = self.num_points - s2q.shape[-1]
         return torch.nn.functional.pad(s2q, (0, pad), value=-1) if pad else s2q
 
@@ -256,7 +258,8 @@ class FS6DModel(nn.Module):
                                       use_checkpoint=self.cfg.sinkhorn_checkpoint)  # (B*k, M+1, M+1)
         return MatchOutput(log_assign=log_P.view(B, k, M + 1, M + 1), support_desc=ds.view(B, k, M, C),
                            query_desc=dq.view(B, k, M, C), support_valid=vs, query_valid=vq,
-                           num_points=N, threshold=float(self.cfg.match_threshold))  # fmt: skip
+                           num_points=N, threshold=float(self.cfg.match_threshold),
+                           top_k=int(self.cfg.match_top_k))  # fmt: skip
 
     def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
         sup, qry = self.forward_features(batch, supports)
@@ -351,7 +354,7 @@ def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold:
     M = out.match_points
     threshold = out.threshold if threshold is None else threshold
     pred = predict_matches(out.log_assign, threshold, out.support_valid,
-                           out.query_valid[:, None].expand_as(out.support_valid))  # fmt: skip
+                           out.query_valid[:, None].expand_as(out.support_valid), out.top_k)  # fmt: skip
     return match_counts(pred, gt_s2q, batch.support_points[:, :, :M], query_points_object_frame(batch)[:, :M],
                         batch.corr_threshold_m)  # fmt: skip
 
