@@ -167,6 +167,9 @@ def test_pooled_views_solve_one_set_per_query(evaluated, tmp_path):
     assert pooled["adds_auc"] > 85.0
     assert abs(pooled["adds_auc"] - per_view["tables"]["gt_matches"][-1]["adds_auc"]) < 5.0
     assert json.loads((tmp_path / "pooled" / "results.json").read_text())["settings"]["views"] == "pooled"
-    with pytest.raises(ValueError, match="views must be"):
+    with pytest.raises(ValueError, match="views must be"):  # EvalError: the CLI prints it as an error line
         evaluate(root, cfg.data, [1], tmp_path / "bad", method_name="gt_matches", progress=False,
                  settings=EvalSettings(k_support=4, max_queries_per_object=1, baselines=(), views="all"))
+    with pytest.raises(ValueError, match="--ransac-iters must be >= 1"):
+        evaluate(root, cfg.data, [1], tmp_path / "bad", method_name="gt_matches", progress=False,
+                 settings=EvalSettings(ransac_iters=0))

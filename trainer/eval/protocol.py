@@ -128,6 +128,10 @@ def evaluate(
     cfg = settings or EvalSettings()
     if cfg.batch_size < 1:
         raise EvalError(f"--batch-size must be >= 1, got {cfg.batch_size}")
+    if cfg.ransac_iters < 1:
+        raise EvalError(f"--ransac-iters must be >= 1, got {cfg.ransac_iters}")
+    if cfg.views not in ("best", "pooled"):
+        raise EvalError(f"--views must be 'best' or 'pooled', got {cfg.views!r}")
     if cfg.max_queries_per_object is not None and cfg.max_queries_per_object < 1:
         raise EvalError(f"--max-queries must be >= 1, got {cfg.max_queries_per_object}")
     out = Path(out_dir)
@@ -395,7 +399,8 @@ def _run_eval(args: Any) -> int:
     settings = EvalSettings(k_support=args.k, icp=args.icp, max_queries_per_object=args.max_queries,
                             baselines=baselines, seed=args.seed, support_split=args.support_split,
                             query_split=args.query_split, targets=args.targets, symmetric_from=args.symmetric_from,
-                            protocol=args.protocol, batch_size=args.batch_size, views=args.views)  # fmt: skip
+                            protocol=args.protocol, batch_size=args.batch_size, views=args.views,
+                            ransac_iters=args.ransac_iters)  # fmt: skip
     try:
         if not data.exists():
             raise FileNotFoundError(f"{data}: no such folder")
@@ -483,6 +488,9 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--views", choices=("best", "pooled"), default="best",
                    help="best: a RANSAC pose per support view, the least alignment loss wins (the paper, §3.3.5); "
                    "pooled: one RANSAC over the matches of all views (not the paper's rule; every method row)")
+    p.add_argument("--ransac-iters", type=int, default=EvalSettings.ransac_iters, metavar="N",
+                   help="RANSAC hypotheses per support view at most (default %(default)s; each view stops early at "
+                   "99.9%% confidence); the same solver for the method and the ground-truth-match oracle")
     p.add_argument("--icp", action="store_true",
                    help="also report the method's poses refined by point-to-point ICP, as a separate '+icp' row (the "
                    "paper compares every method without refinement)")  # fmt: skip
