@@ -101,7 +101,7 @@ def test_eval_overrides_reach_the_model_that_applies_match_threshold(run):
 
     from trainer.checkpoint import load_model
     from trainer.config import ConfigError
-    from trainer.eval.protocol import resolve_eval_config
+    from trainer.eval.cli import resolve_eval_config
 
     _, d = run
     ckpt = d / "run" / "best.pt"

@@ -107,7 +107,7 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_eval(sub: argparse._SubParsersAction) -> None:
-    from trainer.eval.protocol import add_eval_parser
+    from trainer.eval.cli import add_eval_parser
 
     add_eval_parser(sub)
 

@@ -282,8 +282,8 @@ def _run_predict(args: Any) -> int:
     import sys
 
     from generator.formats.shards import ShardFormatError
-    from trainer.eval.protocol import ModelMatcher, resolve_eval_config
-    from trainer.eval.settings import EvalSettings
+    from trainer.eval.cli import resolve_eval_config
+    from trainer.eval.settings import EvalSettings, ModelMatcher
 
     if not Path(args.checkpoint).is_file():
         print(f"error: --checkpoint {args.checkpoint}: no such file", file=sys.stderr)

@@ -1,4 +1,5 @@
-"""Evaluation settings and errors shared by the protocol, its sources, the solver and the report."""
+"""Evaluation settings, errors and matchers (the oracle, the trained model) shared by the protocol, its sources, the
+solver, the report and ``predict``."""
 
 from __future__ import annotations
 
@@ -57,3 +58,23 @@ class GroundTruthMatcher:
 
     def __call__(self, batch: Episode, prepared: Any = None) -> torch.Tensor:
         return batch.match_s2q
+
+
+class ModelMatcher:
+    """The trained FS6D-DPM as a matcher: ``FS6DModel.predict`` (mutual argmax above the model's own
+    ``match_threshold``). ``prepare`` encodes an object's support views once (``FS6DModel.encode_supports``);
+    ``cache_supports=False`` runs them through the backbone again with every batch (the reference the cache is
+    checked and benchmarked against)."""
+
+    name = "fs6d_dpm"
+
+    def __init__(self, model: Any, device: str | torch.device = "cpu", *, cache_supports: bool = True) -> None:
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.cache_supports = bool(cache_supports)
+
+    def prepare(self, batch: Episode) -> Any:
+        return self.model.encode_supports(batch.to(self.device)) if self.cache_supports else None
+
+    def __call__(self, batch: Episode, prepared: Any = None) -> torch.Tensor:
+        return self.model.predict(batch.to(self.device), prepared).cpu()
