@@ -138,3 +138,21 @@ def test_predict_chooses_a_query_when_none_is_given(run, capsys):
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", "999",
                  "--out", str(d / "pred-none")]) == 2  # fmt: skip
     assert "no query of object 999" in capsys.readouterr().err
+
+
+def test_eval_and_predict_checkpoint_errors(run, capsys, tmp_path):
+    """Both commands load a checkpoint the same way (``trainer.eval.cli.checkpoint_and_config``): a missing file and
+    a ``--set`` the config rejects are one-line errors, exit 2."""
+    from trainer.cli import main
+
+    root, d = run
+    ckpt, missing = str(d / "run" / "best.pt"), str(tmp_path / "nope.pt")
+    for cmd, extra in (("eval", ["--data", str(root)]), ("predict", ["--from-dataset", str(root)])):
+        capsys.readouterr()
+        assert main([cmd, "--checkpoint", missing, "--out", str(tmp_path / cmd), *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"error: --checkpoint {missing}: no such file" in err
+        assert ("or pass --oracle" in err) == (cmd == "eval")
+        assert main([cmd, "--checkpoint", ckpt, "--out", str(tmp_path / cmd), "--set", "model.bogus=1", *extra]) == 2
+        err = capsys.readouterr().err
+        assert "error: config: " in err and "bogus" in err

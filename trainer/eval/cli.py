@@ -12,7 +12,7 @@ from trainer.eval.protocol import evaluate
 from trainer.eval.settings import EvalError, EvalSettings, GroundTruthMatcher, ModelMatcher
 from trainer.eval.sources import resolve_sources
 
-__all__ = ["add_eval_parser", "resolve_eval_config"]
+__all__ = ["add_eval_parser", "checkpoint_and_config", "resolve_eval_config"]
 
 
 def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, Any]:
@@ -37,6 +37,23 @@ def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, An
     return model, cfg
 
 
+def checkpoint_and_config(checkpoint: Path | None, overrides: list[str], missing_hint: str = "") -> tuple | None:
+    """``resolve_eval_config`` for a command (``eval``, ``predict``): ``(model, cfg)``, or None after printing the
+    error (no such checkpoint file; a ``--set`` the config rejects)."""
+    import sys
+
+    from trainer.config import ConfigError
+
+    if checkpoint is None or not Path(checkpoint).is_file():
+        print(f"error: --checkpoint {checkpoint}: no such file{missing_hint}", file=sys.stderr)
+        return None
+    try:
+        return resolve_eval_config(Path(checkpoint), overrides)
+    except ConfigError as e:
+        print(f"error: config: {e}", file=sys.stderr)
+        return None
+
+
 def _run_eval(args: Any) -> int:
     import sys
 
@@ -49,14 +66,10 @@ def _run_eval(args: Any) -> int:
 
         model, cfg = None, load_config(args.config or "default", args.overrides)
     else:
-        if args.checkpoint is None or not Path(args.checkpoint).is_file():
-            print(f"error: --checkpoint {args.checkpoint}: no such file (or pass --oracle)", file=sys.stderr)
+        loaded = checkpoint_and_config(args.checkpoint, args.overrides, missing_hint=" (or pass --oracle)")
+        if loaded is None:
             return 2
-        try:
-            model, cfg = resolve_eval_config(Path(args.checkpoint), args.overrides)
-        except ConfigError as e:
-            print(f"error: config: {e}", file=sys.stderr)
-            return 2
+        model, cfg = loaded
     data = Path(args.data)
     baselines = tuple(b for b in args.baselines.split(",") if b) if args.baselines else ()
     unknown = sorted(set(baselines) - {"tp_ub", "gt_matches", "fpfh"})

@@ -282,19 +282,13 @@ def _run_predict(args: Any) -> int:
     import sys
 
     from generator.formats.shards import ShardFormatError
-    from trainer.eval.cli import resolve_eval_config
+    from trainer.eval.cli import checkpoint_and_config
     from trainer.eval.settings import EvalSettings, ModelMatcher
 
-    if not Path(args.checkpoint).is_file():
-        print(f"error: --checkpoint {args.checkpoint}: no such file", file=sys.stderr)
+    loaded = checkpoint_and_config(args.checkpoint, args.overrides)
+    if loaded is None:
         return 2
-    from trainer.config import ConfigError
-
-    try:
-        model, cfg = resolve_eval_config(Path(args.checkpoint), args.overrides)
-    except ConfigError as e:
-        print(f"error: config: {e}", file=sys.stderr)
-        return 2
+    model, cfg = loaded
     T_gt = None
     try:
         if args.from_dataset:
