@@ -9,7 +9,7 @@ correspondences, iteration cap and inlier threshold go to
   as
   they come out of the matcher), at exactly ``--iters`` hypotheses per view (``confidence=1``) and with its
   per-view early stopping (``--confidence``, default 0.999), torch threads ``--threads`` (``auto``: the cores free
-  at each call, ``trainer.geometry.pose.free_cpu_threads``); the same two rows on the GPU when CUDA is present;
+  at each call, ``trainer.geometry.threads.free_cpu_threads``); the same two rows on the GPU when CUDA is present;
 * Open3D: ``registration_ransac_based_on_correspondence`` looped over the views as a user would (building its
   point clouds and correspondence vectors from numpy each time), with ``confidence=1`` so that it runs exactly
   ``--iters`` iterations like ours, and with its default ``confidence=0.999`` early stopping (what its users run).
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from trainer.geometry.pose import free_cpu_threads
+    from trainer.geometry.threads import free_cpu_threads
 
     prob = make_problem(args.views, args.n, args.inlier_ratio, args.noise, args.seed, args.vary)
     cuda = torch.cuda.is_available()

@@ -25,18 +25,15 @@ the inliers), the final inlier refit runs in float64, and results come back in t
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import math
-import os
-from collections.abc import Iterator
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from trainer.geometry.icp import IcpResult, icp_point_to_point  # noqa: F401 (part of this module's API)
-from trainer.geometry.umeyama import (  # noqa: F401  # noqa: F401 (part of this module's API)
+from trainer.geometry.pose_result import PoseResult, select_best_view  # noqa: F401 (part of this module's API)
+from trainer.geometry.threads import free_cpu_threads, torch_threads  # noqa: F401 (part of this module's API)
+from trainer.geometry.umeyama import (  # noqa: F401 (part of this module's API)
     UmeyamaResult,
     _check_points,
     _eye_like,
@@ -59,71 +56,6 @@ __all__ = [
 
 
 # -------------------------------------------------------------------------------------------------------- RANSAC
-@dataclass
-class PoseResult:
-    """Per-view pose from ``ransac_umeyama`` (``*`` = its batch shape, N = correspondences per view).
-
-    Fields:
-        R: (*, 3, 3) rotation of ``T_cam_obj``. t: (*, 3) translation, metres.
-        num_inliers: (*,) int64, correspondences with residual < ``threshold`` under (R, t).
-        num_valid: (*,) int64, real (unmasked) correspondences of the view.
-        inlier_ratio: (*,) ``num_inliers / num_valid`` (0 where a view has none).
-        residual: (*,) mean ``||dst - (R src + t)||`` over the inliers, metres (``inf`` where there are none).
-        valid: (*,) bool, a non-degenerate hypothesis was found and ``num_inliers >= min_inliers``.
-        inlier_mask: (*, N) bool.
-        iterations: (*,) int64, hypotheses the view drew before its confidence bound (or the cap) stopped it.
-        threshold: the inlier threshold used, metres.
-    """
-
-    R: Tensor
-    t: Tensor
-    num_inliers: Tensor
-    num_valid: Tensor
-    inlier_ratio: Tensor
-    residual: Tensor
-    valid: Tensor
-    inlier_mask: Tensor
-    iterations: Tensor
-    threshold: float
-
-    @property
-    def T_cam_obj(self) -> Tensor:
-        """(*, 4, 4) homogeneous pose."""
-        T = torch.zeros(self.R.shape[:-2] + (4, 4), dtype=self.R.dtype, device=self.R.device)
-        T[..., :3, :3] = self.R
-        T[..., :3, 3] = self.t
-        T[..., 3, 3] = 1.0
-        return T
-
-    def alignment_loss(self) -> Tensor:
-        """(*,) the best-view criterion of ``select_best_view``: the mean *truncated* residual over all real
-        correspondences, ``(1 / n_valid) sum_i min(r_i, threshold)``.
-
-        Since inliers are exactly the correspondences with ``r_i < threshold``, this equals
-        ``inlier_ratio * residual + (1 - inlier_ratio) * threshold``: the mean inlier residual, plus a penalty of
-        one threshold per outlier (the MSAC cost of Torr & Zisserman 2000, normalised by the number of matches). A
-        view with few inliers cannot win by fitting those few well. Views with no real correspondence get
-        ``threshold`` (as if all were outliers).
-        """
-        ratio = self.inlier_ratio
-        res = torch.where(self.num_inliers > 0, self.residual, torch.zeros_like(self.residual))
-        return ratio * res + (1.0 - ratio) * self.threshold
-
-    def select(self, index: Tensor) -> PoseResult:
-        """Pick one view along the last batch dimension: ``index`` (*[:-1]) int64 -> a result of batch shape *[:-1]."""
-        def take(x: Tensor) -> Tensor:
-            extra = x.ndim - index.ndim - 1
-            idx = index.reshape(index.shape + (1,) + (1,) * extra).expand(index.shape + (1,) + x.shape[index.ndim + 1:])
-            return torch.gather(x, index.ndim, idx).squeeze(index.ndim)
-
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "threshold"}
-        return PoseResult(**{k: take(v) for k, v in fields.items()}, threshold=self.threshold)
-
-    def to(self, device: torch.device | str) -> PoseResult:
-        names = [f.name for f in dataclasses.fields(self) if f.name != "threshold"]
-        return dataclasses.replace(self, **{k: getattr(self, k).to(device) for k in names})
-
-
 def _sample_minimal_sets(n_valid: Tensor, hypotheses: int, generator: torch.Generator, device: torch.device) -> Tensor:
     """(B,) counts -> (B, H, 3) int64 *ranks* in [0, n_b), three distinct ranks per hypothesis (uniform 3-subsets).
 
@@ -172,65 +104,6 @@ def _hyp_coeffs(R: Tensor, t: Tensor) -> Tensor:
 def _residuals(R: Tensor, t: Tensor, src: Tensor, dst: Tensor) -> Tensor:
     """(B, 3, 3), (B, 3), (B, N, 3) x2 -> (B, N) exact distances ``||dst - (R src + t)||``."""
     return (dst - (src @ R.transpose(-1, -2) + t[:, None, :])).norm(dim=-1)
-
-
-def free_cpu_threads() -> int:
-    """How many of this process's CPUs are free right now: a thread count for ``torch.set_num_threads``.
-
-    ``len(os.sched_getaffinity(0))`` CPUs may run this process; the tasks runnable right now, other than the reader
-    itself (the numerator of the 4th field of ``/proc/loadavg``, the largest of three reads), are taken to occupy
-    their share of them (scaled by ``affinity / os.cpu_count()`` when the count is machine-wide). Where
-    ``/proc/loadavg`` is missing, the 1-minute ``os.getloadavg()`` stands in (it lags: it still counts this
-    process's own recent work, so it errs towards fewer threads). At least 1.
-
-    Why: torch's default of one intra-op thread per core oversubscribes a machine where another job already runs;
-    measured on 2 cores with one CPU-bound neighbour, the batched RANSAC ran ~20x slower with 2 threads than idle
-    (issue 16), and only ~2x slower with 1.
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    total = max(cpus, os.cpu_count() or cpus)
-    try:
-        busy = 0.0
-        for _ in range(3):
-            with open("/proc/loadavg", encoding="ascii") as f:
-                running = int(f.read().split()[3].split("/")[0])
-            busy = max(busy, float(running - 1))
-    except (OSError, ValueError, IndexError):
-        try:
-            busy = os.getloadavg()[0]
-        except (AttributeError, OSError):
-            busy = 0.0
-    others = busy * cpus / total
-    return max(1, min(cpus, cpus - int(math.floor(others + 0.5))))
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int | str | None) -> Iterator[int]:
-    """Run a block with ``torch.set_num_threads(threads)`` and restore the previous count afterwards.
-
-    ``threads``: a positive int, ``"auto"`` (``free_cpu_threads()``) or None (leave torch's setting alone). Yields
-    the count in effect.
-    """
-    prev = torch.get_num_threads()
-    if threads is None:
-        yield prev
-        return
-    if threads == "auto":
-        n = free_cpu_threads()
-    elif isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1:
-        n = threads
-    else:
-        raise ValueError(f"threads must be a positive int, 'auto' or None, got {threads!r}")
-    if n != prev:
-        torch.set_num_threads(n)
-    try:
-        yield n
-    finally:
-        if n != prev:
-            torch.set_num_threads(prev)
 
 
 def ransac_iterations_needed(inlier_ratio: Tensor, confidence: float, sample_size: int = 3) -> Tensor:
@@ -477,30 +350,6 @@ def _ransac(src: Tensor, dst: Tensor, mask: Tensor | None, counts: Tensor | None
         iterations=iterations.reshape(batch),
         threshold=float(threshold),
     )
-
-
-def select_best_view(results: PoseResult) -> tuple[Tensor, PoseResult]:
-    """FS6D §3.3.5: of the k poses of a query (one per support view), keep the one with the minimum alignment loss.
-
-    The loss is ``PoseResult.alignment_loss()``, the mean truncated residual over the view's correspondences
-    (``inlier_ratio * mean_inlier_residual + (1 - inlier_ratio) * threshold``). Views whose result is not ``valid``
-    (degenerate, or fewer than ``min_inliers`` inliers) rank after every valid view; among invalid views the loss
-    still orders them (so a query whose views are all invalid still gets its least-bad pose, flagged invalid).
-    Ties go to the lowest view index.
-
-    Args:
-        results: ``PoseResult`` of batch shape (*, K): the last batch dimension indexes the support views.
-
-    Returns:
-        ``(best (*,) int64 view index, PoseResult of batch shape (*,))``.
-    """
-    if results.R.ndim < 3:
-        raise ValueError("select_best_view: results need a view dimension, batch shape (*, K)")
-    loss = results.alignment_loss()  # (*, K), each in [0, threshold]
-    penalty = 2.0 * results.threshold + 1.0
-    loss = torch.where(results.valid, loss, loss + penalty)
-    best = loss.argmin(dim=-1)  # first minimum on ties
-    return best, results.select(best)
 
 
 def correspondences_from_matches(

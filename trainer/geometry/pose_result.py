@@ -1,0 +1,101 @@
+"""What the pose solver returns per support view (``PoseResult``: pose, inlier statistics, the alignment loss) and
+FS6D's choice among a query's k views (``select_best_view``, §3.3.5: the lowest alignment loss wins)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["PoseResult", "select_best_view"]
+
+
+@dataclass
+class PoseResult:
+    """Per-view pose from ``ransac_umeyama`` (``*`` = its batch shape, N = correspondences per view).
+
+    Fields:
+        R: (*, 3, 3) rotation of ``T_cam_obj``. t: (*, 3) translation, metres.
+        num_inliers: (*,) int64, correspondences with residual < ``threshold`` under (R, t).
+        num_valid: (*,) int64, real (unmasked) correspondences of the view.
+        inlier_ratio: (*,) ``num_inliers / num_valid`` (0 where a view has none).
+        residual: (*,) mean ``||dst - (R src + t)||`` over the inliers, metres (``inf`` where there are none).
+        valid: (*,) bool, a non-degenerate hypothesis was found and ``num_inliers >= min_inliers``.
+        inlier_mask: (*, N) bool.
+        iterations: (*,) int64, hypotheses the view drew before its confidence bound (or the cap) stopped it.
+        threshold: the inlier threshold used, metres.
+    """
+
+    R: Tensor
+    t: Tensor
+    num_inliers: Tensor
+    num_valid: Tensor
+    inlier_ratio: Tensor
+    residual: Tensor
+    valid: Tensor
+    inlier_mask: Tensor
+    iterations: Tensor
+    threshold: float
+
+    @property
+    def T_cam_obj(self) -> Tensor:
+        """(*, 4, 4) homogeneous pose."""
+        T = torch.zeros(self.R.shape[:-2] + (4, 4), dtype=self.R.dtype, device=self.R.device)
+        T[..., :3, :3] = self.R
+        T[..., :3, 3] = self.t
+        T[..., 3, 3] = 1.0
+        return T
+
+    def alignment_loss(self) -> Tensor:
+        """(*,) the best-view criterion of ``select_best_view``: the mean *truncated* residual over all real
+        correspondences, ``(1 / n_valid) sum_i min(r_i, threshold)``.
+
+        Since inliers are exactly the correspondences with ``r_i < threshold``, this equals
+        ``inlier_ratio * residual + (1 - inlier_ratio) * threshold``: the mean inlier residual, plus a penalty of
+        one threshold per outlier (the MSAC cost of Torr & Zisserman 2000, normalised by the number of matches). A
+        view with few inliers cannot win by fitting those few well. Views with no real correspondence get
+        ``threshold`` (as if all were outliers).
+        """
+        ratio = self.inlier_ratio
+        res = torch.where(self.num_inliers > 0, self.residual, torch.zeros_like(self.residual))
+        return ratio * res + (1.0 - ratio) * self.threshold
+
+    def select(self, index: Tensor) -> PoseResult:
+        """Pick one view along the last batch dimension: ``index`` (*[:-1]) int64 -> a result of batch shape *[:-1]."""
+        def take(x: Tensor) -> Tensor:
+            extra = x.ndim - index.ndim - 1
+            idx = index.reshape(index.shape + (1,) + (1,) * extra).expand(index.shape + (1,) + x.shape[index.ndim + 1:])
+            return torch.gather(x, index.ndim, idx).squeeze(index.ndim)
+
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "threshold"}
+        return PoseResult(**{k: take(v) for k, v in fields.items()}, threshold=self.threshold)
+
+    def to(self, device: torch.device | str) -> PoseResult:
+        names = [f.name for f in dataclasses.fields(self) if f.name != "threshold"]
+        return dataclasses.replace(self, **{k: getattr(self, k).to(device) for k in names})
+
+
+def select_best_view(results: PoseResult) -> tuple[Tensor, PoseResult]:
+    """FS6D §3.3.5: of the k poses of a query (one per support view), keep the one with the minimum alignment loss.
+
+    The loss is ``PoseResult.alignment_loss()``, the mean truncated residual over the view's correspondences
+    (``inlier_ratio * mean_inlier_residual + (1 - inlier_ratio) * threshold``). Views whose result is not ``valid``
+    (degenerate, or fewer than ``min_inliers`` inliers) rank after every valid view; among invalid views the loss
+    still orders them (so a query whose views are all invalid still gets its least-bad pose, flagged invalid).
+    Ties go to the lowest view index.
+
+    Args:
+        results: ``PoseResult`` of batch shape (*, K): the last batch dimension indexes the support views.
+
+    Returns:
+        ``(best (*,) int64 view index, PoseResult of batch shape (*,))``.
+    """
+    if results.R.ndim < 3:
+        raise ValueError("select_best_view: results need a view dimension, batch shape (*, K)")
+    loss = results.alignment_loss()  # (*, K), each in [0, threshold]
+    penalty = 2.0 * results.threshold + 1.0
+    loss = torch.where(results.valid, loss, loss + penalty)
+    best = loss.argmin(dim=-1)  # first minimum on ties
+    return best, results.select(best)
