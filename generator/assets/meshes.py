@@ -22,7 +22,8 @@ and own frame, ``auto`` + ``source``; the others are rescaled and centred, ``tab
 Listing is deterministic (sorted paths), and ``max_objects`` draws a seeded, category-stratified subset
 (``balanced_subset``: every category before any repeats), so a seed selects the same subset every time. The only
 files a source writes are the procedural shapes, generated deterministically from the seed into
-``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size).
+``<cache_dir>/procedural/`` (raw units ~1; preprocessing gives them a metric size). ShapeNet's layout lives in
+``generator.assets.shapenet``, the shapes' geometry in ``generator.assets.procedural``.
 """
 
 from __future__ import annotations
@@ -34,8 +35,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-
+from generator.assets.procedural import _PROCEDURAL_VERSION, PROCEDURAL_KINDS, make_procedural_mesh
+from generator.assets.shapenet import (
+    _SYNSET_RE,
+    SHAPENET_SYNSETS,
+    _is_synset_dir,
+    _shapenet_model_file,
+    is_shapenet_root,
+)
 from generator.core.conventions import derive_seed, make_rng
 from generator.core.meshio import write_obj
 
@@ -63,65 +70,6 @@ __all__ = [
 #: File types a folder source picks up (lower-case suffixes).
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply", ".stl")
 
-#: The 55 ShapeNetCore (v1 and v2) synsets -> short category names (WordNet offsets of ShapeNet's taxonomy.json).
-SHAPENET_SYNSETS: dict[str, str] = {
-    "02691156": "airplane",
-    "02747177": "trash_bin",
-    "02773838": "bag",
-    "02801938": "basket",
-    "02808440": "bathtub",
-    "02818832": "bed",
-    "02828884": "bench",
-    "02843684": "birdhouse",
-    "02871439": "bookshelf",
-    "02876657": "bottle",
-    "02880940": "bowl",
-    "02924116": "bus",
-    "02933112": "cabinet",
-    "02942699": "camera",
-    "02946921": "can",
-    "02954340": "cap",
-    "02958343": "car",
-    "02992529": "cellphone",
-    "03001627": "chair",
-    "03046257": "clock",
-    "03085013": "keyboard",
-    "03207941": "dishwasher",
-    "03211117": "display",
-    "03261776": "earphone",
-    "03325088": "faucet",
-    "03337140": "file_cabinet",
-    "03467517": "guitar",
-    "03513137": "helmet",
-    "03593526": "jar",
-    "03624134": "knife",
-    "03636649": "lamp",
-    "03642806": "laptop",
-    "03691459": "loudspeaker",
-    "03710193": "mailbox",
-    "03759954": "microphone",
-    "03761084": "microwave",
-    "03790512": "motorbike",
-    "03797390": "mug",
-    "03928116": "piano",
-    "03938244": "pillow",
-    "03948459": "pistol",
-    "03991062": "flowerpot",
-    "04004475": "printer",
-    "04074963": "remote",
-    "04090263": "rifle",
-    "04099429": "rocket",
-    "04225987": "skateboard",
-    "04256520": "sofa",
-    "04330267": "stove",
-    "04379243": "table",
-    "04401088": "telephone",
-    "04460130": "tower",
-    "04468005": "train",
-    "04530566": "watercraft",
-    "04554684": "washer",
-}
-
 #: Textured / hand-made models shipped in pybullet_data: (path relative to the data dir, object name, category).
 #: Missing files (other pybullet builds) are skipped. teddy and mug ship without UVs (unwrapped at preprocessing).
 PYBULLET_MODELS: tuple[tuple[str, str, str], ...] = (
@@ -140,9 +88,6 @@ PYBULLET_MODELS: tuple[tuple[str, str, str], ...] = (
     ("toys/shape_sorter.obj", "shape_sorter", "toy"),
     ("toys/concave_box.obj", "concave_box", "toy"),
 )
-
-PROCEDURAL_KINDS = ("superquadric", "box", "cylinder", "capsule")
-_PROCEDURAL_VERSION = 1  # bump when make_procedural_mesh changes: new file names, so caches never mix versions
 
 
 @dataclass(frozen=True)
@@ -186,38 +131,6 @@ def normalise_category(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------------- ShapeNet
-_SYNSET_RE = re.compile(r"^\d{8}$")
-
-
-def _shapenet_model_file(model_dir: Path) -> tuple[Path, int] | None:
-    """The mesh file of one ShapeNet model folder and its layout version, or None."""
-    v2 = model_dir / "models" / "model_normalized.obj"
-    if v2.is_file():
-        return v2, 2
-    v1 = model_dir / "model.obj"
-    if v1.is_file():
-        return v1, 1
-    return None
-
-
-def _is_synset_dir(path: Path, probe: int = 5) -> bool:
-    """True when ``path`` is named like a synset and one of its first ``probe`` sub-folders holds a model."""
-    if not (_SYNSET_RE.match(path.name) and path.is_dir()):
-        return False
-    subdirs = sorted(p for p in path.iterdir() if p.is_dir())[:probe]
-    return any(_shapenet_model_file(d) is not None for d in subdirs)
-
-
-def is_shapenet_root(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a ShapeNetCore root (synset folders of model folders) or a single synset folder."""
-    p = Path(path)
-    if not p.is_dir():
-        return False
-    if _is_synset_dir(p):
-        return True
-    return any(_is_synset_dir(c) for c in sorted(p.iterdir()) if _SYNSET_RE.match(c.name))
-
-
 class ShapeNetSource:
     """ShapeNetCore v1 or v2 (detected per model). Object id ``"<synset>/<model_id>"``, category from
     ``SHAPENET_SYNSETS``. ShapeNet models are y-up (recorded as ``meta["up_axis"]``); preprocessing keeps the
@@ -365,51 +278,6 @@ class PyBulletDataSource:
 
 
 # ----------------------------------------------------------------------------------------------------- procedural
-def _superquadric(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    import trimesh
-
-    sphere = trimesh.creation.icosphere(subdivisions=3)  # 642 vertices, 1280 faces, watertight
-    d = np.asarray(sphere.vertices, dtype=np.float64)
-    a, b, c = 1.0, rng.uniform(0.4, 1.0), rng.uniform(0.3, 1.5)
-    e1, e2 = rng.uniform(0.25, 1.6), rng.uniform(0.25, 1.6)
-    # Inside-outside function F(x) = (|x/a|^(2/e2) + |y/b|^(2/e2))^(e2/e1) + |z/c|^(2/e1) (Barr 1981) is
-    # homogeneous of degree 2/e1, so the surface point along unit direction d is r d with r = F(d)^(-e1/2).
-    # Mapping the sphere's vertices this way keeps its (watertight) connectivity.
-    with np.errstate(divide="ignore"):
-        F = (np.abs(d[:, 0] / a) ** (2 / e2) + np.abs(d[:, 1] / b) ** (2 / e2)) ** (e2 / e1) + np.abs(d[:, 2] / c) ** (
-            2 / e1
-        )
-    V = d * (F ** (-e1 / 2))[:, None]
-    return V, np.asarray(sphere.faces, dtype=np.int64), {"a": a, "b": b, "c": c, "e1": e1, "e2": e2}
-
-
-def make_procedural_mesh(kind: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """One random watertight shape of ``kind`` (``PROCEDURAL_KINDS``) with random aspect ratios.
-
-    Returns:
-        vertices (N, 3) float64 in raw units (largest extent ~1-3), faces (F, 3) int64, and the sampled params.
-    """
-    import trimesh
-
-    if kind == "superquadric":
-        return _superquadric(rng)
-    if kind == "box":
-        ext = (1.0, rng.uniform(0.3, 1.0), rng.uniform(0.15, 1.0))
-        m = trimesh.creation.box(extents=ext)
-        params: dict[str, Any] = {"extents": list(ext)}
-    elif kind == "cylinder":
-        r, h = rng.uniform(0.2, 0.5), rng.uniform(0.2, 1.2)
-        m = trimesh.creation.cylinder(radius=r, height=h, sections=32)
-        params = {"radius": r, "height": h}
-    elif kind == "capsule":
-        r, h = rng.uniform(0.15, 0.4), rng.uniform(0.2, 1.0)
-        m = trimesh.creation.capsule(height=h, radius=r, count=[16, 16])
-        params = {"radius": r, "height": h}
-    else:
-        raise ValueError(f"unknown procedural kind {kind!r} (choose from {PROCEDURAL_KINDS})")
-    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64), params
-
-
 class ProceduralSource:
     """``n`` procedural shapes, kinds cycling through ``PROCEDURAL_KINDS``, shape i drawn from
     ``make_rng(seed, "procedural", i)``; written once to ``<cache_dir>/procedural/`` (file names carry the seed

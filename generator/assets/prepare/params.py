@@ -22,7 +22,7 @@ PREPROCESS_VERSION = 1
 #: Target diameters (max distance between two surface points) in metres, per category. Tabletop scale: large
 #: real-world categories (airplane, car, sofa, ...) are scaled to toy size so they fit the ~0.6 m box.
 CATEGORY_DIAMETER_M: dict[str, float] = {
-    # ShapeNetCore's 55 categories (names as in generator.assets.meshes.SHAPENET_SYNSETS)
+    # ShapeNetCore's 55 categories (names as in generator.assets.shapenet.SHAPENET_SYNSETS)
     "airplane": 0.30, "trash_bin": 0.25, "bag": 0.25, "basket": 0.25, "bathtub": 0.30, "bed": 0.30,
     "bench": 0.30, "birdhouse": 0.20, "bookshelf": 0.30, "bottle": 0.25, "bowl": 0.16, "bus": 0.30,
     "cabinet": 0.30, "camera": 0.12, "can": 0.12, "cap": 0.22, "car": 0.25, "cellphone": 0.15, "chair": 0.30,
