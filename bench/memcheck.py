@@ -11,10 +11,11 @@ byte budget is reached, and here every scene has new meshes, so it grows by desi
 
 from __future__ import annotations
 
-import argparse
 import resource
 import tempfile
 import time
+
+from bench import render_size_parser
 
 
 def rss_mib() -> float:
@@ -27,13 +28,8 @@ def rss_mib() -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = render_size_parser(__doc__, width=64, height=48, samples=4, objects=5, views=2)
     ap.add_argument("--scenes", type=int, default=50)
-    ap.add_argument("--width", type=int, default=64)
-    ap.add_argument("--height", type=int, default=48)
-    ap.add_argument("--samples", type=int, default=4)
-    ap.add_argument("--objects", type=int, default=5)
-    ap.add_argument("--views", type=int, default=2)
     args = ap.parse_args(argv)
 
     import bpy

@@ -10,20 +10,16 @@ the overhead this project adds), and peak memory. Target: overhead under 10 % of
 
 from __future__ import annotations
 
-import argparse
 import resource
 import tempfile
 import time
 from pathlib import Path
 
+from bench import render_size_parser
+
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--samples", type=int, default=16)
-    ap.add_argument("--objects", type=int, default=5)
-    ap.add_argument("--views", type=int, default=4)
+    ap = render_size_parser(__doc__, width=640, height=480, samples=16, objects=5, views=4)
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--cache", default="data/cache", help="asset cache (prepared meshes are reused)")
     args = ap.parse_args(argv)

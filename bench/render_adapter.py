@@ -9,21 +9,16 @@ per-frame wall time, the breakdown of ``BlenderRenderer.last_timings``, and peak
 
 from __future__ import annotations
 
-import argparse
 import resource
 import tempfile
 import time
 
+from bench import render_size_parser
 from blender_scenes.demo import default_K, demo_spec
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--samples", type=int, default=16)
-    ap.add_argument("--objects", type=int, default=5)
-    ap.add_argument("--views", type=int, default=4)
+    ap = render_size_parser(__doc__, width=640, height=480, samples=16, objects=5, views=4)
     ap.add_argument("--scenes", type=int, default=2, help="timed scenes (after one warm-up scene)")
     ap.add_argument("--no-denoise", action="store_true")
     ap.add_argument("--filter-width", type=float, default=0.01, help="RGB pixel filter (px); >0.01: anti-aliased")
