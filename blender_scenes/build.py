@@ -20,6 +20,7 @@ from generator.core.spec import LightSpec, MaterialSpec, SceneSpec
 _UV_MAP = "UVMap"
 _MAX_ENV_MAP_RES = 1024  # world importance map resolution cap (Cycles' default)
 _MESH_CACHE_BYTES = 256 * 2**20  # bound of the numpy mesh cache
+_BUMP_DISTANCE_M = 0.002  # relief of a bump map's full height range (Blender's Bump "Distance")
 
 
 class SceneBuilder:
@@ -100,11 +101,15 @@ class SceneBuilder:
         ob.pass_index = int(pass_index)  # -> Object Index pass = instance id
         return ob
 
-    def _image(self, path: str) -> bpy.types.Image:
-        img = self._images.get(path)
+    def _image(self, path: str, *, color: bool = True) -> bpy.types.Image:
+        """The image of ``path``, loaded once per scene and colour space (``color`` False: non-colour data)."""
+        key = path if color else f"{path}|data"
+        img = self._images.get(key)
         if img is None:
             img = bpy.data.images.load(path, check_existing=False)
-            self._images[path] = img
+            if not color:
+                img.colorspace_settings.name = "Non-Color"
+            self._images[key] = img
             self._created.append(img)
         return img
 
@@ -121,18 +126,60 @@ class SceneBuilder:
         bsdf.inputs["Roughness"].default_value = float(m.roughness)
         bsdf.inputs["Metallic"].default_value = float(m.metallic)
         bsdf.inputs["Specular IOR Level"].default_value = float(m.specular)  # bpy 4.0+ name of "Specular"
-        if m.kind in ("texture", "mesh") and m.texture:
-            tex = nt.nodes.new("ShaderNodeTexImage")
-            tex.image = self._image(m.texture)
-            tex.interpolation = "Linear"
-            tex.extension = "REPEAT"
-            uvn = nt.nodes.new("ShaderNodeUVMap")
-            uvn.uv_map = _UV_MAP
-            nt.links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+        textured = m.kind in ("texture", "mesh") and m.texture
+        if textured:
+            tex = self._image_node(nt, m.texture, m.uv_scale, color=True)
             nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+            for path, socket in ((m.roughness_map, "Roughness"), (m.metallic_map, "Metallic")):
+                if path:
+                    nt.links.new(self._image_node(nt, path, m.uv_scale).outputs["Color"], bsdf.inputs[socket])
+            # Normal and bump maps bend the shading normal only: the aux layer's override material has neither,
+            # so the Normal pass stays the geometric (interpolated) normal.
+            if m.normal_map:
+                img = self._image_node(nt, m.normal_map, m.uv_scale)
+                nmap = nt.nodes.new("ShaderNodeNormalMap")
+                nmap.space, nmap.uv_map = "TANGENT", _UV_MAP
+                nmap.inputs["Strength"].default_value = float(m.normal_strength)
+                color = img.outputs["Color"]
+                if m.normal_convention == "dx":  # DirectX: green = -v, so g -> 1 - g
+                    flip = nt.nodes.new("ShaderNodeVectorMath")
+                    flip.operation = "MULTIPLY_ADD"
+                    flip.inputs[1].default_value = (1.0, -1.0, 1.0)
+                    flip.inputs[2].default_value = (0.0, 1.0, 0.0)
+                    nt.links.new(color, flip.inputs[0])
+                    color = flip.outputs["Vector"]
+                nt.links.new(color, nmap.inputs["Color"])
+                nt.links.new(nmap.outputs["Normal"], bsdf.inputs["Normal"])
+            elif m.bump_strength > 0:
+                height = self._image_node(nt, m.height_map, m.uv_scale) if m.height_map else tex
+                bump = nt.nodes.new("ShaderNodeBump")
+                bump.inputs["Strength"].default_value = float(m.bump_strength)
+                bump.inputs["Distance"].default_value = _BUMP_DISTANCE_M
+                nt.links.new(height.outputs["Color"], bump.inputs["Height"])  # a colour's luminance as height
+                nt.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
         elif m.kind == "texture":
             warnings.warn(f"material {name!r}: kind 'texture' without a texture path: using base_color", stacklevel=3)
         return mat
+
+    def _image_node(self, nt: bpy.types.NodeTree, path: str, uv_scale: tuple[float, float], *, color: bool = False
+                    ) -> bpy.types.Node:
+        """An image texture node looking up ``path`` at the UV map's coordinates times ``uv_scale`` (repeating);
+        data maps (``color`` False: roughness, normal, height) are read as non-colour values."""
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image = self._image(path, color=color)
+        tex.interpolation = "Linear"
+        tex.extension = "REPEAT"
+        uvn = nt.nodes.new("ShaderNodeUVMap")
+        uvn.uv_map = _UV_MAP
+        vec = uvn.outputs["UV"]
+        if tuple(uv_scale) != (1.0, 1.0):
+            mapping = nt.nodes.new("ShaderNodeMapping")
+            mapping.vector_type = "POINT"
+            mapping.inputs["Scale"].default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
+            nt.links.new(vec, mapping.inputs["Vector"])
+            vec = mapping.outputs["Vector"]
+        nt.links.new(vec, tex.inputs["Vector"])
+        return tex
 
     def _world(self, spec: SceneSpec) -> bpy.types.World:
         w = spec.world

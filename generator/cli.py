@@ -35,16 +35,18 @@ def _resolve_config(args: argparse.Namespace):
         overrides.append(f"assets.hdris={json.dumps(str(Path(args.hdris).resolve()))}")
     if getattr(args, "textures", None):
         overrides.append(f"assets.textures={json.dumps(str(Path(args.textures).resolve()))}")
+    if getattr(args, "pbr_textures", None):
+        overrides.append(f"assets.pbr_textures={json.dumps(str(Path(args.pbr_textures).resolve()))}")
     if getattr(args, "seed", None) is not None:
         overrides.append(f"seed={args.seed}")
     return load_config(args.config, overrides)
 
 
 def _check_asset_dirs(args: argparse.Namespace) -> None:
-    for name in ("hdris", "textures"):
+    for name in ("hdris", "textures", "pbr_textures"):
         v = getattr(args, name, None)
         if v and not Path(v).is_dir():
-            raise SystemExit(f"error: --{name} {v}: no such folder")
+            raise SystemExit(f"error: --{name.replace('_', '-')} {v}: no such folder")
     m = getattr(args, "meshes", None)
     if m and m != "default":
         p = m.split(":", 1)[1] if m.startswith(("shapenet:", "folder:")) else m
@@ -212,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
         )
         sp.add_argument("--hdris", help="folder of equirectangular .exr/.hdr environment maps (default: procedural)")
         sp.add_argument("--textures", help="folder of texture images (default: embedded photographs + procedural)")
+        sp.add_argument("--pbr-textures", help="folder of PBR texture sets, ambientCG or Poly Haven layout (base "
+                        "colour + roughness + normal maps; default: procedural)")  # fmt: skip
         sp.add_argument("--quiet", action="store_true", help="no progress bars")
 
     r = sub.add_parser("render", help="render shards 0..N-1 (resumes: complete shards are skipped)")

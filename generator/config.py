@@ -67,6 +67,10 @@ BOUNDS: dict[str, Bound] = {
     "materials.p_texture": _PROBABILITY, "materials.p_mesh_texture": _PROBABILITY,
     "materials.p_metallic": _PROBABILITY, "materials.p_wall_hdri": _PROBABILITY,
     "materials.roughness": _UNIT, "materials.specular": _UNIT,  # principled BSDF roughness, IOR level: [0, 1]
+    "materials.p_wall_pbr": _PROBABILITY, "materials.p_floor_pbr": _PROBABILITY,
+    "materials.p_object_pbr": _PROBABILITY, "materials.p_bump": _PROBABILITY,
+    "materials.bump_strength": _UNIT, "materials.normal_strength": Bound(0, 10),  # Blender's Bump / Normal Map
+    "materials.pbr_tile_m": _POSITIVE,
     "lighting.extra_lights": _NON_NEGATIVE,
     "lighting.temperature_k": Bound(1000, 40000),  # the black-body fit's range (scene.kelvin_to_linear_rgb)
     "lighting.strength_w": _NON_NEGATIVE, "lighting.world_strength": _NON_NEGATIVE,
@@ -169,6 +173,20 @@ class MaterialConfig:
     p_metallic: float = 0.15
     specular: tuple[float, float] = (0.2, 0.8)
     p_wall_hdri: float = 0.3  # walls textured with an environment-map image instead of a pool texture
+    # PBR texture sets (``generator.assets.pbr``: base colour + roughness + normal/height maps). The walls that did
+    # not get an HDRI image get a PBR set with p_wall_pbr, the floor with p_floor_pbr, an object (not keeping its own
+    # texture) with p_object_pbr. FS6D puts "physically-based rendering material from the HDRI Haven" on the box's
+    # walls (the `paper` preset: 1.0 for walls and floor); the paper gives no shares, and says nothing of the floor
+    # or of PBR sets on objects ("random material and texture"): these defaults are ours.
+    p_wall_pbr: float = 0.5
+    p_floor_pbr: float = 0.5
+    p_object_pbr: float = 0.0
+    pbr_tile_m: tuple[float, float] = (0.25, 1.0)  # side of one PBR texture tile on the walls and floor, metres
+    normal_strength: tuple[float, float] = (0.5, 1.0)  # a PBR set's normal map (Blender's Normal Map strength)
+    # A textured surface without a normal or height map gets a bump from its base colour's luminance with p_bump,
+    # of bump_strength (Blender's Bump strength; the paper is silent on both).
+    p_bump: float = 0.5
+    bump_strength: tuple[float, float] = (0.1, 0.5)
 
 
 @dataclass
@@ -204,6 +222,7 @@ class AssetConfig:
     meshes: str = "default"  # default | shapenet:/path | folder:/path | /path
     hdris: str | None = None  # folder of .exr/.hdr; None: procedural
     textures: str | None = None  # folder of images; None: scikit-image/scikit-learn photographs + procedural
+    pbr_textures: str | None = None  # folder of PBR texture sets (ambientCG / Poly Haven layout); None: procedural
     max_objects: int = 100  # objects in the library: a seeded sample, every category before any repeats
     # The mesh source a preset is meant for: "shapenet" (the paper preset: ShapeNet6D renders ShapeNetCore) makes
     # `render` with the embedded library say that it is not ShapeNet and how to point it at ShapeNetCore.

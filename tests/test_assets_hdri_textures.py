@@ -316,10 +316,11 @@ def test_pool_order_ignores_locations(tmp_path: Path, monkeypatch):
     for cache in (tmp_path / "a" / "cache", tmp_path / "zzz" / "cache", Path("rel") / "cache"):
         monkeypatch.chdir(tmp_path)
         cfg = load_config("fake", [f'assets.cache="{cache}"'])
-        textures, hdris = _pools(cfg)
-        names.append(([Path(p).name for p in textures], [Path(p).name for p in hdris]))
+        textures, hdris, pbr_sets = _pools(cfg)
+        names.append(([Path(p).name for p in textures], [Path(p).name for p in hdris],
+                      [Path(s.color).name for s in pbr_sets]))  # fmt: skip
     assert names[0] == names[1] == names[2]
-    assert len(names[0][0]) > 12 and len(names[0][1]) >= 1
+    assert len(names[0][0]) > 12 and len(names[0][1]) >= 1 and len(names[0][2]) >= 4
     # a user folder: the nearest parent breaks ties between equal file names (the ambientCG layout).
     paths = ["/mnt/x/wood/Color.jpg", "/data/brick/Color.jpg", "/data/brick/Roughness.jpg"]
     expected = ["/data/brick/Color.jpg", "/mnt/x/wood/Color.jpg", "/data/brick/Roughness.jpg"]

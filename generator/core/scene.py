@@ -8,14 +8,17 @@ objects came to rest) -> render.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
 from generator.config import GeneratorConfig
 from generator.core.conventions import (
     look_at,
+    make_rng,
     make_T,
     project_points,
     random_rotation,
@@ -131,6 +134,39 @@ def _material(cfg: GeneratorConfig, rng: np.random.Generator, textures: list[str
     )
 
 
+def _pbr_material(m: MaterialSpec, pbr: Any, rng: np.random.Generator, cfg: GeneratorConfig,
+                  uv_scale: tuple[float, float] = (1.0, 1.0)) -> MaterialSpec:  # fmt: skip
+    """``m`` dressed in the PBR set ``pbr`` (``generator.assets.pbr.PBRSet``): its maps replace the base colour,
+    roughness and metallic (the scalar values stay as fallbacks); a normal map, else a bump from its height map."""
+    out = dataclasses.replace(m, kind="texture", texture=pbr.color, roughness_map=pbr.roughness,
+                              metallic_map=pbr.metallic, metallic=0.0 if pbr.metallic is None else m.metallic,
+                              uv_scale=uv_scale)  # fmt: skip
+    if pbr.normal:
+        out.normal_map, out.normal_convention = pbr.normal, pbr.normal_convention
+        out.normal_strength = float(rng.uniform(*cfg.materials.normal_strength))
+    elif pbr.height:
+        out.height_map, out.bump_strength = pbr.height, float(rng.uniform(*cfg.materials.bump_strength))
+    return out
+
+
+def _dress(m: MaterialSpec, rng: np.random.Generator, cfg: GeneratorConfig, pbr_sets: list[Any], p_pbr: float,
+           tile_uv: tuple[float, float] | None = None) -> MaterialSpec:  # fmt: skip
+    """The PBR half of a material, from its own random stream (so that the base draws of ``_material`` keep their
+    values): with ``p_pbr`` a PBR set (textures repeating every ``pbr_tile_m`` over a surface of ``tile_uv``
+    metres per UV unit), else a textured surface gets a bump from its luminance with ``materials.p_bump``."""
+    M = cfg.materials
+    if pbr_sets and m.kind != "mesh" and rng.random() < p_pbr:
+        pbr = pbr_sets[int(rng.integers(len(pbr_sets)))]
+        scale = (1.0, 1.0)
+        if tile_uv is not None:
+            tile = float(rng.uniform(*M.pbr_tile_m))
+            scale = (tile_uv[0] / tile, tile_uv[1] / tile)
+        return _pbr_material(m, pbr, rng, cfg, scale)
+    if m.texture and rng.random() < M.p_bump:
+        return dataclasses.replace(m, bump_strength=float(rng.uniform(*M.bump_strength)))
+    return m
+
+
 def sample_scene(
     cfg: GeneratorConfig,
     objects: list[DatasetObject],
@@ -140,12 +176,17 @@ def sample_scene(
     seed: int,
     textures: list[str] | None = None,
     hdris: list[str] | None = None,
+    pbr_sets: list[Any] | None = None,
 ) -> SceneSpec:
-    """Sample everything of a scene except rest poses and cameras (placeholders: identity poses, no views)."""
+    """Sample everything of a scene except rest poses and cameras (placeholders: identity poses, no views).
+
+    ``pbr_sets`` (``generator.assets.pbr.PBRSet``) and bumps are drawn from ``make_rng(seed, "pbr", ...)``, apart
+    from ``rng``: every other draw is what it was before PBR materials existed."""
     if not objects:
         raise ValueError("sample_scene: the object library is empty")
     textures = textures or []
     hdris = hdris or []
+    pbr_sets = pbr_sets or []
     s = cfg.scene
     n = int(rng.integers(s.objects_per_scene[0], s.objects_per_scene[1] + 1))
     pick = rng.choice(len(objects), size=n, replace=n > len(objects))
@@ -167,11 +208,21 @@ def sample_scene(
         )
     side = float(rng.uniform(*s.box_size_m))
     wall = _material(cfg, rng, textures, None)
-    if hdris and rng.random() < cfg.materials.p_wall_hdri:
+    wall_hdri = bool(hdris) and rng.random() < cfg.materials.p_wall_hdri
+    if wall_hdri:
         wall_img = hdris[int(rng.integers(len(hdris)))]
         wall = MaterialSpec(kind="texture", base_color=wall.base_color, roughness=wall.roughness,
                             metallic=0.0, specular=wall.specular, texture=wall_img)  # fmt: skip
     floor = _material(cfg, rng, textures, None)
+    floor.metallic = 0.0
+    M = cfg.materials
+    for inst in insts:
+        inst.material = _dress(inst.material, make_rng(seed, "pbr", "object", inst.inst_id), cfg, pbr_sets,
+                               M.p_object_pbr)  # fmt: skip
+    if not wall_hdri:  # an HDRI image on the walls is the paper's other treatment: no bump from its luminance
+        # UV u runs along one wall (side metres), v up it (the wall height): box.py's layout
+        wall = _dress(wall, make_rng(seed, "pbr", "wall"), cfg, pbr_sets, M.p_wall_pbr, (side, s.box_height_m))
+    floor = _dress(floor, make_rng(seed, "pbr", "floor"), cfg, pbr_sets, M.p_floor_pbr, (side, side))
     floor.metallic = 0.0
     box = BoxSpec(size=(side, side, s.box_height_m), wall_material=wall, floor_material=floor,
                   walls_visible=s.walls_visible)  # fmt: skip

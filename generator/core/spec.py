@@ -51,6 +51,20 @@ class MaterialSpec:
     metallic: float = 0.0
     specular: float = 0.5  # IOR level of Blender's principled BSDF
     texture: str | None = None  # absolute path of an image file (PNG/JPG/EXR)
+    # PBR maps (``generator.assets.pbr``), looked up through the same UVs as ``texture``; shading only: the aux
+    # passes (depth, instance, UV, normal) never see them.
+    roughness_map: str | None = None  # greyscale image replacing ``roughness``
+    metallic_map: str | None = None  # greyscale image replacing ``metallic``
+    normal_map: str | None = None  # tangent-space normal map
+    normal_convention: str = "gl"  # gl (OpenGL: green = +v) | dx (DirectX: green = -v, flipped when rendered)
+    normal_strength: float = 1.0
+    height_map: str | None = None  # bump height image used when there is no normal map
+    bump_strength: float = 0.0  # > 0 and no normal map: bump from height_map, else from the base colour's luminance
+    uv_scale: tuple[float, float] = (1.0, 1.0)  # texture repeats per UV unit along u and v (every map)
+
+
+#: The ``MaterialSpec`` fields that name files (asset references in ``scenes.json``).
+MATERIAL_FILE_FIELDS = ("texture", "roughness_map", "metallic_map", "normal_map", "height_map")
 
 
 @dataclass
@@ -205,6 +219,15 @@ def _material(m: dict[str, Any]) -> MaterialSpec:
         metallic=m["metallic"],
         specular=m["specular"],
         texture=m["texture"],
+        # Fields added with PBR materials: specs written before them are plain Principled BSDFs.
+        roughness_map=m.get("roughness_map"),
+        metallic_map=m.get("metallic_map"),
+        normal_map=m.get("normal_map"),
+        normal_convention=m.get("normal_convention", "gl"),
+        normal_strength=float(m.get("normal_strength", 1.0)),
+        height_map=m.get("height_map"),
+        bump_strength=float(m.get("bump_strength", 0.0)),
+        uv_scale=tuple(float(x) for x in m.get("uv_scale", (1.0, 1.0))),
     )
 
 

@@ -26,7 +26,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from generator.core.spec import SceneSpec
+from generator.core.spec import MATERIAL_FILE_FIELDS, SceneSpec
 from generator.errors import InputError
 
 CONTENT_REF = re.compile(r"^sha256:([0-9a-f]{64})/(.+)$")
@@ -75,17 +75,20 @@ def resolve_asset_ref(ref: str | None, root: str | os.PathLike, pool_files: Iter
     for f in sorted(files, key=lambda f: Path(f).name != name):  # same name first: normally the only hash needed
         if os.path.isfile(f) and file_sha256(f) == digest:
             return str(f)
-    raise InputError(f"asset {name!r} (sha256 {digest[:12]}…) is in none of the {len(files)} texture/HDRI pool "
-                     "file(s) of this machine; render with the same --textures / --hdris pools")  # fmt: skip
+    raise InputError(f"asset {name!r} (sha256 {digest[:12]}…) is in none of the {len(files)} texture/HDRI/PBR "
+                     "pool file(s) of this machine; render with the same --textures / --hdris / --pbr-textures "
+                     "pools")  # fmt: skip
 
 
 def _asset_slots(d: dict[str, Any]) -> list[tuple[dict[str, Any], str]]:
     """(holder, key) of every asset path of a scene dict (``SceneSpec.to_dict`` layout)."""
     slots: list[tuple[dict[str, Any], str]] = []
     for o in d.get("objects", []):
-        slots += [(o, "mesh_path"), (o, "collision_path"), (o["material"], "texture")]
+        slots += [(o, "mesh_path"), (o, "collision_path")]
     box = d.get("box", {})
-    slots += [(box[k], "texture") for k in ("wall_material", "floor_material") if k in box]
+    materials = [o["material"] for o in d.get("objects", [])]
+    materials += [box[k] for k in ("wall_material", "floor_material") if k in box]
+    slots += [(m, k) for m in materials for k in MATERIAL_FILE_FIELDS if k in m]
     if "world" in d:
         slots.append((d["world"], "hdri"))
     return slots

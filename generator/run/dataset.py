@@ -47,6 +47,12 @@ class DatasetContext:
     objects: list[DatasetObject]
     textures: list[str] = field(default_factory=list)
     hdris: list[str] = field(default_factory=list)
+    pbr_sets: list[Any] = field(default_factory=list)  # generator.assets.pbr.PBRSet
+
+    @property
+    def pool_files(self) -> list[str]:
+        """Every file of the texture, HDRI and PBR pools (what ``scenes.json``'s content references resolve to)."""
+        return self.textures + self.hdris + [f for s in self.pbr_sets for f in s.files]
 
 
 # ---------------------------------------------------------------------------------------------------- dataset
@@ -250,8 +256,9 @@ def pool_order(path: str) -> tuple[str, ...]:
     return (parts[-1].lower(), parts[-1], *reversed(parts[:-1]))
 
 
-def _pools(cfg: GeneratorConfig) -> tuple[list[str], list[str]]:
+def _pools(cfg: GeneratorConfig) -> tuple[list[str], list[str], list[Any]]:
     from generator.assets.hdri import hdri_pool
+    from generator.assets.pbr import pbr_pool
     from generator.assets.textures import texture_pool
 
     cache = Path(cfg.assets.cache)
@@ -263,7 +270,11 @@ def _pools(cfg: GeneratorConfig) -> tuple[list[str], list[str]]:
         hdris = sorted(hdri_pool(cfg.assets.hdris, cache, n=cfg.assets.num_hdris), key=pool_order)
     except FileNotFoundError as e:
         raise InputError(f"HDRIs: {e}") from e
-    return textures, hdris
+    try:
+        pbr_sets = sorted(pbr_pool(cfg.assets.pbr_textures, cache), key=lambda s: pool_order(s.color))
+    except FileNotFoundError as e:
+        raise InputError(f"PBR textures: {e}") from e
+    return textures, hdris, pbr_sets
 
 
 def open_or_create_dataset(
@@ -272,14 +283,14 @@ def open_or_create_dataset(
     *,
     progress: bool = True,
     prepared: list[Any] | None = None,
-    pools: tuple[list[str], list[str]] | None = None,
+    pools: tuple[list[str], ...] | None = None,
 ) -> DatasetContext:
     """Create ``root/dataset.json`` (object table, resolved config, hash) or check an existing one matches ``cfg``.
 
     Several workers may call this at once: creation happens under a file lock, and an existing dataset with a
     different config hash is refused (resuming must never mix configs). ``prepared`` (objects with the fields of
-    ``generator.assets.prepare.PreparedObject``) and ``pools`` (textures, hdris) replace the configured asset
-    sources, e.g. in tests.
+    ``generator.assets.prepare.PreparedObject``) and ``pools`` (textures, hdris[, PBR sets]: none when left out)
+    replace the configured asset sources, e.g. in tests.
     """
     cfg.validate()  # a config built in code gets the same checks as a loaded one, before anything is written
     root = Path(root)
@@ -332,9 +343,9 @@ def open_or_create_dataset(
             (root / SHARDS_DIR).mkdir(exist_ok=True)
             atomic_write_json(dpath, info)
             fsync_dir(root)
-    textures, hdris = pools if pools is not None else _pools(cfg)
+    textures, hdris, *pbr = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
-                          textures=textures, hdris=hdris)  # fmt: skip
+                          textures=textures, hdris=hdris, pbr_sets=list(pbr[0]) if pbr else [])  # fmt: skip
 
 
 def _check_models_sizes(root: Path, info: dict[str, Any]) -> None:

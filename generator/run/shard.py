@@ -140,7 +140,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 try:
                     t = time.perf_counter()
                     spec = sample_scene(cfg, ctx.objects, rng, scene_id=scene_id, seed=scene_seed,
-                                        textures=ctx.textures, hdris=ctx.hdris)  # fmt: skip
+                                        textures=ctx.textures, hdris=ctx.hdris, pbr_sets=ctx.pbr_sets)  # fmt: skip
                     timings["sample_s"] += time.perf_counter() - t
                     t = time.perf_counter()
                     spec, dropped, _ = _settle(spec, cfg, rng)
