@@ -86,6 +86,24 @@ def test_hdri_folder_without_hdris(capsys, tmp_path, cache):
     assert rc == 1 and "error: HDRIs:" in err
 
 
+def test_missing_pbr_texture_folder(capsys, tmp_path, cache):
+    rc, _, err = run(capsys, tmp_path / "ds", cache, "--pbr-textures", str(tmp_path / "nope"))
+    assert rc == 1 and f"error: --pbr-textures {tmp_path / 'nope'}: no such folder" in err
+
+
+def test_pbr_texture_folder_without_sets(capsys, tmp_path, cache):
+    """Images, but none named as a set's base-colour map (a roughness map alone, a photo)."""
+    from PIL import Image
+
+    d = tmp_path / "pbr"
+    (d / "Wood").mkdir(parents=True)
+    Image.new("RGB", (4, 4)).save(d / "Wood" / "Wood_Roughness.png")
+    Image.new("RGB", (4, 4)).save(d / "holiday.jpg")
+    rc, _, err = run(capsys, tmp_path / "ds", cache, "--pbr-textures", str(d))
+    assert rc == 1 and f"error: PBR textures: no PBR texture sets under {d} (2 image(s), none a base-colour" in err
+    assert "<Name>_Color.jpg" in err and "<name>_diff_1k.jpg" in err
+
+
 def test_render_shard_on_a_shard_another_worker_holds(capsys, tmp_path, cache):
     from generator.run.claims import ShardClaim
 

@@ -144,13 +144,15 @@ def procedural_pbr_set(kind: str, rng: np.random.Generator, size: int = 256) -> 
         t = 1 - tile
         rough = tile * rng.uniform(0.1, 0.5) + (1 - tile) * rng.uniform(0.7, 1.0)
     elif kind == "planks":
-        n = int(rng.integers(3, 12))
+        n = int(rng.integers(3, 9))
         f = (v * n / size) % 1.0
         groove = np.clip(np.minimum(f, 1 - f) / 0.04, 0, 1)
-        streak = _value_noise(rng, size, octaves=3)
-        wood = 0.5 + 0.5 * np.sin(2 * np.pi * (u / size * 2 + 6 * streak))  # stretched grain
-        height = 0.7 * groove + 0.3 * wood * grain
-        t = 0.6 * wood * groove + 0.4 * (1 - groove)
+        # Grain: wavy lines along the planks (an integer number of cycles across the tile, so it stays periodic).
+        m = int(rng.integers(2, 5)) * n
+        wood = 0.5 + 0.5 * np.sin(2 * np.pi * (m * v / size + 1.5 * _value_noise(rng, size, octaves=3)))
+        shade = rng.random(n)[(v * n / size).astype(int) % n]  # every plank its own shade
+        height = 0.8 * groove + 0.2 * wood
+        t = np.clip(0.35 * wood + 0.35 * shade + 0.6 * (1 - groove), 0, 1)
         rough = rng.uniform(0.3, 0.7) + 0.25 * (grain - 0.5)
     elif kind == "stone":
         height = grain**1.5
