@@ -57,6 +57,11 @@ _PROBABILITY = Bound(0, 1, what="a probability")
 
 #: The allowed values of every number of every section, by key. A section's number that is missing here is a bug
 #: (``tests/test_config.py`` checks every field against this table); ``_ELSEWHERE`` are checked with others.
+def _keys(section: str, bound: Bound, *names: str) -> dict[str, Bound]:
+    """``{"section.name": bound}`` for each name: one row of ``BOUNDS`` for keys that share a bound."""
+    return {f"{section}.{n}": bound for n in names}
+
+
 BOUNDS: dict[str, Bound] = {
     "camera.width": _POSITIVE, "camera.height": _POSITIVE, "camera.fx": _POSITIVE, "camera.fy": _POSITIVE,
     "camera.distance_m": Bound(0.05),
@@ -82,20 +87,16 @@ BOUNDS: dict[str, Bound] = {
     "assets.max_objects": _POSITIVE, "assets.num_hdris": _NON_NEGATIVE, "assets.max_faces": _POSITIVE,
     "assets.prepare_timeout_s": _POSITIVE, "assets.vhacd_timeout_s": _POSITIVE,
     "assets.size_jitter": Bound(0, 0.5, what="a fraction"),  # < 1 keeps every diameter > 0
-    "physics.gravity_mps2": _POSITIVE, "physics.timestep_s": _POSITIVE, "physics.substeps": _AT_LEAST_1,
-    "physics.solver_iterations": _AT_LEAST_1, "physics.max_sim_time_s": _POSITIVE,
-    "physics.rest_lin_vel_mps": _POSITIVE, "physics.rest_ang_vel_radps": _POSITIVE,
-    "physics.rest_steps": _AT_LEAST_1, "physics.rest_drift_m": _NON_NEGATIVE,
-    "physics.rest_drift_rad": _NON_NEGATIVE, "physics.rest_drift_steps": _AT_LEAST_1,
-    "physics.lateral_friction": _NON_NEGATIVE, "physics.rolling_friction": _NON_NEGATIVE,
-    "physics.spinning_friction": _NON_NEGATIVE, "physics.restitution": _UNIT,
-    "physics.linear_damping": _UNIT, "physics.angular_damping": _UNIT,  # fractions of velocity lost per second
-    "physics.collision_margin_m": _NON_NEGATIVE, "physics.contact_processing_threshold_m": _NON_NEGATIVE,
-    "physics.wall_thickness_m": _POSITIVE, "physics.max_drop_attempts": _AT_LEAST_1,
-    "physics.max_object_failures": _AT_LEAST_1, "physics.resettle_time_s": _NON_NEGATIVE,
-    "physics.drop_height_m": _NON_NEGATIVE, "physics.drop_gap_m": _NON_NEGATIVE,
-    "physics.explode_lin_vel_mps": _POSITIVE, "physics.explode_ang_vel_radps": _POSITIVE,
-    "physics.leave_tolerance_m": _NON_NEGATIVE, "physics.ceiling_margin_m": _POSITIVE,
+    **_keys("physics", _POSITIVE, "gravity_mps2", "timestep_s", "max_sim_time_s", "rest_lin_vel_mps",
+            "rest_ang_vel_radps", "wall_thickness_m", "explode_lin_vel_mps", "explode_ang_vel_radps",
+            "ceiling_margin_m"),
+    **_keys("physics", _AT_LEAST_1, "substeps", "solver_iterations", "rest_steps", "rest_drift_steps",
+            "max_drop_attempts", "max_object_failures"),
+    **_keys("physics", _NON_NEGATIVE, "rest_drift_m", "rest_drift_rad", "lateral_friction", "rolling_friction",
+            "spinning_friction", "collision_margin_m", "contact_processing_threshold_m", "resettle_time_s",
+            "drop_height_m", "drop_gap_m", "leave_tolerance_m"),
+    # restitution; damping: fractions of velocity lost per second
+    **_keys("physics", _UNIT, "restitution", "linear_damping", "angular_damping"),
 }  # fmt: skip
 _ELSEWHERE = frozenset({"camera.cx", "camera.cy", "assets.min_diameter_m", "assets.max_diameter_m"})
 

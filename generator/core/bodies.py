@@ -139,15 +139,9 @@ def _geometry_cached(mesh_key: tuple[str, int, int], coll_key: tuple[str, int, i
     for a in (verts, center, T_obj_body, moments, hull_body):
         if a is not None:
             a.setflags(write=False)  # shared through the cache: nobody may modify them
-    return _ObjectGeometry(
-        vertices=verts,
-        sphere_center=center,
-        sphere_radius=radius,
-        T_obj_body=T_obj_body,
-        inertia_per_kg=moments,
-        hull_body=hull_body,
-        collision_path=None if coll_key is None else coll_key[0],
-    )
+    return _ObjectGeometry(vertices=verts, sphere_center=center, sphere_radius=radius, T_obj_body=T_obj_body,
+                           inertia_per_kg=moments, hull_body=hull_body,
+                           collision_path=None if coll_key is None else coll_key[0])
 
 
 def _geometry(obj: ObjectInstance) -> _ObjectGeometry:

@@ -199,16 +199,8 @@ class SceneSpec:
             clip_far=c["clip_far"],
         )
         render = RenderSettings(**d["render"])
-        return SceneSpec(
-            scene_id=int(d["scene_id"]),
-            seed=int(d["seed"]),
-            objects=objs,
-            box=box,
-            world=world,
-            lights=lights,
-            camera=cam,
-            render=render,
-        )
+        return SceneSpec(scene_id=int(d["scene_id"]), seed=int(d["seed"]), objects=objs, box=box, world=world,
+                         lights=lights, camera=cam, render=render)
 
 
 def _material(m: dict[str, Any]) -> MaterialSpec:

@@ -38,14 +38,9 @@ def correspondence_radius(corr_threshold: float, diameter_m: float) -> float:
     return corr_threshold * diameter_m
 
 
-def mutual_nearest_matches(
-    p_support: np.ndarray,
-    p_query: np.ndarray,
-    threshold: float,
-    *,
-    valid_support: np.ndarray | None = None,
-    valid_query: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+def mutual_nearest_matches(p_support: np.ndarray, p_query: np.ndarray, threshold: float, *,
+                           valid_support: np.ndarray | None = None,
+                           valid_query: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours within ``threshold`` between two point sets given in the same (object) frame.
 
     Args:
@@ -64,14 +59,9 @@ def mutual_nearest_matches(
     return _match(ps, pq, threshold, valid_support, iq, tree)
 
 
-def mutual_nearest_matches_views(
-    p_supports: np.ndarray,
-    p_query: np.ndarray,
-    threshold: float,
-    *,
-    valid_supports: np.ndarray | None = None,
-    valid_query: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+def mutual_nearest_matches_views(p_supports: np.ndarray, p_query: np.ndarray, threshold: float, *,
+                                 valid_supports: np.ndarray | None = None,
+                                 valid_query: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``mutual_nearest_matches`` of k support views against one query (the query's KD-tree is built once).
 
     Args:

@@ -52,15 +52,8 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
     return u, v
 
 
-def log_optimal_transport(
-    scores: torch.Tensor,
-    alpha: torch.Tensor,
-    iters: int,
-    mask_s: torch.Tensor | None = None,
-    mask_q: torch.Tensor | None = None,
-    *,
-    use_checkpoint: bool = False,
-) -> torch.Tensor:
+def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int, mask_s: torch.Tensor | None = None,
+                          mask_q: torch.Tensor | None = None, *, use_checkpoint: bool = False) -> torch.Tensor:
     """Masked log-space Sinkhorn with a dustbin (SuperGlue ``log_optimal_transport``, with padding masks).
 
     Args:
@@ -212,21 +205,14 @@ class MatchCounts:
     def from_tensor(t: torch.Tensor) -> MatchCounts:
         return MatchCounts(*(float(x) for x in t.tolist()))
 
-    @property
-    def precision(self) -> float:
-        return self.correct / self.predicted if self.predicted else 0.0
+    def _rate(self, num: str, den: str) -> float:
+        d = getattr(self, den)
+        return getattr(self, num) / d if d else 0.0
 
-    @property
-    def recall(self) -> float:
-        return self.recovered / self.gt if self.gt else 0.0
-
-    @property
-    def precision_exact(self) -> float:
-        return self.correct_exact / self.predicted if self.predicted else 0.0
-
-    @property
-    def recall_exact(self) -> float:
-        return self.recovered_exact / self.gt if self.gt else 0.0
+    precision = property(lambda self: self._rate("correct", "predicted"), doc="correct / predicted (0 if none)")
+    recall = property(lambda self: self._rate("recovered", "gt"), doc="recovered / gt (0 if none)")
+    precision_exact = property(lambda self: self._rate("correct_exact", "predicted"), doc="exact partner / predicted")
+    recall_exact = property(lambda self: self._rate("recovered_exact", "gt"), doc="exact partner recovered / gt")
 
     @property
     def f1(self) -> float:

@@ -34,6 +34,7 @@ as ``rejected.json``. The hash covers the source file's bytes, its sidecar files
 ``PREPROCESS_VERSION``, the mesh parameters and the resolved target diameter: a second run does no work.
 """
 
+from generator.assets.prepare import params
 from generator.assets.prepare.clean import (
     clean_mesh,
     decimate_vertex_clustering,
@@ -44,40 +45,13 @@ from generator.assets.prepare.clean import (
 )
 from generator.assets.prepare.collision import make_collision
 from generator.assets.prepare.library import objects_table, prepare_library, prepare_object, record_rejection
-from generator.assets.prepare.params import (
-    AUTO_MM_ABOVE_UNITS,
-    CATEGORY_DIAMETER_M,
-    FRAMES,
-    PHYSICAL_DIAMETER_RANGE_M,
-    PREPROCESS_VERSION,
-    SCALE_MODES,
-    MeshRejectedError,
-    PreparedObject,
-    PrepareParams,
-    PrepareReport,
-    RejectedItem,
-    content_hash,
-    resolved_target,
-    source_units,
-    target_diameter,
-)
+from generator.assets.prepare.params import *  # noqa: F403 (the parameters and results, re-exported whole)
 from generator.assets.prepare.uv_bake import bake_texture
 
 __all__ = [
-    "AUTO_MM_ABOVE_UNITS",
-    "CATEGORY_DIAMETER_M",
-    "FRAMES",
-    "PHYSICAL_DIAMETER_RANGE_M",
-    "PREPROCESS_VERSION",
-    "SCALE_MODES",
-    "MeshRejectedError",
-    "PrepareParams",
-    "PrepareReport",
-    "PreparedObject",
-    "RejectedItem",
+    *params.__all__,
     "bake_texture",
     "clean_mesh",
-    "content_hash",
     "decimate_vertex_clustering",
     "load_raw_mesh",
     "make_collision",
@@ -87,8 +61,5 @@ __all__ = [
     "prepare_library",
     "prepare_object",
     "record_rejection",
-    "resolved_target",
-    "source_units",
-    "target_diameter",
     "uv_coverage",
 ]

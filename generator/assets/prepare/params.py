@@ -16,6 +16,24 @@ import numpy as np
 from generator.assets.meshes import MeshRecord
 from generator.core.conventions import derive_seed
 
+__all__ = [
+    "AUTO_MM_ABOVE_UNITS",
+    "CATEGORY_DIAMETER_M",
+    "FRAMES",
+    "PHYSICAL_DIAMETER_RANGE_M",
+    "PREPROCESS_VERSION",
+    "SCALE_MODES",
+    "MeshRejectedError",
+    "PrepareParams",
+    "PrepareReport",
+    "PreparedObject",
+    "RejectedItem",
+    "content_hash",
+    "resolved_target",
+    "source_units",
+    "target_diameter",
+]
+
 #: Bump whenever a change here alters the canonical output: every cache entry is then rebuilt.
 PREPROCESS_VERSION = 1
 

@@ -103,16 +103,9 @@ def _dilate(tex: np.ndarray, filled: np.ndarray, steps: int) -> np.ndarray:
     return tex
 
 
-def bake_texture(
-    uv_new: np.ndarray,
-    F: np.ndarray,
-    size: int,
-    *,
-    uv_old: np.ndarray | None = None,
-    image: np.ndarray | None = None,
-    vertex_colors: np.ndarray | None = None,
-    face_colors: np.ndarray | None = None,
-) -> np.ndarray:
+def bake_texture(uv_new: np.ndarray, F: np.ndarray, size: int, *, uv_old: np.ndarray | None = None,
+                 image: np.ndarray | None = None, vertex_colors: np.ndarray | None = None,
+                 face_colors: np.ndarray | None = None) -> np.ndarray:
     """Re-bake a mesh's appearance into a texture laid out by new UVs (after unwrapping).
 
     Exactly one source: ``uv_old`` (M, 2) + ``image`` (h, w, 3) uint8 (nearest texel, UVs wrapped so tiled
