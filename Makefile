@@ -49,8 +49,10 @@ demo: $(STAMP)
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
 bench: bench-render bench-data bench-pose bench-train bench-eval
 
+# DEVICE=gpu renders on the first GPU backend Cycles finds (OptiX, CUDA, HIP, Metal, oneAPI), else the CPU.
+DEVICE  ?= CPU
 bench-render: $(STAMP)
-	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2
+	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2 --device $(DEVICE)
 
 bench-data: $(STAMP)
 	$(BIN)/python -m bench.data

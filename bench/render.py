@@ -1,11 +1,13 @@
 """``make bench-render``: the whole render pipeline at a stated reference setting, where the time goes.
 
-    python -m bench.render [--width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2]
+    python -m bench.render [--width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2] [--device gpu]
 
 Renders one real shard (embedded assets, PyBullet settling, Blender/Cycles, annotation, EXR writing) into a
 temporary folder, after a warm-up scene, and prints seconds per frame, each stage's share of the wall time, the
 share spent outside Cycles' own path tracing (scene build and sync, physics, pass extraction, annotation, writing:
-the overhead this project adds), and peak memory. Target: overhead under 10 % of wall time per frame.
+the overhead this project adds), and peak memory, on the device that rendered (``--device``: ``render.device``, CPU
+by default; ``gpu`` = OptiX, then CUDA, HIP, Metal, oneAPI, falling back to the CPU with a printed line; the device
+is named as the shard manifest's ``software`` records it). Target: overhead under 10 % of wall time per frame.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--cache", default="data/cache", help="asset cache (prepared meshes are reused)")
+    ap.add_argument("--device", default="CPU", help="render.device: CPU, GPU (the first backend found), OPTIX, CUDA...")
     args = ap.parse_args(argv)
 
     from generator.cli import make_renderer
@@ -39,7 +42,7 @@ def main(argv: list[str] | None = None) -> None:
         f"camera.width={args.width}", f"camera.height={args.height}", f"camera.fx={fx}", f"camera.fy={fx}",
         f"render.samples={args.samples}", f"scene.objects_per_scene=[{args.objects}, {args.objects}]",
         f"scene.views_per_scene={args.views}", f"scene.scenes_per_shard={args.scenes}",
-        f'assets.cache="{args.cache}"', "assets.max_objects=40",
+        f'assets.cache="{args.cache}"', "assets.max_objects=40", f'render.device="{args.device}"',
     ])  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "ds"
@@ -53,9 +56,12 @@ def main(argv: list[str] | None = None) -> None:
         m = open_dataset(root).shard(0).manifest
     t = m["timings"]
     frames = m["num_frames"]
+    sw = m.get("software", {})
+    device = f"{sw.get('cycles_device', '?')} ({sw.get('cycles_device_names', '?')})"
     trace = t.get("cycles_path_trace_s", 0.0)
     print(f"\nreference: {args.width}x{args.height}, {args.samples} samples, denoised, {args.objects} objects, "
-          f"{args.views} views x {args.scenes} scenes = {frames} frames, CPU")  # fmt: skip
+          f"{args.views} views x {args.scenes} scenes = {frames} frames, requested device {args.device}")  # fmt: skip
+    print(f"rendered on: {device}")
     print(f"seconds per frame (wall): {wall / frames:.2f}")
     for k in ("sample_s", "physics_s", "render_s", "cycles_sync_s", "cycles_path_trace_s", "annotate_s", "write_s"):
         if k in t:

@@ -53,7 +53,6 @@ import shutil
 import sys
 import tempfile
 import time
-import warnings
 import weakref
 from collections import OrderedDict
 
@@ -62,6 +61,7 @@ import numpy as np
 
 from blender_scenes.build import SceneBuilder, _matrix
 from blender_scenes.camera import SENSOR_WIDTH_MM, blender_intrinsics, blender_matrix_world
+from blender_scenes.devices import DeviceChoice, check_device, choose_device, cpu_name, fallback_message
 from blender_scenes.exr import cycles_times, linear_to_srgb8, read_multilayer_exr
 from generator.core.conventions import invert_T, transform_points
 from generator.core.raster import unoccluded_pixel_counts
@@ -73,7 +73,6 @@ __all__ = ["EXACT_FILTER_WIDTH", "BlenderRenderer"]
 EXACT_FILTER_WIDTH = 0.01
 #: Cycles' "no surface" value in the Depth pass (checked on bpy 5.0.1).
 _Z_MISS = 1e9
-_GPU_KINDS = ("CUDA", "OPTIX", "HIP", "ONEAPI", "METAL")
 _ACTIVE: weakref.ref | None = None  # the one open renderer of this process
 
 
@@ -81,9 +80,10 @@ class BlenderRenderer(SceneBuilder):
     """Cycles renderer implementing the renderer contract of ``generator.core.spec``.
 
     Args:
-        device: ``"CPU"`` or a GPU backend (``"CUDA"``, ``"OPTIX"``, ...). A GPU requested here or by
-            ``spec.render.device`` is used when Cycles finds one, otherwise it falls back to the CPU with a
-            warning; ``last_device`` says what rendered the last scene.
+        device: ``"CPU"``, ``"GPU"`` (OptiX, then CUDA, HIP, Metal, oneAPI: the first with a device) or one GPU
+            backend (``"CUDA"``, ``"OPTIX"``, ...), any case (``blender_scenes.devices``). A GPU requested here or by
+            ``spec.render.device`` is used when Cycles finds one, otherwise the CPU renders and one line says so
+            (stderr); ``last_device`` says what rendered the last scene.
         threads: CPU render threads, 0 = all cores.
         filter_width: pixel filter width in pixels for the RGB (see module docstring). ``EXACT_FILTER_WIDTH``
             (default; 0 means the same): point-sampled RGB, one render call per view. Larger: anti-aliased RGB, two
@@ -98,7 +98,8 @@ class BlenderRenderer(SceneBuilder):
             (deleting the scene's data blocks) and ``total`` (wall time of ``render``); plus Cycles' own
             statistics from the EXR headers (10 ms resolution, part of ``render``): ``cycles_sync`` and
             ``cycles_path_trace`` (sample rendering, summed over view layers).
-        last_device: ``"CPU"`` or the GPU backend the last scene rendered on.
+        last_device: ``"CPU"`` or the GPU backend the last scene rendered on; ``last_device_names`` its devices'
+            names (recorded with ``versions()`` in a shard manifest's ``software``).
     """
 
     def __init__(
@@ -131,10 +132,11 @@ class BlenderRenderer(SceneBuilder):
         # more than building the Blender mesh from arrays. Blender meshes themselves are rebuilt every scene.
         self._mesh_cache: OrderedDict[str, tuple] = OrderedDict()
         self._mesh_cache_bytes = 0
-        self._gpu_ok: dict[str, bool] = {}
+        self._device_choices: dict[str, DeviceChoice] = {}  # per request: what it found (probed once)
         self._cycles_stats = {"sync": 0.0, "path_trace": 0.0}
         self.last_timings: dict[str, float] = {}
         self.last_device = "CPU"
+        self.last_device_names: tuple[str, ...] = (cpu_name(),)
         # Setting up Cycles probes the GPU drivers and prints e.g. "CUEW initialization failed" without CUDA;
         # a missing GPU is reported by _select_device when one is asked for.
         with _stdout_silenced(self.quiet):
@@ -208,6 +210,7 @@ class BlenderRenderer(SceneBuilder):
             "renderer": "blender_scenes.BlenderRenderer (Cycles)",
             "bpy": bpy.app.version_string,
             "cycles_device": self.last_device,
+            "cycles_device_names": ", ".join(self.last_device_names),
             "filter_width": f"{self.filter_width:g}",
         }
 
@@ -319,35 +322,30 @@ class BlenderRenderer(SceneBuilder):
         cam.clip_start, cam.clip_end = float(spec.camera.clip_near), float(spec.camera.clip_far)
 
     def _select_device(self, requested: str) -> str:
+        """Set Cycles' device for a scene that asks for ``requested`` (``blender_scenes.devices``); the first time a
+        GPU request finds none, print one line and render on the CPU."""
         req = _check_device(requested)
         if req == "CPU" and self.device != "CPU":
             req = self.device
         cyc = self._scene.cycles
-        if req == "CPU":
-            cyc.device = "CPU"
-            cyc.denoising_use_gpu = False
-            return "CPU"
-        if req not in self._gpu_ok:
+        if req not in self._device_choices:
+            choice = choose_device(bpy.context.preferences.addons["cycles"].preferences, req)
+            self._device_choices[req] = choice
+            if req != "CPU" and choice.backend == "CPU":
+                print(fallback_message(req, choice), file=sys.stderr, flush=True)
+        choice = self._device_choices[req]
+        if choice.backend != "CPU":
             prefs = bpy.context.preferences.addons["cycles"].preferences
-            try:
-                prefs.compute_device_type = req
-                prefs.refresh_devices()
-                found = [d for d in prefs.get_devices_for_type(req) if d.type == req]
-                for d in prefs.devices:
-                    d.use = d.type == req
-            except Exception as e:  # unknown backend on this build, driver errors
-                warnings.warn(f"Cycles {req} device query failed ({e})", RuntimeWarning, stacklevel=3)
-                found = []
-            self._gpu_ok[req] = bool(found)
-            if not found:
-                warnings.warn(f"no Cycles {req} device found: rendering on the CPU", RuntimeWarning, stacklevel=3)
-        if not self._gpu_ok[req]:
+            if prefs.compute_device_type != choice.backend:  # another request switched the backend since
+                choose_device(prefs, choice.backend)
+        self.last_device_names = choice.names
+        if choice.backend == "CPU":
             cyc.device = "CPU"
             cyc.denoising_use_gpu = False
             return "CPU"
         cyc.device = "GPU"
         cyc.denoising_use_gpu = True
-        return req
+        return choice.backend
 
     # ---------------------------------------------------------------------------------------------------- build
     def _render_view(self, v: int) -> dict[str, np.ndarray]:
@@ -439,12 +437,7 @@ def _aux_override_material() -> bpy.types.Material:
 
 
 def _check_device(device: str) -> str:
-    d = str(device).upper()
-    if d != "CPU" and d not in _GPU_KINDS:
-        raise ValueError(f"unknown device {device!r}: CPU or one of {_GPU_KINDS}")
-    return d
-
-
+    return check_device(device)
 
 
 def _alive(idb: bpy.types.ID) -> bool:

@@ -37,6 +37,9 @@ _LOADER = typed_config.ConfigLoader(
 )
 # The shared machinery under this module's names.
 _range, _choice = _LOADER.check_range, _LOADER.check_choice
+#: ``render.device`` values (any case), those of ``blender_scenes.devices.DEVICES`` (which the generator may not
+#: import): the CPU, the first GPU found, or one GPU backend.
+RENDER_DEVICES = ("CPU", "GPU", "CUDA", "OPTIX", "HIP", "ONEAPI", "METAL")
 preset_names, parse_override, apply_overrides = _LOADER.preset_names, _LOADER.parse_override, _LOADER.apply_overrides
 deep_merge = typed_config.deep_merge
 
@@ -188,7 +191,9 @@ class RenderConfig:
     samples: int = 16
     adaptive_threshold: float = 0.05
     denoise: bool = True
-    device: str = "CPU"  # CPU | CUDA | OPTIX
+    # CPU | GPU (OptiX, then CUDA, HIP, Metal, oneAPI: blender_scenes.devices) | one backend; any case. A GPU
+    # request without a GPU renders on the CPU and prints one line; the manifest's software names the device.
+    device: str = "CPU"
     max_bounces: int = 4
     # Cycles' Blackman-Harris pixel filter width for the RGB (px): 1.5 (Blender's default) gives anti-aliased,
     # camera-like edges; 0 point-samples (every RGB sample through the pixel centre). Depth, instance, UV and normal
@@ -352,7 +357,7 @@ class GeneratorConfig(typed_config.ConfigRoot):
                 raise ConfigError(f"{key} must lie in the image, [-0.5, {size - 0.5}] px, got {v!r}")
         _choice("scene.placement", s.placement, ("physics", "floor"))
         _choice("render.renderer", self.render.renderer, ("blender", "fake"))
-        _choice("render.device", self.render.device, ("CPU", "CUDA", "OPTIX"))
+        _choice("render.device", str(self.render.device).upper(), RENDER_DEVICES)
         _choice("assets.collision", a.collision, ("vhacd", "hull"))
         if a.meant_for is not None:
             _choice("assets.meant_for", a.meant_for, ("shapenet",))

@@ -46,6 +46,8 @@ def run(capsys, out, cache, *extra, shards=1):
         ("lighting.temperature_k=[500, 6000]",
          "error: config: lighting.temperature_k must be >= 1000, got [500.0, 6000.0]"),
         ("render.max_bounces=-1", "error: config: render.max_bounces must be in [0, 1024], got -1"),
+        ('render.device="tpu"', "error: config: render.device must be one of ['CPU', 'GPU', 'CUDA', 'OPTIX', 'HIP', "
+                                "'ONEAPI', 'METAL'], got 'TPU'"),
     ],
 )
 def test_invalid_config_values(capsys, tmp_path, cache, override, message):

@@ -6,7 +6,6 @@ One ``BlenderRenderer`` serves the whole module (bpy is one global state; Blende
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import numpy as np
 import pytest
@@ -172,6 +171,7 @@ def test_versions(renderer):
 
     v = renderer.versions()
     assert v["bpy"] == bpy.app.version_string and v["cycles_device"] in ("CPU", "CUDA", "OPTIX", "HIP", "ONEAPI")
+    assert v["cycles_device_names"]  # the CPU's model, or the GPUs' names
 
 
 def test_depth_zero_where_nothing_is_hit(renderer, tmp_path):
@@ -276,18 +276,46 @@ def test_antialiased_rgb_blends_silhouettes_mask_stays_exact(renderer, tmp_path)
     assert bright["aa"] >= 0.1 * ring.sum(), (bright, int(ring.sum()))
 
 
-def test_gpu_request_falls_back_to_cpu(renderer, tmp_path):
+def test_gpu_request_falls_back_to_cpu(renderer, tmp_path, capsys):
     spec = demo_spec(tmp_path, n_objects=1, n_views=1, width=32, height=24, samples=2, hdri=False)
     spec.render = dataclasses.replace(spec.render, device="CUDA")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        out = renderer.render(spec)
+    capsys.readouterr()
+    out = renderer.render(spec)
     assert out["rgb"].shape == (1, 24, 32, 3)
-    if renderer.last_device == "CPU":  # no CUDA device on this machine
-        assert any("CPU" in str(w.message) for w in caught)
+    err = capsys.readouterr().err
+    if renderer.last_device == "CPU":  # no CUDA device on this machine: one line says so, once
+        assert "render.device CUDA: no Cycles GPU device found (CUDA: " in err and "rendering on the CPU" in err
+        renderer.render(spec)
+        assert "no Cycles GPU device" not in capsys.readouterr().err
     spec.render = dataclasses.replace(spec.render, device="CPU")
     renderer.render(spec)
-    assert renderer.last_device == "CPU"
+    assert renderer.last_device == "CPU" and renderer.versions()["cycles_device"] == "CPU"
+
+
+def _gpu_backend() -> str:
+    """The backend ``render.device = "GPU"`` would use here, "CPU" without one (probes Cycles' preferences)."""
+    import bpy
+
+    from blender_scenes.devices import choose_device
+
+    return choose_device(bpy.context.preferences.addons["cycles"].preferences, "GPU").backend
+
+
+def test_gpu_render_where_a_gpu_exists(renderer, tmp_path):
+    """A real GPU render: the same geometry passes as the CPU's (path-traced RGB differs in noise only)."""
+    if _gpu_backend() == "CPU":
+        pytest.skip("no Cycles GPU device (OptiX, CUDA, HIP, Metal, oneAPI) on this machine")
+    spec = demo_spec(tmp_path, n_objects=2, n_views=1, width=W, height=H, samples=4, hdri=False)
+    spec.render = dataclasses.replace(spec.render, device="CPU")
+    cpu = renderer.render(spec)
+    spec.render = dataclasses.replace(spec.render, device="GPU")
+    gpu = renderer.render(spec)
+    assert renderer.last_device != "CPU" and renderer.versions()["cycles_device_names"]
+    same = cpu["instance"] == gpu["instance"]
+    assert same.mean() > 0.99  # silhouettes: a few edge pixels may flip with the GPU's float rounding
+    both = same & (cpu["depth"] > 0)
+    np.testing.assert_allclose(gpu["depth"][both], cpu["depth"][both], atol=1e-4)
+    assert np.abs(gpu["rgb"].astype(float).mean() - cpu["rgb"].astype(float).mean()) < 10
 
 
 def test_scene_data_is_cleaned_up(renderer, tmp_path):

@@ -70,14 +70,10 @@ def test_episode_shapes_and_dtypes(root, cfg, split):
     e = ds[0]
     assert isinstance(e, Episode)
     expected = {
-        "obj_id": ((), torch.int64), "query_rgb": ((3, S, S), torch.float32), "query_mask": ((S, S), torch.bool),
-        "query_depth": ((S, S), torch.float32), "query_uv": ((S, S, 2), torch.float32),
-        "query_K": ((3, 3), torch.float32), "query_points": ((N, 3), torch.float32),
+        "obj_id": ((), torch.int64), "query_rgb": ((3, S, S), torch.float32), "query_points": ((N, 3), torch.float32),
         "query_normals": ((N, 3), torch.float32), "query_pix": ((N,), torch.int64),
         "query_valid": ((N,), torch.bool), "query_on_obj": ((N,), torch.bool), "T_cam_obj": ((4, 4), torch.float32),
-        "support_rgb": ((k, 3, S, S), torch.float32), "support_mask": ((k, S, S), torch.bool),
-        "support_depth": ((k, S, S), torch.float32), "support_uv": ((k, S, S, 2), torch.float32),
-        "support_K": ((k, 3, 3), torch.float32), "support_points": ((k, N, 3), torch.float32),
+        "support_rgb": ((k, 3, S, S), torch.float32), "support_points": ((k, N, 3), torch.float32),
         "support_normals": ((k, N, 3), torch.float32), "support_pix": ((k, N), torch.int64),
         "support_valid": ((k, N), torch.bool), "support_T_cam_obj": ((k, 4, 4), torch.float32),
         "match_s2q": ((k, N), torch.int64), "match_q2s": ((k, N), torch.int64), "query_ref": ((3,), torch.int64),
@@ -88,16 +84,17 @@ def test_episode_shapes_and_dtypes(root, cfg, split):
     assert got == expected
     plain = _dataset(root, load_config("tiny", ["data.deform_prob=0.0"]), split.train_obj_ids)
     for i in range(0, len(ds), 3):
-        e = plain[i]  # undeformed: FS-Net deformation moves points away from their depth pixels on purpose
+        en = plain.episode_np(i)  # undeformed: FS-Net deformation moves points away from their depth pixels on purpose
+        e = episode_to_tensors(en)
         for t in e.fields().values():
             assert not t.is_floating_point() or torch.isfinite(t).all()
         assert ((e.query_pix >= 0) & (e.query_pix < S * S)).all()
         assert ((e.support_pix >= 0) & (e.support_pix < S * S)).all()
         # a point's pixel holds its depth and mask: the pixel->point fusion gathers at the right place
-        torch.testing.assert_close(e.query_depth.reshape(-1)[e.query_pix], e.query_points[:, 2])
-        assert torch.equal(e.query_mask.reshape(-1)[e.query_pix], e.query_on_obj)
-        for v in range(k):
-            assert e.support_mask[v].reshape(-1)[e.support_pix[v]].all()  # supports: inside the object mask only
+        torch.testing.assert_close(torch.from_numpy(en.query.depth).reshape(-1)[e.query_pix], e.query_points[:, 2])
+        assert torch.equal(torch.from_numpy(en.query.mask).reshape(-1)[e.query_pix], e.query_on_obj)
+        for v in range(k):  # supports: inside the object mask only
+            assert torch.from_numpy(en.supports[v].mask).reshape(-1)[e.support_pix[v]].all()
         # distinct points (no duplicates from upsampled crops) among the valid ones
         qv = e.query_points[e.query_valid]
         assert len(torch.unique(qv, dim=0)) == len(qv)
@@ -250,8 +247,9 @@ def test_texture_blending_in_episodes(root, cfg, split):
     blended = episode_to_tensors(ep, bank)
     ep.texture_id = -1
     plain = episode_to_tensors(ep, None)
-    for rgb_b, rgb_p, mask in ((blended.query_rgb[None], plain.query_rgb[None], blended.query_mask[None]),
-                               (blended.support_rgb, plain.support_rgb, blended.support_mask)):  # fmt: skip
+    masks = torch.from_numpy(np.stack([ep.query.mask] + [v.mask for v in ep.supports]))
+    for rgb_b, rgb_p, mask in ((blended.query_rgb[None], plain.query_rgb[None], masks[:1]),
+                               (blended.support_rgb, plain.support_rgb, masks[1:])):  # fmt: skip
         m = mask.unsqueeze(1).expand_as(rgb_b)
         assert torch.equal(rgb_b[~m], rgb_p[~m])
         assert m.any() and not torch.allclose(rgb_b[m], rgb_p[m])
@@ -317,28 +315,6 @@ def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):
             rest = [r for r in cands.tolist() if r not in chosen[:step]]
             score = [min(quat_distance(q[r], q[c]) for c in chosen[:step]) for r in rest]
             assert min(quat_distance(q[chosen[step]], q[c]) for c in chosen[:step]) == pytest.approx(max(score))
-
-
-def test_batch_blending_equals_item_blending(root, split):
-    from trainer.data.batch import blend_batch_textures
-
-    rng = np.random.default_rng(1)
-    bank = TextureBank([rng.integers(0, 256, size=(16, 16, 3), dtype=np.uint8) for _ in range(2)], size=16)
-    c = load_config("tiny", ["data.texture_blend_prob=1.0", "data.deform_prob=0.0"])
-    with_tex = _dataset(root, c, split.train_obj_ids, textures=bank)
-    eps = [with_tex.episode_np(i) for i in (0, 1)]
-    items = [episode_to_tensors(e, bank) for e in eps]
-    ids = torch.tensor([e.texture_id for e in eps])
-    for e in eps:
-        e.texture_id = -1
-    plain = collate([episode_to_tensors(e, None) for e in eps])
-    out = blend_batch_textures(plain, bank, ids, torch.tensor([True, True]))
-    ref = collate(items)
-    torch.testing.assert_close(out.query_rgb, ref.query_rgb, atol=1e-6, rtol=0)
-    torch.testing.assert_close(out.support_rgb, ref.support_rgb, atol=1e-6, rtol=0)
-    assert torch.equal(out.texture_id, ids)
-    same = blend_batch_textures(plain, bank, ids, torch.tensor([False, False]))
-    assert torch.equal(same.query_rgb, plain.query_rgb) and torch.equal(same.texture_id, plain.texture_id)
 
 
 def test_supports_can_exclude_the_query_scene(root, split):

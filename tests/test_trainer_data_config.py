@@ -41,6 +41,7 @@ def test_file_with_base_and_overrides(tmp_path):
         ({"data": {"crop_size": "big"}}, r"data.crop_size must be an integer"),
         ({"data": {"texture_blend_prob": 1.5}}, r"data.texture_blend_prob must be in \[0, 1\]"),
         ({"data": {"bbox_enlarge": 0.5}}, r"bbox_enlarge must be >= 1"),
+        ({"data": {"frame_cache_mb": -1}}, r"data.frame_cache_mb must be >= 0 \(0: no frame cache\), got -1.0"),
         ({"split": {"mode": "lists"}}, r"split.groups"),
         ({"split": {"mode": "sorted"}}, r"split.mode must be one of"),
     ],

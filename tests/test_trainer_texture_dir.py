@@ -56,7 +56,9 @@ def test_episodes_blend_from_the_folder_within_the_cache_bound(root, images):
         t = int(ep.texture_id)
         assert 0 <= t < len(bank)
         want = torch.tensor(COLOURS[bank.files[t]], dtype=torch.float32) / 255
-        for rgb, mask in ((ep.query_rgb[None], ep.query_mask[None]), (ep.support_rgb, ep.support_mask)):
+        en = train.episode_np(i)  # the same draws (the crops' masks stay in the loader)
+        masks = torch.from_numpy(np.stack([en.query.mask] + [v.mask for v in en.supports]))
+        for rgb, mask in ((ep.query_rgb[None], masks[:1]), (ep.support_rgb, masks[1:])):
             px = denormalize_rgb(rgb).permute(0, 2, 3, 1)[mask]  # (n, 3) object pixels of every view
             assert len(px) and float((px - want).abs().max()) < 3 / 255  # every object pixel is that image's colour
         seen.add(t)

@@ -129,6 +129,9 @@ class DataConfig:
     deform_range: float = 0.2  # per-axis scale factors in [1 - r, 1 + r] (FS-Net box-cage deformation)
     deform_prob: float = 0.5
     depth_max_m: float = 10.0  # depths beyond this are treated as invalid
+    # Decoded frames kept per loader worker (an LRU by bytes, keyed by (shard, frame)): episodes share frames (the
+    # supports of an object come from the same few images). 0 = no cache.
+    frame_cache_mb: float = 256.0
 
     def validate(self) -> None:
         for name in ("crop_size", "num_points", "k_support", "texture_size", "depth_max_m", "texture_cache_mb"):
@@ -139,6 +142,8 @@ class DataConfig:
             raise ConfigError("data.texture_dir must be a folder or null (the built-in texture pool), got ''")
         if self.min_px_visib < 1:
             raise ConfigError(f"data.min_px_visib must be >= 1, got {self.min_px_visib}")
+        if not self.frame_cache_mb >= 0:
+            raise ConfigError(f"data.frame_cache_mb must be >= 0 (0: no frame cache), got {self.frame_cache_mb}")
         if self.bbox_enlarge < 1.0:
             raise ConfigError(f"data.bbox_enlarge must be >= 1 (a relaxed box), got {self.bbox_enlarge}")
         if not 0.0 <= self.bbox_jitter < 0.5:

@@ -69,7 +69,14 @@ from trainer.config import (
     load_config,
     save_config,
 )
-from trainer.data.batch import Episode, EpisodeDataset, collate, make_episode_datasets, worker_init_fn
+from trainer.data.batch import (
+    LOADER_TIMEOUT_S,
+    Episode,
+    EpisodeDataset,
+    collate,
+    make_episode_datasets,
+    worker_init_fn,
+)
 from trainer.model.matching import MatchCounts
 from trainer.model.net import FS6DModel, batch_match_counts, build_model, count_parameters, matching_loss
 
@@ -283,22 +290,40 @@ def open_datasets(root: Path, cfg: TrainerConfig,
 
 
 def train_batches(ds: EpisodeDataset, cfg: TrainerConfig, start_step: int, d: Dist) -> Iterator[Episode]:
-    """Endless stream of this rank's training batches from global step ``start_step`` on (module docstring)."""
+    """Endless stream of this rank's training batches from global step ``start_step`` on (module docstring).
+
+    One ``DataLoader`` for the whole run: its batch sampler walks the epochs (``epoch_batches``) and hands the
+    workers ``(epoch, index)`` pairs, so the same workers (and their frame caches) serve every epoch and each
+    episode still depends only on (seed, epoch, index). The workers' global RNGs are seeded once, from the
+    start step's epoch (no episode draws from them)."""
     bs = cfg.train.batch_size
     per_epoch = len(epoch_batches(len(ds), bs, cfg.seed, 0, d.rank, d.world))
-    step = start_step
-    while True:
-        epoch, offset = divmod(step, per_epoch)
-        ds.set_epoch(epoch)  # new augmentation draws each epoch
-        g = torch.Generator()
-        g.manual_seed(derive_seed(cfg.seed, "fit-workers", epoch, d.rank))
-        loader = DataLoader(ds, batch_sampler=epoch_batches(len(ds), bs, cfg.seed, epoch, d.rank, d.world)[offset:],
-                            collate_fn=collate, num_workers=cfg.train.workers, generator=g,
-                            worker_init_fn=worker_init_fn if cfg.train.workers > 0 else None,
-                            pin_memory=d.device.type == "cuda")  # fmt: skip
-        for batch in loader:
-            yield batch
-            step += 1
+
+    def batches() -> Iterator[list[tuple[int, int]]]:
+        step = start_step
+        while True:
+            epoch, offset = divmod(step, per_epoch)
+            for b in epoch_batches(len(ds), bs, cfg.seed, epoch, d.rank, d.world)[offset:]:
+                yield [(epoch, i) for i in b]
+                step += 1
+
+    g = torch.Generator()
+    g.manual_seed(derive_seed(cfg.seed, "fit-workers", start_step // per_epoch, d.rank))
+    loader = DataLoader(ds, batch_sampler=batches(), collate_fn=collate, num_workers=cfg.train.workers, generator=g,
+                        worker_init_fn=worker_init_fn if cfg.train.workers > 0 else None,
+                        pin_memory=d.device.type == "cuda", timeout=LOADER_TIMEOUT_S if cfg.train.workers else 0.0)
+    yield from loader
+
+
+def validation_loader(ds: EpisodeDataset, cfg: TrainerConfig, d: Dist) -> DataLoader:
+    """The held-out batches of every validation (``validation_indices``, split over ranks): one loader whose workers
+    persist across validations (its own, beside the training loader's ``train.workers``)."""
+    idx = validation_indices(len(ds), cfg.train.eval_episodes, cfg.seed)[d.rank :: d.world]
+    bs = cfg.train.batch_size
+    w = cfg.train.workers
+    return DataLoader(ds, batch_sampler=[idx[i:i + bs] for i in range(0, len(idx), bs)], collate_fn=collate,
+                      num_workers=w, worker_init_fn=worker_init_fn if w else None, persistent_workers=w > 0,
+                      timeout=LOADER_TIMEOUT_S if w else 0.0)  # fmt: skip
 
 
 def amp_dtype(cfg: TrainerConfig, device: torch.device) -> torch.dtype | None:
@@ -353,16 +378,14 @@ class MetricsLog:
 
 # ------------------------------------------------------------------------------------------------- validation
 @torch.no_grad()
-def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist,
-             dtype: torch.dtype | None) -> dict[str, float]:  # fmt: skip
+def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist, dtype: torch.dtype | None,
+             loader: DataLoader | None = None) -> dict[str, float]:  # fmt: skip
     """Loss and match precision/recall on ``train.eval_episodes`` held-out episodes, a seeded sample over all of
-    them (``validation_indices``), split over ranks."""
+    them (``validation_indices``), split over ranks. ``loader``: ``validation_loader(ds, cfg, d)``, kept by the
+    caller so that its workers persist across validations (None: a new one)."""
     was_training = model.training
     model.eval()
-    idx = validation_indices(len(ds), cfg.train.eval_episodes, cfg.seed)[d.rank :: d.world]
-    bs = cfg.train.batch_size
-    loader = DataLoader(ds, batch_sampler=[idx[i:i + bs] for i in range(0, len(idx), bs)], collate_fn=collate,
-                        num_workers=cfg.train.workers, worker_init_fn=worker_init_fn if cfg.train.workers else None)
+    loader = validation_loader(ds, cfg, d) if loader is None else loader
     counts, mnn, loss_sum, n = MatchCounts(), MatchCounts(), 0.0, 0
     for batch in loader:
         batch = batch.to(d.device)
@@ -471,7 +494,7 @@ def fit(opts: FitOptions) -> FitResult:
 
     def validate() -> dict[str, float]:
         nonlocal best, best_step
-        val = evaluate(raw_model, val_ds, cfg, d, dtype)
+        val = evaluate(raw_model, val_ds, cfg, d, dtype, val_loader)
         improved = _better(cfg.train.best_metric, val, best)
         if improved:
             best, best_step = (val[cfg.train.best_metric], val["loss"]), step
@@ -492,6 +515,7 @@ def fit(opts: FitOptions) -> FitResult:
     val, last_val_step, interrupted = None, None, False
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt) if d.main and _is_main_thread() else None
     batches: Iterator[Episode] | None = None
+    val_loader = validation_loader(val_ds, cfg, d)  # its workers start at the first validation and stay
     model.train()
     try:
         if step == 0 and cfg.train.eval_at_start and step < max_steps:
@@ -543,6 +567,7 @@ def fit(opts: FitOptions) -> FitResult:
     finally:
         if batches is not None:
             batches.close()  # shuts the loader's workers down
+        val_loader = None  # and the validation loader's persistent ones
         losses += torch.stack(pending).float().cpu().tolist() if pending else []
         if d.main:
             save_checkpoint(checkpoint_state(), run / "last.pt")

@@ -115,7 +115,7 @@ class RenderSettings:
     samples: int = 16
     adaptive_threshold: float = 0.05
     denoise: bool = True
-    device: str = "CPU"  # CPU | CUDA | OPTIX
+    device: str = "CPU"  # generator.config.RENDER_DEVICES: CPU | GPU (the first backend found) | CUDA | OPTIX | ...
     max_bounces: int = 4
     seed: int = 0  # Cycles' own seed, derived from the scene seed
 

@@ -8,10 +8,6 @@ field                    shape          dtype      meaning
 =======================  =============  =========  ===============================================================
 ``obj_id``               ()             int64      the episode's object
 ``query_rgb``            (3, S, S)      float32    crop, ImageNet-normalised (after texture blending)
-``query_mask``           (S, S)         bool       the object's pixels in the crop
-``query_depth``          (S, S)         float32    metres, 0 = invalid
-``query_uv``             (S, S, 2)      float32    texture coordinates (OBJ convention), for GPU-side blending
-``query_K``              (3, 3)         float32    intrinsics of the crop (``trainer.data.views``)
 ``query_points``         (N, 3)         float32    camera frame, metres (object and background)
 ``query_normals``        (N, 3)         float32    camera frame (0 without a normal pass)
 ``query_pix``            (N,)           int64      flat index ``r * S + c`` of each point's crop pixel
@@ -19,10 +15,6 @@ field                    shape          dtype      meaning
 ``query_on_obj``         (N,)           bool       the point is on the object (segmentation target)
 ``T_cam_obj``            (4, 4)         float32    the query's ground-truth pose
 ``support_rgb``          (k, 3, S, S)   float32    like the query
-``support_mask``         (k, S, S)      bool
-``support_depth``        (k, S, S)      float32
-``support_uv``           (k, S, S, 2)   float32
-``support_K``            (k, 3, 3)      float32
 ``support_points``       (k, N, 3)      float32    OBJECT frame (inside the object mask)
 ``support_normals``      (k, N, 3)      float32    object frame
 ``support_pix``          (k, N)         int64
@@ -36,7 +28,15 @@ field                    shape          dtype      meaning
 ``texture_id``           ()             int64      blended texture, -1 = none
 ``diameter_m``           ()             float32
 ``corr_threshold_m``     ()             float32
+``neighbours``           dict or None              the backbone's neighbourhoods of the 1 + k views (query first),
+                                                   ``trainer.model.neighbours.view_neighbours``' keys, each
+                                                   (1 + k, ...) int32; None when the dataset was given no
+                                                   ``NeighbourSpec`` (the backbone then computes them)
 =======================  =============  =========  ===============================================================
+
+An episode carries what the model, the loss, validation and eval read; the crops' depth, UV, mask and intrinsics
+stay in the workers (texture blending uses UV and mask there, ``episode_to_tensors``; ``EpisodeDataset.episode_np``
+has them all for inspection).
 
 Randomness: item ``i`` of epoch ``e`` uses ``make_rng(seed, e, i)`` (augmenting datasets) or ``make_rng(seed, i)``
 (evaluation), so an episode depends neither on the number of workers nor on which worker builds it;
@@ -70,11 +70,12 @@ from trainer.config import DataConfig, TrainerConfig
 from trainer.data.episodes import EpisodeBuilder, EpisodeNp
 from trainer.data.splits import Split, make_split
 from trainer.data.views import EpisodeError
+from trainer.model.neighbours import NeighbourSpec, view_neighbours
 
 __all__ = [
     "Episode",
     "EpisodeDataset",
-    "blend_batch_textures",
+    "episode_neighbours",
     "collate",
     "episode_to_tensors",
     "make_episode_datasets",
@@ -90,10 +91,6 @@ class Episode:
 
     obj_id: torch.Tensor
     query_rgb: torch.Tensor
-    query_mask: torch.Tensor
-    query_depth: torch.Tensor
-    query_uv: torch.Tensor
-    query_K: torch.Tensor  # noqa: N815 (K is the intrinsics matrix, as everywhere in the project)
     query_points: torch.Tensor
     query_normals: torch.Tensor
     query_pix: torch.Tensor
@@ -101,10 +98,6 @@ class Episode:
     query_on_obj: torch.Tensor
     T_cam_obj: torch.Tensor
     support_rgb: torch.Tensor
-    support_mask: torch.Tensor
-    support_depth: torch.Tensor
-    support_uv: torch.Tensor
-    support_K: torch.Tensor  # noqa: N815
     support_points: torch.Tensor
     support_normals: torch.Tensor
     support_pix: torch.Tensor
@@ -118,18 +111,26 @@ class Episode:
     texture_id: torch.Tensor
     diameter_m: torch.Tensor
     corr_threshold_m: torch.Tensor
+    neighbours: dict[str, torch.Tensor] | None = None
 
     def fields(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The tensor fields (``neighbours`` apart)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "neighbours"}
+
+    def _map(self, fn) -> Episode:
+        nb = None if self.neighbours is None else {k: fn(v) for k, v in self.neighbours.items()}
+        return Episode(**{k: fn(v) for k, v in self.fields().items()}, neighbours=nb)
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Episode:
-        return Episode(**{k: v.to(device, non_blocking=non_blocking) for k, v in self.fields().items()})
+        return self._map(lambda v: v.to(device, non_blocking=non_blocking))
 
     def pin_memory(self) -> Episode:  # called by DataLoader(pin_memory=True)
-        return Episode(**{k: v.pin_memory() for k, v in self.fields().items()})
+        return self._map(lambda v: v.pin_memory())
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
-        return {k: tuple(v.shape) for k, v in self.fields().items()}
+        out = {k: tuple(v.shape) for k, v in self.fields().items()}
+        out.update({f"neighbours.{k}": tuple(v.shape) for k, v in (self.neighbours or {}).items()})
+        return out
 
 
 #: ImageNet normalisation of uint8 RGB in one multiply-add: x / 255 / std - mean / std.
@@ -141,15 +142,23 @@ def _t(a: Any, dtype: torch.dtype) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(a)).to(dtype)
 
 
-def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | None = None) -> Episode:
+def episode_neighbours(ep: EpisodeNp, spec: NeighbourSpec) -> dict[str, torch.Tensor]:
+    """The backbone's neighbourhoods of the episode's 1 + k views (query first), ``trainer.model.neighbours``: each
+    view in its own frame (query: camera, support: object; the backbone's frame-agnostic geometry has the same
+    neighbours)."""
+    S = ep.query.rgb.shape[0]
+    views = [(ep.query.points, ep.query.pix, ep.query.valid)] + [(s.points_obj, s.pix, s.valid) for s in ep.supports]
+    per = [view_neighbours(p, x, v, S, spec) for p, x, v in views]
+    return {k: torch.from_numpy(np.stack([d[k] for d in per])) for k in per[0]}
+
+
+def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | None = None,
+                       neighbours: NeighbourSpec | None = None) -> Episode:  # fmt: skip
     """``EpisodeNp`` -> ``Episode``: stack the views, blend the texture ``ep.texture_id`` (if any) into the object's
-    pixels of every view, normalise RGB with ImageNet statistics."""
+    pixels of every view, normalise RGB with ImageNet statistics; with ``neighbours``, the backbone's
+    neighbourhoods of every view (``episode_neighbours``)."""
     sup = ep.supports
     rgb = np.stack([ep.query.rgb] + [s.rgb for s in sup])  # (1 + k, S, S, 3) uint8
-    uv = np.stack([ep.query.uv] + [s.uv for s in sup])  # (1 + k, S, S, 2)
-    mask = np.stack([ep.query.mask] + [s.mask for s in sup])  # (1 + k, S, S)
-    uv_t = torch.from_numpy(uv)
-    mask_t = torch.from_numpy(mask)
     # ImageNet normalisation in numpy (torch element-wise ops on small tensors are slow in a main process whose
     # intra-op threads compete with the training loop; DataLoader workers run torch single-threaded anyway).
     x = rgb.astype(np.float32)  # (1 + k, S, S, 3)
@@ -161,16 +170,14 @@ def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | No
             raise ValueError("episode asks for texture blending but no texture bank was given")
         # Blend in normalised space with a normalised texture: the per-channel affine map commutes with the
         # bilinear lookup, and pixels outside the mask stay bit for bit what they were.
+        uv_t = torch.from_numpy(np.stack([ep.query.uv] + [s.uv for s in sup]))  # (1 + k, S, S, 2)
+        mask_t = torch.from_numpy(np.stack([ep.query.mask] + [s.mask for s in sup]))  # (1 + k, S, S)
         rgb_t = blend_episode_textures(rgb_t[None], uv_t[None], mask_t[None], bank.normalized(),
                                        torch.tensor([ep.texture_id]), torch.tensor([True]))[0]  # fmt: skip
     f32, i64 = torch.float32, torch.int64
     return Episode(
         obj_id=torch.tensor(ep.obj_id, dtype=i64),
         query_rgb=rgb_t[0],
-        query_mask=mask_t[0],
-        query_depth=_t(ep.query.depth, f32),
-        query_uv=uv_t[0],
-        query_K=_t(ep.query.K, f32),
         query_points=_t(ep.query.points, f32),
         query_normals=_t(ep.query.normals, f32),
         query_pix=_t(ep.query.pix, i64),
@@ -178,10 +185,6 @@ def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | No
         query_on_obj=_t(ep.query.on_obj, torch.bool),
         T_cam_obj=_t(ep.query.T_cam_obj, f32),
         support_rgb=rgb_t[1:],
-        support_mask=mask_t[1:],
-        support_depth=_t(np.stack([s.depth for s in sup]), f32),
-        support_uv=uv_t[1:],
-        support_K=_t(np.stack([s.K for s in sup]), f32),
         support_points=_t(np.stack([s.points_obj for s in sup]), f32),
         support_normals=_t(np.stack([s.normals_obj for s in sup]), f32),
         support_pix=_t(np.stack([s.pix for s in sup]), i64),
@@ -195,25 +198,8 @@ def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | No
         texture_id=torch.tensor(ep.texture_id, dtype=i64),
         diameter_m=torch.tensor(ep.diameter_m, dtype=f32),
         corr_threshold_m=torch.tensor(ep.corr_threshold_m, dtype=f32),
+        neighbours=None if neighbours is None else episode_neighbours(ep, neighbours),
     )
-
-
-def blend_batch_textures(batch: Episode, bank: TextureBank, tex_ids: torch.Tensor, apply: torch.Tensor) -> Episode:
-    """Texture blending on a collated batch, on the batch's device (e.g. the GPU, instead of in the workers).
-
-    Args:
-        batch: a collated ``Episode`` (B episodes) whose RGB is ImageNet-normalised.
-        bank: textures in [0, 1] (normalised here, cached). tex_ids: (B,) int64. apply: (B,) bool.
-
-    Returns:
-        A new ``Episode`` with ``query_rgb`` / ``support_rgb`` blended and ``texture_id`` set where applied.
-    """
-    rgb = torch.cat([batch.query_rgb[:, None], batch.support_rgb], dim=1)  # (B, 1 + k, 3, S, S)
-    uv = torch.cat([batch.query_uv[:, None], batch.support_uv], dim=1)
-    mask = torch.cat([batch.query_mask[:, None], batch.support_mask], dim=1)
-    out = blend_episode_textures(rgb, uv, mask, bank.normalized(), tex_ids, apply)
-    tid = torch.where(apply.to(batch.texture_id.device), tex_ids.to(batch.texture_id.device), batch.texture_id)
-    return dataclasses.replace(batch, query_rgb=out[:, 0], support_rgb=out[:, 1:], texture_id=tid)
 
 
 def collate(items: list[Episode]) -> Episode:
@@ -227,7 +213,11 @@ def collate(items: list[Episode]) -> Episode:
         if len(shapes) != 1:
             raise ValueError(f"collate: field {name!r} has different shapes in one batch: {sorted(shapes)}")
         out[name] = torch.stack(vals)
-    return Episode(**out)
+    nbs = [it.neighbours for it in items]
+    if any(nb is None for nb in nbs) and not all(nb is None for nb in nbs):
+        raise ValueError("collate: some episodes of the batch carry neighbourhoods, others do not")
+    nb = None if nbs[0] is None else {k: torch.stack([n[k] for n in nbs]) for k in nbs[0]}
+    return Episode(**out, neighbours=nb)
 
 
 class EpisodeDataset(TorchDataset):
@@ -239,19 +229,24 @@ class EpisodeDataset(TorchDataset):
         textures: a ``TextureBank`` (or None: no texture blending).
         seed: base seed of every item's RNG. max_retries: other queries tried when a view is unusable.
         split: for a BOP dataset folder, the split to read (e.g. ``train``).
+        neighbours: the backbone's neighbourhood rules (``NeighbourSpec.from_model_config(cfg.model)``): episodes
+            then carry every view's neighbourhoods, computed here (in the loader's workers) instead of on every
+            forward; None: episodes carry none.
 
     The dataset folder is opened lazily in each worker process; nothing open is pickled.
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, textures: TextureBank | FolderTextureBank | None = None, seed: int = 0,
-                 max_retries: int = 8, cache_frames: int = 8, split: str | None = None) -> None:  # fmt: skip
+                 max_retries: int = 8, cache_frames: int | None = None, split: str | None = None,
+                 neighbours: NeighbourSpec | None = None) -> None:  # fmt: skip
         self.cfg = cfg
         self.textures = textures
         self.seed = int(seed)
         self.augment = bool(augment)
         self.max_retries = int(max_retries)
         self.epoch = 0
+        self.neighbours = neighbours
         self.builder = EpisodeBuilder(root, cfg, obj_ids, augment=augment,
                                       num_textures=len(textures) if textures is not None else 0,
                                       cache_frames=cache_frames, split=split)  # fmt: skip
@@ -264,13 +259,15 @@ class EpisodeDataset(TorchDataset):
         ``persistent_workers``)."""
         self.epoch = int(epoch)
 
-    def rng(self, i: int) -> np.random.Generator:
-        return make_rng(self.seed, self.epoch, i) if self.augment else make_rng(self.seed, i)
+    def rng(self, i: int, epoch: int | None = None) -> np.random.Generator:
+        e = self.epoch if epoch is None else int(epoch)
+        return make_rng(self.seed, e, i) if self.augment else make_rng(self.seed, i)
 
-    def episode_np(self, i: int) -> EpisodeNp:
+    def episode_np(self, i: int, epoch: int | None = None) -> EpisodeNp:
+        """Episode ``i`` of ``epoch`` (default: the one ``set_epoch`` set) in numpy."""
         if not 0 <= i < len(self):
             raise IndexError(f"episode {i} out of range ({len(self)})")
-        rng = self.rng(i)
+        rng = self.rng(i, epoch)
         j = i
         for attempt in range(self.max_retries + 1):
             try:
@@ -281,8 +278,11 @@ class EpisodeDataset(TorchDataset):
                 j = int(rng.integers(len(self)))  # another query, drawn from the same stream (deterministic)
         raise AssertionError("unreachable")
 
-    def __getitem__(self, i: int) -> Episode:
-        return episode_to_tensors(self.episode_np(int(i)), self.textures)
+    def __getitem__(self, i: int | tuple[int, int]) -> Episode:
+        """Item ``i``, or ``(epoch, i)``: episode i of that epoch, whatever ``set_epoch`` said (what a sampler
+        spanning epochs gives persistent workers, ``trainer.fit.train_batches``)."""
+        epoch, i = (None, i) if np.isscalar(i) or isinstance(i, torch.Tensor) else i
+        return episode_to_tensors(self.episode_np(int(i), epoch), self.textures, self.neighbours)
 
 
 def worker_init_fn(worker_id: int) -> None:
@@ -315,7 +315,8 @@ def make_loader(
 
     Shuffling uses a ``torch.Generator`` seeded with ``seed``; each epoch's order follows from it. Episode content
     is independent of ``workers`` (see the module docstring). With ``persistent_workers`` the dataset's
-    ``set_epoch`` does not reach the workers: leave it off when augmentations should change per epoch.
+    ``set_epoch`` does not reach the workers: leave it off when augmentations should change per epoch, or index
+    the dataset with ``(epoch, i)`` pairs (``trainer.fit.train_batches`` does, with one endless sampler).
     """
     g = torch.Generator()
     g.manual_seed(int(seed))
@@ -353,7 +354,8 @@ def make_episode_datasets(
             episodes for training, the held-out objects' for validation).
 
     Returns:
-        ``(train, test, split)``: ``train`` augments (seed ``cfg.seed``), ``test`` does not.
+        ``(train, test, split)``: ``train`` augments (seed ``cfg.seed``), ``test`` does not; both compute the
+        backbone's neighbourhoods of ``cfg.model`` in the loader (``EpisodeDataset``'s ``neighbours``).
     """
     from trainer.data.bop import open_any
 
@@ -369,7 +371,9 @@ def make_episode_datasets(
             textures = FolderTextureBank(d.texture_dir, d.texture_size, int(d.texture_cache_mb * 2**20))
         else:
             textures = TextureBank.from_pool(cache_dir or root / ".cache", d.texture_size)
+    nb = NeighbourSpec.from_model_config(cfg.model)
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
-                           split=data_split)  # fmt: skip
-    test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split)
+                           split=data_split, neighbours=nb)  # fmt: skip
+    test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split,
+                          neighbours=nb)  # fmt: skip
     return train, test, split

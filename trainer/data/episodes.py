@@ -134,12 +134,14 @@ class EpisodeBuilder:
             ever drawn from these (checked again on every episode).
         augment: training-time randomness (box jitter, deformation, texture choice); off for evaluation.
         num_textures: size of the texture bank (0 = no texture blending).
-        cache_frames: decoded frames kept per process (an LRU; frames are shared between episodes).
+        cache_frames: at most this many decoded frames kept per process (None: as many as ``data.frame_cache_mb``
+            holds). The cache is an LRU keyed by (shard, frame), bounded by the bytes of its arrays
+            (``data.frame_cache_mb``) and this count; frames are shared between episodes.
         split: for a BOP dataset folder, the split to read (``train``, ``test``, ...; needed when it has several).
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
-                 augment: bool = True, num_textures: int = 0, cache_frames: int = 8,
+                 augment: bool = True, num_textures: int = 0, cache_frames: int | None = None,
                  split: str | None = None) -> None:  # fmt: skip
         self.root = Path(root)
         self.split = split
@@ -147,13 +149,16 @@ class EpisodeBuilder:
         self.obj_ids = tuple(sorted({int(i) for i in obj_ids}))
         self.augment = bool(augment)
         self.num_textures = int(num_textures)
-        self.cache_frames = int(cache_frames)
+        self.cache_frames = None if cache_frames is None else int(cache_frames)
+        self.cache_bytes = int(cfg.frame_cache_mb * 2**20)
         ds = _open(self.root, split)
         self.split = getattr(ds, "split", None)  # the split actually read (a BOP folder's only one), None for shards
         self.diameters = {int(k): float(o["diameter_m"]) for k, o in ds.objects.items() if o.get("diameter_m")}
         self.index = InstanceIndex.from_dataset(ds)
         self._ds: Dataset | None = None  # opened lazily per process (see __getstate__)
         self._cache: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
+        self._cached_bytes = 0
+        self.cache_hits = self.cache_misses = 0  # this process's
         self._build_tables()
 
     # -- pickling: workers re-open the dataset themselves
@@ -161,6 +166,7 @@ class EpisodeBuilder:
         state = self.__dict__.copy()
         state["_ds"] = None
         state["_cache"] = OrderedDict()
+        state["_cached_bytes"] = 0
         return state
 
     def _build_tables(self) -> None:
@@ -205,16 +211,27 @@ class EpisodeBuilder:
         return self._ds
 
     def read_images(self, shard: int, frame: int) -> dict[str, np.ndarray]:
+        """A frame's decoded images, through this process's LRU (see the class docstring)."""
         key = (int(shard), int(frame))
         if key in self._cache:
             self._cache.move_to_end(key)
+            self.cache_hits += 1
             return self._cache[key]
+        self.cache_misses += 1
         images = self.dataset.shard(key[0]).read_images(key[1], IMAGE_KEYS)
-        if self.cache_frames > 0:
+        size = sum(a.nbytes for a in images.values())
+        max_n = self.cache_frames if self.cache_frames is not None else len(self._cache) + 1
+        if size <= self.cache_bytes and max_n > 0:
             self._cache[key] = images
-            while len(self._cache) > self.cache_frames:
-                self._cache.popitem(last=False)
+            self._cached_bytes += size
+            while self._cached_bytes > self.cache_bytes or len(self._cache) > max_n:
+                _, old = self._cache.popitem(last=False)
+                self._cached_bytes -= sum(a.nbytes for a in old.values())
         return images
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+        self._cached_bytes = 0
 
     def diameter(self, obj_id: int, fallback_points: np.ndarray) -> float:
         d = self.diameters.get(int(obj_id))

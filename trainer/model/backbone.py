@@ -21,7 +21,9 @@ it, with one set of weights for the support views and the query (Siamese). Here,
   ``fusion_knn`` nearest valid points in image space (cell centre vs the points' pixel centres, in crop pixels).
   Each side adds an MLP of ``[own, gathered]`` (residual).
 
-Neighbourhoods use ``torch.cdist`` + ``topk`` in chunks (``knn``), under ``no_grad``: indices only. Padding points
+Neighbourhoods are indices only: the data loader computes them per view (``trainer.model.neighbours``, a k-d tree)
+and ``forward`` takes them; without them it computes them itself (``FFB6DBackbone.neighbours``: ``torch.cdist`` +
+``topk`` in chunks, ``knn``, under ``no_grad``). Padding points
 (``valid`` False) are never anyone's neighbour (unless a cloud has fewer valid points than k: then the extra
 neighbours are masked out of the pooling).
 """
@@ -33,6 +35,8 @@ import math
 import torch
 import torch.nn.functional as F  # noqa: N812 (the universal torch idiom)
 from torch import nn
+
+from trainer.model.neighbours import cnn_map_sizes
 
 __all__ = [
     "BasicBlock",
@@ -265,13 +269,43 @@ class FFB6DBackbone(nn.Module):
     def stage_sizes(self, N: int) -> list[int]:
         return [max(1, math.ceil(N / self.point_ratio**s)) for s in range(self.num_stages)]
 
+    def _stages(self, xyz: torch.Tensor, pix: torch.Tensor, valid: torch.Tensor) -> tuple[list, list, list]:
+        """Point hierarchy: stage 0 = all points, stage s = the first N_s of the valid-first order: per stage the
+        (V, N_s, 3) points, (V, N_s) pixels and (V, N_s) validity."""
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # (V, N)
+        sizes = self.stage_sizes(xyz.shape[1])
+        P_xyz, P_pix, P_ok = [xyz], [pix], [valid]
+        for s in range(1, self.num_stages):
+            idx = order[:, : sizes[s]]  # (V, N_s)
+            P_xyz.append(gather_rows(xyz, idx))
+            P_pix.append(pix.gather(1, idx))
+            P_ok.append(valid.gather(1, idx))
+        return P_xyz, P_pix, P_ok
+
+    @torch.no_grad()
+    def neighbours(self, xyz: torch.Tensor, pix: torch.Tensor, valid: torch.Tensor, S: int) -> dict[str, torch.Tensor]:
+        """Every neighbourhood of V views (``trainer.model.neighbours.view_neighbours``'s keys, with a leading V):
+        what ``forward`` computes when the loader did not (``torch.cdist`` + ``topk``, ``knn``)."""
+        P_xyz, P_pix, P_ok = self._stages(xyz, pix, valid)
+        maps = cnn_map_sizes(S, self.num_stages)
+        out = {}
+        for s in range(self.num_stages):
+            out[f"nbr{s}"] = knn(P_xyz[s], P_xyz[s], self.k, P_ok[s])  # (V, N_s, K)
+            if s > 0:
+                out[f"down{s}"] = knn(P_xyz[s], P_xyz[s - 1], self.k, P_ok[s - 1])  # (V, N_s, K) in stage s-1
+                out[f"up{s}"] = knn(P_xyz[s - 1], P_xyz[s], 1, P_ok[s])[..., 0]  # (V, N_{s-1}) nearest in stage s
+            out[f"cell{s}"] = cell_point_neighbours(P_pix[s], P_ok[s], S, maps[s], maps[s], self.fusion_k)[0]
+        return out
+
     def forward(self, rgb: torch.Tensor, xyz: torch.Tensor, feats: torch.Tensor, pix: torch.Tensor,
-                valid: torch.Tensor) -> torch.Tensor:  # fmt: skip
+                valid: torch.Tensor, neighbours: dict[str, torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
         """Per-point features of V views.
 
         Args:
             rgb: (V, 3, S, S) normalised crops. xyz: (V, N, 3) frame-agnostic geometry (``trainer.model.net``).
             feats: (V, N, F) per-point input features. pix: (V, N) flat crop index. valid: (V, N) bool.
+            neighbours: the views' neighbourhoods (``neighbours``' keys; int32 or int64) when the loader computed
+                them (``trainer.model.neighbours``); None: computed here.
 
         Returns:
             (V, N, out_dim): the CNN head's feature at each point's pixel, concatenated with the point branch's.
@@ -279,31 +313,36 @@ class FFB6DBackbone(nn.Module):
         V, N, _ = xyz.shape
         S = rgb.shape[-1]
         n = self.num_stages
-        # Point hierarchy: stage 0 = all points, stage s = the first N_s of the valid-first order.
-        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # (V, N)
-        sizes = self.stage_sizes(N)
-        P_xyz, P_pix, P_ok = [xyz], [pix], [valid]
-        for s in range(1, n):
-            idx = order[:, : sizes[s]]  # (V, N_s)
-            P_xyz.append(gather_rows(xyz, idx))
-            P_pix.append(pix.gather(1, idx))
-            P_ok.append(valid.gather(1, idx))
-        nbr, nbr_ok, down, down_ok, up = [], [], [None], [None], [None]
+        nb = self.neighbours(xyz, pix, valid, S) if neighbours is None else neighbours
+        P_xyz, P_pix, P_ok = self._stages(xyz, pix, valid)
+        maps = cnn_map_sizes(S, n)
+        if neighbours is not None:  # computed elsewhere: for this network's k, stages and crop size?
+            sz = self.stage_sizes(N)
+            want = {f"nbr{s}": (V, sz[s], min(self.k, sz[s])) for s in range(n)}
+            want.update({f"down{s}": (V, sz[s], min(self.k, sz[s - 1])) for s in range(1, n)})
+            want.update({f"up{s}": (V, sz[s - 1]) for s in range(1, n)})
+            want.update({f"cell{s}": (V, maps[s] ** 2, min(self.fusion_k, sz[s])) for s in range(n)})
+            got = {k: tuple(v.shape) for k, v in neighbours.items()}
+            if got != want:
+                raise ValueError(f"neighbourhoods of shapes {got} do not fit this backbone (expected {want}): were "
+                                 "they computed for another model config (trainer.model.neighbours.NeighbourSpec)?")
+
+        def ok(s: int, i: torch.Tensor) -> torch.Tensor:  # (V, M, K) indices into stage s -> are they valid points
+            return P_ok[s].gather(1, i.flatten(1)).view(i.shape)
+
+        nbr = [nb[f"nbr{s}"].long() for s in range(n)]
+        down = [None] + [nb[f"down{s}"].long() for s in range(1, n)]
+        up = [None] + [nb[f"up{s}"].long() for s in range(1, n)]
+        nbr_ok = [ok(s, nbr[s]) for s in range(n)]
+        down_ok = [None] + [ok(s - 1, down[s]) for s in range(1, n)]
+        cells = []
         for s in range(n):
-            i = knn(P_xyz[s], P_xyz[s], self.k, P_ok[s])  # (V, N_s, K)
-            nbr.append(i)
-            nbr_ok.append(P_ok[s].gather(1, i.flatten(1)).view(i.shape))
-            if s > 0:
-                d = knn(P_xyz[s], P_xyz[s - 1], self.k, P_ok[s - 1])  # (V, N_s, K) in stage s-1
-                down.append(d)
-                down_ok.append(P_ok[s - 1].gather(1, d.flatten(1)).view(d.shape))
-                up.append(knn(P_xyz[s - 1], P_xyz[s], 1, P_ok[s])[..., 0])  # (V, N_{s-1}) nearest in stage s
-        cells: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+            c = nb[f"cell{s}"].long()
+            cells.append((stage_cells(P_pix[s], S, maps[s], maps[s]), c, ok(s, c)))
 
         def cell_maps(s: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            if s not in cells:
-                cells[s] = (stage_cells(P_pix[s], S, H, W),
-                            *cell_point_neighbours(P_pix[s], P_ok[s], S, H, W, self.fusion_k))  # fmt: skip
+            if (H, W) != (maps[s], maps[s]):
+                raise AssertionError(f"stage {s}: CNN map {(H, W)}, neighbourhoods for {(maps[s], maps[s])}")
             return cells[s]
 
         # Encoders, fused after every stage.

@@ -169,9 +169,11 @@ class FS6DModel(nn.Module):
 
     # -- backbone
     def _encode_views(self, rgb: torch.Tensor, pix: torch.Tensor, valid: torch.Tensor, pts: torch.Tensor,
-                      nrm: torch.Tensor, R: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:  # fmt: skip
+                      nrm: torch.Tensor, R: torch.Tensor, scale: torch.Tensor | None,
+                      nb: dict[str, torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
         """Backbone + fusion of V independent views: rgb (V, 3, S, S), pix / valid (V, N), pts / nrm (V, N, 3),
-        R (V, 3, 3) each view's rotation into its camera's orientation, scale (V,) or None -> (V, N, C)."""
+        R (V, 3, 3) each view's rotation into its camera's orientation, scale (V,) or None, nb the views'
+        neighbourhoods from the loader (``trainer.model.neighbours``; None: the backbone computes them) -> (V, N, C)."""
         c = self.cfg
         V, N = pix.shape
         with torch.autocast(device_type=rgb.device.type, enabled=False):  # geometry in full precision (mm in m)
@@ -181,7 +183,7 @@ class FS6DModel(nn.Module):
                 feats.append(torch.einsum("vij,vnj->vni", R, nrm))
         if c.use_rgb_points:
             feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
-        return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid))  # (V, N, C)
+        return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid, nb))  # (V, N, C)
 
     def _scale(self, batch, n: int) -> torch.Tensor | None:
         return batch.diameter_m[:, None].expand(-1, n).reshape(-1) if self.cfg.geom_scale == "diameter" else None
@@ -197,9 +199,11 @@ class FS6DModel(nn.Module):
         B, k, N, _ = batch.support_points.shape
         S = batch.query_rgb.shape[-1]
         eye = torch.eye(3, device=batch.query_points.device, dtype=batch.support_points.dtype)
+        nb = _episode_neighbours(batch)  # (B, 1 + k, ...) per key, query first, or None
         if supports is not None:
             q = self._encode_views(batch.query_rgb, batch.query_pix, batch.query_valid, batch.query_points,
-                                   batch.query_normals, eye.expand(B, 3, 3), self._scale(batch, 1))  # fmt: skip
+                                   batch.query_normals, eye.expand(B, 3, 3), self._scale(batch, 1),
+                                   None if nb is None else {n: t[:, 0] for n, t in nb.items()})  # fmt: skip
             if supports.feat.shape[:2] != (k, N):
                 raise ValueError(f"supports: cached features of {tuple(supports.feat.shape[:2])} (views, points), "
                                  f"the batch has {(k, N)}")  # fmt: skip
@@ -212,7 +216,8 @@ class FS6DModel(nn.Module):
         R = torch.cat([eye.expand(B, 1, 3, 3), batch.support_T_cam_obj[..., :3, :3]], dim=1).reshape(V, 3, 3)
         pts = torch.cat([batch.query_points[:, None], batch.support_points], dim=1).reshape(V, N, 3)
         nrm = torch.cat([batch.query_normals[:, None], batch.support_normals], dim=1).reshape(V, N, 3)
-        f = self._encode_views(rgb, pix, valid, pts, nrm, R, self._scale(batch, 1 + k)).view(B, 1 + k, N, -1)
+        nb = None if nb is None else {n: t.flatten(0, 1) for n, t in nb.items()}  # (V, ...)
+        f = self._encode_views(rgb, pix, valid, pts, nrm, R, self._scale(batch, 1 + k), nb).view(B, 1 + k, N, -1)
         return f[:, 1:], f[:, 0]
 
     @torch.no_grad()
@@ -221,9 +226,11 @@ class FS6DModel(nn.Module):
         once per object and passed to ``forward`` / ``predict`` for every query of that object (eval, predict)."""
         k, N = batch.support_points.shape[1:3]
         scale = batch.diameter_m[:1].expand(k) if self.cfg.geom_scale == "diameter" else None
+        nb = _episode_neighbours(batch)
         f = self._encode_views(batch.support_rgb[0], batch.support_pix[0], batch.support_valid[0],
                                batch.support_points[0], batch.support_normals[0],
-                               batch.support_T_cam_obj[0, :, :3, :3], scale)  # fmt: skip
+                               batch.support_T_cam_obj[0, :, :3, :3], scale,
+                               None if nb is None else {n: t[0, 1:] for n, t in nb.items()})  # fmt: skip
         M = min(self.cfg.match_points or N, N)
         side = self.transformer.encode_side(f[:, :M], batch.support_valid[0, :, :M])
         return SupportCache(feat=f, valid=batch.support_valid[0], side=side)
@@ -268,6 +275,12 @@ class FS6DModel(nn.Module):
         """(B, k, N) int64 matches of the batch (-1 = none) by the model's own ``cfg.match_threshold``: what eval and
         predict use. ``supports``: ``encode_supports`` of the batch's support views (cached per object)."""
         return self(batch, supports).predict()
+
+
+def _episode_neighbours(batch) -> dict[str, torch.Tensor] | None:
+    """The batch's loader-computed neighbourhoods (``Episode.neighbours``: (B, 1 + k, ...) per key, the query
+    first), or None (the backbone computes them)."""
+    return getattr(batch, "neighbours", None)
 
 
 def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
