@@ -1,5 +1,6 @@
 """Few-shot episodes from real (fake-rendered) shards: shapes, splits, geometry of points and correspondences."""
 
+import dataclasses
 import pickle
 import time
 
@@ -272,6 +273,44 @@ def test_loader_is_deterministic_and_independent_of_workers(root, cfg, split):
     e0 = ev[1]
     ev.set_epoch(4)
     assert torch.equal(ev[1].query_points, e0.query_points)  # evaluation episodes do not change per epoch
+
+
+def test_epoch_tagged_items_and_the_runs_single_loader(root, cfg, split):
+    """``ds[(epoch, i)]`` is item i of that epoch whatever ``set_epoch`` said: what lets ``trainer.fit`` keep one
+    loader (persistent workers) over every epoch; its batches are those of ``epoch_batches``, epoch after epoch."""
+    from trainer.fit import Dist, epoch_batches, train_batches
+
+    ds = _dataset(root, cfg, split.train_obj_ids, seed=3)
+    ds.set_epoch(2)
+    e2 = ds[1]
+    ds.set_epoch(0)
+    assert torch.equal(ds[(2, 1)].query_points, e2.query_points)
+    assert not torch.equal(ds[1].query_points, e2.query_points)
+    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=4, workers=0))
+    per_epoch = len(epoch_batches(len(ds), 4, c.seed, 0))
+    it = train_batches(ds, c, per_epoch - 1, Dist())  # the last batch of epoch 0, then epoch 1's first
+    for epoch, b in ((0, epoch_batches(len(ds), 4, c.seed, 0)[-1]), (1, epoch_batches(len(ds), 4, c.seed, 1)[0])):
+        got = next(it)
+        assert torch.equal(got.query_points, torch.stack([ds[(epoch, i)].query_points for i in b]))
+    it.close()
+
+
+def test_frame_cache_is_an_lru_bounded_by_bytes(root, split):
+    probe = _dataset(root, load_config("tiny"), split.train_obj_ids).builder
+    ix = probe.index
+    keys = sorted({(int(s), int(f)) for s, f in zip(ix.shard, ix.frame, strict=True)})[:4]
+    size = sum(a.nbytes for a in probe.read_images(*keys[0]).values())  # the fake frames all have one size
+    b = _dataset(root, load_config("tiny", [f"data.frame_cache_mb={2.5 * size / 2**20}"]), split.train_obj_ids).builder
+    for k in keys:
+        b.read_images(*k)
+    assert list(b._cache) == keys[-2:] and b._cached_bytes == 2 * size <= b.cache_bytes  # 2 of 2.5 frames fit
+    hits, misses = b.cache_hits, b.cache_misses
+    b.read_images(*keys[-2])  # a hit, now the most recent
+    b.read_images(*keys[0])  # evicted long ago: read again, evicting the least recent (keys[-1])
+    assert (b.cache_hits - hits, b.cache_misses - misses) == (1, 1) and list(b._cache) == [keys[-2], keys[0]]
+    off = _dataset(root, load_config("tiny", ["data.frame_cache_mb=0"]), split.train_obj_ids).builder
+    off.read_images(*keys[0])
+    assert not off._cache and off._cached_bytes == 0
 
 
 def test_dataset_pickles_without_open_files(root, cfg, split):
