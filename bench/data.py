@@ -134,7 +134,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-steps", type=int, default=3, help="timed optimiser steps per preset (after 1 warm-up)")
     ap.add_argument("--textures", action="store_true", help="blend textures from the embedded texture pool")
     ap.add_argument("--fake-size", default="160x120", help="image size of the fake dataset (WxH)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads of this process (0: torch's default; 1 "
+                    "avoids OpenMP's oversubscription slowdowns on a machine shared with other jobs)")
     args = ap.parse_args(argv)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     tmp = None
     root = args.data

@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from trainer.config import load_config
     from trainer.data.batch import EpisodeDataset, collate, make_episode_datasets
+    from trainer.model.neighbours import NeighbourSpec
 
     tmp = None
     root = args.data
@@ -163,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in [p for p in args.gpu_presets.split(",") if p]:
         c = load_config(name, args.overrides)
         split_ids = make_episode_datasets(root, c, textures=None)[2].train_obj_ids
-        ds = EpisodeDataset(root, c.data, split_ids, augment=True, seed=c.seed)
+        nb = NeighbourSpec.from_model_config(c.model) if c.data.loader_neighbours else None  # as fit's loader
+        ds = EpisodeDataset(root, c.data, split_ids, augment=True, seed=c.seed, neighbours=nb)
         t0 = time.perf_counter()
         b = collate([ds[i % len(ds)] for i in range(c.train.batch_size)])
         t_build = time.perf_counter() - t0

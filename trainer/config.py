@@ -132,6 +132,9 @@ class DataConfig:
     # Decoded frames kept per loader worker (an LRU by bytes, keyed by (shard, frame)): episodes share frames (the
     # supports of an object come from the same few images). 0 = no cache.
     frame_cache_mb: float = 256.0
+    # The backbone's neighbourhoods (kNN per stage, fusion) computed in the loader's workers with a k-d tree
+    # (trainer.model.neighbours) instead of on every forward; false: the backbone computes them (torch cdist).
+    loader_neighbours: bool = True
 
     def validate(self) -> None:
         for name in ("crop_size", "num_points", "k_support", "texture_size", "depth_max_m", "texture_cache_mb"):

@@ -286,7 +286,7 @@ def open_datasets(root: Path, cfg: TrainerConfig,
                        f"objects ({split.to_dict()}); fit needs both (check split.mode / split.test_group)")
     if cfg.train.eval_augment:  # fixed augmented draws (epoch 0 of the held-out side), see TrainConfig
         val = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=True, textures=train.textures, seed=cfg.seed,
-                             split=data_split)  # fmt: skip
+                             split=data_split, neighbours=train.neighbours)  # fmt: skip
     for name, d in (("training", train), ("held-out", val)):
         if len(d) == 0:
             raise FitError(f"no usable query instance of the {name} objects in {root} (visibility below "

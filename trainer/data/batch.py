@@ -355,7 +355,8 @@ def make_episode_datasets(
 
     Returns:
         ``(train, test, split)``: ``train`` augments (seed ``cfg.seed``), ``test`` does not; both compute the
-        backbone's neighbourhoods of ``cfg.model`` in the loader (``EpisodeDataset``'s ``neighbours``).
+        backbone's neighbourhoods of ``cfg.model`` in the loader (``EpisodeDataset``'s ``neighbours``) unless
+        ``data.loader_neighbours`` is false.
     """
     from trainer.data.bop import open_any
 
@@ -371,7 +372,7 @@ def make_episode_datasets(
             textures = FolderTextureBank(d.texture_dir, d.texture_size, int(d.texture_cache_mb * 2**20))
         else:
             textures = TextureBank.from_pool(cache_dir or root / ".cache", d.texture_size)
-    nb = NeighbourSpec.from_model_config(cfg.model)
+    nb = NeighbourSpec.from_model_config(cfg.model) if cfg.data.loader_neighbours else None
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
                            split=data_split, neighbours=nb)  # fmt: skip
     test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split,
