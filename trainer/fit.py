@@ -20,11 +20,9 @@ slices, one ``batch_size`` part per rank. Episode content depends only on (seed,
 (``trainer.data.batch``), so
 a resumed run sees exactly the batches the uninterrupted run would have, and CPU runs are bit-for-bit repeatable.
 
-Loaders: one ``DataLoader`` serves every training epoch (its batch sampler walks the epochs and hands the workers
-``(epoch, index)`` pairs, ``train_batches``), so ``train.workers`` workers start once per run and keep their frame
-caches (``data.frame_cache_mb`` each); validation has its own loader with ``train.workers`` persistent workers
-(``validation_loader``), started at the first validation. Episodes carry the backbone's neighbourhoods, computed in
-the workers (``trainer.model.neighbours``), so no forward pass builds them.
+Loaders: one ``DataLoader`` serves every training epoch (``train_batches``: workers start once and keep their frame
+caches), validation has its own with persistent workers (``validation_loader``); episodes carry the backbone's
+neighbourhoods, computed in the workers (``trainer.model.neighbours``).
 
 Several GPUs: ``torchrun --nproc_per_node G -m trainer fit ...`` (DDP; ranks read disjoint slices of each epoch,
 validation is split across ranks and all-reduced, only rank 0 writes). ``train.batch_size`` is per rank.
