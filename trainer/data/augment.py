@@ -15,8 +15,8 @@ Texture blending
     All views of one episode (query and supports) get the same texture: the network must still find the same
     surface in every view. Textures come from a ``TextureBank`` held in memory (the built-in pool, the offline
     default) or a ``FolderTextureBank`` streamed from any image folder (``data.texture_dir``: COCO, ImageNet, ...),
-    decoded on demand into a byte-bounded cache per worker process. ``trainer.data.batch`` blends per episode in the loader workers (``data.texture_blend_prob``);
-    ``trainer.data.batch.blend_batch_textures`` does the same on a collated batch on its device (GPU) instead.
+    decoded on demand into a byte-bounded cache per worker process. ``trainer.data.batch`` blends per episode in the
+    loader workers (``data.texture_blend_prob``).
 
 Shape deformation
     FS-Net (Chen et al., CVPR 2021, §3.4) deforms the object's points inside its bounding box cage to enlarge the

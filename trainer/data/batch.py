@@ -58,7 +58,7 @@ from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
 from generator.core.conventions import make_rng
-
+from trainer.config import DataConfig, TrainerConfig
 from trainer.data.augment import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -66,7 +66,6 @@ from trainer.data.augment import (
     TextureBank,
     blend_episode_textures,
 )
-from trainer.config import DataConfig, TrainerConfig
 from trainer.data.episodes import EpisodeBuilder, EpisodeNp
 from trainer.data.splits import Split, make_split
 from trainer.data.views import EpisodeError

@@ -4,12 +4,13 @@ An episode (FS6D, He et al., CVPR 2022, §3 / §4) is what one training step of 
 an object (relaxed ground-truth box, resized to S x S, N points sampled in its valid depth — object *and*
 background, the network has to find the object), k support views of that object (same processing, points inside
 the object mask, in the object frame), the query's ground-truth pose and the ground-truth point correspondences
-between the query and every support view (``trainer.geometry.correspondence``). Crop and intrinsics conventions are those of
-``trainer.data.views``; support selection is ``trainer.data.support``'s farthest rotation sampling; augmentations are
-``trainer.data.augment``'s (deformation here, texture blending decided here and applied on tensors in ``trainer.data.batch``).
+between the query and every support view (``trainer.geometry.correspondence``). Crop and intrinsics conventions are
+those of ``trainer.data.views``; support selection is ``trainer.data.support``'s farthest rotation sampling;
+augmentations are ``trainer.data.augment``'s (deformation here, texture blending decided here and applied on tensors
+in ``trainer.data.batch``).
 
-Everything here is numpy; ``EpisodeBuilder`` reads a dataset folder through ``generator.formats.shards`` and opens it lazily
-(in the process that first needs it), so a builder can be sent to DataLoader workers without open files.
+Everything here is numpy; ``EpisodeBuilder`` reads a dataset folder through ``generator.formats.shards`` and opens it
+lazily (in the process that first needs it), so a builder can be sent to DataLoader workers without open files.
 """
 
 from __future__ import annotations
@@ -23,12 +24,11 @@ import numpy as np
 
 from generator.core.conventions import invert_T, matrix_to_quat
 from generator.formats.shards import Dataset
-
-from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
 from trainer.config import DataConfig
-from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
+from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
 from trainer.data.support import CroppedView, SupportView, make_support_view, select_support_views
 from trainer.data.views import CropBox, EpisodeError, ViewCrop, crop_view, relaxed_box, sample_points
+from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
 __all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView"]
 
@@ -105,7 +105,8 @@ class QueryView(CroppedView):
 class EpisodeNp:
     """One episode in numpy (see ``trainer.data.batch.Episode`` for the tensor form and shapes).
 
-    match_s2q: (k, N) int64 and match_q2s: (k, N) int64, per support view, -1 = dustbin (``trainer.geometry.correspondence``).
+    match_s2q: (k, N) int64 and match_q2s: (k, N) int64, per support view, -1 = dustbin
+    (``trainer.geometry.correspondence``).
     query_ref / support_ref: (3,) / (k, 3) int64 ``(shard, frame, inst_id)`` of the views used.
     deform_scales: (3,) per-axis factors applied (ones when not deformed). texture_id: index in the texture bank
     to blend, -1 = none. corr_threshold_m: the correspondence radius used.

@@ -20,7 +20,8 @@ __all__ = ["GROUP_PRESETS", "Split", "make_groups", "make_split", "split_from_gr
 
 #: Named object groups (BOP obj_ids), FS6D's appendix tables (He et al., CVPR 2022, "Grouping information of
 #: benchmark datasets"; one group is the novel test group, the model is fine-tuned on the two others -- for five
-#: epochs in the paper, §4.4 "fine-tuned on benchmark datasets for five epochs", ``trainer.eval.paper.FINETUNE_EPOCHS``):
+#: epochs in the paper, §4.4 "fine-tuned on benchmark datasets for five epochs",
+#: ``trainer.eval.paper.FINETUNE_EPOCHS``):
 #:
 #: ``linemod``, ``tab:linemod_group_info`` ("Group information of the LineMOD dataset"): group 0 = ape, benchvise,
 #: camera, can, cat (BOP ids 1, 2, 4, 5, 6); group 1 = driller, duck, eggbox, glue (8, 9, 10, 11); group 2 =

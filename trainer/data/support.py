@@ -3,8 +3,8 @@
 FS6D (He et al., CVPR 2022, §4) picks the k support views of a novel object so that they cover its rotations: start
 from a random view and repeatedly add the view whose rotation is farthest from the chosen set (max over candidates
 of the min distance to the chosen ones), with the quaternion distance ``D(q1, q2) = min(||q1 - q2||, ||q1 + q2||)``
-(``generator.core.conventions.quat_distance``; sign-invariant since q and -q are one rotation). The rotation of a view is
-the rotation of its ``T_cam_obj`` (how the camera sees the object), as a wxyz quaternion (``matrix_to_quat``).
+(``generator.core.conventions.quat_distance``; sign-invariant since q and -q are one rotation). The rotation of a view
+is the rotation of its ``T_cam_obj`` (how the camera sees the object), as a wxyz quaternion (``matrix_to_quat``).
 
 A support view is processed like the query (``trainer.data.views``: relaxed-box crop, resize), but its points come from
 inside the instance mask only and are expressed in the object frame, ``p_obj = inv(T_cam_obj) p_cam``: a support
@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
-
 from trainer.data.views import CropBox, ViewCrop, sample_points
 
 __all__ = ["SupportView", "farthest_rotation_sampling", "make_support_view", "select_support_views"]
