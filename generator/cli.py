@@ -184,6 +184,14 @@ def cmd_export_bop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from generator.formats.migrate import migrate_dataset
+
+    summary = migrate_dataset(args.dir, drop_normals=args.drop_normals, progress=not args.quiet)
+    print(f"{args.dir}: {summary.line()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m generator",
@@ -267,6 +275,14 @@ def build_parser() -> argparse.ArgumentParser:
     eb.add_argument("--overwrite", action="store_true", help="replace a BOP folder holding another dataset")
     eb.add_argument("--quiet", action="store_true", help="no progress bars")
     eb.set_defaults(func=cmd_export_bop)
+
+    mg = sub.add_parser("migrate", help="rewrite version-1 shards in shard format version 2 (atomic per shard, "
+                        "resumable)")
+    mg.add_argument("dir", help="dataset folder")
+    mg.add_argument("--drop-normals", action="store_true",
+                    help="leave the normal images out (new version-2 renders have none by default)")
+    mg.add_argument("--quiet", action="store_true", help="no progress bars")
+    mg.set_defaults(func=cmd_migrate)
 
     try:
         from generator.assets.cli import add_assets_parser

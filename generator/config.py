@@ -92,6 +92,7 @@ BOUNDS: dict[str, Bound] = {
     "physics.drop_height_m": _NON_NEGATIVE, "physics.drop_gap_m": _NON_NEGATIVE,
     "physics.explode_lin_vel_mps": _POSITIVE, "physics.explode_ang_vel_radps": _POSITIVE,
     "physics.leave_tolerance_m": _NON_NEGATIVE, "physics.ceiling_margin_m": _POSITIVE,
+    "output.format_version": Bound(1, 2, what="a shard format version"),
 }  # fmt: skip
 _ELSEWHERE = frozenset({"camera.cx", "camera.cy", "assets.min_diameter_m", "assets.max_diameter_m"})
 
@@ -227,6 +228,15 @@ class AssetConfig:
     vhacd_timeout_s: float = 60.0  # one V-HACD run's deadline: past it the collision shape is the convex hull
 
 
+@dataclass
+class OutputConfig:
+    """How shards are stored (``docs/FORMAT.md``): the shard format version new shards are written in (2: the
+    compact frame encoding; 1: the first one, still read) and whether frames keep the ``normal`` image."""
+
+    format_version: int = 2
+    normals: bool = False
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """Settings of the physics stage (SI units): the config's ``physics`` section, used by ``generator.physics``.
@@ -339,6 +349,7 @@ class GeneratorConfig(typed_config.ConfigRoot):
     render: RenderConfig = field(default_factory=RenderConfig)
     assets: AssetConfig = field(default_factory=AssetConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
 
     def check_section(self, name: str, section: Any) -> None:
         _check_section(name, section)  # every section's numbers against BOUNDS

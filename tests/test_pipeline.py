@@ -365,7 +365,7 @@ def test_torn_shard_is_rendered_again(tmp_path):
 
     root = _small(tmp_path / "ds", 2, 2)
     before = _all_annotations(root)
-    victim = root / "shards" / "shard-000001" / "frames" / "000001.exr"
+    victim = root / "shards" / "shard-000001" / "frames" / "000001.zip"
     victim.write_bytes(victim.read_bytes()[:50])
     (root / "shards" / "shard-000000" / "manifest.json").write_bytes(b"\0" * 64)  # a torn manifest, same story
     assert shard_state(root, 1) == "torn" and not is_complete(root, 1) and not is_complete(root, 0)
@@ -377,7 +377,7 @@ def test_torn_shard_is_rendered_again(tmp_path):
             np.testing.assert_array_equal(before[i][k], after[i][k])
     stale = sorted(p.name for p in (root / "shards").iterdir() if p.name.startswith(".stale-"))
     assert len(stale) == 2 and stale[0].startswith(".stale-shard-000000-")  # kept aside, not deleted
-    assert (root / "shards" / stale[1] / "frames" / "000001.exr").stat().st_size == 50
+    assert (root / "shards" / stale[1] / "frames" / "000001.zip").stat().st_size == 50
 
 
 def test_disk_full_without_errno(tmp_path, monkeypatch):
@@ -393,17 +393,17 @@ def test_disk_full_without_errno(tmp_path, monkeypatch):
                                  prepared=procedural_objects(tmp_path / ".p", n=3), pools=([], []))  # fmt: skip
     exr = str(tmp_path / "x.exr")
 
-    def no_space(path, images):  # what OpenEXR 3.3 raises on a full tmpfs (seen in a real run)
+    def no_space(path, images, version):  # what OpenEXR 3.3 raises on a full tmpfs (seen in a real run)
         raise RuntimeError(f'Failed to write pixel data to image file "{exr}". No space left on device.')
 
-    monkeypatch.setattr(shards_mod, "write_frame_exr", no_space)
+    monkeypatch.setattr(shards_mod, "write_frame", no_space)
     with pytest.raises(OutputError, match=rf"^writing shard 0: disk full \({exr}\)\. Complete shards are kept; fix it"):
         render_shard(ctx, 0, FakeRenderer())
 
-    def opaque(path, images):
+    def opaque(path, images, version):
         raise RuntimeError("Iex: cannot write scanline block")
 
-    monkeypatch.setattr(shards_mod, "write_frame_exr", opaque)
+    monkeypatch.setattr(shards_mod, "write_frame", opaque)
     with pytest.raises(RuntimeError, match="Iex: cannot write") as ei:  # plenty of space: not a disk-full error
         render_shard(ctx, 0, FakeRenderer())
     assert not isinstance(ei.value, OutputError)

@@ -1,4 +1,4 @@
-"""Shard format v1: writer/reader round trip, atomic publication, untrusted input, verify."""
+"""Shard format (versions 1 and 2): writer/reader round trip, atomic publication, untrusted input, verify."""
 
 import json
 import os
@@ -75,10 +75,25 @@ def test_exr_round_trip_exact(tmp_path):
     np.testing.assert_array_equal(read_frame_exr(tmp_path / "g.exr")["rgb"], allv["rgb"])
 
 
-def test_write_read_round_trip_every_field(dataset_dir):
+def _assert_images_match(got: dict, want: dict, version: int) -> None:
+    """Version 1 returns what was written; version 2 exact RGB and ids, depth within 0.05 mm, UV within 1/8192."""
+    for k in ("rgb", "instance"):
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    if version == 1:
+        for k in ("depth", "uv"):
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+        return
+    assert got["depth"].dtype == np.float32 and got["uv"].dtype == np.float32
+    assert np.abs(got["depth"].astype(np.float64) - want["depth"]).max() <= 0.5e-4 + 1e-7
+    d = np.abs(got["uv"].astype(np.float64) - want["uv"])
+    assert np.minimum(d, 1 - d).max() <= 0.5 / 4096 + 1e-7
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_write_read_round_trip_every_field(dataset_dir, version):
     rng = np.random.default_rng(1)
     frames = [(_images(rng), _ann(rng, n, scene_id=3, view_id=v)) for v, n in enumerate([2, 0, 3])]
-    with ShardWriter(dataset_dir, 4, seed=99, config_hash="abc") as w:
+    with ShardWriter(dataset_dir, 4, seed=99, config_hash="abc", format_version=version) as w:
         for im, a in frames:
             w.add_frame(im, a)
         w.add_scene({"scene_id": 3})
@@ -88,14 +103,14 @@ def test_write_read_round_trip_every_field(dataset_dir):
     ds = open_dataset(dataset_dir)
     assert ds.shard_indices == [4]
     s = ds.shard(4)
-    assert s.num_frames == 3 and s.image_size == (6, 8)
+    assert s.num_frames == 3 and s.image_size == (6, 8) and s.format_version == version
+    assert s.manifest["schema_version"] == version
     assert s.manifest["seed"] == 99 and s.manifest["skipped"][0]["reason"] == "test reason"
     assert s.manifest["software"]["renderer"] == "test" and "numpy" in s.manifest["software"]
     assert s.scenes() == [{"scene_id": 3}]
     for f, (im, a) in enumerate(frames):
         fr = ds.read_frame(4, f)
-        for k in ("rgb", "depth", "instance", "uv"):
-            np.testing.assert_array_equal(fr.images[k], im[k])
+        _assert_images_match(fr.images, im, version)
         b = fr.annotation
         assert (b.scene_id, b.view_id) == (a.scene_id, a.view_id)
         np.testing.assert_array_equal(b.K, a.K)
@@ -117,10 +132,10 @@ def test_annotations_without_images(dataset_dir):
     with ShardWriter(dataset_dir, 0, seed=0) as w:
         w.add_frame(_images(rng), _ann(rng, 2))
         w.finalize()
-    os.remove(dataset_dir / "shards" / "shard-000000" / "frames" / "000000.exr")
+    os.remove(dataset_dir / "shards" / "shard-000000" / "frames" / "000000.zip")
     ds = open_dataset(dataset_dir)
     assert len(ds.frame_annotation(0, 0).instances) == 2  # annotations never touch the images
-    with pytest.raises(ShardFormatError, match="000000.exr: missing"):
+    with pytest.raises(ShardFormatError, match="000000.zip: missing"):
         ds.read_frame(0, 0)
 
 
@@ -237,20 +252,20 @@ def test_verify_catches_flipped_byte_in_every_file(rendered, tmp_path):
 
 
 def test_verify_catches_missing_file(copy_of, capsys):
-    victim = copy_of / "shards" / "shard-000001" / "frames" / "000001.exr"
+    victim = copy_of / "shards" / "shard-000001" / "frames" / "000001.zip"
     victim.unlink()
     assert cli_main(["verify", str(copy_of), "--quiet"]) == 1
     out = capsys.readouterr().out
     assert f"{victim}: missing" in out
 
 
-def test_verify_catches_truncated_exr(copy_of):
-    victim = copy_of / "shards" / "shard-000000" / "frames" / "000000.exr"
+def test_verify_catches_truncated_frame(copy_of):
+    victim = copy_of / "shards" / "shard-000000" / "frames" / "000000.zip"
     victim.write_bytes(victim.read_bytes()[:100])
     rep = verify_dataset(copy_of)
     assert any(str(victim) in p and "truncated" in p for p in rep.problems), rep.problems
     # The reader refuses it too, naming the file, before any decoder sees it.
-    with pytest.raises(ShardFormatError, match="000000.exr: size 100 B"):
+    with pytest.raises(ShardFormatError, match="000000.zip: size 100 B"):
         open_dataset(copy_of).read_frame(0, 0)
 
 
@@ -315,7 +330,7 @@ def test_fsync_order_files_then_manifest_then_parent(dataset_dir, monkeypatch):
     manifest_at = next(i for i, p in enumerate(paths) if p.name.startswith(f".{MANIFEST_FILE}."))
     tmp = paths[manifest_at].parent
     assert tmp.name.startswith(".tmp-shard-000000-")
-    shard_files = [tmp / "frames" / f"{f:06d}.exr" for f in range(3)] + [tmp / "annotations.npz", tmp / "scenes.json"]
+    shard_files = [tmp / "frames" / f"{f:06d}.zip" for f in range(3)] + [tmp / "annotations.npz", tmp / "scenes.json"]
     for p in [*shard_files, tmp / "frames", tmp]:
         assert p in paths[:manifest_at], f"{p} not fsynced before the manifest: {paths}"
     assert tmp in paths[manifest_at + 1:]  # the manifest's entry in the shard folder
@@ -467,7 +482,9 @@ def test_shard_folder_symlinked_out_of_the_dataset(copy_of, tmp_path):
     assert rep.shards_ok == [0] and any(p.startswith(f"{link}: shard folder is a symlink out") for p in rep.problems)
 
 
-def test_exr_of_another_size_refused_before_decoding(copy_of, monkeypatch):
+def test_exr_of_another_size_refused_before_decoding(tmp_path, monkeypatch):
+    copy_of = make_fake_dataset(tmp_path / "v1", shards=1, scenes_per_shard=1, views_per_scene=1,
+                                overrides=("output.format_version=1",))  # fmt: skip
     sdir = copy_of / "shards" / "shard-000000"
     rng = np.random.default_rng(9)
     write_frame_exr(sdir / "frames" / "000000.exr", _images(rng, 5, 7))

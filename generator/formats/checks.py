@@ -20,6 +20,7 @@ from generator.formats.layout import (
     MAX_IMAGE_SIDE,
     SCHEMA_VERSION,
     SHARD_SCHEMA,
+    SHARD_SCHEMA_VERSIONS_READ,
     ShardFormatError,
     _is_int,
     _is_num,
@@ -139,7 +140,7 @@ def read_dataset_info(root: str | Path) -> dict[str, Any]:
 def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
     """Check a parsed ``manifest.json`` key by key (types, ranges, safe unique paths); returns it."""
     mpath = shard_dir / MANIFEST_FILE
-    _check_schema(m, mpath, SHARD_SCHEMA)
+    _check_schema(m, mpath, SHARD_SCHEMA, SHARD_SCHEMA_VERSIONS_READ)
     nonneg = (lambda x: _is_int(x) and x >= 0), "an integer >= 0"
     _want(m, "shard_index", lambda x: _is_int(x) and 0 <= x < 10**9, "an integer in [0, 1e9)", mpath)
     _want(m, "seed", _is_int, "an integer", mpath)

@@ -6,7 +6,13 @@ import math
 import re
 from typing import Any
 
-SCHEMA_VERSION = 1  # manifest.json and scenes.json
+SCHEMA_VERSION = 1  # scenes.json (and manifest.json of version-1 shards)
+SHARD_SCHEMA_VERSION = 2  # manifest.json of new shards; 2: the compact frame encoding (docs/FORMAT.md)
+SHARD_SCHEMA_VERSIONS_READ = (1, 2)  # a shard's manifest version is its frames' encoding version
+DEPTH_STEP_M = 1e-4  # version-2 depth unit: depth.webp holds round(z / DEPTH_STEP_M) (tenths of a millimetre)
+UV_STEPS = 4096  # version-2 UV unit: uv.webp holds round(u * UV_STEPS) (a quarter texel of a 2048 texture)
+NORMAL_STEPS = 32767  # version-2 normals: normal.png holds round(n * NORMAL_STEPS) + 32768
+MAX_FRAME_BYTES = 1 << 30  # a version-2 frame file on disk (and any one of its members)
 DATASET_SCHEMA_VERSION = 2  # dataset.json; 2 added the checksums of dataset-level files (docs/FORMAT.md)
 DATASET_SCHEMA_VERSIONS_READ = (1, 2)
 DATASET_SCHEMA = "shapenet6d-dataset"
@@ -37,6 +43,9 @@ IMAGE_CHANNELS: dict[str, tuple[list[str], str]] = {
     "normal": (["normal.X", "normal.Y", "normal.Z"], "float32"),
 }
 REQUIRED_IMAGES = ("rgb", "depth", "instance", "uv")
+#: Version-2 frames (``docs/FORMAT.md``): members of the frame's zip archive, in this order; ``normal.png`` only
+#: when the config keeps normals.
+FRAME_MEMBERS_V2 = ("rgb.webp", "depth.webp", "instance.png", "uv.webp", "normal.png")
 
 FRAME_KEYS = ("scene_id", "view_id", "K", "T_world_cam")
 INSTANCE_KEYS = (
@@ -70,7 +79,8 @@ def shard_name(index: int) -> str:
     return f"shard-{int(index):06d}"
 
 
-def frame_file(frame: int) -> str:
-    return f"{FRAMES_DIR}/{int(frame):06d}.exr"
+def frame_file(frame: int, version: int = 1) -> str:
+    """A frame's file in a shard of format ``version``: ``frames/NNNNNN.exr`` (1) or ``frames/NNNNNN.zip`` (2)."""
+    return f"{FRAMES_DIR}/{int(frame):06d}.{'exr' if version == 1 else 'zip'}"
 
 

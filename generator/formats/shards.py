@@ -1,6 +1,8 @@
-"""Dataset format v2 (``dataset.json`` v2, shard files v1): writer, reader and checks. See ``docs/FORMAT.md``.
+"""Dataset format v2 (``dataset.json`` v2, shards v2; shards v1 still read): writer, reader and checks. See
+``docs/FORMAT.md``.
 
-This module is what dataset consumers import. It needs numpy, OpenEXR and the standard library only.
+This module is what dataset consumers import. It needs numpy, OpenEXR, Pillow (OpenCV, when installed, decodes
+version-2 frames faster) and the standard library only.
 
 Completeness is recorded, never inferred: a shard is complete iff its folder is ``shards/shard-NNNNNN`` and holds a
 ``manifest.json``. The writer builds a shard in ``shards/.tmp-shard-NNNNNN-<token>/``, writes the manifest last
@@ -63,6 +65,7 @@ from generator.formats.files import (  # noqa: F401
     sha256_file,
     software_versions,
 )
+from generator.formats.frames_v2 import read_frame, write_frame  # noqa: F401
 from generator.formats.layout import (  # noqa: F401
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -83,6 +86,8 @@ from generator.formats.layout import (  # noqa: F401
     SCENES_FILE,
     SCHEMA_VERSION,
     SHARD_SCHEMA,
+    SHARD_SCHEMA_VERSION,
+    SHARD_SCHEMA_VERSIONS_READ,
     SHARDS_DIR,
     STALE_PREFIX,
     TMP_PREFIX,
@@ -104,7 +109,12 @@ class ShardWriter:
             w.finalize(software=..., timings=...)
     """
 
-    def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None) -> None:
+    def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None,
+                 format_version: int = SHARD_SCHEMA_VERSION) -> None:  # fmt: skip
+        if format_version not in SHARD_SCHEMA_VERSIONS_READ:
+            raise ValueError(f"ShardWriter: unknown shard format version {format_version!r} "
+                             f"(known: {SHARD_SCHEMA_VERSIONS_READ})")
+        self.format_version = int(format_version)
         self.dataset_dir = Path(dataset_dir)
         self.shard_index = int(shard_index)
         self.seed = int(seed)
@@ -144,7 +154,7 @@ class ShardWriter:
             self._size = size
         elif size != self._size:
             raise ValueError(f"shard {self.shard_index}: frame {f} is {size}, earlier frames are {self._size}")
-        write_frame_exr(self.tmp_dir / frame_file(f), images)
+        write_frame(self.tmp_dir / frame_file(f, self.format_version), images, self.format_version)
         self._frames.append(annotation)
         return f
 
@@ -187,7 +197,7 @@ class ShardWriter:
         fsync_dir(self.tmp_dir)
         manifest = {
             "schema": SHARD_SCHEMA,
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": self.format_version,
             "shard_index": self.shard_index,
             "seed": self.seed,
             "config_hash": self.config_hash,
@@ -303,7 +313,13 @@ class Shard:
         """One file read: the frame's EXR decoded into arrays (see ``IMAGE_CHANNELS``)."""
         if not 0 <= f < self.num_frames:
             raise IndexError(f"frame {f} out of range (shard {self.index} has {self.num_frames})")
-        return read_frame_exr(self.file(frame_file(f), verify=verify), keys, image_size=self.image_size)
+        return read_frame(self.file(frame_file(f, self.format_version), verify=verify), keys,
+                          image_size=self.image_size, version=self.format_version)
+
+    @property
+    def format_version(self) -> int:
+        """The shard format version (the manifest's ``schema_version``), which is its frames' encoding."""
+        return int(self.manifest["schema_version"])
 
     def read_frame(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> Frame:
         return Frame(self.index, f, self.frame_annotation(f), self.read_images(f, keys, verify=verify))

@@ -131,7 +131,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     seed = derive_seed(cfg.seed, index)
     timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
     with (output_errors(f"writing shard {index}", root),
-          ShardWriter(root, index, seed=seed, config_hash=cfg.hash()) as w):  # fmt: skip
+          ShardWriter(root, index, seed=seed, config_hash=cfg.hash(),
+                      format_version=cfg.output.format_version) as w):  # fmt: skip
         for k in range(cfg.scene.scenes_per_shard):
             scene_id = index * cfg.scene.scenes_per_shard + k
             for attempt in range(MAX_SCENE_ATTEMPTS):
@@ -175,7 +176,9 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 w.record_skip(f"scene {scene_id} instance {inst_id}", str(reason), scene_id=scene_id)
             t = time.perf_counter()
             for v, fr in enumerate(frames):
-                imgs = {key: images[key][v] for key in ("rgb", "depth", "instance", "uv", "normal") if key in images}
+                stored = ("rgb", "depth", "instance", "uv", "normal") if cfg.output.normals else (
+                    "rgb", "depth", "instance", "uv")
+                imgs = {key: images[key][v] for key in stored if key in images}
                 w.add_frame(imgs, fr)
                 if progress:
                     progress(1)

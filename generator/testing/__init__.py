@@ -71,12 +71,13 @@ def procedural_objects(cache: Path, n: int = 6, seed: int = 0) -> list[SimpleNam
 
 
 def fake_config(*, seed: int = 0, width: int = 64, height: int = 48, scenes_per_shard: int = 2,
-                views_per_scene: int = 4, objects_per_scene: tuple[int, int] = (2, 4)) -> GeneratorConfig:  # fmt: skip
+                views_per_scene: int = 4, objects_per_scene: tuple[int, int] = (2, 4),
+                overrides: tuple[str, ...] = ()) -> GeneratorConfig:  # fmt: skip
     fx = 60.0 * width / 64
     return load_config("fake", [
         f"seed={seed}", f"camera.width={width}", f"camera.height={height}", f"camera.fx={fx}", f"camera.fy={fx}",
         f"scene.scenes_per_shard={scenes_per_shard}", f"scene.views_per_scene={views_per_scene}",
-        f"scene.objects_per_scene=[{objects_per_scene[0]}, {objects_per_scene[1]}]",
+        f"scene.objects_per_scene=[{objects_per_scene[0]}, {objects_per_scene[1]}]", *overrides,
     ])  # fmt: skip
 
 
@@ -92,15 +93,18 @@ def make_fake_dataset(
     views_per_scene: int = 4,
     objects_per_scene: tuple[int, int] = (2, 4),
     progress: bool = False,
+    overrides: tuple[str, ...] = (),
 ) -> Path:
-    """Render a complete dataset with the FakeRenderer into ``root`` and return ``root``."""
+    """Render a complete dataset with the FakeRenderer into ``root`` and return ``root`` (``overrides``: more
+    ``key=value`` config settings, e.g. ``("output.format_version=1",)``)."""
     from generator.run.dataset import open_or_create_dataset
     from generator.run.shard import render_shard
     from generator.testing.fake_renderer import FakeRenderer
 
     root = Path(root)
     cfg = fake_config(seed=seed, width=width, height=height, scenes_per_shard=scenes_per_shard,
-                      views_per_scene=views_per_scene, objects_per_scene=objects_per_scene)  # fmt: skip
+                      views_per_scene=views_per_scene, objects_per_scene=objects_per_scene,
+                      overrides=overrides)  # fmt: skip
     objs = procedural_objects(root / ".procedural", n=num_objects, seed=seed)
     ctx = open_or_create_dataset(root, cfg, progress=progress, prepared=objs, pools=([], []))
     r = FakeRenderer()

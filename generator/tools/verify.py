@@ -5,7 +5,8 @@ under ``models/`` against the size and SHA-256 that ``dataset.json`` lists, and 
 folder lies inside the dataset (no symlink out); the manifest's schema, types and safe paths; its ``config_hash``
 equals ``dataset.json``'s; every listed file exists with the listed size and SHA-256
 (decoders only ever see files whose checksum matched); no unlisted files; the annotations decode with the right
-dtypes/shapes; every frame EXR decodes with the manifest's image size; value ranges (finite non-negative depth,
+dtypes/shapes; every frame EXR decodes with the manifest's image size in its shard's format version (1 or 2, the
+manifest's ``schema_version``); value ranges (finite non-negative depth,
 UV in [0, 1], instance ids that the frame's annotations know); pose validity (orthonormal R with det +1, finite t,
 objects in front of the camera); pixel counts consistent with the masks; ``obj_id`` values known to ``dataset.json``;
 ``scenes.json``'s structure. Incomplete shards are reported. Malformed input is a reported problem, never a crash.
@@ -32,7 +33,7 @@ from generator.formats.shards import (
     check_scenes,
     frame_file,
     load_annotations,
-    read_frame_exr,
+    read_frame,
     read_json,
     read_manifest,
     safe_relpath,
@@ -134,9 +135,10 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
         if required not in listed:
             bad.append(f"{mpath}: does not list {required}")
     n = int(m["num_frames"])
+    version = int(m["schema_version"])
     for f in range(n):
-        if frame_file(f) not in listed:
-            bad.append(f"{mpath}: does not list {frame_file(f)}")
+        if frame_file(f, version) not in listed:
+            bad.append(f"{mpath}: does not list {frame_file(f, version)}")
     if SCENES_FILE in checksum_ok:
         try:
             check_scenes(read_json(path / SCENES_FILE), path / SCENES_FILE)
@@ -177,12 +179,12 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     if deep:
         H, W = (int(v) for v in m["image_size"])
         for f in range(n):
-            rel = frame_file(f)
+            rel = frame_file(f, version)
             if rel not in checksum_ok:
                 continue
             p = path / rel
             try:
-                im = read_frame_exr(p, image_size=(H, W))
+                im = read_frame(p, image_size=(H, W), version=version)
             except ShardFormatError as e:
                 bad.append(str(e))
                 continue

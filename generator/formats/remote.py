@@ -1,0 +1,149 @@
+"""Datasets in object storage (``s3://``, ``gs://``, ``http(s)://``, any fsspec URL): a read cache and shard upload.
+
+Reading (``open_dataset(url)`` -> ``RemoteDataset``): ``dataset.json`` is fetched on every open, the files under
+``models/`` once, and a shard's ``manifest.json`` when the shard is listed; frames, ``annotations.npz`` and
+``scenes.json`` are fetched on first use. Fetched files live in a local cache folder that mirrors the dataset's
+layout (``$SHAPENET6D_CACHE/<hash of the URL>/``, default ``~/.cache/shapenet6d/``), so everything else -- the
+checks, the decoders, ``verify``, ``export-bop``, the trainer -- reads local files as for a local dataset. A cached
+file whose size differs from what the manifest lists (the shard was migrated, a download was cut) is fetched again;
+downloads go to a temporary name and are renamed, so concurrent readers (DataLoader workers) never see half a file.
+
+Completeness is the same rule as on disk: a shard is complete iff ``shards/shard-NNNNNN/manifest.json`` exists.
+``upload_shard`` uploads every other file of a finished local shard first and the manifest last, so a shard whose
+upload was cut off has no manifest, is invisible to readers and is rendered and uploaded again.
+
+Needs ``fsspec`` (and ``s3fs`` for ``s3://``, ``gcsfs`` for ``gs://``): ``pip install 'shapenet6d-factory[remote]'``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import secrets
+from pathlib import Path
+from typing import Any
+
+from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, ShardFormatError
+
+__all__ = ["RemoteStore", "default_cache_dir", "is_url", "model_files", "upload_dataset_files", "upload_shard"]
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+_MANIFEST = re.compile(rf"^{SHARDS_DIR}/(shard-\d{{6}})/{re.escape(MANIFEST_FILE)}$")
+CACHE_ENV = "SHAPENET6D_CACHE"
+
+
+def is_url(root: Any) -> bool:
+    """``root`` names a dataset by URL (``s3://...``, ``gs://...``, ``https://...``, ``memory://...``), not a folder."""
+    return isinstance(root, str) and _URL.match(root) is not None and not root.startswith("file://")
+
+
+def default_cache_dir(url: str) -> Path:
+    base = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "shapenet6d")
+    return base / hashlib.sha256(url.rstrip("/").encode()).hexdigest()[:16]
+
+
+class RemoteStore:
+    """A dataset URL, its fsspec file system and a local mirror folder (``cache``)."""
+
+    def __init__(self, url: str, cache_dir: str | os.PathLike | None = None) -> None:
+        try:
+            import fsspec
+        except ImportError as e:
+            raise ShardFormatError(f"{url}: reading or writing a dataset by URL needs fsspec (and s3fs for s3://): "
+                                   "pip install 'shapenet6d-factory[remote]'") from e
+        self.url = url.rstrip("/")
+        try:
+            self.fs, self.path = fsspec.core.url_to_fs(self.url)
+        except (ImportError, ValueError) as e:
+            raise ShardFormatError(f"{url}: no file system for this URL: {e}") from e
+        self.path = self.path.rstrip("/")
+        self.cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(self.url)
+        self.cache.mkdir(parents=True, exist_ok=True)
+
+    def remote(self, rel: str) -> str:
+        return f"{self.path}/{rel}"
+
+    def exists(self, rel: str) -> bool:
+        try:
+            return bool(self.fs.exists(self.remote(rel)))
+        except OSError as e:
+            raise ShardFormatError(f"{self.url}/{rel}: cannot reach: {e}") from e
+
+    def fetch(self, rel: str, size: int | None = None, *, refresh: bool = False) -> Path:
+        """The local copy of ``rel`` (a path already checked as safe), downloaded unless cached with ``size``."""
+        local = self.cache / rel
+        if not refresh and local.is_file() and (size is None or local.stat().st_size == size):
+            return local
+        local.parent.mkdir(parents=True, exist_ok=True)
+        tmp = local.with_name(f".{local.name}.part-{os.getpid()}-{secrets.token_hex(4)}")
+        try:
+            self.fs.get_file(self.remote(rel), str(tmp))
+            os.replace(tmp, local)
+        except FileNotFoundError as e:
+            raise ShardFormatError(f"{self.url}/{rel}: missing") from e
+        except OSError as e:
+            raise ShardFormatError(f"{self.url}/{rel}: cannot download: {e}") from e
+        finally:
+            tmp.unlink(missing_ok=True)
+        return local
+
+    def listing(self, prefix: str) -> dict[str, int]:
+        """Every object under ``prefix`` (relative path -> size in bytes)."""
+        try:
+            found = self.fs.find(self.remote(prefix), detail=True)
+        except FileNotFoundError:
+            return {}
+        except OSError as e:
+            raise ShardFormatError(f"{self.url}/{prefix}: cannot list: {e}") from e
+        out = {}
+        n = len(self.path) + 1
+        for p, info in found.items():
+            p = p.lstrip("/") if not self.path.startswith("/") else p
+            if info.get("type", "file") == "file" and p.startswith(self.path + "/"):
+                out[p[n:]] = int(info.get("size") or 0)
+        return out
+
+    def complete_shards(self) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
+        """``({shard folder name: manifest size}, {shard folder name: {file: size}})`` of every shard prefix."""
+        manifests: dict[str, int] = {}
+        files: dict[str, dict[str, int]] = {}
+        for rel, size in self.listing(SHARDS_DIR).items():
+            parts = rel.split("/")
+            if len(parts) >= 3 and parts[1].startswith("shard-"):
+                files.setdefault(parts[1], {})["/".join(parts[2:])] = size
+            m = _MANIFEST.match(rel)
+            if m:
+                manifests[m.group(1)] = size
+        return manifests, files
+
+    def put_file(self, local: Path, rel: str) -> None:
+        try:
+            self.fs.put_file(str(local), self.remote(rel))
+        except OSError as e:
+            raise ShardFormatError(f"{self.url}/{rel}: cannot upload: {e}") from e
+
+
+def model_files(info: dict[str, Any]) -> list[tuple[str, int | None]]:
+    """Files under ``models/`` a dataset needs: all listed ones (``dataset.json`` version 2), else each object's
+    mesh, collision shape and texture (sizes unknown)."""
+    if "files" in info:
+        return [(e["path"], int(e["size"])) for e in info["files"]]
+    rels = {o[k] for o in info["objects"] for k in ("mesh", "collision", "texture") if o.get(k)}
+    return [(r, None) for r in sorted(rels)]
+
+
+def upload_shard(store: RemoteStore, shard_dir: Path) -> None:
+    """Upload a complete local shard folder: every file but the manifest first, then the manifest."""
+    rel_dir = f"{SHARDS_DIR}/{shard_dir.name}"
+    files = sorted(p for p in shard_dir.rglob("*") if p.is_file() and p != shard_dir / MANIFEST_FILE)
+    for p in files:
+        store.put_file(p, f"{rel_dir}/{p.relative_to(shard_dir).as_posix()}")
+    store.put_file(shard_dir / MANIFEST_FILE, f"{rel_dir}/{MANIFEST_FILE}")
+
+
+def upload_dataset_files(store: RemoteStore, root: Path, info: dict[str, Any]) -> None:
+    """Upload ``models/`` and then ``dataset.json`` (last: a dataset is there once its ``dataset.json`` is)."""
+    for rel, _ in model_files(info):
+        store.put_file(root / rel, rel)
+    store.put_file(root / DATASET_FILE, DATASET_FILE)
