@@ -8,7 +8,7 @@ OUT     ?= data/shapenet6d
 CONFIG  ?= default
 WORKERS ?= 1
 
-.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-pose bench-train bench-eval setup-bench clean
+.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-io bench-pose bench-train bench-eval setup-bench clean
 
 setup: $(STAMP)
 
@@ -47,13 +47,18 @@ demo: $(STAMP)
 	  --set model.match_threshold=0.0
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
-bench: bench-render bench-data bench-pose bench-train bench-eval
+bench: bench-render bench-data bench-io bench-pose bench-train bench-eval
 
 bench-render: $(STAMP)
 	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2
 
 bench-data: $(STAMP)
 	$(BIN)/python -m bench.data
+
+# Bytes and decode ms per frame: shard format v1, v2 and the BOP export of the same frames. DATA=dir reuses a
+# dataset; without it a small default-preset one is rendered into (or reused from) data/bench-io.
+bench-io: $(STAMP)
+	$(BIN)/python -m bench.io $(if $(DATA),--data $(DATA))
 
 # Open3D is the peer for the pose solver: a benchmark-only extra (needs Debian's libusb-1.0-0).
 setup-bench: $(STAMP)

@@ -188,12 +188,10 @@ def decode_frame_v2(data: bytes, path: Path, keys: tuple[str, ...] | None = None
         if i.compress_type != zipfile.ZIP_STORED or i.file_size > MAX_FRAME_BYTES or i.file_size != i.compress_size:
             raise ShardFormatError(f"{path}: member {i.filename} is compressed or too large (frames store images "
                                    "uncompressed in the archive)")
-    want = set(_KEY_MEMBERS) if keys is None else set(keys) & set(_KEY_MEMBERS)
-    raw: dict[str, np.ndarray] = {}
-    for key in want:
+    want = [k for k in _KEY_MEMBERS if (keys is None or k in keys) and _KEY_MEMBERS[k] in names]
+    blobs: dict[str, tuple[bytes, int, int]] = {}
+    for key in want:  # every header is checked before any pixel is decoded
         name = _KEY_MEMBERS[key]
-        if name not in names:
-            continue
         try:
             blob = z.read(name)
         except (zipfile.BadZipFile, OSError) as e:
@@ -205,6 +203,10 @@ def decode_frame_v2(data: bytes, path: Path, keys: tuple[str, ...] | None = None
                                    f"{image_size[0]}x{image_size[1]}" + (" (3 planes stacked)" if rows > 1 else ""))
         if name.endswith(".png") and bits not in ((8, 16) if name == "instance.png" else (16,)):
             raise ShardFormatError(f"{path}: {name} has {bits}-bit samples")
+        blobs[key] = blob, h, w
+    raw: dict[str, np.ndarray] = {}
+    for key, (blob, h, w) in blobs.items():
+        name = _KEY_MEMBERS[key]
         a = _decode(name, blob, path)
         if a.shape[:2] != (h, w) or (name == "rgb.webp") != (a.ndim == 3 and a.shape[2] == 3):
             raise ShardFormatError(f"{path}: {name} decodes to {a.shape}, its header says {h}x{w}")
