@@ -121,6 +121,23 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         print(f"error: shard index {index} is negative", file=sys.stderr)
         return 2
     _check_asset_dirs(args)
+    from generator.formats.remote import is_url
+
+    if is_url(args.out):  # object storage: render in local scratch space, upload the shard, manifest last
+        from generator.run.upload import render_shard_to_url
+
+        def config(local):
+            if args.config is None and local is not None:
+                return load_dataset_config(local)
+            args.config = args.config or "default"
+            return _resolve_config(args)
+
+        status = render_shard_to_url(args.out, index, config, make_renderer, progress=not args.quiet)
+        if status == "busy":
+            print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
+            return EX_TEMPFAIL
+        print(f"shard {index}: {status} ({args.out.rstrip('/')}/shards/shard-{index:06d})")
+        return 0
     out = Path(args.out)
     if args.config is None and (out / "dataset.json").exists():
         cfg = load_dataset_config(out)
@@ -239,21 +256,22 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("render-shard", help="render one shard: what a Slurm/Kubernetes array task runs",
                         description="Render one shard. Exit 0 when it is complete (rendered now or before), 75 "
                         "(EX_TEMPFAIL) when another live worker holds it: let the scheduler retry the task.")
-    rs.add_argument("--out", default=DEFAULT_OUT, help=f"dataset folder (default {DEFAULT_OUT})")
+    rs.add_argument("--out", default=DEFAULT_OUT,
+                    help=f"dataset folder or URL (s3://bucket/ds, gs://..., any fsspec URL; default {DEFAULT_OUT})")
     rs.add_argument("--index", type=int, help=f"shard index (default: ${' / $'.join(INDEX_ENV)})")
     rs.add_argument("--index-offset", type=int, default=0, help="added to the index (array ids starting at 1 etc.)")
     common_config(rs, default=None)
     rs.set_defaults(func=cmd_render_shard)
 
     v = sub.add_parser("verify", help="check complete shards against their manifests; exit 1 on any problem")
-    v.add_argument("dir")
+    v.add_argument("dir", help="dataset folder or URL (s3://bucket/ds, ...: read through a local cache)")
     v.add_argument("--shallow", action="store_true", help="sizes/checksums/annotations only, do not decode images")
     v.add_argument("--strict", action="store_true", help="exit 3 when incomplete shards exist")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_verify)
 
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")
-    s.add_argument("dir")
+    s.add_argument("dir", help="dataset folder or URL")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_stats)
 
@@ -265,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.set_defaults(func=cmd_preview)
 
     eb = sub.add_parser("export-bop", help="write the dataset in BOP format (models in mm, train_pbr/ scenes, masks)")
-    eb.add_argument("dir", help="dataset folder")
+    eb.add_argument("dir", help="dataset folder or URL")
     eb.add_argument("out", help="BOP dataset folder to write (an export of the same dataset is updated/resumed)")
     eb.add_argument("--split", default="train_pbr", help="split folder name (default train_pbr)")
     eb.add_argument("--image-format", default="png", choices=["png", "jpg"], help="rgb images (default png)")

@@ -24,6 +24,7 @@ from generator.core.raster import rasterize
 from generator.errors import UserError
 from generator.formats.files import atomic_write_bytes
 from generator.formats.ply import write_ply
+from generator.formats.remote import is_url
 from generator.formats.shards import Dataset, Shard, open_dataset, safe_relpath
 
 __all__ = [
@@ -272,9 +273,10 @@ def export_bop(
         raise UserError(f"export_bop: ply_format must be 'ascii' or 'binary', got {ply_format!r}")
     if not split or "/" in split or "\\" in split or split.startswith(".") or split in ("models", "models_eval"):
         raise UserError(f"export_bop: invalid split name {split!r}")
-    src = Path(src_dir)
+    remote = is_url(src_dir)  # a dataset URL (s3://...): read through the local cache
+    src = str(src_dir) if remote else Path(src_dir)
     out = Path(out_dir)
-    if src.resolve() == out.resolve() or src.resolve() in out.resolve().parents:
+    if not remote and (src.resolve() == out.resolve() or src.resolve() in out.resolve().parents):
         raise UserError(f"export_bop: the output folder {out} must not be inside the dataset folder {src}")
     ds = open_dataset(src)
     shards = ds.shards()
@@ -298,7 +300,7 @@ def export_bop(
         "schema_version": EXPORT_SCHEMA_VERSION,
         "note": "written by python -m generator export-bop; not part of the BOP format (BOP tools ignore it)",
         "format_doc": BOP_FORMAT_DOC,
-        "source": {"path": str(src.resolve()), **ident},
+        "source": {"path": src if remote else str(src.resolve()), **ident},
         "mapping": {"scene_id": "shard index", "im_id": "frame index within the shard",
                     "gt_id": "rank of inst_id in the frame (inst_id = gt_id + 1)",
                     "units": "mm (BOP); the source dataset is in metres"},  # fmt: skip

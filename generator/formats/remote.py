@@ -66,6 +66,7 @@ class RemoteStore:
 
     def exists(self, rel: str) -> bool:
         try:
+            self.fs.invalidate_cache(self.remote(rel))  # another worker may have written it since
             return bool(self.fs.exists(self.remote(rel)))
         except OSError as e:
             raise ShardFormatError(f"{self.url}/{rel}: cannot reach: {e}") from e
@@ -91,6 +92,7 @@ class RemoteStore:
     def listing(self, prefix: str) -> dict[str, int]:
         """Every object under ``prefix`` (relative path -> size in bytes)."""
         try:
+            self.fs.invalidate_cache(self.remote(prefix))
             found = self.fs.find(self.remote(prefix), detail=True)
         except FileNotFoundError:
             return {}

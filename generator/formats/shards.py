@@ -27,7 +27,7 @@ import secrets
 import shutil
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,6 +96,7 @@ from generator.formats.layout import (  # noqa: F401
     frame_file,
     shard_name,
 )
+from generator.formats.remote import is_url
 
 
 # ------------------------------------------------------------------------------------------------------- writer
@@ -254,9 +255,11 @@ class Frame:
 class Shard:
     """A complete shard: its manifest, annotations (loaded on first use) and frame images (read on demand)."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None) -> None:
+    def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None,
+                 fetch: Callable[[str, int], Any] | None = None) -> None:  # fmt: skip
         self.path = path
         self.manifest = manifest
+        self._fetch = fetch  # a dataset read by URL: fetch(rel, size) brings a listed file into the local cache
         self.index = int(manifest["shard_index"])
         self._files = {e["path"]: e for e in manifest["files"]}
         self._ann: ShardAnnotations | None = None
@@ -278,6 +281,8 @@ class Shard:
             raise ShardFormatError(f"{mpath}: {rel!r} is not listed in the manifest")
         p = safe_relpath(self.path, rel, mpath)
         entry = self._files[rel]
+        if self._fetch is not None:
+            self._fetch(rel, entry["size"])
         try:
             size = p.stat().st_size
         except FileNotFoundError as e:
@@ -390,9 +395,18 @@ class DatasetAccess:
 
 
 class Dataset(DatasetAccess):
-    """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible."""
+    """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible.
 
-    def __init__(self, root: str | Path) -> None:
+    ``root`` may be a URL (``s3://bucket/ds``, ``gs://``, ``https://``, any fsspec URL; ``generator.formats.remote``):
+    then ``dataset.json`` and ``models/`` are fetched into a local cache folder (``cache_dir``, default
+    ``$SHAPENET6D_CACHE/<hash>``), which becomes ``root``, shard manifests when the shards are listed, and every other
+    file on first use; ``url`` is the URL (None for a folder)."""
+
+    def __init__(self, root: str | Path, *, cache_dir: str | Path | None = None) -> None:
+        self.url: str | None = None
+        self.store = None
+        if is_url(root):
+            root = self._open_remote(str(root), cache_dir)
         self.root = Path(root)
         if not self.root.is_dir():
             raise ShardFormatError(f"{self.root}: not a dataset folder (does not exist)")
@@ -407,30 +421,63 @@ class Dataset(DatasetAccess):
         o = self.objects[int(obj_id)]
         return safe_relpath(self.root, o["mesh"], self.root / DATASET_FILE)
 
+    def _open_remote(self, url: str, cache_dir: str | Path | None) -> Path:
+        from generator.formats.remote import RemoteStore, model_files
+
+        self.store = store = RemoteStore(url, cache_dir)
+        self.url = store.url
+        store.fetch(DATASET_FILE, refresh=True)
+        info = read_dataset_info(store.cache)
+        for rel, size in model_files(info):
+            safe_relpath(store.cache, rel, store.cache / DATASET_FILE)
+            store.fetch(rel, size)
+        return store.cache
+
+    def fetch_all(self) -> None:
+        """A dataset read by URL: bring every listed file of every complete shard into the cache (``verify``)."""
+        for s in self.shards():
+            for e in s.manifest["files"]:
+                s.file(e["path"])
+
     # -- shards
+    def _shard_dirs(self) -> list[Path]:
+        """Folders of complete shards: ``shards/shard-*`` with a manifest (for a URL: a manifest object, fetched)."""
+        sdir = self.root / SHARDS_DIR
+        if self.store is None:
+            return [p for p in sorted(sdir.glob("shard-*")) if (p / MANIFEST_FILE).exists()] if sdir.is_dir() else []
+        manifests, _ = self.store.complete_shards()
+        for name, size in sorted(manifests.items()):
+            self.store.fetch(f"{SHARDS_DIR}/{name}/{MANIFEST_FILE}", size)
+        return [sdir / name for name in sorted(manifests)]
+
     def _scan(self) -> dict[int, Shard]:
         if self._shards is None:
             found: dict[int, Shard] = {}
-            sdir = self.root / SHARDS_DIR
             known = set(self.objects)
-            for p in sorted(sdir.glob("shard-*")) if sdir.is_dir() else []:
-                if not (p / MANIFEST_FILE).exists():
-                    continue
+            for p in self._shard_dirs():
                 check_inside(self.root, p)
                 m = read_manifest(p)
                 if p.name != shard_name(m["shard_index"]):
                     raise ShardFormatError(f"{p / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
                                            f"folder name {p.name}")
                 check_config_hash(m, p, self.info["config_hash"], self.root / DATASET_FILE)
-                found[int(m["shard_index"])] = Shard(p, m, known)
+                fetch = None
+                if self.store is not None:
+                    fetch = (lambda store, prefix: lambda rel, size: store.fetch(f"{prefix}/{rel}", size))(
+                        self.store, f"{SHARDS_DIR}/{p.name}")
+                found[int(m["shard_index"])] = Shard(p, m, known, fetch)
             self._shards = found
         return self._shards
 
     def _no_shard(self, index: int, known: list[int]) -> str:
-        return f"{self.root}: no complete shard {index} (complete: {known})"
+        return f"{self.url or self.root}: no complete shard {index} (complete: {known})"
 
-    def incomplete(self) -> list[Path]:
-        """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest."""
+    def incomplete(self) -> list[Path | str]:
+        """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest (for
+        a URL: the URLs of shard prefixes without a manifest object, e.g. a cut-off upload)."""
+        if self.store is not None:
+            manifests, files = self.store.complete_shards()
+            return [f"{self.url}/{SHARDS_DIR}/{n}" for n in sorted(files) if n not in manifests]
         sdir = self.root / SHARDS_DIR
         if not sdir.is_dir():
             return []
@@ -440,6 +487,7 @@ class Dataset(DatasetAccess):
 
 
 
-def open_dataset(root: str | Path) -> Dataset:
-    """Open a dataset folder for reading (``dataset.json`` is checked; shards are scanned on first use)."""
-    return Dataset(root)
+def open_dataset(root: str | Path, *, cache_dir: str | Path | None = None) -> Dataset:
+    """Open a dataset folder, or a dataset URL with a local read cache (``Dataset``), for reading (``dataset.json``
+    is checked; shards are scanned on first use)."""
+    return Dataset(root, cache_dir=cache_dir)

@@ -8,13 +8,13 @@ from typing import Any
 
 import numpy as np
 
-from generator.formats.shards import Dataset
+from generator.formats.shards import open_dataset
 
 __all__ = ["dataset_stats", "format_stats"]
 
 
 def dataset_stats(root: str | Path) -> dict[str, Any]:
-    ds = Dataset(root)
+    ds = open_dataset(root)  # a folder or a URL
     shards = ds.shards()
     t = ds.instance_table()
     n_frames = sum(s.num_frames for s in shards)
@@ -33,12 +33,17 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
     hist, edges = np.histogram(vf, bins=10, range=(0.0, 1.0))
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
                    if int(o) in ds.objects)  # fmt: skip
-    size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+    if ds.url is None:
+        size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+    else:  # a URL: what the manifests and dataset.json list (nothing is downloaded for this)
+        size = sum(e["size"] for s in shards for e in s.manifest["files"]) + sum(
+            e["size"] for e in ds.info.get("files", []))
     render_s = [s.manifest.get("timings", {}).get("render_s") for s in shards]
     render_s = [x for x in render_s if x is not None]
     return {
         "shards_complete": len(shards),
         "shards_incomplete": len(ds.incomplete()),
+        "shard_format_versions": {str(k): v for k, v in sorted(Counter(s.format_version for s in shards).items())},
         "scenes": len(scenes),
         "frames": n_frames,
         "image_size": list(shards[0].image_size) if shards else None,
@@ -60,7 +65,8 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
 
 def format_stats(st: dict[str, Any]) -> str:
     lines = [
-        f"shards      {st['shards_complete']} complete, {st['shards_incomplete']} incomplete",
+        f"shards      {st['shards_complete']} complete, {st['shards_incomplete']} incomplete; format "
+        + ", ".join(f"{k}: {v}" for k, v in st["shard_format_versions"].items()),
         f"scenes      {st['scenes']}",
         f"frames      {st['frames']}  ({st['image_size'][1]}x{st['image_size'][0]})" if st["image_size"]
         else f"frames      {st['frames']}",

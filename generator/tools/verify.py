@@ -14,12 +14,14 @@ objects in front of the camera); pixel counts consistent with the masks; ``obj_i
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from generator.core.conventions import derive_seed, is_rotation
+from generator.formats.remote import is_url, model_files
 from generator.formats.shards import (
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -218,10 +220,52 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     return not bad
 
 
-def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False) -> VerifyReport:
-    """Verify every complete shard of the dataset at ``root``; never raises for bad data, reports it."""
+def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path | None) -> VerifyReport:
+    """A dataset URL: every listed file is downloaded into the local cache and checked there as a folder is; objects
+    under a complete shard's prefix that its manifest does not list, and shard prefixes without a manifest (a
+    cut-off upload), are reported from the remote listing. Messages name the URL, not the cache."""
+    report = VerifyReport()
+    try:
+        ds = Dataset(url, cache_dir=cache_dir)
+        manifests, remote_files = ds.store.complete_shards()
+        sdir = ds.root / "shards"
+        for p in sorted(sdir.glob("shard-*")) if sdir.is_dir() else []:
+            if p.name not in manifests:  # cached, but no longer a complete shard there: not part of the dataset
+                shutil.rmtree(p, ignore_errors=True)
+        shards = ds.shards()
+    except ShardFormatError as e:
+        report.problems.append(str(e))
+        return report
+    # Everything is downloaded again (the cache trusts names and sizes; verify checks what is stored there).
+    wanted = [(rel, size) for rel, size in model_files(ds.info)]
+    for s in shards:
+        wanted += [(f"shards/{s.path.name}/{e['path']}", e["size"]) for e in s.manifest["files"]]
+    for rel, size in wanted:
+        try:
+            safe_relpath(ds.root, rel, ds.root / DATASET_FILE)
+            ds.store.fetch(rel, size, refresh=True)
+        except ShardFormatError as err:
+            if not str(err).endswith(": missing"):  # a missing object is reported below, as for a folder
+                report.problems.append(str(err))
+    local = verify_dataset(ds.root, deep=deep, progress=progress)
+    for s in shards:
+        listed = {e["path"] for e in s.manifest["files"]} | {MANIFEST_FILE}
+        for rel in sorted(set(remote_files.get(s.path.name, {})) - listed):
+            local.problems.append(f"{url}/shards/{s.path.name}/{rel}: not listed in its manifest")
+    cache = str(ds.root)
+    local.problems = [p.replace(cache, ds.url) for p in report.problems + local.problems]
+    local.incomplete = [str(p) for p in ds.incomplete()]
+    return local
+
+
+def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False,
+                   cache_dir: str | Path | None = None) -> VerifyReport:  # fmt: skip
+    """Verify every complete shard of the dataset at ``root`` (a folder, or a URL read through the local cache in
+    ``cache_dir``); never raises for bad data, reports it."""
     from tqdm import tqdm
 
+    if is_url(root):
+        return _verify_remote(str(root), deep, progress, cache_dir)
     report = VerifyReport()
     try:
         ds = Dataset(root)

@@ -1,0 +1,147 @@
+"""Datasets in object storage, against a local S3 server (moto's server mode on 127.0.0.1, started here; never a
+remote one): ``open_dataset("s3://...")`` with a read cache, ``verify`` / ``stats`` / ``export-bop`` on a URL,
+``render-shard --out s3://...`` uploading with the manifest last, and a cut-off upload being invisible and redone."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from generator.cli import main as cli_main
+from generator.shards import open_dataset
+from generator.testing import make_fake_dataset
+
+BUCKET = "shapenet6d-test"
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """A moto S3 server on a free loopback port, dummy credentials in the environment; yields the fsspec file
+    system. Skipped, saying why, only when moto's server or s3fs cannot be imported."""
+    try:
+        import s3fs  # noqa: F401
+        from moto.server import ThreadedMotoServer
+    except ImportError as e:
+        pytest.skip(f"the S3 tests need moto[server] and s3fs (pip install -e '.[dev]'): {e}")
+    import logging
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    port = server._server.server_address[1]
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}  # fmt: skip
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import fsspec
+
+    fs = fsspec.filesystem("s3", skip_instance_cache=True)
+    fs.mkdir(BUCKET)
+    try:
+        yield fs
+    finally:
+        server.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def local_ds(tmp_path_factory):
+    return make_fake_dataset(tmp_path_factory.mktemp("local") / "ds", shards=2, scenes_per_shard=1, views_per_scene=2)
+
+
+def _upload(fs, local: Path, prefix: str) -> str:
+    fs.put(str(local) + "/", f"{BUCKET}/{prefix}", recursive=True)
+    return f"s3://{BUCKET}/{prefix}"
+
+
+def test_open_verify_stats_export_from_s3(s3, local_ds, tmp_path, capsys, monkeypatch):
+    url = _upload(s3, local_ds, "read")
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    ds, ref = open_dataset(url), open_dataset(local_ds)
+    assert ds.url == url and ds.root.is_relative_to(tmp_path / "cache")
+    assert ds.shard_indices == [0, 1] and not list(ds.root.glob("shards/*/frames/*"))  # nothing fetched yet
+    for s, f in ref.frames():
+        a, b = ds.read_frame(s, f), ref.read_frame(s, f)
+        for k in b.images:
+            np.testing.assert_array_equal(a.images[k], b.images[k])
+        assert [i.obj_id for i in a.annotation.instances] == [i.obj_id for i in b.annotation.instances]
+    assert ds.object_mesh_path(1).read_bytes() == ref.object_mesh_path(1).read_bytes()
+    # A shard whose upload was cut off (no manifest object) is invisible to readers, reported as incomplete.
+    s3.put(str(local_ds / "shards" / "shard-000001" / "frames") + "/", f"{BUCKET}/read/shards/shard-000007/frames",
+           recursive=True)  # fmt: skip
+    assert open_dataset(url).shard_indices == [0, 1]
+    assert cli_main(["verify", url, "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "2 shard(s) OK, 0 problem(s), 1 incomplete, 4 frame(s) decoded" in out
+    assert f"INCOMPLETE  {url}/shards/shard-000007" in out
+    assert cli_main(["stats", url, "--json"]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["shards_complete"] == 2 and st["frames"] == 4 and st["shard_format_versions"] == {"2": 2}
+    assert cli_main(["export-bop", url, str(tmp_path / "bop"), "--quiet"]) == 0
+    assert len(list((tmp_path / "bop" / "train_pbr" / "000001" / "rgb").glob("*.png"))) == 2
+
+
+def test_verify_names_corrupt_and_unlisted_objects_by_url(s3, local_ds, tmp_path, capsys, monkeypatch):
+    url = _upload(s3, local_ds, "bad")
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    open_dataset(url).read_frame(0, 0)  # cached before the remote copy changes
+    victim = f"{BUCKET}/bad/shards/shard-000000/frames/000000.zip"
+    data = bytearray(s3.cat_file(victim))
+    data[len(data) // 2] ^= 0xFF
+    s3.pipe_file(victim, bytes(data))  # same size: only the checksum tells
+    s3.pipe_file(f"{BUCKET}/bad/shards/shard-000001/extra.bin", b"x")
+    assert cli_main(["verify", url, "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert f"PROBLEM  {url}/shards/shard-000000/frames/000000.zip: checksum mismatch" in out
+    assert f"PROBLEM  {url}/shards/shard-000001/extra.bin: not listed in its manifest" in out
+    # A cached file of another size than the manifest lists (the shard was replaced) is fetched again.
+    frame = open_dataset(url).shard(1).file("frames/000001.zip")
+    frame.write_bytes(b"stale")
+    assert open_dataset(url).shard(1).file("frames/000001.zip").stat().st_size > 5
+
+
+def test_render_shard_uploads_manifest_last_and_redoes_a_cut_off_upload(s3, tmp_path, capsys, monkeypatch):
+    from generator.formats.remote import RemoteStore
+
+    url = f"s3://{BUCKET}/rendered"
+    monkeypatch.setenv("SHAPENET6D_SCRATCH", str(tmp_path / "scratch"))
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    puts: list[str] = []
+    real_put = RemoteStore.put_file
+    monkeypatch.setattr(RemoteStore, "put_file",
+                        lambda self, local, rel: puts.append(rel) or real_put(self, local, rel))  # fmt: skip
+    args = ["render-shard", "--out", url, "--config", "fake", "--quiet", "--set", "scene.scenes_per_shard=1",
+            "--set", "scene.views_per_scene=2", "--set", "camera.width=32", "--set", "camera.height=24",
+            "--set", "camera.fx=30", "--set", "camera.fy=30"]  # fmt: skip
+    assert cli_main([*args, "--index", "0"]) == 0
+    assert "shard 0: done" in capsys.readouterr().out
+    assert puts.index("dataset.json") > max(i for i, p in enumerate(puts) if p.startswith("models/"))
+    shard0 = [p for p in puts if p.startswith("shards/shard-000000/")]
+    assert shard0[-1] == "shards/shard-000000/manifest.json" and len(shard0) == 5  # 2 frames, npz, scenes, manifest
+    assert cli_main(["render-shard", "--out", url, "--index", "1", "--quiet"]) == 0  # config from dataset.json
+    assert open_dataset(url).shard_indices == [0, 1]
+    assert cli_main(["verify", url, "--quiet"]) == 0
+    capsys.readouterr()
+    # Complete shards are not rendered again ...
+    puts.clear()
+    assert cli_main(["render-shard", "--out", url, "--index", "1", "--quiet"]) == 0
+    assert "shard 1: complete" in capsys.readouterr().out and puts == []
+    # ... a cut-off upload (no manifest object) is invisible to readers and rendered and uploaded again.
+    s3.rm_file(f"{BUCKET}/rendered/shards/shard-000001/manifest.json")
+    s3.rm_file(f"{BUCKET}/rendered/shards/shard-000001/scenes.json")
+    assert open_dataset(url).shard_indices == [0]
+    shutil.rmtree(tmp_path / "scratch")  # a fresh pod: nothing local
+    assert cli_main(["render-shard", "--out", url, "--index", "1", "--quiet"]) == 0
+    assert "shard 1: done" in capsys.readouterr().out
+    assert open_dataset(url).shard_indices == [0, 1]
+    assert cli_main(["verify", url, "--quiet"]) == 0
+    assert not list((tmp_path / "scratch").glob("*/shards/shard-*"))  # scratch space given back after upload
