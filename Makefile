@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[render,train,dev,cluster,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[render,train,dev,cluster,bench,remote]'
 	@# open3d (the pose baseline's peer) needs Debian's libusb-1.0-0; install it when we can (root + apt).
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
 	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0 >/dev/null) || \

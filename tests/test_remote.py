@@ -145,3 +145,23 @@ def test_render_shard_uploads_manifest_last_and_redoes_a_cut_off_upload(s3, tmp_
     assert open_dataset(url).shard_indices == [0, 1]
     assert cli_main(["verify", url, "--quiet"]) == 0
     assert not list((tmp_path / "scratch").glob("*/shards/shard-*"))  # scratch space given back after upload
+
+
+@pytest.mark.torch
+def test_trainer_fit_and_eval_read_from_s3(s3, tmp_path, monkeypatch, capsys):
+    pytest.importorskip("torch")
+    from trainer.cli import main as trainer_main
+
+    root = make_fake_dataset(tmp_path / "ds", shards=2, width=64, height=48, num_objects=6, scenes_per_shard=3,
+                             views_per_scene=4, seed=1)  # fmt: skip
+    url = _upload(s3, root, "train")
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    fast = ["optim.max_steps=2", "optim.warmup_steps=1", "train.eval_every=2", "train.eval_episodes=2",
+            "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]
+    argv = ["fit", "--data", url, "--out", str(tmp_path / "run"), "--config", "tiny", "--device", "cpu", "--quiet"]
+    assert trainer_main(argv + [a for o in fast for a in ("--set", o)]) == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text()) is not None
+    assert list((tmp_path / "cache").glob("*/shards/shard-*/frames/*.zip"))  # read through the cache
+    rc = trainer_main(["eval", "--data", url, "--checkpoint", str(tmp_path / "run" / "best.pt"), "--out",
+                       str(tmp_path / "eval"), "--k", "4", "--max-queries", "1", "--device", "cpu", "--quiet"])
+    assert rc == 0 and (tmp_path / "eval" / "results.json").is_file()

@@ -76,9 +76,9 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
         epilog=FIT_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--data", type=Path, default=None,
-                   help="dataset folder (default: data/shapenet6d, the generator's default output; with --resume: the "
-                   "run's own)")  # fmt: skip
+    p.add_argument("--data", type=str, default=None,
+                   help="dataset folder or URL (s3://bucket/ds, ...: read through a local cache; default: "
+                   "data/shapenet6d, the generator's default output; with --resume: the run's own)")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<config name>)")
     p.add_argument("--config", default=None,
                    help="preset name (tiny, default, paper) or a JSON file (default: default)")  # fmt: skip

@@ -242,6 +242,13 @@ def resolve_data_split(root: Path, requested: str | None) -> str | None:
         raise FitError(str(e)) from e
 
 
+def _data_root(data: str | Path) -> Path:
+    """``--data``: a folder, or a dataset URL (``s3://bucket/ds``), read through its local cache folder."""
+    from generator.shards import is_url, open_dataset
+
+    return open_dataset(data).root if is_url(data) else Path(data)
+
+
 def open_datasets(root: Path, cfg: TrainerConfig,
                   data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:  # fmt: skip
     """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
@@ -404,7 +411,7 @@ def fit(opts: FitOptions) -> FitResult:
         raise FitError("--steps and --epochs exclude each other (--epochs sets optim.max_steps)")
     if opts.epochs is not None and opts.epochs < 1:
         raise FitError(f"--epochs must be >= 1, got {opts.epochs}")
-    data_root = Path(opts.data) if opts.data is not None else Path(ckpt["data"]) if ckpt else DEFAULT_DATA
+    data_root = _data_root(opts.data if opts.data is not None else ckpt["data"] if ckpt else DEFAULT_DATA)
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
                                                             else None)  # fmt: skip
     data_split = resolve_data_split(data_root, want_split)

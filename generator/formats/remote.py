@@ -18,6 +18,7 @@ Needs ``fsspec`` (and ``s3fs`` for ``s3://``, ``gcsfs`` for ``gs://``): ``pip in
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
 import secrets
@@ -26,11 +27,23 @@ from typing import Any
 
 from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, ShardFormatError
 
-__all__ = ["RemoteStore", "default_cache_dir", "is_url", "model_files", "upload_dataset_files", "upload_shard"]
+__all__ = ["RemoteStore", "cached_url", "default_cache_dir", "is_url", "model_files", "upload_dataset_files",
+           "upload_shard"]  # fmt: skip
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _MANIFEST = re.compile(rf"^{SHARDS_DIR}/(shard-\d{{6}})/{re.escape(MANIFEST_FILE)}$")
 CACHE_ENV = "SHAPENET6D_CACHE"
+#: In a cache folder: ``{"url": ...}``, so that opening the folder itself (``open_dataset(cache)``, e.g. by code that
+#: only handles paths) reads the dataset at that URL through it, as ``open_dataset(url)`` does.
+REMOTE_MARKER = ".remote.json"
+
+
+def cached_url(folder: Any) -> str | None:
+    """The URL a local folder is the read cache of (its ``REMOTE_MARKER``), else None."""
+    try:
+        return str(json.loads((Path(folder) / REMOTE_MARKER).read_text())["url"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def is_url(root: Any) -> bool:
@@ -60,6 +73,11 @@ class RemoteStore:
         self.path = self.path.rstrip("/")
         self.cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(self.url)
         self.cache.mkdir(parents=True, exist_ok=True)
+        marker = self.cache / REMOTE_MARKER
+        if not marker.is_file():
+            tmp = marker.with_name(f"{marker.name}.{secrets.token_hex(4)}.tmp")
+            tmp.write_text(json.dumps({"url": self.url}))
+            os.replace(tmp, marker)
 
     def remote(self, rel: str) -> str:
         return f"{self.path}/{rel}"

@@ -96,7 +96,7 @@ from generator.formats.layout import (  # noqa: F401
     frame_file,
     shard_name,
 )
-from generator.formats.remote import is_url
+from generator.formats.remote import cached_url, is_url
 
 
 # ------------------------------------------------------------------------------------------------------- writer
@@ -394,19 +394,36 @@ class DatasetAccess:
         return {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in cols.items()}
 
 
+class _ShardFetch:
+    """``fetch(rel, size)`` of one shard of a dataset read by URL (a class, not a closure: DataLoader workers
+    started with ``spawn`` receive datasets pickled)."""
+
+    def __init__(self, store: Any, prefix: str) -> None:
+        self.store, self.prefix = store, prefix
+
+    def __call__(self, rel: str, size: int) -> Path:
+        return self.store.fetch(f"{self.prefix}/{rel}", size)
+
+
 class Dataset(DatasetAccess):
     """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible.
 
     ``root`` may be a URL (``s3://bucket/ds``, ``gs://``, ``https://``, any fsspec URL; ``generator.formats.remote``):
     then ``dataset.json`` and ``models/`` are fetched into a local cache folder (``cache_dir``, default
     ``$SHAPENET6D_CACHE/<hash>``), which becomes ``root``, shard manifests when the shards are listed, and every other
-    file on first use; ``url`` is the URL (None for a folder)."""
+    file on first use; ``url`` is the URL (None for a folder). Opening that cache folder itself does the same (it
+    holds ``.remote.json`` naming the URL), so code that handles paths only can be given ``open_dataset(url).root``."""
 
     def __init__(self, root: str | Path, *, cache_dir: str | Path | None = None) -> None:
         self.url: str | None = None
         self.store = None
         if is_url(root):
             root = self._open_remote(str(root), cache_dir)
+        elif cached_url(root) is not None:  # the read cache of a URL: read that dataset through it
+            from generator.formats.remote import RemoteStore
+
+            self.store = RemoteStore(cached_url(root), root)
+            self.url = self.store.url
         self.root = Path(root)
         if not self.root.is_dir():
             raise ShardFormatError(f"{self.root}: not a dataset folder (does not exist)")
@@ -461,10 +478,7 @@ class Dataset(DatasetAccess):
                     raise ShardFormatError(f"{p / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
                                            f"folder name {p.name}")
                 check_config_hash(m, p, self.info["config_hash"], self.root / DATASET_FILE)
-                fetch = None
-                if self.store is not None:
-                    fetch = (lambda store, prefix: lambda rel, size: store.fetch(f"{prefix}/{rel}", size))(
-                        self.store, f"{SHARDS_DIR}/{p.name}")
+                fetch = None if self.store is None else _ShardFetch(self.store, f"{SHARDS_DIR}/{p.name}")
                 found[int(m["shard_index"])] = Shard(p, m, known, fetch)
             self._shards = found
         return self._shards

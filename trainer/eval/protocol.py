@@ -386,7 +386,13 @@ def _run_eval(args: Any) -> int:
         except ConfigError as e:
             print(f"error: config: {e}", file=sys.stderr)
             return 2
-    data = Path(args.data)
+    from generator.shards import ShardFormatError, is_url, open_dataset
+
+    try:  # a dataset URL (s3://...) is read through its local cache folder
+        data = open_dataset(args.data).root if is_url(args.data) else Path(args.data)
+    except ShardFormatError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     baselines = tuple(b for b in args.baselines.split(",") if b) if args.baselines else ()
     unknown = sorted(set(baselines) - {"tp_ub", "gt_matches", "fpfh"})
     if unknown:
