@@ -46,6 +46,8 @@ def run(capsys, out, cache, *extra, shards=1):
         ("lighting.temperature_k=[500, 6000]",
          "error: config: lighting.temperature_k must be >= 1000, got [500.0, 6000.0]"),
         ("render.max_bounces=-1", "error: config: render.max_bounces must be in [0, 1024], got -1"),
+        ("output.format_version=3",
+         "error: config: output.format_version must be a shard format version in [1, 2], got 3"),
     ],
 )
 def test_invalid_config_values(capsys, tmp_path, cache, override, message):
@@ -199,11 +201,13 @@ def test_shard_of_another_config_in_the_folder(capsys, tmp_path, cache):
 
 
 def test_full_disk_while_openexr_writes_a_frame(capsys, tmpfs, cache, monkeypatch):
-    """The disk fills while a frame is written: OpenEXR raises a RuntimeError without errno; same message."""
+    """The disk fills while a frame is written: OpenEXR raises a RuntimeError without errno; same message. (Shard
+    format 1, whose frames OpenEXR writes; format 2's are plain file writes, whose errno says ENOSPC.)"""
     from generator.testing.fake_renderer import FakeRenderer
 
     out = tmpfs / "ds"
-    assert run(capsys, out, cache)[0] == 0
+    v1 = ("--set", "output.format_version=1")
+    assert run(capsys, out, cache, *v1)[0] == 0
     filler = tmpfs / "filler"
     real_render = FakeRenderer.render
 
@@ -219,7 +223,7 @@ def test_full_disk_while_openexr_writes_a_frame(capsys, tmpfs, cache, monkeypatc
         return images
 
     monkeypatch.setattr(FakeRenderer, "render", render_then_fill)
-    rc, _, err = run(capsys, out, cache, shards=2)
+    rc, _, err = run(capsys, out, cache, *v1, shards=2)
     assert rc == 1
     assert "shard 1 FAILED: OutputError: writing shard 1: disk full (" in err
     assert ".exr). Complete shards are kept; fix it and rerun the same command to resume." in err
@@ -227,8 +231,32 @@ def test_full_disk_while_openexr_writes_a_frame(capsys, tmpfs, cache, monkeypatc
     assert rep.shards_ok == [0] and rep.ok and rep.incomplete == []
     filler.unlink()
     monkeypatch.setattr(FakeRenderer, "render", real_render)
-    assert run(capsys, out, cache, shards=2)[0] == 0
+    assert run(capsys, out, cache, *v1, shards=2)[0] == 0
     assert verify_dataset(out).shards_ok == [0, 1]
+
+
+def test_dataset_url_without_fsspec(capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "fsspec", None)  # not installed
+    assert main(["stats", "s3://bucket/ds"]) == 1
+    assert ("error: s3://bucket/ds: reading or writing a dataset by URL needs fsspec (and s3fs for s3://): pip "
+            "install 'shapenet6d-factory[remote]'") in capsys.readouterr().err  # fmt: skip
+    assert main(["verify", "s3://bucket/ds", "--quiet"]) == 1
+    assert "PROBLEM  s3://bucket/ds: reading or writing a dataset by URL needs fsspec" in capsys.readouterr().out
+
+
+def test_migrate_a_corrupt_shard(capsys, tmp_path, cache):
+    out = tmp_path / "ds"
+    assert run(capsys, out, cache, "--set", "output.format_version=1")[0] == 0
+    victim = out / "shards" / "shard-000000" / "frames" / "000001.exr"
+    data = bytearray(victim.read_bytes())
+    data[-5] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    assert main(["migrate", str(out), "--quiet"]) == 1
+    assert f"error: {victim}: checksum mismatch (corrupted)" in capsys.readouterr().err
+    assert victim.read_bytes() == bytes(data)  # nothing rewritten, nothing lost
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-000000"]
 
 
 def test_torn_shard_after_power_loss(capsys, tmp_path, cache):

@@ -135,7 +135,7 @@ def test_annotations_agree_with_geometry(tmp_path):
             assert m.sum() == ia.px_count_visib
             assert not (m & ~r.mask).any()  # visible pixels lie inside the unoccluded silhouette
             if ia.visib_fract >= 0.9 and m.sum() > 20:
-                np.testing.assert_allclose(fr.images["depth"][m], r.depth[m], atol=1e-5)
+                np.testing.assert_allclose(fr.images["depth"][m], r.depth[m], atol=0.5e-4 + 1e-6)  # 0.1 mm steps
                 checked += 1
         # Camera pose and T_cam_obj agree: T_world_obj = T_world_cam @ T_cam_obj is the same for all views.
     assert checked > 3

@@ -165,3 +165,10 @@ def test_trainer_fit_and_eval_read_from_s3(s3, tmp_path, monkeypatch, capsys):
     rc = trainer_main(["eval", "--data", url, "--checkpoint", str(tmp_path / "run" / "best.pt"), "--out",
                        str(tmp_path / "eval"), "--k", "4", "--max-queries", "1", "--device", "cpu", "--quiet"])
     assert rc == 0 and (tmp_path / "eval" / "results.json").is_file()
+
+
+def test_a_url_without_a_dataset(s3, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    url = f"s3://{BUCKET}/nothing-here"
+    assert cli_main(["stats", url]) == 1
+    assert f"error: {url}/dataset.json: missing" in capsys.readouterr().err
