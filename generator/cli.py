@@ -108,7 +108,7 @@ def _index_from_env() -> int | None:
 def cmd_render_shard(args: argparse.Namespace) -> int:
     """Exit 0 when the shard is complete (rendered now or before), 75 (EX_TEMPFAIL) when another live worker holds
     it, so that array schedulers retry the task later."""
-    from generator.run.claims import EX_TEMPFAIL, claim_and_render, clean_stale_tmp
+    from generator.run.claims import EX_TEMPFAIL, render_claimed
     from generator.run.dataset import load_dataset_config, open_or_create_dataset
 
     index = args.index if args.index is not None else _index_from_env()
@@ -145,12 +145,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         args.config = args.config or "default"
         cfg = _resolve_config(args)
     ctx = open_or_create_dataset(out, cfg, progress=not args.quiet)
-    clean_stale_tmp(out)
-    renderer = make_renderer(cfg)
-    try:
-        status = claim_and_render(ctx, index, renderer, watchdog_s=cfg.render.scene_timeout_s)
-    finally:
-        renderer.close()
+    status = render_claimed(ctx, index, make_renderer)
     if status == "busy":
         print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
         return EX_TEMPFAIL

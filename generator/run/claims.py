@@ -388,6 +388,17 @@ def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float =
 
 
 
+def render_claimed(ctx, index: int, make_renderer) -> str:
+    """What ``render-shard`` does in a dataset folder: remove dead writers' leftovers, then render shard ``index``
+    under a claim (``claim_and_render``) with a renderer made for it and closed after. Returns its status."""
+    clean_stale_tmp(ctx.root)
+    renderer = make_renderer(ctx.config)
+    try:
+        return claim_and_render(ctx, index, renderer, watchdog_s=ctx.config.render.scene_timeout_s)
+    finally:
+        renderer.close()
+
+
 def clean_stale_tmp(root: Path) -> list[Path]:
     """Remove ``.tmp-shard-*`` folders left by dead writers on this host (their process is gone or a zombie).
 

@@ -49,7 +49,7 @@ def render_shard_to_url(url: str, index: int, config: Callable[[Path | None], An
     """Render shard ``index`` of the dataset at ``url`` and upload it. ``config(local_root)`` returns the config
     (``local_root`` is the scratch copy when the dataset exists there, else None). Returns ``"complete"`` (it was
     there already), ``"done"`` or ``"busy"``."""
-    from generator.run.claims import claim_and_render, clean_stale_tmp
+    from generator.run.claims import render_claimed
     from generator.run.dataset import open_or_create_dataset
 
     store = RemoteStore(url, scratch_dir(url))
@@ -66,12 +66,7 @@ def render_shard_to_url(url: str, index: int, config: Callable[[Path | None], An
     ctx = open_or_create_dataset(local, cfg, progress=progress)
     if not existed:
         upload_dataset_files(store, local, read_dataset_info(local))
-    clean_stale_tmp(local)
-    renderer = make_renderer(cfg)
-    try:
-        status = claim_and_render(ctx, index, renderer, watchdog_s=cfg.render.scene_timeout_s)
-    finally:
-        renderer.close()
+    status = render_claimed(ctx, index, make_renderer)
     if status == "busy":
         return status
     shard = local / SHARDS_DIR / name
