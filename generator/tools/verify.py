@@ -236,9 +236,14 @@ def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path |
     except ShardFormatError as e:
         report.problems.append(str(e))
         return report
-    # Everything is downloaded again (the cache trusts names and sizes; verify checks what is stored there).
+    # Everything is downloaded again (the cache trusts names and sizes; verify checks what is stored there), and
+    # cached files that the manifests no longer list (a shard migrated there since) are dropped from the cache.
     wanted = [(rel, size) for rel, size in model_files(ds.info)]
     for s in shards:
+        listed = {e["path"] for e in s.manifest["files"]} | {MANIFEST_FILE}
+        for p in sorted(s.path.rglob("*")):
+            if p.is_file() and p.relative_to(s.path).as_posix() not in listed:
+                p.unlink()
         wanted += [(f"shards/{s.path.name}/{e['path']}", e["size"]) for e in s.manifest["files"]]
     for rel, size in wanted:
         try:
