@@ -1,8 +1,8 @@
 """The dataset reader and writer's public names (``docs/FORMAT.md``): what dataset consumers import.
 
 ``from generator.shards import open_dataset`` is the stable entry point; the code lives in ``generator.formats``
-(``shards``: writer, reader; ``annotations``, ``exr_frames``, ``checks``, ``files``, ``layout``). Needs numpy,
-OpenEXR and the standard library only.
+(``shards``: writer, reader; ``annotations``, ``frames_v2``, ``exr_frames``, ``checks``, ``files``, ``layout``,
+``remote``). Needs numpy, OpenEXR, Pillow and the standard library (fsspec for dataset URLs).
 """
 
 import types as _types
