@@ -90,7 +90,7 @@ def test_a_metric_mesh_folder_renders_with_its_own_size_and_frame(tmp_path: Path
             assert r.mask.sum() == ia.px_count_all and m.sum() == ia.px_count_visib
             assert not (m & ~r.mask).any()
             if ia.visib_fract >= 0.9 and m.sum() > 20:
-                np.testing.assert_allclose(fr.images["depth"][m], r.depth[m], atol=1e-5)
+                np.testing.assert_allclose(fr.images["depth"][m], r.depth[m], atol=0.5e-4 + 1e-6)  # 0.1 mm steps
                 checked += 1
     assert checked >= 2
     assert verify_dataset(tmp_path / "ds").ok
