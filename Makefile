@@ -8,14 +8,14 @@ OUT     ?= data/shapenet6d
 CONFIG  ?= default
 WORKERS ?= 1
 
-.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-pose bench-train bench-eval setup-bench clean
+.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-io bench-pose bench-train bench-eval setup-bench clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[render,train,dev,cluster,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[render,train,dev,cluster,bench,remote]'
 	@# open3d (the pose baseline's peer) needs Debian's libusb-1.0-0; install it when we can (root + apt).
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
 	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0 >/dev/null) || \
@@ -47,7 +47,7 @@ demo: $(STAMP)
 	  --set model.match_threshold=0.0
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
-bench: bench-render bench-data bench-pose bench-train bench-eval
+bench: bench-render bench-data bench-io bench-pose bench-train bench-eval
 
 # DEVICE=gpu renders on the first GPU backend Cycles finds (OptiX, CUDA, HIP, Metal, oneAPI), else the CPU.
 DEVICE  ?= CPU
@@ -56,6 +56,11 @@ bench-render: $(STAMP)
 
 bench-data: $(STAMP)
 	$(BIN)/python -m bench.data
+
+# Bytes and decode ms per frame: shard format v1, v2 and the BOP export of the same frames. DATA=dir reuses a
+# dataset; without it a small default-preset one is rendered into (or reused from) data/bench-io.
+bench-io: $(STAMP)
+	$(BIN)/python -m bench.io $(if $(DATA),--data $(DATA))
 
 # Open3D is the peer for the pose solver: a benchmark-only extra (needs Debian's libusb-1.0-0).
 setup-bench: $(STAMP)

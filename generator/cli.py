@@ -110,7 +110,7 @@ def _index_from_env() -> int | None:
 def cmd_render_shard(args: argparse.Namespace) -> int:
     """Exit 0 when the shard is complete (rendered now or before), 75 (EX_TEMPFAIL) when another live worker holds
     it, so that array schedulers retry the task later."""
-    from generator.run.claims import EX_TEMPFAIL, claim_and_render, clean_stale_tmp
+    from generator.run.claims import EX_TEMPFAIL, render_claimed
     from generator.run.dataset import load_dataset_config, open_or_create_dataset
 
     index = args.index if args.index is not None else _index_from_env()
@@ -123,6 +123,23 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         print(f"error: shard index {index} is negative", file=sys.stderr)
         return 2
     _check_asset_dirs(args)
+    from generator.formats.remote import is_url
+
+    if is_url(args.out):  # object storage: render in local scratch space, upload the shard, manifest last
+        from generator.run.upload import render_shard_to_url
+
+        def config(local):
+            if args.config is None and local is not None:
+                return load_dataset_config(local)
+            args.config = args.config or "default"
+            return _resolve_config(args)
+
+        status = render_shard_to_url(args.out, index, config, make_renderer, progress=not args.quiet)
+        if status == "busy":
+            print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
+            return EX_TEMPFAIL
+        print(f"shard {index}: {status} ({args.out.rstrip('/')}/shards/shard-{index:06d})")
+        return 0
     out = Path(args.out)
     if args.config is None and (out / "dataset.json").exists():
         cfg = load_dataset_config(out)
@@ -130,12 +147,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         args.config = args.config or "default"
         cfg = _resolve_config(args)
     ctx = open_or_create_dataset(out, cfg, progress=not args.quiet)
-    clean_stale_tmp(out)
-    renderer = make_renderer(cfg)
-    try:
-        status = claim_and_render(ctx, index, renderer, watchdog_s=cfg.render.scene_timeout_s)
-    finally:
-        renderer.close()
+    status = render_claimed(ctx, index, make_renderer)
     if status == "busy":
         print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
         return EX_TEMPFAIL
@@ -183,6 +195,14 @@ def cmd_export_bop(args: argparse.Namespace) -> int:
     print(f"{args.out}: {summary.line()}")
     for note in summary.notes:
         print(f"  note: {note}")
+    return 0
+
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from generator.formats.migrate import migrate_dataset
+
+    summary = migrate_dataset(args.dir, drop_normals=args.drop_normals, progress=not args.quiet)
+    print(f"{args.dir}: {summary.line()}")
     return 0
 
 
@@ -235,21 +255,22 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("render-shard", help="render one shard: what a Slurm/Kubernetes array task runs",
                         description="Render one shard. Exit 0 when it is complete (rendered now or before), 75 "
                         "(EX_TEMPFAIL) when another live worker holds it: let the scheduler retry the task.")
-    rs.add_argument("--out", default=DEFAULT_OUT, help=f"dataset folder (default {DEFAULT_OUT})")
+    rs.add_argument("--out", default=DEFAULT_OUT,
+                    help=f"dataset folder or URL (s3://bucket/ds, gs://..., any fsspec URL; default {DEFAULT_OUT})")
     rs.add_argument("--index", type=int, help=f"shard index (default: ${' / $'.join(INDEX_ENV)})")
     rs.add_argument("--index-offset", type=int, default=0, help="added to the index (array ids starting at 1 etc.)")
     common_config(rs, default=None)
     rs.set_defaults(func=cmd_render_shard)
 
     v = sub.add_parser("verify", help="check complete shards against their manifests; exit 1 on any problem")
-    v.add_argument("dir")
+    v.add_argument("dir", help="dataset folder or URL (s3://bucket/ds, ...: read through a local cache)")
     v.add_argument("--shallow", action="store_true", help="sizes/checksums/annotations only, do not decode images")
     v.add_argument("--strict", action="store_true", help="exit 3 when incomplete shards exist")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_verify)
 
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")
-    s.add_argument("dir")
+    s.add_argument("dir", help="dataset folder or URL")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_stats)
 
@@ -261,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.set_defaults(func=cmd_preview)
 
     eb = sub.add_parser("export-bop", help="write the dataset in BOP format (models in mm, train_pbr/ scenes, masks)")
-    eb.add_argument("dir", help="dataset folder")
+    eb.add_argument("dir", help="dataset folder or URL")
     eb.add_argument("out", help="BOP dataset folder to write (an export of the same dataset is updated/resumed)")
     eb.add_argument("--split", default="train_pbr", help="split folder name (default train_pbr)")
     eb.add_argument("--image-format", default="png", choices=["png", "jpg"], help="rgb images (default png)")
@@ -271,6 +292,14 @@ def build_parser() -> argparse.ArgumentParser:
     eb.add_argument("--overwrite", action="store_true", help="replace a BOP folder holding another dataset")
     eb.add_argument("--quiet", action="store_true", help="no progress bars")
     eb.set_defaults(func=cmd_export_bop)
+
+    mg = sub.add_parser("migrate", help="rewrite version-1 shards in shard format version 2 (atomic per shard, "
+                        "resumable)")
+    mg.add_argument("dir", help="dataset folder")
+    mg.add_argument("--drop-normals", action="store_true",
+                    help="leave the normal images out (new version-2 renders have none by default)")
+    mg.add_argument("--quiet", action="store_true", help="no progress bars")
+    mg.set_defaults(func=cmd_migrate)
 
     try:
         from generator.assets.cli import add_assets_parser

@@ -78,6 +78,7 @@ from trainer.fit_data import (
     FitError,
     all_reduce,
     check_training_objects,
+    data_root_of,
     epoch_batches,
     init_distributed,
     open_datasets,
@@ -259,7 +260,7 @@ def fit(opts: FitOptions) -> FitResult:
         raise FitError("--steps and --epochs exclude each other (--epochs sets optim.max_steps)")
     if opts.epochs is not None and opts.epochs < 1:
         raise FitError(f"--epochs must be >= 1, got {opts.epochs}")
-    data_root = Path(opts.data) if opts.data is not None else Path(ckpt["data"]) if ckpt else DEFAULT_DATA
+    data_root = data_root_of(opts.data if opts.data is not None else ckpt["data"] if ckpt else DEFAULT_DATA)
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
                                                             else None)  # fmt: skip
     data_split = resolve_data_split(data_root, want_split)

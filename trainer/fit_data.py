@@ -29,8 +29,9 @@ from trainer.data.batch import (
     worker_init_fn,
 )
 
-__all__ = ["Dist", "FitError", "all_reduce", "check_training_objects", "epoch_batches", "init_distributed",
-           "open_datasets", "resolve_data_split", "train_batches", "validation_indices", "validation_loader"]
+__all__ = ["Dist", "FitError", "all_reduce", "check_training_objects", "data_root_of", "epoch_batches",
+           "init_distributed", "open_datasets", "resolve_data_split", "train_batches", "validation_indices",
+           "validation_loader"]
 
 
 class FitError(RuntimeError):
@@ -131,6 +132,13 @@ def resolve_data_split(root: Path, requested: str | None) -> str | None:
         return default_split(root, "support", protocol_of(root.name))[0]
     except BopFormatError as e:
         raise FitError(str(e)) from e
+
+
+def data_root_of(data: str | Path) -> Path:
+    """``--data``: a folder, or a dataset URL (``s3://bucket/ds``), read through its local cache folder."""
+    from generator.shards import is_url, open_dataset
+
+    return open_dataset(data).root if is_url(data) else Path(data)
 
 
 def open_datasets(root: Path, cfg: TrainerConfig,

@@ -1,6 +1,8 @@
-"""Dataset format v2 (``dataset.json`` v2, shard files v1): writer, reader and checks. See ``docs/FORMAT.md``.
+"""Dataset format v2 (``dataset.json`` v2, shards v2; shards v1 still read): writer, reader and checks. See
+``docs/FORMAT.md``.
 
-This module is what dataset consumers import. It needs numpy, OpenEXR and the standard library only.
+This module is what dataset consumers import. It needs numpy, OpenEXR, Pillow (OpenCV, when installed, decodes
+version-2 frames faster) and the standard library only.
 
 Completeness is recorded, never inferred: a shard is complete iff its folder is ``shards/shard-NNNNNN`` and holds a
 ``manifest.json``. The writer builds a shard in ``shards/.tmp-shard-NNNNNN-<token>/``, writes the manifest last
@@ -25,7 +27,7 @@ import secrets
 import shutil
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,6 +65,7 @@ from generator.formats.files import (  # noqa: F401
     sha256_file,
     software_versions,
 )
+from generator.formats.frames_v2 import read_frame, write_frame  # noqa: F401
 from generator.formats.layout import (  # noqa: F401
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -83,6 +86,8 @@ from generator.formats.layout import (  # noqa: F401
     SCENES_FILE,
     SCHEMA_VERSION,
     SHARD_SCHEMA,
+    SHARD_SCHEMA_VERSION,
+    SHARD_SCHEMA_VERSIONS_READ,
     SHARDS_DIR,
     STALE_PREFIX,
     TMP_PREFIX,
@@ -91,6 +96,7 @@ from generator.formats.layout import (  # noqa: F401
     frame_file,
     shard_name,
 )
+from generator.formats.remote import cached_url, is_url
 
 
 # ------------------------------------------------------------------------------------------------------- writer
@@ -104,7 +110,12 @@ class ShardWriter:
             w.finalize(software=..., timings=...)
     """
 
-    def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None) -> None:
+    def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None,
+                 format_version: int = SHARD_SCHEMA_VERSION) -> None:  # fmt: skip
+        if format_version not in SHARD_SCHEMA_VERSIONS_READ:
+            raise ValueError(f"ShardWriter: unknown shard format version {format_version!r} "
+                             f"(known: {SHARD_SCHEMA_VERSIONS_READ})")
+        self.format_version = int(format_version)
         self.dataset_dir = Path(dataset_dir)
         self.shard_index = int(shard_index)
         self.seed = int(seed)
@@ -144,7 +155,7 @@ class ShardWriter:
             self._size = size
         elif size != self._size:
             raise ValueError(f"shard {self.shard_index}: frame {f} is {size}, earlier frames are {self._size}")
-        write_frame_exr(self.tmp_dir / frame_file(f), images)
+        write_frame(self.tmp_dir / frame_file(f, self.format_version), images, self.format_version)
         self._frames.append(annotation)
         return f
 
@@ -187,7 +198,7 @@ class ShardWriter:
         fsync_dir(self.tmp_dir)
         manifest = {
             "schema": SHARD_SCHEMA,
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": self.format_version,
             "shard_index": self.shard_index,
             "seed": self.seed,
             "config_hash": self.config_hash,
@@ -244,9 +255,11 @@ class Frame:
 class Shard:
     """A complete shard: its manifest, annotations (loaded on first use) and frame images (read on demand)."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None) -> None:
+    def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None,
+                 fetch: Callable[[str, int], Any] | None = None) -> None:  # fmt: skip
         self.path = path
         self.manifest = manifest
+        self._fetch = fetch  # a dataset read by URL: fetch(rel, size) brings a listed file into the local cache
         self.index = int(manifest["shard_index"])
         self._files = {e["path"]: e for e in manifest["files"]}
         self._ann: ShardAnnotations | None = None
@@ -268,6 +281,8 @@ class Shard:
             raise ShardFormatError(f"{mpath}: {rel!r} is not listed in the manifest")
         p = safe_relpath(self.path, rel, mpath)
         entry = self._files[rel]
+        if self._fetch is not None:
+            self._fetch(rel, entry["size"])
         try:
             size = p.stat().st_size
         except FileNotFoundError as e:
@@ -303,7 +318,13 @@ class Shard:
         """One file read: the frame's EXR decoded into arrays (see ``IMAGE_CHANNELS``)."""
         if not 0 <= f < self.num_frames:
             raise IndexError(f"frame {f} out of range (shard {self.index} has {self.num_frames})")
-        return read_frame_exr(self.file(frame_file(f), verify=verify), keys, image_size=self.image_size)
+        return read_frame(self.file(frame_file(f, self.format_version), verify=verify), keys,
+                          image_size=self.image_size, version=self.format_version)
+
+    @property
+    def format_version(self) -> int:
+        """The shard format version (the manifest's ``schema_version``), which is its frames' encoding."""
+        return int(self.manifest["schema_version"])
 
     def read_frame(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> Frame:
         return Frame(self.index, f, self.frame_annotation(f), self.read_images(f, keys, verify=verify))
@@ -373,10 +394,36 @@ class DatasetAccess:
         return {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in cols.items()}
 
 
-class Dataset(DatasetAccess):
-    """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible."""
+class _ShardFetch:
+    """``fetch(rel, size)`` of one shard of a dataset read by URL (a class, not a closure: DataLoader workers
+    started with ``spawn`` receive datasets pickled)."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, store: Any, prefix: str) -> None:
+        self.store, self.prefix = store, prefix
+
+    def __call__(self, rel: str, size: int) -> Path:
+        return self.store.fetch(f"{self.prefix}/{rel}", size)
+
+
+class Dataset(DatasetAccess):
+    """A dataset folder: ``dataset.json``, canonical meshes and shards. Only complete shards are visible.
+
+    ``root`` may be a URL (``s3://bucket/ds``, ``gs://``, ``https://``, any fsspec URL; ``generator.formats.remote``):
+    then ``dataset.json`` and ``models/`` are fetched into a local cache folder (``cache_dir``, default
+    ``$SHAPENET6D_CACHE/<hash>``), which becomes ``root``, shard manifests when the shards are listed, and every other
+    file on first use; ``url`` is the URL (None for a folder). Opening that cache folder itself does the same (it
+    holds ``.remote.json`` naming the URL), so code that handles paths only can be given ``open_dataset(url).root``."""
+
+    def __init__(self, root: str | Path, *, cache_dir: str | Path | None = None) -> None:
+        self.url: str | None = None
+        self.store = None
+        if is_url(root):
+            root = self._open_remote(str(root), cache_dir)
+        elif cached_url(root) is not None:  # the read cache of a URL: read that dataset through it
+            from generator.formats.remote import RemoteStore
+
+            self.store = RemoteStore(cached_url(root), root)
+            self.url = self.store.url
         self.root = Path(root)
         if not self.root.is_dir():
             raise ShardFormatError(f"{self.root}: not a dataset folder (does not exist)")
@@ -391,30 +438,60 @@ class Dataset(DatasetAccess):
         o = self.objects[int(obj_id)]
         return safe_relpath(self.root, o["mesh"], self.root / DATASET_FILE)
 
+    def _open_remote(self, url: str, cache_dir: str | Path | None) -> Path:
+        from generator.formats.remote import RemoteStore, model_files
+
+        self.store = store = RemoteStore(url, cache_dir)
+        self.url = store.url
+        store.fetch(DATASET_FILE, refresh=True)
+        info = read_dataset_info(store.cache)
+        for rel, size in model_files(info):
+            safe_relpath(store.cache, rel, store.cache / DATASET_FILE)
+            store.fetch(rel, size)
+        return store.cache
+
+    def fetch_all(self) -> None:
+        """A dataset read by URL: bring every listed file of every complete shard into the cache (``verify``)."""
+        for s in self.shards():
+            for e in s.manifest["files"]:
+                s.file(e["path"])
+
     # -- shards
+    def _shard_dirs(self) -> list[Path]:
+        """Folders of complete shards: ``shards/shard-*`` with a manifest (for a URL: a manifest object, fetched)."""
+        sdir = self.root / SHARDS_DIR
+        if self.store is None:
+            return [p for p in sorted(sdir.glob("shard-*")) if (p / MANIFEST_FILE).exists()] if sdir.is_dir() else []
+        manifests, _ = self.store.complete_shards()
+        for name, size in sorted(manifests.items()):
+            self.store.fetch(f"{SHARDS_DIR}/{name}/{MANIFEST_FILE}", size)
+        return [sdir / name for name in sorted(manifests)]
+
     def _scan(self) -> dict[int, Shard]:
         if self._shards is None:
             found: dict[int, Shard] = {}
-            sdir = self.root / SHARDS_DIR
             known = set(self.objects)
-            for p in sorted(sdir.glob("shard-*")) if sdir.is_dir() else []:
-                if not (p / MANIFEST_FILE).exists():
-                    continue
+            for p in self._shard_dirs():
                 check_inside(self.root, p)
                 m = read_manifest(p)
                 if p.name != shard_name(m["shard_index"]):
                     raise ShardFormatError(f"{p / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
                                            f"folder name {p.name}")
                 check_config_hash(m, p, self.info["config_hash"], self.root / DATASET_FILE)
-                found[int(m["shard_index"])] = Shard(p, m, known)
+                fetch = None if self.store is None else _ShardFetch(self.store, f"{SHARDS_DIR}/{p.name}")
+                found[int(m["shard_index"])] = Shard(p, m, known, fetch)
             self._shards = found
         return self._shards
 
     def _no_shard(self, index: int, known: list[int]) -> str:
-        return f"{self.root}: no complete shard {index} (complete: {known})"
+        return f"{self.url or self.root}: no complete shard {index} (complete: {known})"
 
-    def incomplete(self) -> list[Path]:
-        """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest."""
+    def incomplete(self) -> list[Path | str]:
+        """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest (for
+        a URL: the URLs of shard prefixes without a manifest object, e.g. a cut-off upload)."""
+        if self.store is not None:
+            manifests, files = self.store.complete_shards()
+            return [f"{self.url}/{SHARDS_DIR}/{n}" for n in sorted(files) if n not in manifests]
         sdir = self.root / SHARDS_DIR
         if not sdir.is_dir():
             return []
@@ -424,6 +501,7 @@ class Dataset(DatasetAccess):
 
 
 
-def open_dataset(root: str | Path) -> Dataset:
-    """Open a dataset folder for reading (``dataset.json`` is checked; shards are scanned on first use)."""
-    return Dataset(root)
+def open_dataset(root: str | Path, *, cache_dir: str | Path | None = None) -> Dataset:
+    """Open a dataset folder, or a dataset URL with a local read cache (``Dataset``), for reading (``dataset.json``
+    is checked; shards are scanned on first use)."""
+    return Dataset(root, cache_dir=cache_dir)

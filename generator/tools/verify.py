@@ -5,7 +5,8 @@ under ``models/`` against the size and SHA-256 that ``dataset.json`` lists, and 
 folder lies inside the dataset (no symlink out); the manifest's schema, types and safe paths; its ``config_hash``
 equals ``dataset.json``'s; every listed file exists with the listed size and SHA-256
 (decoders only ever see files whose checksum matched); no unlisted files; the annotations decode with the right
-dtypes/shapes; every frame EXR decodes with the manifest's image size; value ranges (finite non-negative depth,
+dtypes/shapes; every frame EXR decodes with the manifest's image size in its shard's format version (1 or 2, the
+manifest's ``schema_version``); value ranges (finite non-negative depth,
 UV in [0, 1], instance ids that the frame's annotations know); pose validity (orthonormal R with det +1, finite t,
 objects in front of the camera); pixel counts consistent with the masks; ``obj_id`` values known to ``dataset.json``;
 ``scenes.json``'s structure. Incomplete shards are reported. Malformed input is a reported problem, never a crash.
@@ -13,12 +14,14 @@ objects in front of the camera); pixel counts consistent with the masks; ``obj_i
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from generator.core.conventions import derive_seed, is_rotation
+from generator.formats.remote import is_url, model_files
 from generator.formats.shards import (
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -32,7 +35,7 @@ from generator.formats.shards import (
     check_scenes,
     frame_file,
     load_annotations,
-    read_frame_exr,
+    read_frame,
     read_json,
     read_manifest,
     safe_relpath,
@@ -134,9 +137,10 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
         if required not in listed:
             bad.append(f"{mpath}: does not list {required}")
     n = int(m["num_frames"])
+    version = int(m["schema_version"])
     for f in range(n):
-        if frame_file(f) not in listed:
-            bad.append(f"{mpath}: does not list {frame_file(f)}")
+        if frame_file(f, version) not in listed:
+            bad.append(f"{mpath}: does not list {frame_file(f, version)}")
     if SCENES_FILE in checksum_ok:
         try:
             check_scenes(read_json(path / SCENES_FILE), path / SCENES_FILE)
@@ -177,12 +181,12 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     if deep:
         H, W = (int(v) for v in m["image_size"])
         for f in range(n):
-            rel = frame_file(f)
+            rel = frame_file(f, version)
             if rel not in checksum_ok:
                 continue
             p = path / rel
             try:
-                im = read_frame_exr(p, image_size=(H, W))
+                im = read_frame(p, image_size=(H, W), version=version)
             except ShardFormatError as e:
                 bad.append(str(e))
                 continue
@@ -216,10 +220,57 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     return not bad
 
 
-def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False) -> VerifyReport:
-    """Verify every complete shard of the dataset at ``root``; never raises for bad data, reports it."""
+def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path | None) -> VerifyReport:
+    """A dataset URL: every listed file is downloaded into the local cache and checked there as a folder is; objects
+    under a complete shard's prefix that its manifest does not list, and shard prefixes without a manifest (a
+    cut-off upload), are reported from the remote listing. Messages name the URL, not the cache."""
+    report = VerifyReport()
+    try:
+        ds = Dataset(url, cache_dir=cache_dir)
+        manifests, remote_files = ds.store.complete_shards()
+        sdir = ds.root / "shards"
+        for p in sorted(sdir.glob("shard-*")) if sdir.is_dir() else []:
+            if p.name not in manifests:  # cached, but no longer a complete shard there: not part of the dataset
+                shutil.rmtree(p, ignore_errors=True)
+        shards = ds.shards()
+    except ShardFormatError as e:
+        report.problems.append(str(e))
+        return report
+    # Everything is downloaded again (the cache trusts names and sizes; verify checks what is stored there), and
+    # cached files that the manifests no longer list (a shard migrated there since) are dropped from the cache.
+    wanted = [(rel, size) for rel, size in model_files(ds.info)]
+    for s in shards:
+        listed = {e["path"] for e in s.manifest["files"]} | {MANIFEST_FILE}
+        for p in sorted(s.path.rglob("*")):
+            if p.is_file() and p.relative_to(s.path).as_posix() not in listed:
+                p.unlink()
+        wanted += [(f"shards/{s.path.name}/{e['path']}", e["size"]) for e in s.manifest["files"]]
+    for rel, size in wanted:
+        try:
+            safe_relpath(ds.root, rel, ds.root / DATASET_FILE)
+            ds.store.fetch(rel, size, refresh=True)
+        except ShardFormatError as err:
+            if not str(err).endswith(": missing"):  # a missing object is reported below, as for a folder
+                report.problems.append(str(err))
+    local = verify_dataset(ds.root, deep=deep, progress=progress)
+    for s in shards:
+        listed = {e["path"] for e in s.manifest["files"]} | {MANIFEST_FILE}
+        for rel in sorted(set(remote_files.get(s.path.name, {})) - listed):
+            local.problems.append(f"{url}/shards/{s.path.name}/{rel}: not listed in its manifest")
+    cache = str(ds.root)
+    local.problems = [p.replace(cache, ds.url) for p in report.problems + local.problems]
+    local.incomplete = [str(p) for p in ds.incomplete()]
+    return local
+
+
+def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False,
+                   cache_dir: str | Path | None = None) -> VerifyReport:  # fmt: skip
+    """Verify every complete shard of the dataset at ``root`` (a folder, or a URL read through the local cache in
+    ``cache_dir``); never raises for bad data, reports it."""
     from tqdm import tqdm
 
+    if is_url(root):
+        return _verify_remote(str(root), deep, progress, cache_dir)
     report = VerifyReport()
     try:
         ds = Dataset(root)
