@@ -90,11 +90,11 @@ def bench_preset(root: Path, preset: str, args) -> dict[str, float] | None:
     cfg = load_config(preset, args.overrides)
     textures = "pool" if args.textures else None
     ds, _, split = make_episode_datasets(root, cfg, textures=textures,
-                                         cache_dir=Path(tempfile.gettempdir()) / "bench-data-cache")  # fmt: skip
+                                         cache_dir=Path(tempfile.gettempdir()) / "bench-data-cache")
     d = cfg.data
     print(f"\npreset {cfg.name}: crop {d.crop_size}, {d.num_points} points, k={d.k_support}, frame cache "
           f"{d.frame_cache_mb:g} MB/worker; {len(ds)} training queries, objects {list(split.train_obj_ids)}; "
-          f"torch threads {torch.get_num_threads()}")  # fmt: skip
+          f"torch threads {torch.get_num_threads()}")
     if len(ds) == 0:
         print("no episodes: the dataset has no usable training instances", file=sys.stderr)
         return None
@@ -113,12 +113,12 @@ def bench_preset(root: Path, preset: str, args) -> dict[str, float] | None:
     consumed = r["episodes_per_s"]
     r0 = bench_fixed_batch(cfg, dataclasses.replace(batch, neighbours=None), torch.device("cpu"), args.train_steps, 1)
     print(f"training without the loader's neighbourhoods (the backbone computes them every forward, as before): "
-          f"{r0['steps_per_s']:.3f} steps/s x {bs} = {r0['episodes_per_s']:.2f} episodes/s")  # fmt: skip
+          f"{r0['steps_per_s']:.3f} steps/s x {bs} = {r0['episodes_per_s']:.2f} episodes/s")
     best = max(per_worker) if per_worker else float("nan")
     print(f"training (bench.train's optimiser step, fixed batch of {bs}, CPU): {r['steps_per_s']:.3f} steps/s x {bs} "
-          f"= {consumed:.2f} episodes/s consumed")  # fmt: skip
+          f"= {consumed:.2f} episodes/s consumed")
     print(f"loader / training: {best:.1f} episodes/s per worker vs {consumed:.2f} consumed = {best / consumed:.1f}x "
-          f"(goal >= 3x)")  # fmt: skip
+          f"(goal >= 3x)")
     return {"per_worker": best, "consumed": consumed, "ratio": best / consumed}
 
 
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         w, h = (int(v) for v in args.fake_size.lower().split("x"))
         t0 = time.perf_counter()
         root = make_fake_dataset(Path(tmp.name) / "fake", shards=2, width=w, height=h, num_objects=6,
-                                 scenes_per_shard=3, views_per_scene=6)  # fmt: skip
+                                 scenes_per_shard=3, views_per_scene=6)
         print(f"fake dataset {w}x{h}: rendered in {time.perf_counter() - t0:.1f} s -> {root}")
     try:
         rows = {p: bench_preset(root, p, args) for p in args.presets.split(",") if p.strip()}

@@ -37,7 +37,7 @@ def _one_view_ms(model, batch, device: torch.device, repeats: int) -> float:
     """Median time of backbone + fusion on the first support view alone (ms)."""
     eye = batch.support_T_cam_obj[0, :1, :3, :3]
     args = (batch.support_rgb[0, :1], batch.support_pix[0, :1], batch.support_valid[0, :1],
-            batch.support_points[0, :1], batch.support_normals[0, :1], eye, batch.diameter_m[:1])  # fmt: skip
+            batch.support_points[0, :1], batch.support_normals[0, :1], eye, batch.diameter_m[:1])
     args = tuple(a.to(device) for a in args)
     times = []
     with torch.no_grad():
@@ -68,18 +68,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", default=None, help="an existing dataset folder (default: a fake one, made here)")
     args = ap.parse_args(argv)
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))  # fmt: skip
+                          ("cpu" if args.device == "auto" else args.device))
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU(s), torch threads "
           f"{torch.get_num_threads()}, device {device}, load average {load[0]:.2f} (other jobs running make every "
-          f"number slower)", flush=True)  # fmt: skip
+          f"number slower)", flush=True)
     cfg = load_config("tiny", ["model.match_threshold=0.0", f"data.k_support={args.views}"])
     with tempfile.TemporaryDirectory(prefix="bench-eval-") as tmp:
         if args.data is None:
             t = time.perf_counter()
             root = make_fake_dataset(Path(tmp) / "ds", shards=2, width=128, height=96, num_objects=args.objects,
                                      scenes_per_shard=4, views_per_scene=max(8, args.views // 2),
-                                     objects_per_scene=(args.objects, args.objects), seed=0)  # fmt: skip
+                                     objects_per_scene=(args.objects, args.objects), seed=0)
             print(f"fake dataset: {time.perf_counter() - t:.1f} s", flush=True)
         else:
             root = Path(args.data)
@@ -94,10 +94,10 @@ def main(argv: list[str] | None = None) -> int:
             for bs in sorted({1, int(args.batch_size)}):
                 one_samples.append(_one_view_ms(model, one, device, repeats=5))  # beside every run: a busy machine
                 s = EvalSettings(k_support=args.views, max_queries_per_object=args.queries, baselines=("gt_matches",),
-                                 batch_size=bs)  # fmt: skip
+                                 batch_size=bs)
                 r = evaluate(root, cfg.data, obj_ids, Path(tmp) / f"out-{cache}-{bs}",
                              matcher=ModelMatcher(model, device, cache_supports=cache), settings=s,
-                             progress=False)  # fmt: skip
+                             progress=False)
                 summary = json.loads((Path(tmp) / f"out-{cache}-{bs}" / "summary.json").read_text())
                 rows.append((cache, bs, r, summary.get("support_prepare_ms_per_object", 0.0)))
     print(f"\n{args.views} support views, {args.queries} queries x {args.objects} objects, tiny preset "

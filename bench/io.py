@@ -29,13 +29,13 @@ __all__ = ["main"]
 
 DEFAULT_DATA = Path("data/bench-io")
 RENDER_SETTINGS = ["scene.scenes_per_shard=2", "scene.views_per_scene=3", "output.format_version=1",
-                   "output.normals=true"]  # fmt: skip
+                   "output.normals=true"]
 GROUPS = {"rgb": ("rgb",), "depth": ("depth",), "instance": ("instance",), "uv": ("uv",), "normal": ("normal",)}
 
 
 def _render(out: Path) -> None:
     cmd = [sys.executable, "-m", "generator", "render", "--config", "default", "--out", str(out), "--shards", "1",
-           "--workers", "0", "--quiet"]  # fmt: skip
+           "--workers", "0", "--quiet"]
     for s in RENDER_SETTINGS:
         cmd += ["--set", s]
     print("rendering a small default-preset dataset:", " ".join(cmd), flush=True)
@@ -90,7 +90,7 @@ def _bop_files(bop: Path, n: int) -> list[dict[str, list[Path]]]:
             im = rgb.stem
             out.append({"rgb": [rgb], "depth": [scene / "depth" / f"{im}.png"],
                         "mask_visib": sorted((scene / "mask_visib").glob(f"{im}_*.png")),
-                        "mask": sorted((scene / "mask").glob(f"{im}_*.png"))})  # fmt: skip
+                        "mask": sorted((scene / "mask").glob(f"{im}_*.png"))})
     return out[:n]
 
 

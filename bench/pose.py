@@ -57,7 +57,7 @@ def _random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(n, 3, 3)  # fmt: skip
+    ], axis=1).reshape(n, 3, 3)
 
 
 def make_problem(views: int, n: int, inlier_ratio: float, noise: float, seed: int, vary: bool = False):
@@ -117,7 +117,7 @@ def _ours(prob, iters: int, threshold: float, device: str, seed: int, confidence
     def run():
         g = torch.Generator(device=device).manual_seed(seed)
         res = ransac_umeyama(src, dst, mask, max_iterations=iters, confidence=confidence, threshold=threshold,
-                             generator=g, threads=threads)  # fmt: skip
+                             generator=g, threads=threads)
         sync()
         return res
 
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", default="auto", help="torch CPU threads for ours: an int, or auto (free cores)")
     ap.add_argument("--busy-seconds", type=float, default=180.0,
                     help="lifetime cap of the CPU-bound neighbour process (it is stopped as soon as the busy half "
-                         "is timed)")  # fmt: skip
+                         "is timed)")
     ap.add_argument("--no-busy", action="store_true", help="skip the run beside a CPU-bound process")
     ap.add_argument("--vary", action="store_true", help="views keep different match counts in [n/2, n]")
     ap.add_argument("--seed", type=int, default=0)
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             import open3d as o3d  # noqa: F401
         except ImportError:
             print("open3d is not installed (optional: `make setup-bench`; Debian needs libusb-1.0-0): timing ours "
-                  "only")  # fmt: skip
+                  "only")
         else:
             have_o3d = True
     print(f"problem: {args.views} views x {args.n} correspondences ({int(prob['mask'].sum())} real), inlier ratio "

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
         f"render.samples={args.samples}", f"scene.objects_per_scene=[{args.objects}, {args.objects}]",
         f"scene.views_per_scene={args.views}", f"scene.scenes_per_shard={args.scenes}",
         f'assets.cache="{args.cache}"', "assets.max_objects=40", f'render.device="{args.device}"',
-    ])  # fmt: skip
+    ])
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "ds"
         ctx = open_or_create_dataset(root, cfg, progress=True)
@@ -56,14 +56,14 @@ def main(argv: list[str] | None = None) -> None:
     device = f"{sw.get('cycles_device', '?')} ({sw.get('cycles_device_names', '?')})"
     trace = t.get("cycles_path_trace_s", 0.0)
     print(f"\nreference: {args.width}x{args.height}, {args.samples} samples, denoised, {args.objects} objects, "
-          f"{args.views} views x {args.scenes} scenes = {frames} frames, requested device {args.device}")  # fmt: skip
+          f"{args.views} views x {args.scenes} scenes = {frames} frames, requested device {args.device}")
     print(f"rendered on: {device}")
     print(f"seconds per frame (wall): {wall / frames:.2f}")
     for k in ("sample_s", "physics_s", "render_s", "cycles_sync_s", "cycles_path_trace_s", "annotate_s", "write_s"):
         if k in t:
             print(f"  {k[:-2]:<18} {t[k] / frames:8.3f} s/frame  {100 * t[k] / wall:5.1f} %")
     print(f"outside Cycles' path tracing (build, sync, physics, extraction, annotation, writing): "
-          f"{100 * (wall - trace) / wall:.1f} % of wall time")  # fmt: skip
+          f"{100 * (wall - trace) / wall:.1f} % of wall time")
     print(f"peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

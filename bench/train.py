@@ -90,7 +90,7 @@ def bench_fixed_batch(cfg, batch, device: torch.device, steps: int, warmup: int)
     dt = time.perf_counter() - t0
     out = {"steps_per_s": steps / dt, "episodes_per_s": steps * len(batch.obj_id) / dt, "loss": float(loss),
            "params_M": count_parameters(model)["total"] / 1e6,
-           "amp": str(dtype).replace("torch.", "") if dtype else "off (float32)"}  # fmt: skip
+           "amp": str(dtype).replace("torch.", "") if dtype else "off (float32)"}
     if device.type == "cuda":
         out["cuda_max_allocated_GB"] = torch.cuda.max_memory_allocated(device) / 2**30
     else:
@@ -113,7 +113,7 @@ def bench_with_loader(cfg, ds, steps: int, warmup: int) -> dict[str, float]:
         step(next(it))
     dt = time.perf_counter() - t0
     return {"steps_per_s": steps / dt, "episodes_per_s": steps * cfg.train.batch_size / dt,
-            "peak_rss_MB": _peak_rss_mb()}  # fmt: skip
+            "peak_rss_MB": _peak_rss_mb()}
 
 
 def _fmt(d: dict[str, float]) -> str:
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = tempfile.TemporaryDirectory(prefix="bench-train-")
         t0 = time.perf_counter()
         root = make_fake_dataset(Path(tmp.name) / "fake", shards=2, width=128, height=96, num_objects=6,
-                                 scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
+                                 scenes_per_shard=2, views_per_scene=4, seed=0)
         print(f"fake dataset: 2 shards, 128x96, 6 objects ({time.perf_counter() - t0:.1f} s) in {root}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, CUDA: "
           f"{torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'none'}")
@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"gpu {name}, fixed batch of {c.train.batch_size} (S={c.data.crop_size}, N={c.data.num_points}, "
               f"k={c.data.k_support}, M={c.model.match_points or c.data.num_points}; built in {t_build:.1f} s on the "
-              f"CPU): {_fmt(r)}")  # fmt: skip
+              f"CPU): {_fmt(r)}")
         del b
         torch.cuda.empty_cache()
     if tmp is not None:

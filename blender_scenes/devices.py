@@ -19,7 +19,7 @@ import platform
 from dataclasses import dataclass
 
 __all__ = ["DEVICES", "GPU_KINDS", "GPU_PREFERENCE", "DeviceChoice", "check_device", "choose_device", "cpu_name",
-           "fallback_message"]  # fmt: skip
+           "fallback_message"]
 
 GPU_KINDS = ("CUDA", "OPTIX", "HIP", "ONEAPI", "METAL")
 #: The backends ``"GPU"`` tries, in order.
@@ -76,7 +76,7 @@ def choose_device(prefs, requested: str) -> DeviceChoice:
 def fallback_message(requested: str, choice: DeviceChoice) -> str:
     """The line printed when a GPU was asked for and the CPU renders."""
     return (f"render.device {check_device(requested)}: no Cycles GPU device found ({'; '.join(choice.tried)}): "
-            f"rendering on the CPU ({choice.names[0]})")  # fmt: skip
+            f"rendering on the CPU ({choice.names[0]})")
 
 
 def cpu_name() -> str:

@@ -282,7 +282,7 @@ class BlenderRenderer(SceneBuilder):
                 t0 = time.perf_counter()
                 T_cam_world = invert_T(T_world_cam[v])
                 alone = [(transform_points(T_cam_world @ np.asarray(o.T_world_obj, dtype=np.float64), Vo), Fo)
-                         for o, (Vo, Fo) in zip(spec.objects, meshes, strict=True)]  # fmt: skip
+                         for o, (Vo, Fo) in zip(spec.objects, meshes, strict=True)]
                 out["px_count_all"][v] = unoccluded_pixel_counts(alone, K, H, W, near=float(cam.clip_near))
                 timings["raster"] += time.perf_counter() - t0
         finally:

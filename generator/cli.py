@@ -90,7 +90,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return 2
     summary = render_dataset(args.out, cfg, args.shards, workers=args.workers, progress=not args.quiet,
                              start=args.start, executor=args.executor, timeout_s=args.timeout, retries=args.retries,
-                             ray_address=args.ray_address, make_renderer=make_renderer)  # fmt: skip
+                             ray_address=args.ray_address, make_renderer=make_renderer)
     print(f"{args.out}: {summary.line()}")
     for i, msg in summary.failed:
         print(f"  shard {i} FAILED: {msg.splitlines()[0] if msg else ''}", file=sys.stderr)
@@ -116,7 +116,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
     index = args.index if args.index is not None else _index_from_env()
     if index is None:
         print(f"error: no shard index: pass --index or set one of {', '.join('$' + k for k in INDEX_ENV)}",
-              file=sys.stderr)  # fmt: skip
+              file=sys.stderr)
         return 2
     index += args.index_offset
     if index < 0:
@@ -164,7 +164,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     for p in rep.incomplete:
         print(f"INCOMPLETE  {p} (no manifest: will be re-rendered on resume)")
     print(f"{args.dir}: {len(rep.shards_ok)} shard(s) OK, {len(rep.problems)} problem(s), "
-          f"{len(rep.incomplete)} incomplete, {rep.frames_checked} frame(s) decoded")  # fmt: skip
+          f"{len(rep.incomplete)} incomplete, {rep.frames_checked} frame(s) decoded")
     if rep.problems:
         return 1
     return 3 if (rep.incomplete and args.strict) else 0
@@ -191,7 +191,7 @@ def cmd_export_bop(args: argparse.Namespace) -> int:
 
     summary = export_bop(args.dir, args.out, split=args.split, image_format=args.image_format,
                          ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
-                         progress=not args.quiet)  # fmt: skip
+                         progress=not args.quiet)
     print(f"{args.out}: {summary.line()}")
     for note in summary.notes:
         print(f"  note: {note}")
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="preset name (default, tiny, paper, fake) or a JSON file (may say \"base\": PRESET)",
         )
         sp.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override one config value, e.g. --set render.samples=32 (repeatable)")  # fmt: skip
+                        help="override one config value, e.g. --set render.samples=32 (repeatable)")
         sp.add_argument("--seed", type=int, help="base seed (shard i uses derive_seed(seed, i))")
         sp.add_argument(
             "--meshes",
@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--hdris", help="folder of equirectangular .exr/.hdr environment maps (default: procedural)")
         sp.add_argument("--textures", help="folder of texture images (default: embedded photographs + procedural)")
         sp.add_argument("--pbr-textures", help="folder of PBR texture sets, ambientCG or Poly Haven layout (base "
-                        "colour + roughness + normal maps; default: procedural)")  # fmt: skip
+                        "colour + roughness + normal maps; default: procedural)")
         sp.add_argument("--quiet", action="store_true", help="no progress bars")
 
     r = sub.add_parser("render", help="render shards 0..N-1 (resumes: complete shards are skipped)")
@@ -243,9 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--shards", type=int, required=True, help="number of shards")
     r.add_argument("--start", type=int, default=0, help="first shard index (default 0)")
     r.add_argument("--workers", type=int, default=1,
-                   help="parallel shards: worker processes, one per shard (0 = render in this process)")  # fmt: skip
+                   help="parallel shards: worker processes, one per shard (0 = render in this process)")
     r.add_argument("--executor", default="local", choices=["local", "ray"],
-                   help="local process pool (default) or Ray tasks (one per shard)")  # fmt: skip
+                   help="local process pool (default) or Ray tasks (one per shard)")
     r.add_argument("--ray-address", default=None, help="Ray cluster address ('auto' to join one); default: local")
     r.add_argument("--timeout", type=float, default=None, help="seconds per shard before its worker is killed")
     r.add_argument("--retries", type=int, default=1, help="further attempts for a failed shard (default 1)")

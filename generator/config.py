@@ -101,7 +101,7 @@ BOUNDS: dict[str, Bound] = {
     # restitution; damping: fractions of velocity lost per second
     **_keys("physics", _UNIT, "restitution", "linear_damping", "angular_damping"),
     "output.format_version": Bound(1, 2, what="a shard format version"),
-}  # fmt: skip
+}
 _ELSEWHERE = frozenset({"camera.cx", "camera.cy", "assets.min_diameter_m", "assets.max_diameter_m"})
 
 

@@ -307,7 +307,7 @@ class _RestTracker:
 
 
 def _failure(pos: Sequence[float], quat: Sequence[float], lin: Sequence[float], ang: Sequence[float], box: BoxSpec,
-             ceiling: float, cfg: PhysicsConfig) -> str | None:  # fmt: skip
+             ceiling: float, cfg: PhysicsConfig) -> str | None:
     """Why an object's state is a failure (explosion, left the box), or None. Positions are the centre of mass."""
     if not all(math.isfinite(v) for x in (pos, quat, lin, ang) for v in x):
         return "exploded: non-finite state"
@@ -329,7 +329,7 @@ def _failure(pos: Sequence[float], quat: Sequence[float], lin: Sequence[float], 
 def _simulate(
     objs: list[ObjectInstance], geoms: dict[int, _ObjectGeometry], poses: list[np.ndarray], box: BoxSpec,
     cfg: PhysicsConfig, final: bool,
-) -> _Attempt:  # fmt: skip
+) -> _Attempt:
     """Drop ``objs`` from ``poses`` and step until all rest or the time cap.
 
     Not ``final``: stop at the first failure (the attempt will be rerun anyway). ``final``: remove failing objects

@@ -12,4 +12,4 @@ from generator.formats.shards import *  # noqa: F403 (every public name of the f
 
 #: The format's own public names: classes, functions and constants defined in ``generator.formats``.
 __all__ = sorted(n for n, v in vars(_impl).items() if not n.startswith("_") and not isinstance(v, _types.ModuleType)
-                 and getattr(v, "__module__", "generator.formats").startswith("generator.formats"))  # fmt: skip
+                 and getattr(v, "__module__", "generator.formats").startswith("generator.formats"))

@@ -50,7 +50,7 @@ def dataset(tmp_path):
         o.texture_path = _png(tmp_path / "src" / f"own_{k}.png", 10 + k)
     cfg = fake_config(seed=2)
     cfg = dataclasses.replace(cfg, materials=dataclasses.replace(cfg.materials, p_mesh_texture=0.5, p_texture=0.5,
-                                                                 p_wall_hdri=1.0))  # fmt: skip
+                                                                 p_wall_hdri=1.0))
     root = tmp_path / "ds"
     ctx = open_or_create_dataset(root, cfg, progress=False, prepared=objs, pools=(textures, hdris))
     rendered = []
@@ -97,7 +97,7 @@ def test_references_resolve_on_another_machine(dataset, tmp_path):
         here = spec.to_dict()
         pairs = [(a["mesh_path"], b["mesh_path"]) for a, b in zip(here["objects"], used["objects"], strict=True)]
         pairs += [(a["material"]["texture"], b["material"]["texture"])
-                  for a, b in zip(here["objects"], used["objects"], strict=True)]  # fmt: skip
+                  for a, b in zip(here["objects"], used["objects"], strict=True)]
         pairs += [(here["world"]["hdri"], used["world"]["hdri"])]
         pairs += [(here["box"][k]["texture"], used["box"][k]["texture"]) for k in ("wall_material", "floor_material")]
         for new, old in pairs:

@@ -242,7 +242,7 @@ def test_unknown_checksum_recorded_on_first_download(server: _Server, tmp_path: 
 def test_one_failure_does_not_stop_the_others(server: _Server, tmp_path: Path):
     server.files["b_1k.exr"] = b"b" * 100
     entries = [_entry(server, "missing_1k.exr", None), _entry(server, "a_1k.exr", SHA),
-               _entry(server, "b_1k.exr", "0" * 64)]  # fmt: skip
+               _entry(server, "b_1k.exr", "0" * 64)]
     rep = fetch_manifest(entries, tmp_path, progress=False, **FAST)
     assert set(rep.results) == {"a"} and set(rep.failures) == {"missing", "b"} and not rep.ok
     assert "HTTP 404" in rep.failures["missing"] and "mismatch" in rep.failures["b"]
@@ -263,7 +263,7 @@ def test_cli_fetch_hdris(server: _Server, tmp_path: Path, capsys: pytest.Capture
 
     manifest = {"schema_version": 1, "hdris": [
         {"id": "a", "url": server.url("a_1k.exr"), "sha256": SHA, "resolution": "1k", "license": "CC0-1.0"},
-    ]}  # fmt: skip
+    ]}
     (tmp_path / "m.json").write_text(json.dumps(manifest))
     parser = argparse.ArgumentParser()
     add_assets_parser(parser.add_subparsers(dest="command"))

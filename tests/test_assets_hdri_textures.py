@@ -231,7 +231,7 @@ def test_builtin_photos_found_on_disk():
     # scikit-image and scikit-learn are part of the render extra that `make test` installs: no photos is a failure.
     assert paths, "no embedded photographs found (scikit-image / scikit-learn data folders)"
     assert {"astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "brick.png", "grass.png"} <= names or {
-        "china.jpg", "flower.jpg"} <= names  # fmt: skip
+        "china.jpg", "flower.jpg"} <= names
     for p in paths:
         img = load_texture(p)
         assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and min(img.shape[:2]) >= 64
@@ -318,7 +318,7 @@ def test_pool_order_ignores_locations(tmp_path: Path, monkeypatch):
         cfg = load_config("fake", [f'assets.cache="{cache}"'])
         textures, hdris, pbr_sets = _pools(cfg)
         names.append(([Path(p).name for p in textures], [Path(p).name for p in hdris],
-                      [Path(s.color).name for s in pbr_sets]))  # fmt: skip
+                      [Path(s.color).name for s in pbr_sets]))
     assert names[0] == names[1] == names[2]
     assert len(names[0][0]) > 12 and len(names[0][1]) >= 1 and len(names[0][2]) >= 4
     # a user folder: the nearest parent breaks ties between equal file names (the ambientCG layout).

@@ -118,7 +118,7 @@ def test_synset_table_has_the_55_shapenetcore_categories():
     for synset, name in {
         "02876657": "bottle", "03797390": "mug", "02946921": "can", "02880940": "bowl", "03642806": "laptop",
         "02691156": "airplane", "03001627": "chair", "04379243": "table",
-    }.items():  # fmt: skip
+    }.items():
         assert SHAPENET_SYNSETS[synset] == name
 
 
@@ -174,7 +174,7 @@ def test_folder_source_mixed_formats(mixed_folder: Path):
     recs = {r.object_id: r for r in src.records()}
     assert set(recs) == {
         "Coffee Mug/a", "bottle/b", "can/c", "bowl/d", "laptop/e", "dup/x.obj", "dup/x.stl", "root_level",
-    }  # fmt: skip
+    }
     assert recs["Coffee Mug/a"].category == "coffee_mug"
     assert recs["bottle/b"].category == "bottle" and recs["bottle/b"].meta["format"] == "glb"
     assert recs["can/c"].meta["format"] == "ply"  # upper-case suffix still found
@@ -321,7 +321,7 @@ def test_cli_parser_defaults():
     args = _parser().parse_args(["assets", "prepare"])
     assert (args.meshes, args.cache, args.max_objects, args.workers, args.collision) == (
         "default", "data/cache", None, 1, "vhacd",
-    )  # fmt: skip
+    )
     args = _parser().parse_args(["assets", "fetch-hdris"])
     assert args.manifest == "hdri_manifest/polyhaven.json" and args.dest == "data/hdris"
     with pytest.raises(SystemExit):

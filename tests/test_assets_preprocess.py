@@ -491,7 +491,7 @@ def test_prepare_embedded_default_subset_offline_and_cached(tmp_path: Path):
     assert rep.n_prepared == 5 and not rep.rejected
     # The seeded, category-stratified subset (seed 0 draws five pybullet_data models, the duck among them).
     assert [o.object_id for o in objs] == [r.object_id for r in list_meshes("default", tmp_path / "cache",
-                                                                          max_objects=5)]  # fmt: skip
+                                                                          max_objects=5)]
     duck = objs[0]
     assert duck.object_id == "pybullet/duck" and duck.texture_path and Path(duck.texture_path).is_file()
     for o in objs:

@@ -23,7 +23,7 @@ def cache(tmp_path_factory):
 
 def run(capsys, out, cache, *extra, shards=1):
     argv = ["render", "--config", "fake", "--out", str(out), "--shards", str(shards), "--workers", "0", "--quiet",
-            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=4", *extra]  # fmt: skip
+            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=4", *extra]
     try:
         rc = main(argv)
     except SystemExit as e:  # argparse and the asset-folder checks exit with a message
@@ -115,7 +115,7 @@ def test_render_shard_on_a_shard_another_worker_holds(capsys, tmp_path, cache):
     assert run(capsys, out, cache)[0] == 0
     held = ShardClaim.try_acquire(out, 1)  # a live worker (this test) is rendering shard 1
     argv = ["render-shard", "--config", "fake", "--out", str(out), "--quiet", "--set", f'assets.cache="{cache}"',
-            "--set", "assets.max_objects=4"]  # fmt: skip
+            "--set", "assets.max_objects=4"]
     rc, out_s = main([*argv, "--index", "1"]), capsys.readouterr().out
     assert rc == 75 and "shard 1: busy (another worker holds its claim); exit 75: retry later" in out_s
     assert main([*argv, "--index", "0"]) == 0 and "shard 0: complete" in capsys.readouterr().out
@@ -188,7 +188,7 @@ def _digest(folder):
     import hashlib
 
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def test_deleted_dataset_json_next_to_shards(capsys, tmp_path, cache):
@@ -200,7 +200,7 @@ def test_deleted_dataset_json_next_to_shards(capsys, tmp_path, cache):
     assert rc == 1
     assert (f"error: {out}/dataset.json is missing but {out}/shards holds 1 shard folder(s) (shard-000000, ...): "
             "refusing to write a new dataset.json and models/ under them; restore dataset.json, or render into a new "
-            "--out folder") in err  # fmt: skip
+            "--out folder") in err
     assert not (out / "dataset.json").exists() and _digest(out / "models") == models
 
 
@@ -261,7 +261,7 @@ def test_dataset_url_without_fsspec(capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "fsspec", None)  # not installed
     assert main(["stats", "s3://bucket/ds"]) == 1
     assert ("error: s3://bucket/ds: reading or writing a dataset by URL needs fsspec (and s3fs for s3://): pip "
-            "install 'shapenet6d-factory[remote]'") in capsys.readouterr().err  # fmt: skip
+            "install 'shapenet6d-factory[remote]'") in capsys.readouterr().err
     assert main(["verify", "s3://bucket/ds", "--quiet"]) == 1
     assert "PROBLEM  s3://bucket/ds: reading or writing a dataset by URL needs fsspec" in capsys.readouterr().out
 
@@ -294,7 +294,7 @@ def test_torn_shard_after_power_loss(capsys, tmp_path, cache):
 def one_shard(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("one") / "ds"
     assert main(["render", "--config", "fake", "--out", str(out), "--shards", "1", "--workers", "0", "--quiet",
-                 "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=4"]) == 0  # fmt: skip
+                 "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=4"]) == 0
     return out
 
 
@@ -326,7 +326,7 @@ def test_models_changed_after_rendering(capsys, rendered_copy, cache):
     (lambda d: (d / "shards/shard-000000/manifest.json").write_text("[" * 5000 + "]" * 5000),
      "shards/shard-000000/manifest.json: not valid JSON: nested more than 32 levels"),
     (lambda d: _symlink_out(d), "shards/shard-000000: shard folder is a symlink out of the dataset (to "),
-])  # fmt: skip
+])
 def test_malformed_or_hostile_dataset(capsys, rendered_copy, damage, problem):
     out = rendered_copy
     damage(out)
@@ -362,7 +362,7 @@ def test_paper_preset_says_the_embedded_library_is_not_shapenet(capsys, tmp_path
         "camera": {"width": 64, "height": 48, "fx": 60.0, "fy": 60.0},
         "scene": {"placement": "floor", "scenes_per_shard": 1, "views_per_scene": 1, "objects_per_scene": [1, 2]},
         "assets": {"max_objects": 4, "num_hdris": 1, "collision": "hull", "cache": str(cache)},
-    }))  # fmt: skip
+    }))
     assert load_config(str(cfg_file)).assets.meant_for == "shapenet"  # inherited from paper
     argv = ["render", "--config", str(cfg_file), "--shards", "1", "--workers", "0", "--quiet"]
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0

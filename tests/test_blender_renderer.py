@@ -366,7 +366,7 @@ def test_node_tree(renderer, sets):
     (tiles, planks, stone), dx = sets
     try:
         mat = renderer._material("m", _pbr(tiles, normal_strength=0.7, uv_scale=(2.0, 3.0),
-                                           metallic_map=tiles.roughness, normal_convention="dx"))  # fmt: skip
+                                           metallic_map=tiles.roughness, normal_convention="dx"))
         nodes = {n.bl_idname: n for n in mat.node_tree.nodes}
         images = [n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeTexImage"]
         spaces = {n.image.filepath.rsplit("_", 1)[-1]: n.image.colorspace_settings.name for n in images}

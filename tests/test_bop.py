@@ -32,14 +32,14 @@ from generator.testing import make_fake_dataset
 from trainer.data.bop import BopDataset, BopFormatError, bbox_from_bop, load_ply, open_any, read_ply
 
 ANN_COLUMNS = ("scene_id", "view_id", "K", "T_world_cam", "inst_frame", "inst_id", "obj_id", "T_cam_obj",
-               "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")  # fmt: skip
+               "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")
 
 
 @pytest.fixture(scope="module")
 def src(tmp_path_factory):
     # Two shards of two scenes x two views: BOP scene = shard, so each BOP scene holds two of our scenes.
     return make_fake_dataset(tmp_path_factory.mktemp("bop-src") / "ds", shards=2, width=64, height=48,
-                             scenes_per_shard=2, views_per_scene=2, objects_per_scene=(2, 4), seed=3)  # fmt: skip
+                             scenes_per_shard=2, views_per_scene=2, objects_per_scene=(2, 4), seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +170,7 @@ def test_exported_files_follow_bop_format_document(src, out):
     # P_m2i = K [R_m2c, t_m2c] on the PLY model (mm) gives our projected-mesh box: models and t agree in mm.
     V_mm, _, _ = load_ply(out / "models" / f"obj_{inst.obj_id:06d}.ply")
     uv = project_points(np.reshape(c["cam_K"], (3, 3)),
-                        V_mm @ np.reshape(gt["cam_R_m2c"], (3, 3)).T + np.asarray(gt["cam_t_m2c"]))  # fmt: skip
+                        V_mm @ np.reshape(gt["cam_R_m2c"], (3, 3)).T + np.asarray(gt["cam_t_m2c"]))
     x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
     x1, y1 = np.floor(uv.max(0) + 0.5).astype(int)
     assert info["bbox_obj"] == [x0, y0, x1 - x0, y1 - y0]
@@ -195,7 +195,7 @@ def test_exported_files_follow_bop_format_document(src, out):
         m = read_ply(out / "models" / f"obj_{k:06d}.ply")
         assert mesh_diameter(m.vertices) == pytest.approx(1000.0 * o["diameter_m"], rel=1e-5)
         np.testing.assert_allclose([mi["min_x"], mi["min_y"], mi["min_z"]], 1000.0 * np.asarray(o["bbox_min"]),
-                                   atol=1e-3)  # fmt: skip
+                                   atol=1e-3)
         np.testing.assert_allclose(mi["size_x"], 1000.0 * (o["bbox_max"][0] - o["bbox_min"][0]), atol=1e-3)
         assert m.normals is not None and np.allclose(np.linalg.norm(m.normals, axis=1), 1.0, atol=1e-5)
         assert m.uv is not None
@@ -294,7 +294,7 @@ def test_ply_reader_hand_written(tmp_path):
             "property float u\r\nproperty float v\r\nelement face 2\r\nproperty list uchar int vertex_indices\r\n"
             "element edge 1\r\nproperty int vertex1\r\nproperty int vertex2\r\nend_header\r\n"
             "0 0 0 255 0 0\r\n1 0 0 255 1 0\r\n1 1 0 255 1 1\r\n0 1 0 255 0 1\r\n0.5 0.5 1 255 0.5 0.5\r\n"
-            "4 0 1 2 3\r\n3 0 1 4\r\n0 1\r\n")  # fmt: skip
+            "4 0 1 2 3\r\n3 0 1 4\r\n0 1\r\n")
     p = tmp_path / "a.ply"
     p.write_bytes(text.encode())
     m = read_ply(p)
@@ -306,7 +306,7 @@ def test_ply_reader_hand_written(tmp_path):
     # Binary big endian with doubles and a per-face texcoord (no per-vertex UV): un-welded to per-vertex.
     head = (b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
             b"property double z\nelement face 1\nproperty list uchar uint vertex_indices\n"
-            b"property list uchar float texcoord\nend_header\n")  # fmt: skip
+            b"property list uchar float texcoord\nend_header\n")
     body = struct.pack(">9d", 0, 0, 0, 2, 0, 0, 0, 3, 0)
     body += struct.pack(">B3I", 3, 0, 1, 2) + struct.pack(">B6f", 6, 0, 0, 1, 0, 0, 1)
     q = tmp_path / "b.ply"
@@ -318,7 +318,7 @@ def test_ply_reader_hand_written(tmp_path):
 
     bad = tmp_path / "c.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
-                    b"property float z\nend_header\n0 0 0\n")  # fmt: skip
+                    b"property float z\nend_header\n0 0 0\n")
     with pytest.raises(BopFormatError, match="ends inside"):
         read_ply(bad)
     with pytest.raises(BopFormatError, match="not a PLY"):
@@ -352,11 +352,11 @@ def _lm_like(root):
     V, F, uv = _tiny_mesh()
     write_ply(root / "models" / "obj_000003.ply", V, F, normals=vertex_normals(V, F))
     (root / "camera.json").write_text(json.dumps({"cx": 3.5, "cy": 2.5, "depth_scale": 1.0, "fx": 500.0,
-                                                  "fy": 500.0, "height": 6, "width": 8}))  # fmt: skip
+                                                  "fy": 500.0, "height": 6, "width": 8}))
     sym = {"axis": [0, 0, 1], "offset": [0, 0, 10]}
     (root / "models" / "models_info.json").write_text(json.dumps({"3": {
         "diameter": 37.4, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 10, "size_y": 20, "size_z": 30,
-        "symmetries_continuous": [sym]}}))  # fmt: skip
+        "symmetries_continuous": [sym]}}))
     sc = root / "test" / "000001"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sc / sub).mkdir(parents=True)
@@ -364,15 +364,15 @@ def _lm_like(root):
     R = np.eye(3).reshape(-1).tolist()
     # im_ids 4 and 9 (not 0..n-1): frame 0 -> im 4, frame 1 -> im 9.
     (sc / "scene_camera.json").write_text(json.dumps({"4": {"cam_K": K, "depth_scale": 1.0},
-                                                      "9": {"cam_K": K, "depth_scale": 1.0}}))  # fmt: skip
+                                                      "9": {"cam_K": K, "depth_scale": 1.0}}))
     (sc / "scene_gt.json").write_text(json.dumps({
         "4": [{"cam_R_m2c": R, "cam_t_m2c": [1.0, 2.0, 800.0], "obj_id": 3}],
-        "9": [{"cam_R_m2c": R, "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 3}]}))  # fmt: skip
+        "9": [{"cam_R_m2c": R, "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 3}]}))
     (sc / "scene_gt_info.json").write_text(json.dumps({
         "4": [{"bbox_obj": [1, 1, 2, 1], "bbox_visib": [1, 1, 2, 1], "px_count_all": 6, "px_count_valid": 6,
                "px_count_visib": 6, "visib_fract": 1.0}],
         "9": [{"bbox_obj": [2, 2, 1, 1], "bbox_visib": [-1, -1, -1, -1], "px_count_all": 4, "px_count_valid": 4,
-               "px_count_visib": 0, "visib_fract": 0.0}]}))  # fmt: skip
+               "px_count_visib": 0, "visib_fract": 0.0}]}))
     for im_id, vis in ((4, (slice(1, 3), slice(1, 4))), (9, (slice(0, 0), slice(0, 0)))):
         Image.fromarray(np.full((6, 8, 3), 40 + im_id, np.uint8)).save(sc / "rgb" / f"{im_id:06d}.png")
         Image.fromarray(np.full((6, 8), 812, np.uint16)).save(sc / "depth" / f"{im_id:06d}.png")
@@ -437,10 +437,10 @@ def test_open_any_dispatch(src, out, tmp_path):
 def test_same_interface_as_dataset(src, out):
     ours, theirs = open_dataset(src), BopDataset(out)
     for name in ("root", "info", "objects", "object_mesh_path", "shard_indices", "shards", "shard", "incomplete",
-                 "num_frames", "frames", "read_frame", "frame_annotation", "instance_table", "refresh"):  # fmt: skip
+                 "num_frames", "frames", "read_frame", "frame_annotation", "instance_table", "refresh"):
         assert hasattr(theirs, name), name
     for name in ("index", "num_frames", "image_size", "annotations", "frame_annotation", "read_images", "read_frame",
-                 "manifest", "scenes"):  # fmt: skip
+                 "manifest", "scenes"):
         assert hasattr(theirs.shard(0), name), name
     assert list(theirs.frames()) == list(ours.frames()) and theirs.num_frames == ours.num_frames
     t1, t2 = ours.instance_table(), theirs.instance_table()
@@ -450,7 +450,7 @@ def test_same_interface_as_dataset(src, out):
     f1, f2 = ours.frame_annotation(0, 1), theirs.frame_annotation(0, 1)
     assert [i.inst_id for i in f1.instances] == [i.inst_id for i in f2.instances]
     np.testing.assert_array_equal(theirs.read_frame(0, 1, ("instance",)).images["instance"],
-                                  ours.read_frame(0, 1, ("instance",)).images["instance"])  # fmt: skip
+                                  ours.read_frame(0, 1, ("instance",)).images["instance"])
 
 
 def test_trainer_instance_index_reads_bop(src, out):
@@ -483,13 +483,13 @@ def test_refuses_other_dataset_and_resumes_same(src, tmp_path):
     again = export_bop(src, o, progress=False)  # the same dataset: unchanged scenes are skipped
     assert again.scenes == 0 and again.scenes_skipped == 2 and again.images == open_dataset(src).num_frames
     other = make_fake_dataset(tmp_path / "other", shards=1, width=32, height=24, scenes_per_shard=1,
-                              views_per_scene=1, seed=11)  # fmt: skip
+                              views_per_scene=1, seed=11)
     with pytest.raises(UserError, match="different dataset"):
         export_bop(other, o, progress=False)
     s = export_bop(other, o, overwrite=True, progress=False)
     assert s.scenes == 1 and not (o / "train_pbr" / "000001").exists()  # the old export is gone
     assert json.loads((o / EXPORT_MARKER).read_text())["source"]["config_hash"] == open_dataset(other).info[
-        "config_hash"]  # fmt: skip
+        "config_hash"]
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

@@ -19,7 +19,7 @@ import pytest
 pytestmark = pytest.mark.torch
 
 FAST = ["optim.max_steps=2", "optim.warmup_steps=1", "train.eval_every=2", "train.eval_episodes=2",
-        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]  # fmt: skip
+        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]
 
 
 def _sets(overrides):
@@ -59,7 +59,7 @@ def pretrained(lm, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("pretrain") / "run"
     argv = ["fit", "--data", str(lm.parent / "ds"), "--out", str(out), "--config", "tiny", "--device", "cpu",
-            "--quiet", *_sets(FAST)]  # fmt: skip
+            "--quiet", *_sets(FAST)]
     assert main(argv) == 0
     return out / "best.pt"
 
@@ -86,7 +86,7 @@ def test_eval_runs_every_test_group_object_supports_from_train_queries_from_targ
     assert res["objects"] == [1, 2] and res["skipped"] == []  # group 0 = ape, benchvise, camera, can, cat
     sp = summary["splits"]
     assert (sp["support_split"], sp["query_split"], sp["rule"], sp["targets"]) == ("train", "test", "two-splits",
-                                                                                   "bop19")  # fmt: skip
+                                                                                   "bop19")
     said = "supports from split 'train'"
     assert said in stdout and "queries from split 'test'" in stdout and "BOP19 targets" in stdout
     assert said in (out / "results.md").read_text()  # the table's header says it too
@@ -161,7 +161,7 @@ def test_max_queries_is_a_seeded_sample_over_all_of_an_objects_queries(lm, tmp_p
     for seed in (0, 1, 0):
         r = evaluate(lm, load_config("tiny").data, [1], tmp_path / f"s{seed}", method_name="gt_matches",
                      progress=False, settings=EvalSettings(k_support=4, max_queries_per_object=3, baselines=(),
-                                                           seed=seed))  # fmt: skip
+                                                           seed=seed))
         ims = sorted(p["im_id"] for p in r["predictions"])
         assert len(ims) == 3 and all((1, i, 1) in targets for i in ims)
         picked.append(ims)
@@ -181,7 +181,7 @@ def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
     assert main([*base, "--data", str(lm), "--targets", "bop19", "--query-split", "train"]) == 2
     assert "lists images of the test split" in capsys.readouterr().err
     assert main([*base, "--data", str(lm), "--targets", "all", "--k", "4", "--max-queries", "1", "--baselines", "",
-                 *_sets(['split.preset="linemod"', "split.test_group=0"])]) == 0  # fmt: skip
+                 *_sets(['split.preset="linemod"', "split.test_group=0"])]) == 0
     assert "queries from split 'test' (the linemod protocol's query split): every annotated instance" in \
         capsys.readouterr().out  # what was asked for, and said
     no_train = tmp_path / "lm"
@@ -191,7 +191,7 @@ def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no 'train' or 'train_real' split" in err and "['test']" in err
     assert main(["fit", "--data", str(no_train), "--out", str(tmp_path / "f"), "--config", "tiny", "--device", "cpu",
-                 "--quiet"]) == 2  # fmt: skip
+                 "--quiet"]) == 2
     assert "no 'train' or 'train_real' split" in capsys.readouterr().err
 
 
@@ -206,7 +206,7 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
     out = tmp_path / "ft"
     argv = ["fit", "--data", str(lm), "--out", str(out), "--init", str(pretrained), "--config", "tiny", "--device",
             "cpu", "--quiet", "--epochs", "1",
-            *_sets([*FAST, "train.batch_size=8", 'split.preset="linemod"', "split.test_group=0"])]  # fmt: skip
+            *_sets([*FAST, "train.batch_size=8", 'split.preset="linemod"', "split.test_group=0"])]
     assert main(argv) == 0
     err = capsys.readouterr().err
     assert "split 'train'" in err and "26 training episodes" in err and "5 epochs = 15 steps" in err
@@ -233,7 +233,7 @@ def test_predict_uses_the_cad_diameter_and_says_so(lm, pretrained, tmp_path, cap
     out = tmp_path / "pred"
     im = 3  # a test image of object 1 (scene 1)
     assert main(["predict", "--checkpoint", str(pretrained), "--from-dataset", str(lm), "--object", "1",
-                 "--query-ref", f"1:{im}", "--k", "4", "--out", str(out)]) == 0  # fmt: skip
+                 "--query-ref", f"1:{im}", "--k", "4", "--out", str(out)]) == 0
     said = capsys.readouterr().out
     pose = json.loads((out / "pose.json").read_text())
     dia = json.loads((lm / "models" / "models_info.json").read_text())["1"]["diameter"] / 1000.0
@@ -264,7 +264,7 @@ def test_ycbv_table_mirrors_table_2_with_the_papers_numbers():
     names = {13: "024_bowl", 8: "009_gelatin_box"}
     md, shown = _paper_table_md("ycbv", tables, names, "fs6d_dpm")
     assert md.splitlines()[0] == ("| group | object | fs6d_dpm ADD-S AUC | paper ADD-S AUC | fs6d_dpm ADD AUC | "
-                                  "paper ADD AUC | tp_ub ADD-S AUC | tp_ub ADD AUC |")  # fmt: skip
+                                  "paper ADD AUC | tp_ub ADD-S AUC | tp_ub ADD AUC |")
     bowl = next(ln for ln in md.splitlines() if "024_bowl" in ln)
     assert bowl.startswith("| 1 | **13 024_bowl** |") and "| 74.7 |" in bowl and "| 0.9 |" in bowl
     group = next(ln for ln in md.splitlines() if "**mean**" in ln)

@@ -13,7 +13,7 @@ def exported(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("bop")
     src = make_fake_dataset(d / "ds", shards=3, num_objects=3, width=96, height=72, scenes_per_shard=3,
-                            views_per_scene=4)  # fmt: skip
+                            views_per_scene=4)
     export_bop(src, d / "bop", progress=False)
     return src, d / "bop"
 
@@ -43,6 +43,6 @@ def test_eval_on_bop_folder(exported, tmp_path):
     _, bop = exported
     settings = EvalSettings(k_support=4, max_queries_per_object=3, baselines=())
     r = evaluate(bop, load_config("tiny").data, [1, 2, 3], tmp_path / "out", method_name="gt_matches",
-                 progress=False, settings=settings)  # fmt: skip
+                 progress=False, settings=settings)
     assert r["tables"]["gt_matches"][-1]["adds_auc"] > 80.0
     assert (tmp_path / "out" / "predictions_bop.csv").exists()

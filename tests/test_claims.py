@@ -19,13 +19,13 @@ from generator.testing.fake_renderer import FakeRenderer
 
 def _dead_pid() -> int:
     return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                              text=True, check=True).stdout)  # fmt: skip
+                              text=True, check=True).stdout)
 
 
 def _plant(root: Path, index: int, generation: int = 0, **body) -> Path:
     """A claim file as another worker would have left it."""
     info = {"token": "other", "generation": generation, **process_space(), "pid": 1, "since_unix": time.time(),
-            "heartbeat_unix": time.time(), "ttl_s": 60.0, **body}  # fmt: skip
+            "heartbeat_unix": time.time(), "ttl_s": 60.0, **body}
     p = ShardClaim.path_for(root, index, generation)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(info))
@@ -135,7 +135,7 @@ def test_concurrent_takeover_exactly_one_renders(tmp_path):
     spawn = mp.get_context("spawn")
     barrier, q = spawn.Barrier(n), spawn.Queue()
     procs = [spawn.Process(target=_racer, args=(str(ctx.root), ctx.config.to_dict(), rounds, barrier, q, str(log)))
-             for _ in range(n)]  # fmt: skip
+             for _ in range(n)]
     for p in procs:
         p.start()
     results = [q.get(timeout=240) for _ in range(rounds * n)]

@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _cmd(out, cache, *extra, shards=4):
     return [sys.executable, "-m", "generator", "render", "--config", "fake", "--out", str(out), "--shards",
             str(shards), "--quiet", "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6",
-            *extra]  # fmt: skip
+            *extra]
 
 
 def _annotations(root):
@@ -59,7 +59,7 @@ def test_two_commands_at_once_render_each_shard_once(reference, tmp_path):
     ref, cache = reference
     out = tmp_path / "ds"
     procs = [subprocess.Popen(_cmd(out, cache, "--workers", "2", shards=6), cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
     rendered = [int(o.strip().splitlines()[-1].split(": ")[1].split()[0]) for o, _ in outs]
@@ -76,7 +76,7 @@ def test_sigkill_at_random_moments_then_resume(reference, tmp_path):
     rng = np.random.default_rng(0)
     for _ in range(4):
         p = subprocess.Popen(_cmd(out, cache, "--workers", "2"), cwd=REPO, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+                             stderr=subprocess.DEVNULL, start_new_session=True)
         time.sleep(float(rng.uniform(0.5, 4.0)))
         os.killpg(p.pid, signal.SIGKILL)  # the driver and all its workers, mid-write or not
         p.wait()
@@ -97,14 +97,14 @@ def test_render_shard_from_array_index_env(reference, tmp_path):
     out = tmp_path / "ds"
     env = {**os.environ, "SLURM_ARRAY_TASK_ID": "2"}
     base = [sys.executable, "-m", "generator", "render-shard", "--out", str(out), "--config", "fake", "--quiet",
-            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6"]  # fmt: skip
+            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6"]
     r = subprocess.run(base, cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert open_dataset(out).shard_indices == [2]
     for k, v in _annotations(ref)[2].items():
         np.testing.assert_array_equal(v, _annotations(out)[2][k])
     env = {k: v for k, v in os.environ.items() if k not in ("SHARD_INDEX", "SLURM_ARRAY_TASK_ID",
-                                                            "JOB_COMPLETION_INDEX")}  # fmt: skip
+                                                            "JOB_COMPLETION_INDEX")}
     r = subprocess.run(base, cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 2 and "no shard index" in r.stderr
 
@@ -115,7 +115,7 @@ def test_render_shard_exit_codes(reference, tmp_path):
     ref, cache = reference
     out = tmp_path / "ds"
     base = [sys.executable, "-m", "generator", "render-shard", "--out", str(out), "--config", "fake", "--quiet",
-            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6", "--index"]  # fmt: skip
+            "--set", f'assets.cache="{cache}"', "--set", "assets.max_objects=6", "--index"]
     r = subprocess.run([*base, "0"], cwd=REPO, capture_output=True, text=True)
     assert (r.returncode, r.stdout.strip()) == (0, "shard 0: done"), r.stderr
     held = ShardClaim.try_acquire(out, 1)  # another worker (this test) holds shard 1
@@ -134,7 +134,7 @@ def test_ray_executor_matches_local(reference, tmp_path):
     pytest.importorskip("ray")
     ref, cache = reference
     r = subprocess.run(_cmd(tmp_path / "ds", cache, "--executor", "ray"), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)  # fmt: skip
+                       timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "4 rendered" in r.stdout
     assert verify_dataset(tmp_path / "ds").ok

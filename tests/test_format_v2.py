@@ -90,7 +90,7 @@ def test_depth_range_ids_and_normals_round_trip():
     assert np.abs(back["normal"] - im["normal"]).max() <= 0.5 / 32767 + 1e-6 and (back["normal"][1, 1] == 0).all()
     assert set(decode_frame_v2(encode_frame_v2(im), Path("x.zip"), ("depth",))) == {"depth"}
     for bad, msg in [({"depth": np.full((10, 12), -1.0)}, "depth must be"), ({"uv": np.full((10, 12, 2), 1.5)}, "uv"),
-                     ({"rgb": im["rgb"].astype(np.float32)}, "uint8")]:  # fmt: skip
+                     ({"rgb": im["rgb"].astype(np.float32)}, "uint8")]:
         with pytest.raises(ValueError, match=msg):
             encode_frame_v2({**im, **bad})
 
@@ -133,7 +133,7 @@ def test_hostile_frames_are_refused_before_decoding(monkeypatch):
         "missing member": (_rezip(good, lambda m: [(n, b, S) for n, b in m if n != "uv.webp"]), "lacks uv.webp"),
         "compressed": (_rezip(good, lambda m: [(n, b, zipfile.ZIP_DEFLATED) for n, b in m]), "compressed"),
         "png posing as webp": (_rezip(good, lambda m: [(n, m[2][1] if n == "rgb.webp" else b, S) for n, b in m]),
-                               "not a WebP"),  # fmt: skip
+                               "not a WebP"),
     }
     for name, (data, msg) in cases.items():
         decoded.clear()
@@ -152,14 +152,14 @@ def test_verify_reads_both_versions_and_unknown_versions_are_refused(pair, tmp_p
     m = json.loads(mpath.read_text())
     mpath.write_text(json.dumps({**m, "schema_version": 3}))
     with pytest.raises(ShardFormatError, match=r"manifest.json: schema version 3 is not supported \(this reader "
-                                               r"reads version 1 or 2\)"):  # fmt: skip
+                                               r"reads version 1 or 2\)"):
         open_dataset(ds).shards()
     # A version-1 frame in a version-2 shard (or the reverse) is refused by name, not misread.
     sdir = pair[1] / "shards" / "shard-000000"
     bad = tmp_path / "mixed"
     shutil.copytree(pair[1], bad)
     shutil.copyfile(pair[0] / "shards" / "shard-000000" / "frames" / "000000.exr", bad / sdir.relative_to(pair[1])
-                    / "frames" / "000000.zip")  # fmt: skip
+                    / "frames" / "000000.zip")
     from tests.test_shards import _resign
 
     _resign(bad / "shards" / "shard-000000", "frames/000000.zip")

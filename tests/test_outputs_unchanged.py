@@ -83,7 +83,7 @@ def test_physics_render_through_the_cli_is_unchanged(tmp_path: Path, capsys, mon
                "--set", "assets.max_objects=4", "--set", 'assets.collision="hull"',
                "--set", 'scene.placement="physics"', "--set", 'assets.scale="table"',
                "--set", 'assets.frame="canonical"', "--set", "assets.size_jitter=0",
-               *(x for kv in V1 for x in ("--set", kv))])  # fmt: skip
+               *(x for kv in V1 for x in ("--set", kv))])
     assert rc == 0
     assert _digest(Path("p")) == PHYSICS_DIGEST
     assert main(["migrate", "p", "--drop-normals", "--quiet"]) == 0

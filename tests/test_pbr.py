@@ -100,7 +100,7 @@ def test_normal_map_convention():
 
 def _objects() -> list[DatasetObject]:
     return [DatasetObject(obj_id=i, name=f"o{i}", category="c", source="t", mesh_path=f"/m{i}.obj", diameter_m=0.1,
-                          texture_path="/own.png" if i == 0 else None) for i in range(4)]  # fmt: skip
+                          texture_path="/own.png" if i == 0 else None) for i in range(4)]
 
 
 def _sets(tmp_path: Path) -> list[PBRSet]:
@@ -109,11 +109,11 @@ def _sets(tmp_path: Path) -> list[PBRSet]:
 
 def _scene(cfg, pbr_sets, seed=7):
     return sample_scene(cfg, _objects(), np.random.default_rng(seed), scene_id=0, seed=seed,
-                        textures=["/t0.png", "/t1.png"], hdris=["/h.exr"], pbr_sets=pbr_sets)  # fmt: skip
+                        textures=["/t0.png", "/t1.png"], hdris=["/h.exr"], pbr_sets=pbr_sets)
 
 
 _PBR_FIELDS = ("kind", "texture", "roughness_map", "metallic_map", "metallic", "normal_map", "normal_convention",
-               "normal_strength", "height_map", "bump_strength", "uv_scale")  # fmt: skip
+               "normal_strength", "height_map", "bump_strength", "uv_scale")
 
 
 def _base(m: MaterialSpec) -> dict:
@@ -125,7 +125,7 @@ def test_pbr_draws_leave_every_other_draw_alone(tmp_path: Path):
     without any PBR set, whatever the shares."""
     sets = _sets(tmp_path)
     cfg = load_config("default", ["materials.p_wall_pbr=1", "materials.p_floor_pbr=1", "materials.p_object_pbr=1",
-                                  "materials.p_bump=1", "materials.p_wall_hdri=0"])  # fmt: skip
+                                  "materials.p_bump=1", "materials.p_wall_hdri=0"])
     plain = _scene(load_config("default", ["materials.p_wall_hdri=0", "materials.p_bump=0"]), [])
     dressed = _scene(cfg, sets)
     assert [_base(o.material) for o in plain.objects] == [_base(o.material) for o in dressed.objects]

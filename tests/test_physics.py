@@ -54,7 +54,7 @@ def _shapes(tmp_path) -> dict[str, str]:
     ell = trimesh.util.concatenate([  # an L (two overlapping bars) with its origin ~6 cm from its centre of mass
         trimesh.creation.box((0.12, 0.04, 0.04), transform=make_T(np.eye(3), [0.07, 0.02, -0.04])),
         trimesh.creation.box((0.04, 0.04, 0.10), transform=make_T(np.eye(3), [0.03, 0.02, 0.03])),
-    ])  # fmt: skip
+    ])
     meshes = {
         "box": trimesh.creation.box((0.10, 0.06, 0.05)),
         "sphere": trimesh.creation.icosphere(subdivisions=2, radius=0.04),
@@ -354,7 +354,7 @@ def test_explosion_on_last_attempt_removes_only_that_object(tmp_path, monkeypatc
     spec = _spec([
         _inst(1, shapes["box"], make_T(np.eye(3), [0.1, 0.0, 0.35])),
         _inst(2, shapes["sphere"], make_T(np.eye(3), [-0.15, 0.0, 0.0402])),
-    ])  # fmt: skip
+    ])
     monkeypatch.setattr(physics, "sample_drop_poses", lambda s, rng, cfg=None: s)
     cfg = PhysicsConfig(explode_lin_vel_mps=1.5, max_drop_attempts=2, max_object_failures=5)
     res = settle(spec, make_rng(11), cfg)

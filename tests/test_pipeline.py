@@ -146,7 +146,7 @@ def test_annotations_agree_with_geometry(tmp_path):
         for iid in np.unique(a.inst_id[scene_of == sc]):
             rows = np.nonzero((scene_of == sc) & (a.inst_id == iid))[0]
             np.testing.assert_allclose(T_world_obj[rows], np.broadcast_to(T_world_obj[rows[0]], (len(rows), 4, 4)),
-                                       atol=1e-9)  # fmt: skip
+                                       atol=1e-9)
     assert np.allclose(invert_T(a.T_world_cam[0]) @ a.T_world_cam[0], np.eye(4))
 
 
@@ -198,7 +198,7 @@ def test_retries_after_a_post_render_failure_get_their_own_seeds(tmp_path, monke
 
     path = render_shard(ctx, 0, Recording())
     attempt_of = {derive_seed(4, "shard", 0, "scene", k, "attempt", a): (k, a)
-                  for k in (0, 1) for a in range(MAX_SCENE_ATTEMPTS)}  # fmt: skip
+                  for k in (0, 1) for a in range(MAX_SCENE_ATTEMPTS)}
     # Every render is seeded from its own scene's attempts; per scene the first render failed, the second is kept.
     assert [attempt_of.get(seed, (None,))[0] for _, seed in rendered] == [0, 0, 1, 1]
     retried = [rendered[1][1], rendered[3][1]]
@@ -253,7 +253,7 @@ def _tree_digest(folder):
     import hashlib
 
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def _small(root, seed, shards):
@@ -390,7 +390,7 @@ def test_disk_full_without_errno(tmp_path, monkeypatch):
 
     cfg = fake_config(seed=0, scenes_per_shard=1, views_per_scene=2)
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False,
-                                 prepared=procedural_objects(tmp_path / ".p", n=3), pools=([], []))  # fmt: skip
+                                 prepared=procedural_objects(tmp_path / ".p", n=3), pools=([], []))
     exr = str(tmp_path / "x.exr")
 
     def no_space(path, images, version):  # what OpenEXR 3.3 raises on a full tmpfs (seen in a real run)
@@ -436,7 +436,7 @@ def test_max_objects_draws_every_category_and_dataset_json_records_it(tmp_path):
             p.parent.mkdir(parents=True)
             write_obj(p, m.vertices, m.faces)
     cfg = load_config("fake", [f'assets.meshes="shapenet:{root}"', "assets.max_objects=4",
-                               f'assets.cache="{tmp_path / "cache"}"', 'assets.collision="hull"'])  # fmt: skip
+                               f'assets.cache="{tmp_path / "cache"}"', 'assets.collision="hull"'])
     open_or_create_dataset(tmp_path / "ds", cfg, progress=False, pools=([], []))
     info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
     cats = sorted(o["category"] for o in info["objects"])
@@ -447,6 +447,6 @@ def test_max_objects_draws_every_category_and_dataset_json_records_it(tmp_path):
     assert [e["name"] for e in lib["chosen"]] == [o["name"] for o in info["objects"]]
     assert {e["category"] for e in lib["chosen"]} == {"airplane", "bottle", "mug"}
     assert lib["categories"]["airplane"]["candidates"] == 6 and lib["categories"]["mug"] == {"candidates": 1,
-                                                                                             "chosen": 1}  # fmt: skip
+                                                                                             "chosen": 1}
     assert sum(c["chosen"] for c in lib["categories"].values()) == 4
     assert verify_dataset(tmp_path / "ds").ok

@@ -30,7 +30,7 @@ def _ycb_like(root: Path) -> dict[str, tuple[np.ndarray, float]]:
         "box/003_cracker_box": (trimesh.creation.box((60.0, 80.0, 110.0)), (-17.0, 25.0, 40.0), 1e-3),
         "can/005_tomato_can": (trimesh.creation.cylinder(radius=0.034, height=0.1, sections=16),
                                (0.01, 0.02, -0.03), 1.0),
-    }  # fmt: skip
+    }
     out = {}
     for oid, (m, offset, unit) in meshes.items():
         V = np.asarray(m.vertices) + np.asarray(offset)
@@ -55,7 +55,7 @@ def test_a_metric_mesh_folder_renders_with_its_own_size_and_frame(tmp_path: Path
     src = _ycb_like(tmp_path / "ycb")
     cfg = load_config("fake", [f'assets.meshes="folder:{tmp_path / "ycb"}"', f'assets.cache="{tmp_path / "cache"}"',
                                "camera.width=96", "camera.height=72", "camera.fx=90", "camera.fy=90",
-                               "scene.objects_per_scene=[2, 3]"])  # fmt: skip
+                               "scene.objects_per_scene=[2, 3]"])
     assert cfg.assets.scale is None and cfg.assets.frame is None  # the source decides
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, pools=([], []))
     render_shard(ctx, 0, FakeRenderer())

@@ -35,7 +35,7 @@ def s3():
     server.start()
     port = server._server.server_address[1]
     env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}  # fmt: skip
+           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     import fsspec
@@ -77,7 +77,7 @@ def test_open_verify_stats_export_from_s3(s3, local_ds, tmp_path, capsys, monkey
     assert ds.object_mesh_path(1).read_bytes() == ref.object_mesh_path(1).read_bytes()
     # A shard whose upload was cut off (no manifest object) is invisible to readers, reported as incomplete.
     s3.put(str(local_ds / "shards" / "shard-000001" / "frames") + "/", f"{BUCKET}/read/shards/shard-000007/frames",
-           recursive=True)  # fmt: skip
+           recursive=True)
     assert open_dataset(url).shard_indices == [0, 1]
     assert cli_main(["verify", url, "--quiet"]) == 0
     out = capsys.readouterr().out
@@ -118,10 +118,10 @@ def test_render_shard_uploads_manifest_last_and_redoes_a_cut_off_upload(s3, tmp_
     puts: list[str] = []
     real_put = RemoteStore.put_file
     monkeypatch.setattr(RemoteStore, "put_file",
-                        lambda self, local, rel: puts.append(rel) or real_put(self, local, rel))  # fmt: skip
+                        lambda self, local, rel: puts.append(rel) or real_put(self, local, rel))
     args = ["render-shard", "--out", url, "--config", "fake", "--quiet", "--set", "scene.scenes_per_shard=1",
             "--set", "scene.views_per_scene=2", "--set", "camera.width=32", "--set", "camera.height=24",
-            "--set", "camera.fx=30", "--set", "camera.fy=30"]  # fmt: skip
+            "--set", "camera.fx=30", "--set", "camera.fy=30"]
     assert cli_main([*args, "--index", "0"]) == 0
     assert "shard 0: done" in capsys.readouterr().out
     assert puts.index("dataset.json") > max(i for i, p in enumerate(puts) if p.startswith("models/"))
@@ -153,7 +153,7 @@ def test_trainer_fit_and_eval_read_from_s3(s3, tmp_path, monkeypatch, capsys):
     from trainer.cli import main as trainer_main
 
     root = make_fake_dataset(tmp_path / "ds", shards=2, width=64, height=48, num_objects=6, scenes_per_shard=3,
-                             views_per_scene=4, seed=1)  # fmt: skip
+                             views_per_scene=4, seed=1)
     url = _upload(s3, root, "train")
     monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
     fast = ["optim.max_steps=2", "optim.warmup_steps=1", "train.eval_every=2", "train.eval_episodes=2",

@@ -28,7 +28,7 @@ def _render(out: Path, cache: Path, shards: int = 1, *extra: str) -> subprocess.
     cmd = [sys.executable, "-m", "generator", "render", "--config", "tiny", "--out", str(out), "--shards", str(shards),
            "--quiet", "--set", f'assets.cache="{cache}"', "--set", "camera.width=96", "--set", "camera.height=72",
            "--set", "camera.fx=90.0", "--set", "camera.fy=92.0", "--set", "camera.cx=47.0", "--set", "camera.cy=36.5",
-           *extra]  # fmt: skip
+           *extra]
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
 
 

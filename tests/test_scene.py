@@ -19,7 +19,7 @@ def _objects(tmp_path):
     from generator.core.scene import DatasetObject
 
     return [DatasetObject(k + 1, p.object_id, p.category, "procedural", p.mesh_path, p.diameter_m)
-            for k, p in enumerate(procedural_objects(tmp_path, n=6))]  # fmt: skip
+            for k, p in enumerate(procedural_objects(tmp_path, n=6))]
 
 
 def test_walls_block_hand_cases():

@@ -43,7 +43,7 @@ def _ann(rng, n_inst, scene_id=0, view_id=0):
         T[:3, :3] = R
         T[:3, 3] = rng.normal(size=3)
         insts.append(InstanceAnnotation(i + 1, 10 + i, T, rng.integers(0, 8, 4).astype(np.int32),
-                                        rng.integers(0, 8, 4).astype(np.int32), 40 + i, 20 + i, 0.5))  # fmt: skip
+                                        rng.integers(0, 8, 4).astype(np.int32), 40 + i, 20 + i, 0.5))
     K = np.array([[50.0, 0, 3.5], [0, 51.0, 2.5], [0, 0, 1]])
     return FrameAnnotation(scene_id, view_id, K, np.eye(4), insts)
 
@@ -54,7 +54,7 @@ def dataset_dir(tmp_path):
     (tmp_path / DATASET_FILE).write_text(json.dumps({"schema": "shapenet6d-dataset", "schema_version": 1,
                                                      "config": {}, "config_hash": "abc", "objects": [
         {"obj_id": k, "name": f"o{k}", "mesh": f"models/obj_{k:06d}.obj", "diameter_m": 0.1} for k in range(10, 15)
-    ]}))  # fmt: skip
+    ]}))
     return tmp_path
 
 
@@ -70,7 +70,7 @@ def test_exr_round_trip_exact(tmp_path):
     np.testing.assert_allclose(back["normal"], im["normal"], atol=2e-3)  # stored as half, by design
     # Every uint8 value survives rgb -> half -> rgb.
     allv = {"rgb": np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, 2), "depth": np.zeros((16, 16)),
-            "instance": np.zeros((16, 16), np.uint16), "uv": np.zeros((16, 16, 2))}  # fmt: skip
+            "instance": np.zeros((16, 16), np.uint16), "uv": np.zeros((16, 16, 2))}
     write_frame_exr(tmp_path / "g.exr", allv)
     np.testing.assert_array_equal(read_frame_exr(tmp_path / "g.exr")["rgb"], allv["rgb"])
 
@@ -118,7 +118,7 @@ def test_write_read_round_trip_every_field(dataset_dir, version):
         assert len(b.instances) == len(a.instances)
         for x, y in zip(a.instances, b.instances, strict=True):
             assert (x.inst_id, x.obj_id, x.px_count_all, x.px_count_visib) == (y.inst_id, y.obj_id, y.px_count_all,
-                                                                                 y.px_count_visib)  # fmt: skip
+                                                                                 y.px_count_visib)
             np.testing.assert_array_equal(x.T_cam_obj, y.T_cam_obj)
             np.testing.assert_array_equal(x.bbox_obj, y.bbox_obj)
             np.testing.assert_array_equal(x.bbox_visib, y.bbox_visib)
@@ -352,7 +352,7 @@ def _resign(shard_dir, rel):
 
 
 @pytest.mark.parametrize("text", ["[" * 100_000 + "]" * 100_000, '{"a": ' * 40 + "0" + "}" * 40],
-                         ids=["past-the-parser's-recursion-limit", "past-MAX_JSON_DEPTH"])  # fmt: skip
+                         ids=["past-the-parser's-recursion-limit", "past-MAX_JSON_DEPTH"])
 def test_deeply_nested_json_is_a_clean_error(copy_of, text):
     mpath = copy_of / "shards" / "shard-000000" / MANIFEST_FILE
     mpath.write_text(text)
@@ -384,7 +384,7 @@ def test_deeply_nested_json_is_a_clean_error(copy_of, text):
     ("scenes.json", lambda d: d["scenes"][0].update(scene_id=None), "'scenes[0].scene_id' must be an integer"),
     ("scenes.json", lambda d: d["scenes"][0]["camera"].update(clip_near="0.1"), "'scenes[0].camera.clip_near' must"),
     ("scenes.json", lambda d: d.update(schema_version="1"), "schema version '1' is not supported"),
-])  # fmt: skip
+])
 def test_wrong_types_are_clean_errors(copy_of, file, mutate, message):
     sdir = copy_of / "shards" / "shard-000000"
     path = copy_of / file if file == DATASET_FILE else sdir / file
@@ -423,7 +423,7 @@ def test_npz_with_undocumented_member_refused_before_decompressing(copy_of, monk
     opened = []
     real_open = zipfile.ZipFile.open
     monkeypatch.setattr(zipfile.ZipFile, "open", lambda self, name, *a, **k: opened.append(name) or
-                        real_open(self, name, *a, **k))  # fmt: skip
+                        real_open(self, name, *a, **k))
     with pytest.raises(ShardFormatError, match=r"annotations.npz: undocumented members \['payload.npy'\]"):
         _ = open_dataset(copy_of).shard(0).annotations
     assert opened == []  # refused from the archive's directory: no member was decompressed
@@ -484,7 +484,7 @@ def test_shard_folder_symlinked_out_of_the_dataset(copy_of, tmp_path):
 
 def test_exr_of_another_size_refused_before_decoding(tmp_path, monkeypatch):
     copy_of = make_fake_dataset(tmp_path / "v1", shards=1, scenes_per_shard=1, views_per_scene=1,
-                                overrides=("output.format_version=1",))  # fmt: skip
+                                overrides=("output.format_version=1",))
     sdir = copy_of / "shards" / "shard-000000"
     rng = np.random.default_rng(9)
     write_frame_exr(sdir / "frames" / "000000.exr", _images(rng, 5, 7))
@@ -509,7 +509,7 @@ def test_verify_checks_dataset_json_and_models(rendered, tmp_path):
             (d / "dataset.json").read_text().replace('"diameter_m": ', '"diameter_m": 1', 1)),
         "extra": lambda d: (d / "models" / "stray.obj").write_text("v 0 0 0\n"),
         "gone": lambda d: (d / "models" / "obj_000002.obj").unlink(),
-    }  # fmt: skip
+    }
     expect = {
         "flip": "models/obj_000001.obj: size",
         "edit": "dataset.json: checksum mismatch (self_sha256)",

@@ -9,7 +9,7 @@ import pytest
 pytestmark = pytest.mark.torch
 
 FAST = ["optim.max_steps=2", "optim.warmup_steps=1", "train.eval_every=2", "train.eval_episodes=2",
-        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]  # fmt: skip
+        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]
 
 
 @pytest.fixture(scope="module")
@@ -19,9 +19,9 @@ def run(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("cli-eval")
     root = make_fake_dataset(d / "ds", shards=2, width=64, height=48, num_objects=6, scenes_per_shard=3,
-                             views_per_scene=4, seed=1)  # fmt: skip
+                             views_per_scene=4, seed=1)
     argv = ["fit", "--data", str(root), "--out", str(d / "run"), "--config", "tiny", "--device", "cpu",
-            "--quiet"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+            "--quiet"] + [a for o in FAST for a in ("--set", o)]
     assert main(argv) == 0
     return root, d
 
@@ -32,7 +32,7 @@ def test_eval_cli_writes_tables_curves_and_bop_csv(run, capsys):
     root, d = run
     rc = main(["eval", "--data", str(root), "--checkpoint", str(d / "run" / "best.pt"), "--out", str(d / "eval"),
                "--k", "4", "--max-queries", "2", "--baselines", "tp_ub,gt_matches", "--device", "cpu",
-               "--quiet"])  # fmt: skip
+               "--quiet"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "fs6d_dpm ADD-S" in out and "tp_ub ADD-S" in out  # one table, methods side by side
@@ -52,7 +52,7 @@ def test_eval_all_objects(run):
     root, d = run
     assert main(["eval", "--data", str(root), "--checkpoint", str(d / "run" / "best.pt"), "--out",
                  str(d / "eval-all"), "--objects", "all", "--k", "4", "--max-queries", "1", "--baselines", "",
-                 "--device", "cpu", "--quiet"]) == 0  # fmt: skip
+                 "--device", "cpu", "--quiet"]) == 0
     res = json.loads((d / "eval-all" / "results.json").read_text())
     assert len(res["objects"]) > len(json.loads((d / "run" / "split.json").read_text())["test_obj_ids"])
 
@@ -70,7 +70,7 @@ def test_predict_cli_from_dataset_and_from_files(run, capsys):
     ref = f"{int(b.index.shard[q])}:{int(b.index.frame[q])}"
     ckpt = str(d / "run" / "best.pt")
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", "1", "--query-ref", ref,
-                 "--k", "4", "--out", str(d / "pred")]) == 0  # fmt: skip
+                 "--k", "4", "--out", str(d / "pred")]) == 0
     pose = json.loads((d / "pred" / "pose.json").read_text())
     T = np.array(pose["T_cam_obj"])
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
@@ -84,12 +84,12 @@ def test_predict_cli_from_dataset_and_from_files(run, capsys):
     ys, xs = np.nonzero(query.pop("mask"))
     np.savez(d / "q.npz", **query, box=np.array([xs.min(), ys.min(), xs.ptp() + 1, ys.ptp() + 1]))
     assert main(["predict", "--checkpoint", ckpt, "--support", *map(str, files), "--query", str(d / "q.npz"),
-                 "--out", str(d / "pred2")]) == 0  # fmt: skip
+                 "--out", str(d / "pred2")]) == 0
     assert (d / "pred2" / "pose.json").exists()
     bad = d / "bad.npz"
     np.savez(bad, rgb=np.zeros((4, 4, 3), np.uint8))
     assert main(["predict", "--checkpoint", ckpt, "--support", str(bad), "--query", str(d / "q.npz"),
-                 "--out", str(d / "pred3")]) == 2  # fmt: skip
+                 "--out", str(d / "pred3")]) == 2
     assert "missing" in capsys.readouterr().err
     del open_dataset
 
@@ -124,19 +124,19 @@ def test_predict_chooses_a_query_when_none_is_given(run, capsys):
     ckpt = str(d / "run" / "best.pt")
     capsys.readouterr()
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--k", "4",
-                 "--out", str(d / "pred-auto")]) == 0  # fmt: skip
+                 "--out", str(d / "pred-auto")]) == 0
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if ln.startswith("predict: object "))
     obj, ref = line.split()[2].rstrip(","), line.split()[4].rstrip(":")
     assert "among the checkpoint's novel (held-out) objects" in line  # predicting a training object shows little
     assert (d / "pred-auto" / "pose.json").exists()
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", obj, "--query-ref", ref,
-                 "--k", "4", "--out", str(d / "pred-explicit")]) == 0  # fmt: skip
+                 "--k", "4", "--out", str(d / "pred-explicit")]) == 0
     a = json.loads((d / "pred-auto" / "pose.json").read_text())
     b = json.loads((d / "pred-explicit" / "pose.json").read_text())
     assert a["T_cam_obj"] == b["T_cam_obj"]
     assert main(["predict", "--checkpoint", ckpt, "--from-dataset", str(root), "--object", "999",
-                 "--out", str(d / "pred-none")]) == 2  # fmt: skip
+                 "--out", str(d / "pred-none")]) == 2
     assert "no query of object 999" in capsys.readouterr().err
 
 

@@ -36,7 +36,7 @@ pytestmark = pytest.mark.torch
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("trainer-data") / "fake", shards=2, width=128, height=96,
-                             scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
+                             scenes_per_shard=2, views_per_scene=4, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +80,7 @@ def test_episode_shapes_and_dtypes(root, cfg, split):
         "match_s2q": ((k, N), torch.int64), "match_q2s": ((k, N), torch.int64), "query_ref": ((3,), torch.int64),
         "support_ref": ((k, 3), torch.int64), "deform_scales": ((3,), torch.float32),
         "texture_id": ((), torch.int64), "diameter_m": ((), torch.float32), "corr_threshold_m": ((), torch.float32),
-    }  # fmt: skip
+    }
     got = {name: (tuple(t.shape), t.dtype) for name, t in e.fields().items()}
     assert got == expected
     plain = _dataset(root, load_config("tiny", ["data.deform_prob=0.0"]), split.train_obj_ids)
@@ -208,7 +208,7 @@ def test_ground_truth_pairs_are_close_and_random_poses_give_far_fewer(root, cfg,
             R = quat_to_matrix(np.r_[np.cos(ang / 2), np.sin(ang / 2) * axis])
             T_bad = make_T(R, rng.normal(scale=0.3 * ep.diameter_m, size=3)) @ T_obj_cam
             s2q, _ = mutual_nearest_matches(s.points_obj, transform_points(T_bad, q.points), ep.corr_threshold_m,
-                                            valid_support=s.valid, valid_query=q.valid & q.on_obj)  # fmt: skip
+                                            valid_support=s.valid, valid_query=q.valid & q.on_obj)
             n_rand += int((s2q >= 0).sum())
     assert n_gt > 100
     assert n_rand < 0.25 * n_gt, (n_gt, n_rand)
@@ -250,7 +250,7 @@ def test_texture_blending_in_episodes(root, cfg, split):
     plain = episode_to_tensors(ep, None)
     masks = torch.from_numpy(np.stack([ep.query.mask] + [v.mask for v in ep.supports]))
     for rgb_b, rgb_p, mask in ((blended.query_rgb[None], plain.query_rgb[None], masks[:1]),
-                               (blended.support_rgb, plain.support_rgb, masks[1:])):  # fmt: skip
+                               (blended.support_rgb, plain.support_rgb, masks[1:])):
         m = mask.unsqueeze(1).expand_as(rgb_b)
         assert torch.equal(rgb_b[~m], rgb_p[~m])
         assert m.any() and not torch.allclose(rgb_b[m], rgb_p[m])
@@ -339,7 +339,7 @@ def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):
     ds = _dataset(root, cfg, split.train_obj_ids, augment=False)
     b = ds.builder
     row_of = {(int(s), int(f), int(i)): r for r, (s, f, i) in
-              enumerate(zip(b.index.shard, b.index.frame, b.index.inst_id, strict=True))}  # fmt: skip
+              enumerate(zip(b.index.shard, b.index.frame, b.index.inst_id, strict=True))}
     for i in range(0, len(ds), 5):
         ep = ds.episode_np(i)
         q_row = int(b.query_rows[i])

@@ -90,7 +90,7 @@ def test_episode_blending_uses_one_texture_per_episode():
         assert torch.equal(out[e][~m], rgb[e][~m])
     assert torch.equal(out[2], rgb[2])  # not applied
     assert torch.equal(blend_episode_textures(rgb, uv, mask, bank, torch.zeros(3, dtype=torch.long),
-                                              torch.zeros(3, dtype=torch.bool)), rgb)  # fmt: skip
+                                              torch.zeros(3, dtype=torch.bool)), rgb)
 
 
 def test_texture_bank_from_arrays_and_pool(tmp_path):
@@ -122,7 +122,7 @@ def test_deformation_is_consistent_between_frames():
     p_cam = transform_points(T, p_obj)
     # camera-frame deformation == object-frame deformation seen through the (unchanged) pose
     np.testing.assert_allclose(deform_camera_points(p_cam, T, s), transform_points(T, deform_object_points(p_obj, s)),
-                               atol=1e-12)  # fmt: skip
+                               atol=1e-12)
     # normals stay normal to the deformed surface: plane n.p = 0 -> (S^-1 n).(S p) = 0
     n = rng.normal(size=(40, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)

@@ -71,7 +71,7 @@ def test_sections_are_extensible():
         width: int = 32
 
     Ext = dataclasses.make_dataclass("Ext", [("model", ModelConfig, dataclasses.field(default_factory=ModelConfig))],
-                                     bases=(TrainerConfig,))  # fmt: skip
+                                     bases=(TrainerConfig,))
     cfg = trainer_config._build(Ext, {"data": {"crop_size": 32}, "model": {"width": 8}})
     assert cfg.model.width == 8 and cfg.data.crop_size == 32
     with pytest.raises(ConfigError, match="unknown config key"):

@@ -18,10 +18,10 @@ def evaluated(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("eval")
     root = make_fake_dataset(d / "ds", shards=3, num_objects=3, width=96, height=72, scenes_per_shard=3,
-                             views_per_scene=4)  # fmt: skip
+                             views_per_scene=4)
     cfg = load_config("tiny")
     r = evaluate(root, cfg.data, [1, 2, 3], d / "out", method_name="gt_matches", progress=False,
-                 settings=EvalSettings(k_support=4, max_queries_per_object=4, baselines=("tp_ub",)))  # fmt: skip
+                 settings=EvalSettings(k_support=4, max_queries_per_object=4, baselines=("tp_ub",)))
     return root, d / "out", r
 
 
@@ -100,7 +100,7 @@ def test_no_refinement_in_compared_rows_icp_reported_apart(evaluated, tmp_path, 
                    settings=EvalSettings(k_support=4, max_queries_per_object=2, baselines=("fpfh",), icp=True))
     assert calls and all(c["icp"] is False for c in calls)  # the FPFH baseline never refines
     assert set(plain["tables"]) == {"gt_matches", "fpfh"} and set(icp["tables"]) == {"gt_matches", "gt_matches+icp",
-                                                                                      "fpfh"}  # fmt: skip
+                                                                                      "fpfh"}
     assert icp["tables"]["gt_matches"] == plain["tables"]["gt_matches"]  # --icp leaves the compared row alone
     assert (tmp_path / "b" / "predictions_bop_icp.csv").exists()
     md = (tmp_path / "b" / "results.md").read_text()
@@ -134,7 +134,7 @@ def test_cached_supports_and_batched_queries_give_the_same_poses(evaluated, tmp_
     for cache, bs in ((False, 1), (True, 1), (True, 3)):
         s = EvalSettings(k_support=4, max_queries_per_object=3, baselines=("gt_matches",), batch_size=bs)
         runs[cache, bs] = evaluate(root, cfg.data, [1, 2], tmp_path / f"{cache}-{bs}", progress=False, settings=s,
-                                   matcher=ModelMatcher(model, cache_supports=cache))  # fmt: skip
+                                   matcher=ModelMatcher(model, cache_supports=cache))
     ref, ref_ids = _poses(runs[False, 1], "fs6d_dpm")
     assert len(ref) == 6
     for key in ((True, 1), (True, 3)):

@@ -27,13 +27,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: A short complete schedule on the tiny preset: 6 steps, validation on 4 held-out episodes.
 FAST = ["optim.max_steps=6", "optim.warmup_steps=2", "train.eval_every=4", "train.eval_episodes=4",
-        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]  # fmt: skip
+        "train.log_every=1", "train.ckpt_every=2", "train.eval_at_start=false", "model.match_points=128"]
 
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("trainer-fit") / "fake", shards=2, width=64, height=48,
-                             num_objects=6, scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
+                             num_objects=6, scenes_per_shard=2, views_per_scene=4, seed=0)
 
 
 def _opts(root, out, *extra, **kw):
@@ -212,7 +212,7 @@ def test_missing_and_empty_dataset_folders(tmp_path, capsys):
 
 def test_objects_that_cannot_be_split(tmp_path, capsys):
     two = make_fake_dataset(tmp_path / "two", shards=1, width=64, height=48, num_objects=2, scenes_per_shard=1,
-                            views_per_scene=2, objects_per_scene=(2, 2), seed=1)  # fmt: skip
+                            views_per_scene=2, objects_per_scene=(2, 2), seed=1)
     assert main(["fit", "--data", str(two), "--out", str(tmp_path / "r"), "--config", "tiny"]) == 2
     err = capsys.readouterr().err
     assert "cannot split" in err and "split.num_groups" in err
@@ -222,9 +222,9 @@ def test_objects_that_cannot_be_split(tmp_path, capsys):
 def test_python_m_trainer_fit_subprocess(root, tmp_path):
     run = tmp_path / "sub"
     cmd = [sys.executable, "-m", "trainer", "fit", "--data", str(root), "--out", str(run), "--config", "tiny",
-           "--steps", "1", "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+           "--steps", "1", "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})  # fmt: skip
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
     assert p.returncode == 0, p.stderr[-2000:]
     assert "done: step 1" in p.stdout
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "config.json").is_file()
@@ -235,9 +235,9 @@ def test_torchrun_two_cpu_ranks(root, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
            "-m", "trainer", "fit", "--data", str(root), "--out", str(run), "--config", "tiny", "--steps", "2",
-           "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]  # fmt: skip
+           "--quiet", "--device", "cpu"] + [a for o in FAST for a in ("--set", o)]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
-                       env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"})  # fmt: skip
+                       env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"})
     assert p.returncode == 0, p.stderr[-3000:]
     assert "device cpu x2" in p.stdout + p.stderr and p.stdout.count("done: step 2") == 1  # rank 0 reports
     ckpt = load_checkpoint(run / "last.pt")

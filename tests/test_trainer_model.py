@@ -60,7 +60,7 @@ def cfg():
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory, cfg):
     root = make_fake_dataset(tmp_path_factory.mktemp("trainer-model") / "fake", shards=2, width=64, height=48,
-                             num_objects=6, scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
+                             num_objects=6, scenes_per_shard=2, views_per_scene=4, seed=0)
     from generator.formats.shards import open_dataset
 
     split = make_split(open_dataset(root).objects.keys(), cfg.split)
@@ -185,7 +185,7 @@ def test_geometry_input_is_frame_agnostic(cfg, episodes):
     model = _model(cfg).eval().double()
     f64 = {"dtype": torch.float64}
     g = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], **f64) @ torch.tensor(
-        [[1.0, 0.0, 0.0], [0.0, 0.6, -0.8], [0.0, 0.8, 0.6]], **f64)  # fmt: skip
+        [[1.0, 0.0, 0.0], [0.0, 0.6, -0.8], [0.0, 0.8, 0.6]], **f64)
     t_g = torch.tensor([0.3, -0.2, 0.5], **f64)
     G = torch.eye(4, **f64)
     G[:3, :3], G[:3, 3] = g, t_g  # p_obj' = G p_obj
@@ -309,7 +309,7 @@ def test_torch_ground_truth_equals_numpy_matcher():
     ps, pq = rng.normal(size=(2, 40, 3)), rng.normal(size=(2, 50, 3))
     vs, vq = rng.random((2, 40)) > 0.2, rng.random((2, 50)) > 0.3
     s2q, q2s = mutual_nearest_matches_torch(torch.tensor(ps), torch.tensor(pq), torch.tensor([0.4, 0.6]),
-                                            torch.tensor(vs), torch.tensor(vq))  # fmt: skip
+                                            torch.tensor(vs), torch.tensor(vq))
     for b, thr in enumerate((0.4, 0.6)):
         e_s2q, e_q2s = mutual_nearest_matches(ps[b], pq[b], thr, valid_support=vs[b], valid_query=vq[b])
         assert s2q[b].tolist() == e_s2q.tolist() and q2s[b].tolist() == e_q2s.tolist()
@@ -331,7 +331,7 @@ def test_subset_ground_truth_and_metrics(cfg, datasets):
             e, _ = mutual_nearest_matches(batch.support_points[b, v, :M].numpy(), q_obj[b, :M],
                                           float(batch.corr_threshold_m[b]),
                                           valid_support=batch.support_valid[b, v, :M].numpy(),
-                                          valid_query=vq[b, :M])  # fmt: skip
+                                          valid_query=vq[b, :M])
             assert sub[b, v].tolist() == e.tolist()
     qo = query_points_object_frame(batch)
     perfect = match_counts(s2q, s2q, batch.support_points, qo, batch.corr_threshold_m)
@@ -350,7 +350,7 @@ def test_balanced_loss_weights_matched_and_dustbin_terms(cfg, episodes):
     B, k, N = gt.shape
     vq = batch.query_valid[:, None].expand(B, k, N)
     torch.testing.assert_close(plain, assignment_nll(out.log_assign, batch.match_s2q, batch.match_q2s,
-                                                     batch.support_valid, vq).mean())  # fmt: skip
+                                                     batch.support_valid, vq).mean())
     # By hand: gather every term's log-probability, average matched and dustbin terms separately.
     lp, s2q, q2s, vs = out.log_assign, batch.match_s2q, batch.match_q2s, batch.support_valid
     col = torch.where(s2q >= 0, s2q, torch.full_like(s2q, N))

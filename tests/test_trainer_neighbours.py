@@ -177,7 +177,7 @@ def test_neighbourhoods_of_another_config_are_refused():
 def tiny_batch(tmp_path_factory):
     cfg = load_config("tiny")
     root = make_fake_dataset(tmp_path_factory.mktemp("nbrs") / "fake", shards=1, width=64, height=48, num_objects=4,
-                             scenes_per_shard=2, views_per_scene=4, seed=0)  # fmt: skip
+                             scenes_per_shard=2, views_per_scene=4, seed=0)
     train, _, _ = make_episode_datasets(root, cfg, textures=None)
     return cfg, collate([train[0], train[1]])
 

@@ -34,7 +34,7 @@ YCBV_GROUPS_PAPER = [
      "025 mug"],
     ["035 power drill", "036 wood block", "037 scissors", "040 large marker", "051 large clamp",
      "052 extra large clamp", "061 foam brick"],
-]  # fmt: skip
+]
 
 
 def _bop_name(dataset, obj_id):
@@ -43,7 +43,7 @@ def _bop_name(dataset, obj_id):
 
 def _latex():
     for p in (os.environ.get("FS6D_LATEX"),
-              Path(__file__).resolve().parents[2] / "shared" / "seeds" / "000_22dc49b98dab02f8.txt"):  # fmt: skip
+              Path(__file__).resolve().parents[2] / "shared" / "seeds" / "000_22dc49b98dab02f8.txt"):
         if p and Path(p).is_file():
             return Path(p).read_text()
     return None
@@ -115,7 +115,7 @@ def test_constants_match_the_latex_tables():
     for label, want in (("tab:linemod_group_info", LINEMOD_GROUPS_PAPER), ("tab:ycb_group_info", YCBV_GROUPS_PAPER)):
         block = _rows_before(tex, label, 1500)
         got = {int(m.group(1)): [c.strip() for c in m.group(2).split(",")]
-               for m in re.finditer(r"^\s*(\d)\s*&\s*(.+?)\s*\\\\", block, re.M)}  # fmt: skip
+               for m in re.finditer(r"^\s*(\d)\s*&\s*(.+?)\s*\\\\", block, re.M)}
         assert [got[g] for g in range(3)] == want, label
     # Table 2 (tab:ycb_result): FS6D-DPM is the last pair of columns.
     block = _rows_before(tex, "tab:ycb_result", 12000)
@@ -133,7 +133,7 @@ def test_constants_match_the_latex_tables():
     # Table 3 (tab:linemod_result): FS6D-DPM is the last column.
     block = _rows_before(tex, "tab:linemod_result", 1500)
     t3 = {m.group(1): float(_clean(m.group(2).split("&")[-1])) for m in
-          re.finditer(r"^\s*(\d|Mean)\s*&(.+?)\\\\", block, re.M)}  # fmt: skip
+          re.finditer(r"^\s*(\d|Mean)\s*&(.+?)\\\\", block, re.M)}
     assert {int(k): v for k, v in t3.items() if k != "Mean"} == paper.LINEMOD_GROUP_ADD01D
     assert t3["Mean"] == paper.LINEMOD_GROUP_MEAN_ADD01D
     # tab:lm_details: a header row of names and a row of values (group means included).
@@ -146,7 +146,7 @@ def test_constants_match_the_latex_tables():
     # Pretraining table (tab:linemod_cross_domain+effect_of_pretrain): "pretrained" = no fine-tuning.
     block = _rows_before(tex, "tab:linemod_cross_domain+effect_of_pretrain", 1200)
     rows = {int(m.group(1)): [float(_clean(c)) for c in m.group(2).split("&")]
-            for m in re.finditer(r"^\s*(\d)\s*&(.+?)\\\\", block, re.M)}  # fmt: skip
+            for m in re.finditer(r"^\s*(\d)\s*&(.+?)\\\\", block, re.M)}
     assert {g: r[1] for g, r in rows.items()} == paper.LINEMOD_GROUP_ADD01D_PRETRAINED_ONLY
     assert {g: r[2] for g, r in rows.items()} == paper.LINEMOD_GROUP_ADD01D
     # The words behind the protocol constants.

@@ -33,7 +33,7 @@ def random_rotations(n, rng):
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(n, 3, 3)  # fmt: skip
+    ], axis=1).reshape(n, 3, 3)
 
 
 def rot_err_deg(R_a, R_b):

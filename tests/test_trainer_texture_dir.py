@@ -17,13 +17,13 @@ pytestmark = pytest.mark.torch
 
 # Solid colours far apart, so the colour of a blended pixel names the image it came from.
 COLOURS = {"a/red.png": (230, 20, 20), "a/b/green.PNG": (20, 220, 30), "blue.jpg": (20, 30, 230),
-           "c/yellow.jpeg": (240, 230, 20), "c/grey.png": (128, 128, 128)}  # fmt: skip
+           "c/yellow.jpeg": (240, 230, 20), "c/grey.png": (128, 128, 128)}
 
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("texdir") / "fake", shards=1, width=96, height=72,
-                             scenes_per_shard=2, views_per_scene=4, seed=1)  # fmt: skip
+                             scenes_per_shard=2, views_per_scene=4, seed=1)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def images(tmp_path_factory):
 def test_episodes_blend_from_the_folder_within_the_cache_bound(root, images):
     tex_bytes = 3 * 32 * 32  # one 32 x 32 uint8 texture
     c = load_config("tiny", ["data.texture_blend_prob=1.0", "data.texture_size=32", f'data.texture_dir="{images}"',
-                             f"data.texture_cache_mb={2.5 * tex_bytes / 2**20}"])  # fmt: skip
+                             f"data.texture_cache_mb={2.5 * tex_bytes / 2**20}"])
     train, test, _ = make_episode_datasets(root, c)
     bank = train.textures
     assert isinstance(bank, FolderTextureBank) and test.textures is None
@@ -85,7 +85,7 @@ def test_the_built_in_pool_stays_the_default_and_bad_folders_say_so(root, tmp_pa
     (tmp_path / "empty" / "a.txt").write_text("x")
     with pytest.raises(FileNotFoundError, match=r"data.texture_dir: no .jpg/.jpeg/.png image under .*empty"):
         make_episode_datasets(root, load_config("tiny", [f'data.texture_dir="{tmp_path / "empty"}"',
-                                                         "data.texture_blend_prob=1.0"]))  # fmt: skip
+                                                         "data.texture_blend_prob=1.0"]))
     with pytest.raises(ConfigError, match="data.texture_cache_mb"):
         load_config("tiny", ["data.texture_cache_mb=0"])
 

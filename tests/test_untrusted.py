@@ -27,7 +27,7 @@ BUDGET_S = 8.0  # the loop stops early past this (a slow machine); it needs well
 
 _POOL = [None, True, False, 0, -1, 1, 7, 2**63, 10**30, 1.5, -0.0, 1e308, float("nan"), float("inf"), "", "x",
          "2", "../../etc/passwd", "/abs/path", "a\\b", "frames/../../x", "x" * 300, "\u00e9\x00", [], {}, [1, 2, 3],
-         [[1, 2], [3]], {"a": 1}, {"path": "x", "size": 1, "sha256": "0" * 64}, [None] * 4]  # fmt: skip
+         [[1, 2], [3]], {"a": 1}, {"path": "x", "size": 1, "sha256": "0" * 64}, [None] * 4]
 
 
 def _nodes(x, path=()):
@@ -165,7 +165,7 @@ def _read_everything(root) -> None:
 def small(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz") / "ds"
     make_fake_dataset(root, shards=1, seed=11, width=32, height=24, num_objects=3, scenes_per_shard=1,
-                      views_per_scene=2)  # fmt: skip
+                      views_per_scene=2)
     return root
 
 
@@ -173,7 +173,7 @@ def test_mutated_datasets_give_only_project_errors(small):
     cfg = fake_config(seed=11, width=32, height=24, scenes_per_shard=1, views_per_scene=2)
     sdir = small / "shards" / "shard-000000"
     targets = {"dataset.json": small / "dataset.json", "manifest.json": sdir / "manifest.json",
-               "scenes.json": sdir / "scenes.json", "annotations.npz": sdir / "annotations.npz"}  # fmt: skip
+               "scenes.json": sdir / "scenes.json", "annotations.npz": sdir / "annotations.npz"}
     originals = {name: p.read_bytes() for name, p in targets.items()}
     _read_everything(small)  # the unmutated dataset reads cleanly
     assert verify_dataset(small).ok

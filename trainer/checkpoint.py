@@ -46,7 +46,7 @@ def get_rng_state() -> dict[str, Any]:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
         "numpy": {"kind": kind, "keys": keys.tolist(), "pos": int(pos), "has_gauss": int(has_gauss),
-                  "cached_gaussian": float(cached)},  # fmt: skip
+                  "cached_gaussian": float(cached)},
         "python": [py[0], list(py[1]), py[2]],
     }
 
@@ -57,7 +57,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
     n = state["numpy"]
     np.random.set_state((n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"],  # noqa: NPY002
-                         n["cached_gaussian"]))  # fmt: skip
+                         n["cached_gaussian"]))
     p = state["python"]
     random.setstate((p[0], tuple(p[1]), p[2]))
 

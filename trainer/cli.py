@@ -42,7 +42,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     opts = FitOptions(out=args.out, data=args.data, config=args.config, overrides=args.overrides,
                       resume=args.resume, init=args.init, split=args.split, steps=args.steps, epochs=args.epochs,
                       device=args.device,
-                      progress=args.progress)  # fmt: skip
+                      progress=args.progress)
     if args.resume and args.init is not None:
         print("error: --resume and --init exclude each other (resume continues a run; init starts one from weights)",
               file=sys.stderr)
@@ -78,13 +78,13 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", type=str, default=None,
                    help="dataset folder or URL (s3://bucket/ds, ...: read through a local cache; default: "
-                   "data/shapenet6d, the generator's default output; with --resume: the run's own)")  # fmt: skip
+                   "data/shapenet6d, the generator's default output; with --resume: the run's own)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<config name>)")
     p.add_argument("--config", default=None,
-                   help="preset name (tiny, default, paper) or a JSON file (default: default)")  # fmt: skip
+                   help="preset name (tiny, default, paper) or a JSON file (default: default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value, e.g. --set train.batch_size=8 --set model.cnn_widths=[16,32]; "
-                   "repeatable")  # fmt: skip
+                   "repeatable")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN from RUN/last.pt: weights, optimiser, LR schedule position, step, RNG states")
     p.add_argument("--init", type=Path, default=None, metavar="CKPT",
@@ -94,12 +94,12 @@ def add_fit_parser(sub: argparse._SubParsersAction) -> None:
                    "train for LineMOD (lm), train_real for YCB-V (ycbv); a folder's only split otherwise)")
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="stop at global step N (default: optim.max_steps); the LR schedule still ends at "
-                   "optim.max_steps, so set that for a short complete schedule")  # fmt: skip
+                   "optim.max_steps, so set that for a short complete schedule")
     p.add_argument("--epochs", type=int, default=None, metavar="E",
                    help="end the LR schedule and training after E epochs of the training episodes (sets "
-                   "optim.max_steps; FS6D fine-tunes on the benchmark for 5)")  # fmt: skip
+                   "optim.max_steps; FS6D fine-tunes on the benchmark for 5)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
-                   help="auto: CUDA when available (with autocast, train.amp), else the CPU")  # fmt: skip
+                   help="auto: CUDA when available (with autocast, train.amp), else the CPU")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--progress", dest="progress", action="store_true", default=None, help="always show a progress bar")
     g.add_argument("--quiet", dest="progress", action="store_false", help="no progress bar (as every --quiet)")

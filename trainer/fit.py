@@ -91,7 +91,7 @@ from trainer.model.matching import MatchCounts
 from trainer.model.net import FS6DModel, batch_match_counts, build_model, count_parameters, matching_loss
 
 __all__ = ["DEFAULT_DATA", "FitError", "FitOptions", "FitResult", "check_training_objects", "epoch_batches", "evaluate",
-           "fit", "get_lr", "validation_indices"]  # fmt: skip
+           "fit", "get_lr", "validation_indices"]
 
 DEFAULT_DATA = Path("data/shapenet6d")  # the generator's default output (generator.cli.DEFAULT_OUT)
 
@@ -172,7 +172,7 @@ def configure_optimizer(model: torch.nn.Module, o: OptimConfig, device: torch.de
     """AdamW; weight decay on >= 2-D tensors (weights, kernels) only, as nanoGPT."""
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": o.weight_decay},
-              {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]  # fmt: skip
+              {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
     return torch.optim.AdamW(groups, lr=o.lr, betas=(o.beta1, o.beta2), fused=device.type == "cuda")
 
 
@@ -212,7 +212,7 @@ class MetricsLog:
 # ------------------------------------------------------------------------------------------------- validation
 @torch.no_grad()
 def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist, dtype: torch.dtype | None,
-             loader: DataLoader | None = None) -> dict[str, float]:  # fmt: skip
+             loader: DataLoader | None = None) -> dict[str, float]:
     """Loss and match precision/recall on ``train.eval_episodes`` held-out episodes, a seeded sample over all of
     them (``validation_indices``), split over ranks. ``loader``: ``validation_loader(ds, cfg, d)``, kept by the
     caller so that its workers persist across validations (None: a new one)."""
@@ -230,12 +230,12 @@ def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist, 
         loss_sum += float(loss) * len(batch.obj_id)
         n += len(batch.obj_id)
     tot = all_reduce(torch.cat([counts.as_tensor(), mnn.as_tensor(), torch.tensor([loss_sum, n], dtype=torch.float64)])
-                      .to(d.device), d).cpu()  # fmt: skip
+                      .to(d.device), d).cpu()
     k = len(counts.as_tensor())
     counts, mnn = MatchCounts.from_tensor(tot[:k]), MatchCounts.from_tensor(tot[k:2 * k])
     model.train(was_training)
     return {"loss": float(tot[-2] / max(tot[-1], 1)), **counts.summary(), "precision_mnn": mnn.precision,
-            "recall_mnn": mnn.recall, "predicted_mnn": mnn.predicted, "episodes": float(tot[-1])}  # fmt: skip
+            "recall_mnn": mnn.recall, "predicted_mnn": mnn.predicted, "episodes": float(tot[-1])}
 
 
 def _better(metric: str, val: dict[str, float], best: tuple[float, float] | None) -> bool:
@@ -262,7 +262,7 @@ def fit(opts: FitOptions) -> FitResult:
         raise FitError(f"--epochs must be >= 1, got {opts.epochs}")
     data_root = data_root_of(opts.data if opts.data is not None else ckpt["data"] if ckpt else DEFAULT_DATA)
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
-                                                            else None)  # fmt: skip
+                                                            else None)
     data_split = resolve_data_split(data_root, want_split)
     train_ds, val_ds, split = open_datasets(data_root, cfg, data_split)
     per_epoch = len(epoch_batches(len(train_ds), cfg.train.batch_size, cfg.seed, 0, d.rank, d.world))
@@ -271,7 +271,7 @@ def fit(opts: FitOptions) -> FitResult:
         if cfg.optim.warmup_steps >= cfg.optim.max_steps and d.main:
             print(f"note: optim.warmup_steps {cfg.optim.warmup_steps} >= the {cfg.optim.max_steps} steps of "
                   f"{opts.epochs} epoch(s): the learning rate only warms up (set optim.warmup_steps lower)",
-                  file=sys.stderr)  # fmt: skip
+                  file=sys.stderr)
     max_steps = cfg.optim.max_steps if opts.steps is None else int(opts.steps)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP broadcasts rank 0's anyway)
@@ -296,7 +296,7 @@ def fit(opts: FitOptions) -> FitResult:
     raw_model = model
     if d.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if d.device.type == "cuda"
-                                                          else None)  # fmt: skip
+                                                          else None)
 
     if d.main:
         run.mkdir(parents=True, exist_ok=True)
@@ -306,7 +306,7 @@ def fit(opts: FitOptions) -> FitResult:
         print(f"fit: {cfg.name} config, {n_params / 1e6:.2f}M parameters, {len(train_ds)} training episodes "
               f"(objects {list(split.train_obj_ids)}), {len(val_ds)} held-out (objects {list(split.test_obj_ids)}), "
               f"device {d.device}{f' x{d.world}' if d.world > 1 else ''}, amp {dtype}, steps {step} -> {max_steps}",
-              file=sys.stderr)  # fmt: skip
+              file=sys.stderr)
         if data_split is not None:
             from trainer.eval.paper import FINETUNE_EPOCHS
 
@@ -314,7 +314,7 @@ def fit(opts: FitOptions) -> FitResult:
                   f" only (held-out {list(split.test_obj_ids)}: validation on their {data_split!r} images, never "
                   f"trained on); one epoch = {per_epoch} steps at batch size {cfg.train.batch_size}"
                   f"{f' x{d.world}' if d.world > 1 else ''}, the paper fine-tunes for {FINETUNE_EPOCHS} epochs = "
-                  f"{FINETUNE_EPOCHS * per_epoch} steps (--epochs {FINETUNE_EPOCHS})", file=sys.stderr)  # fmt: skip
+                  f"{FINETUNE_EPOCHS * per_epoch} steps (--epochs {FINETUNE_EPOCHS})", file=sys.stderr)
     log = MetricsLog(run, d.main)
 
     def checkpoint_state() -> dict[str, Any]:
@@ -323,7 +323,7 @@ def fit(opts: FitOptions) -> FitResult:
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {}, "step": step,
                 "best_metric": best and best[0], "best_loss": best and best[1], "best_step": best_step,
                 "rng": get_rng_state(), "split": split.to_dict(), "data": str(data_root), "data_split": data_split,
-                "world_size": d.world}  # fmt: skip
+                "world_size": d.world}
 
     def validate() -> dict[str, float]:
         nonlocal best, best_step
@@ -338,11 +338,11 @@ def fit(opts: FitOptions) -> FitResult:
             tqdm.write(f"step {step}: val loss {val['loss']:.4f} precision {val['precision']:.3f} recall "
                        f"{val['recall']:.3f} f1 {val['f1']:.3f} | mutual-NN precision {val['precision_mnn']:.3f} "
                        f"recall {val['recall_mnn']:.3f} ({int(val['episodes'])} held-out episodes)"
-                       f"{' *best*' if improved else ''}", file=sys.stderr)  # fmt: skip
+                       f"{' *best*' if improved else ''}", file=sys.stderr)
         return val
 
     bar = tqdm(total=max_steps, initial=step, disable=(not d.main) or (None if opts.progress is None
-               else not opts.progress), desc="fit", unit="step", dynamic_ncols=True)  # fmt: skip
+               else not opts.progress), desc="fit", unit="step", dynamic_ncols=True)
     losses: list[float] = []
     pending: list[torch.Tensor] = []  # losses not yet copied to the host (one sync per log interval)
     val, last_val_step, interrupted = None, None, False
@@ -382,7 +382,7 @@ def fit(opts: FitOptions) -> FitResult:
                 eps = (step - step_log) * cfg.train.batch_size * d.world / max(dt, 1e-9)
                 c = batch_match_counts(out, batch, gt)
                 log.log(step, "train", {"loss": sum(new) / len(new), "lr": lr, "precision": c.precision,
-                                        "recall": c.recall, "episodes_per_s": eps})  # fmt: skip
+                                        "recall": c.recall, "episodes_per_s": eps})
                 bar.set_postfix(loss=f"{new[-1]:.4f}", ep_s=f"{eps:.1f}", lr=f"{lr:.2e}")
                 if bar.disable and d.main:
                     print(f"step {step}: loss {new[-1]:.4f} lr {lr:.2e} {eps:.1f} episodes/s", file=sys.stderr)
@@ -413,7 +413,7 @@ def fit(opts: FitOptions) -> FitResult:
 
             dist.destroy_process_group()
     return FitResult(step=step, losses=losses, val=val, best_metric=best and best[0], interrupted=interrupted,
-                     run_dir=run, is_main=d.main)  # fmt: skip
+                     run_dir=run, is_main=d.main)
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:  # SIGTERM (e.g. a scheduler's preemption) -> save and stop

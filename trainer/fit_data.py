@@ -47,7 +47,7 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0,
     if len(perm) < steps * per_step:
         perm = np.resize(perm, steps * per_step)  # repeats the permutation
     return [perm[s * per_step + rank * batch_size: s * per_step + (rank + 1) * batch_size].tolist()
-            for s in range(steps)]  # fmt: skip
+            for s in range(steps)]
 
 
 def validation_indices(n: int, k: int, seed: int) -> list[int]:
@@ -71,7 +71,7 @@ def check_training_objects(train: EpisodeDataset, split: Any) -> None:
     bad |= used - set(int(i) for i in split.train_obj_ids)
     if bad:
         raise FitError(f"the training episodes would use object(s) {sorted(bad)} outside the training side of the "
-                       f"split ({split.to_dict()}): refusing to train")  # fmt: skip
+                       f"split ({split.to_dict()}): refusing to train")
 
 
 @dataclass
@@ -142,7 +142,7 @@ def data_root_of(data: str | Path) -> Path:
 
 
 def open_datasets(root: Path, cfg: TrainerConfig,
-                  data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:  # fmt: skip
+                  data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:
     """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
     ``data_split``: for a BOP folder, the split both read (``resolve_data_split``)."""
     from generator.formats.shards import ShardFormatError
@@ -172,7 +172,7 @@ def open_datasets(root: Path, cfg: TrainerConfig,
                        f"objects ({split.to_dict()}); fit needs both (check split.mode / split.test_group)")
     if cfg.train.eval_augment:  # fixed augmented draws (epoch 0 of the held-out side), see TrainConfig
         val = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=True, textures=train.textures, seed=cfg.seed,
-                             split=data_split, neighbours=train.neighbours)  # fmt: skip
+                             split=data_split, neighbours=train.neighbours)
     for name, d in (("training", train), ("held-out", val)):
         if len(d) == 0:
             raise FitError(f"no usable query instance of the {name} objects in {root} (visibility below "
@@ -215,4 +215,4 @@ def validation_loader(ds: EpisodeDataset, cfg: TrainerConfig, d: Dist) -> DataLo
     w = cfg.train.workers
     return DataLoader(ds, batch_sampler=[idx[i:i + bs] for i in range(0, len(idx), bs)], collate_fn=collate,
                       num_workers=w, worker_init_fn=worker_init_fn if w else None, persistent_workers=w > 0,
-                      timeout=LOADER_TIMEOUT_S if w else 0.0)  # fmt: skip
+                      timeout=LOADER_TIMEOUT_S if w else 0.0)

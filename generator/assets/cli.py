@@ -73,7 +73,7 @@ def _prepare(args: argparse.Namespace):
     return prepare_library(
         source, args.cache, max_objects=args.max_objects, seed=args.seed, workers=args.workers,
         progress=not args.quiet, params=_params(args, source),
-    )  # fmt: skip
+    )
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:

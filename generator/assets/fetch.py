@@ -120,7 +120,7 @@ def load_manifest(path: str | os.PathLike) -> list[ManifestEntry]:
             e = ManifestEntry(
                 id=str(it["id"]), url=str(it["url"]), sha256=it.get("sha256"), resolution=str(it["resolution"]),
                 license=str(it["license"]), format=str(it.get("format", "exr")), page=it.get("page"),
-            )  # fmt: skip
+            )
         except (KeyError, TypeError) as err:
             raise ValueError(f"{where}: missing field {err}") from err
         if e.id in seen:
@@ -306,7 +306,7 @@ def fetch_manifest(
                 res.path, res.sha256, res.status, res.bytes_fetched,
                 f"sha256 not in the manifest: recorded {res.sha256} in {record_path} on first download "
                 "(add it to the manifest to pin it)",
-            )  # fmt: skip
+            )
         elif e.sha256 is None:
             res = DownloadResult(res.path, res.sha256, res.status, res.bytes_fetched,
                                  f"verified against the checksum recorded in {record_path}")

@@ -141,7 +141,7 @@ def procedural_hdri(seed: int, height: int = 256) -> tuple[np.ndarray, dict[str,
         "sun_color": sun_col.tolist(),
         "sun_to_sky_irradiance": ratio, "zenith": zenith.tolist(), "horizon": horizon.tolist(),
         "ground": ground.tolist(), "blobs": blobs,
-    }  # fmt: skip
+    }
     return np.ascontiguousarray(img, dtype=np.float32), params
 
 

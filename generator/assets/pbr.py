@@ -42,7 +42,7 @@ _TOKENS = {
     "normaldx": "normal_dx", "nor_dx": "normal_dx",
     "displacement": "height", "disp": "height", "height": "height",
     "metalness": "metallic", "metallic": "metallic", "metal": "metallic",
-}  # fmt: skip
+}
 
 
 @dataclass(frozen=True)
@@ -103,7 +103,7 @@ def find_pbr_sets(root: str | os.PathLike) -> list[PBRSet]:
         normal, conv = (maps["normal_gl"], "gl") if "normal_gl" in maps else (maps.get("normal_dx"), "dx")
         sets.append(PBRSet(name=name, color=maps["color"], roughness=maps.get("roughness"), normal=normal,
                            normal_convention=conv if normal else "gl", height=maps.get("height"),
-                           metallic=maps.get("metallic")))  # fmt: skip
+                           metallic=maps.get("metallic")))
     if not sets:
         raise FileNotFoundError(
             f"no PBR texture sets under {root} ({n_images} image(s), none a base-colour map of a set): expected a "
@@ -165,7 +165,7 @@ def procedural_pbr_set(kind: str, rng: np.random.Generator, size: int = 256) -> 
     color = c0 * (1 - t[..., None]) + c1 * t[..., None]
     to8 = lambda a: np.clip(np.round(a * 255), 0, 255).astype(np.uint8)  # noqa: E731
     return {"color": to8(color), "roughness": to8(np.clip(rough, 0, 1)), "height": to8(height),
-            "normal": _normal_from_height(height, strength=rng.uniform(0.02, 0.06))}  # fmt: skip
+            "normal": _normal_from_height(height, strength=rng.uniform(0.02, 0.06))}
 
 
 def procedural_pbr_sets(cache_dir: str | os.PathLike, n: int = 8, *, seed: int = 0, size: int = 256) -> list[PBRSet]:
@@ -188,12 +188,12 @@ def procedural_pbr_sets(cache_dir: str | os.PathLike, n: int = 8, *, seed: int =
                 Image.fromarray(maps[slot]).save(tmp)
                 os.replace(tmp, p)
         sets.append(PBRSet(name=name, color=str(files["color"]), roughness=str(files["roughness"]),
-                           normal=str(files["normal"]), height=str(files["height"])))  # fmt: skip
+                           normal=str(files["normal"]), height=str(files["height"])))
     return sets
 
 
 def pbr_pool(pbr_dir: str | os.PathLike | None, cache_dir: str | os.PathLike = "data/cache", *, n_procedural: int = 8,
-             seed: int = 0) -> list[PBRSet]:  # fmt: skip
+             seed: int = 0) -> list[PBRSet]:
     """The sets of ``pbr_dir`` (``find_pbr_sets``) or, when None, ``n_procedural`` procedural ones."""
     if pbr_dir is not None:
         return find_pbr_sets(pbr_dir)

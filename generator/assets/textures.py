@@ -40,7 +40,7 @@ SKIMAGE_TEXTURES = (
     "astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "coins.png", "color.png",
     "grass.png", "gravel.png", "hubble_deep_field.jpg", "ihc.png", "moon.png", "motorcycle_left.png",
     "motorcycle_right.png", "retina.jpg", "rocket.jpg",
-)  # fmt: skip
+)
 SKLEARN_TEXTURES = ("china.jpg", "flower.jpg")
 PROCEDURAL_TEXTURE_KINDS = ("checkers", "stripes", "noise")
 _TEXTURE_VERSION = 1  # bump when procedural_texture changes
@@ -158,7 +158,7 @@ def texture_pool(
         files = sorted(
             str(p) for p in root.rglob("*")
             if p.is_file() and p.suffix.lower() in TEXTURE_EXTENSIONS and not p.name.startswith(".")
-        )  # fmt: skip
+        )
         if not files:
             raise FileNotFoundError(f"no .jpg/.png files under {root}")
         return files

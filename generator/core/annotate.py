@@ -63,5 +63,5 @@ def annotate_scene(spec: SceneSpec, images: dict[str, np.ndarray]) -> list[Frame
                 )
             )
         frames.append(FrameAnnotation(scene_id=spec.scene_id, view_id=v, K=cam.K.copy(),
-                                      T_world_cam=cam.T_world_cam[v].copy(), instances=insts))  # fmt: skip
+                                      T_world_cam=cam.T_world_cam[v].copy(), instances=insts))
     return frames

@@ -172,7 +172,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
         ],
         axis=-1,
-    )  # fmt: skip
+    )
     return R.reshape(q.shape[:-1] + (3, 3))
 
 

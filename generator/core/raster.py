@@ -120,9 +120,9 @@ def rasterize(
         uu, vv = fu[t], fv[t]
         # Screen-space barycentrics of the pixel centre.
         l0 = ((uu[:, 1, None, None] - px) * (vv[:, 2, None, None] - py)
-              - (uu[:, 2, None, None] - px) * (vv[:, 1, None, None] - py)) / a  # fmt: skip
+              - (uu[:, 2, None, None] - px) * (vv[:, 1, None, None] - py)) / a
         l1 = ((uu[:, 2, None, None] - px) * (vv[:, 0, None, None] - py)
-              - (uu[:, 0, None, None] - px) * (vv[:, 2, None, None] - py)) / a  # fmt: skip
+              - (uu[:, 0, None, None] - px) * (vv[:, 2, None, None] - py)) / a
         l2 = 1.0 - l0 - l1
         eps = -1e-9  # pixel centres exactly on a shared edge are covered by both triangles; the z-test decides
         inside &= (l0 >= eps) & (l1 >= eps) & (l2 >= eps)

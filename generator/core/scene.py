@@ -116,7 +116,7 @@ def _random_color(rng: np.random.Generator) -> tuple[float, float, float]:
 
 
 def _material(cfg: GeneratorConfig, rng: np.random.Generator, textures: list[str], own_texture: str | None,
-              ) -> MaterialSpec:  # fmt: skip
+              ) -> MaterialSpec:
     m = cfg.materials
     u = rng.random()
     kind, tex = "color", None
@@ -135,12 +135,12 @@ def _material(cfg: GeneratorConfig, rng: np.random.Generator, textures: list[str
 
 
 def _pbr_material(m: MaterialSpec, pbr: Any, rng: np.random.Generator, cfg: GeneratorConfig,
-                  uv_scale: tuple[float, float] = (1.0, 1.0)) -> MaterialSpec:  # fmt: skip
+                  uv_scale: tuple[float, float] = (1.0, 1.0)) -> MaterialSpec:
     """``m`` dressed in the PBR set ``pbr`` (``generator.assets.pbr.PBRSet``): its maps replace the base colour,
     roughness and metallic (the scalar values stay as fallbacks); a normal map, else a bump from its height map."""
     out = dataclasses.replace(m, kind="texture", texture=pbr.color, roughness_map=pbr.roughness,
                               metallic_map=pbr.metallic, metallic=0.0 if pbr.metallic is None else m.metallic,
-                              uv_scale=uv_scale)  # fmt: skip
+                              uv_scale=uv_scale)
     if pbr.normal:
         out.normal_map, out.normal_convention = pbr.normal, pbr.normal_convention
         out.normal_strength = float(rng.uniform(*cfg.materials.normal_strength))
@@ -150,7 +150,7 @@ def _pbr_material(m: MaterialSpec, pbr: Any, rng: np.random.Generator, cfg: Gene
 
 
 def _dress(m: MaterialSpec, rng: np.random.Generator, cfg: GeneratorConfig, pbr_sets: list[Any], p_pbr: float,
-           tile_uv: tuple[float, float] | None = None) -> MaterialSpec:  # fmt: skip
+           tile_uv: tuple[float, float] | None = None) -> MaterialSpec:
     """The PBR half of a material, from its own random stream (so that the base draws of ``_material`` keep their
     values): with ``p_pbr`` a PBR set (textures repeating every ``pbr_tile_m`` over a surface of ``tile_uv``
     metres per UV unit), else a textured surface gets a bump from its luminance with ``materials.p_bump``."""
@@ -212,20 +212,20 @@ def sample_scene(
     if wall_hdri:
         wall_img = hdris[int(rng.integers(len(hdris)))]
         wall = MaterialSpec(kind="texture", base_color=wall.base_color, roughness=wall.roughness,
-                            metallic=0.0, specular=wall.specular, texture=wall_img)  # fmt: skip
+                            metallic=0.0, specular=wall.specular, texture=wall_img)
     floor = _material(cfg, rng, textures, None)
     floor.metallic = 0.0
     M = cfg.materials
     for inst in insts:
         inst.material = _dress(inst.material, make_rng(seed, "pbr", "object", inst.inst_id), cfg, pbr_sets,
-                               M.p_object_pbr)  # fmt: skip
+                               M.p_object_pbr)
     if not wall_hdri:  # an HDRI image on the walls is the paper's other treatment: no bump from its luminance
         # UV u runs along one wall (side metres), v up it (the wall height): box.py's layout
         wall = _dress(wall, make_rng(seed, "pbr", "wall"), cfg, pbr_sets, M.p_wall_pbr, (side, s.box_height_m))
     floor = _dress(floor, make_rng(seed, "pbr", "floor"), cfg, pbr_sets, M.p_floor_pbr, (side, side))
     floor.metallic = 0.0
     box = BoxSpec(size=(side, side, s.box_height_m), wall_material=wall, floor_material=floor,
-                  walls_visible=s.walls_visible)  # fmt: skip
+                  walls_visible=s.walls_visible)
     L = cfg.lighting
     world = WorldSpec(
         hdri=hdris[int(rng.integers(len(hdris)))] if hdris else None,
@@ -236,7 +236,7 @@ def sample_scene(
     lights = []
     for _ in range(int(rng.integers(L.extra_lights[0], L.extra_lights[1] + 1))):
         pos = (float(rng.uniform(-0.4, 0.4) * side), float(rng.uniform(-0.4, 0.4) * side),
-               float(rng.uniform(0.9, 1.8)))  # fmt: skip
+               float(rng.uniform(0.9, 1.8)))
         target = np.array([rng.uniform(-0.2, 0.2) * side, rng.uniform(-0.2, 0.2) * side, 0.0])
         d = target - np.array(pos)
         lights.append(
@@ -253,9 +253,9 @@ def sample_scene(
     cam = CameraSpec(K=intrinsics(cfg), width=c.width, height=c.height, T_world_cam=np.zeros((0, 4, 4)))
     r = cfg.render
     render = RenderSettings(samples=r.samples, adaptive_threshold=r.adaptive_threshold, denoise=r.denoise,
-                            device=r.device, max_bounces=r.max_bounces, seed=int(seed % (2**31)))  # fmt: skip
+                            device=r.device, max_bounces=r.max_bounces, seed=int(seed % (2**31)))
     return SceneSpec(scene_id=scene_id, seed=seed, objects=insts, box=box, world=world, lights=lights, camera=cam,
-                     render=render)  # fmt: skip
+                     render=render)
 
 
 def place_on_floor(spec: SceneSpec, rng: np.random.Generator, max_tries: int = 200) -> SceneSpec:

@@ -122,7 +122,7 @@ _ANN_DTYPES = {
     "inst_frame": ("int32", 1), "inst_id": ("int32", 1), "obj_id": ("int32", 1), "T_cam_obj": ("float64", 3),
     "bbox_obj": ("int32", 2), "bbox_visib": ("int32", 2), "px_count_all": ("int32", 1),
     "px_count_visib": ("int32", 1), "visib_fract": ("float32", 1),
-}  # fmt: skip
+}
 
 
 def _zip_entry_count(path: Path, f) -> int:
@@ -188,7 +188,7 @@ def load_annotations(path: Path) -> ShardAnnotations:
     F, I = len(data["scene_id"]), len(data["inst_frame"])
     shapes = {"view_id": (F,), "K": (F, 3, 3), "T_world_cam": (F, 4, 4), "inst_id": (I,), "obj_id": (I,),
               "T_cam_obj": (I, 4, 4), "bbox_obj": (I, 4), "bbox_visib": (I, 4), "px_count_all": (I,),
-              "px_count_visib": (I,), "visib_fract": (I,)}  # fmt: skip
+              "px_count_visib": (I,), "visib_fract": (I,)}
     for k, s in shapes.items():
         if data[k].shape != s:
             raise ShardFormatError(f"{path}: annotation {k!r} has shape {data[k].shape}, expected {s}")

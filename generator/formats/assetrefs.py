@@ -77,7 +77,7 @@ def resolve_asset_ref(ref: str | None, root: str | os.PathLike, pool_files: Iter
             return str(f)
     raise InputError(f"asset {name!r} (sha256 {digest[:12]}…) is in none of the {len(files)} texture/HDRI/PBR "
                      "pool file(s) of this machine; render with the same --textures / --hdris / --pbr-textures "
-                     "pools")  # fmt: skip
+                     "pools")
 
 
 def _asset_slots(d: dict[str, Any]) -> list[tuple[dict[str, Any], str]]:

@@ -138,7 +138,7 @@ def _models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
                 {"axis": [float(a) for a in c["axis"]],
                  "offset": [1000.0 * float(o) for o in c.get("offset", (0.0, 0.0, 0.0))]}
                 for c in symmetry["symmetries_continuous"]
-            ]  # fmt: skip
+            ]
     return info
 
 
@@ -163,7 +163,7 @@ class BopExportSummary:
     def line(self) -> str:
         s = (f"BOP {self.split}: {self.scenes} scene(s) ({self.scenes_skipped} unchanged, skipped), {self.images} "
              f"image(s), {self.instances} GT instance(s), {self.objects} model(s); depth_scale {self.depth_scale:g} mm "
-             f"(max depth {self.max_depth_m:.3f} m), rgb {self.image_format}, {self.seconds:.1f} s")  # fmt: skip
+             f"(max depth {self.max_depth_m:.3f} m), rgb {self.image_format}, {self.seconds:.1f} s")
         return s
 
 
@@ -176,7 +176,7 @@ def _dataset_identity(ds: Dataset) -> dict[str, Any]:
 def _same_dataset(marker: dict[str, Any], ident: dict[str, Any]) -> bool:
     src = marker.get("source") if isinstance(marker.get("source"), dict) else {}
     return (marker.get("schema") == EXPORT_SCHEMA and src.get("config_hash") == ident["config_hash"]
-            and src.get("objects_hash") == ident["objects_hash"])  # fmt: skip
+            and src.get("objects_hash") == ident["objects_hash"])
 
 
 def _read_marker(out: Path) -> dict[str, Any] | None:
@@ -303,14 +303,14 @@ def export_bop(
         "source": {"path": src if remote else str(src.resolve()), **ident},
         "mapping": {"scene_id": "shard index", "im_id": "frame index within the shard",
                     "gt_id": "rank of inst_id in the frame (inst_id = gt_id + 1)",
-                    "units": "mm (BOP); the source dataset is in metres"},  # fmt: skip
+                    "units": "mm (BOP); the source dataset is in metres"},
         "objects": {str(k): {"name": o.get("name"), "category": o.get("category"), "source": o.get("source")}
-                    for k, o in sorted(ds.objects.items())},  # fmt: skip
+                    for k, o in sorted(ds.objects.items())},
         "splits": dict((previous or {}).get("splits") or {}),
     }
     ext = IMAGE_FORMATS[image_format]
     split_rec: dict[str, Any] = {"image_format": image_format, "depth_scale": None, "complete": False,
-                                 "scenes": dict(prev_scenes)}  # fmt: skip
+                                 "scenes": dict(prev_scenes)}
     marker["splits"][split] = split_rec
     _write_bop_json(out / EXPORT_MARKER, marker)  # first: it claims the folder for this dataset (resume, overwrite)
 
@@ -331,7 +331,7 @@ def export_bop(
                 atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
         write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
                   texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
-                  comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))  # fmt: skip
+                  comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))
         models_info[str(int(obj_id))] = _models_info_entry(V_mm.astype(np.float64), o.get("symmetry"))
         if o.get("symmetry") is not None and not isinstance(o.get("symmetry"), dict):
             summary.notes.append(f"obj {obj_id}: symmetry {o.get('symmetry')!r} not in BOP form, not exported")
@@ -350,7 +350,7 @@ def export_bop(
             todo.append(s)
     if todo:
         bar = tqdm(total=sum(s.num_frames for s in todo), desc="bop: depth range", unit="img",
-                   disable=not progress, leave=False)  # fmt: skip
+                   disable=not progress, leave=False)
         for s in todo:
             m = 0.0
             for f in range(s.num_frames):
@@ -381,7 +381,7 @@ def export_bop(
             K0 = ann.K[0]
         pe = prev_scenes.get(name) or {}
         if ((split_dir / name).is_dir() and pe.get("shard_manifest_sha256") == tokens[s.index]
-                and pe.get("depth_scale") == scale and pe.get("image_format") == image_format):  # fmt: skip
+                and pe.get("depth_scale") == scale and pe.get("image_format") == image_format):
             summary.scenes_skipped += 1
             summary.images += s.num_frames
             summary.instances += len(ann.inst_id)
@@ -396,7 +396,7 @@ def export_bop(
             "depth_scale": scale, "image_format": image_format, "max_depth_m": max_depth[s.index],
             # Our scene_id / view_id per im_id (BOP has no place for them): trainer.data.bop restores them.
             "scene_id": ann.scene_id.astype(int).tolist(), "view_id": ann.view_id.astype(int).tolist(),
-        }  # fmt: skip
+        }
         _write_bop_json(out / EXPORT_MARKER, marker)  # progress record: a crash resumes after this scene
     bar.close()
     # Scenes of the split that no longer exist in the source (cannot happen for complete shards, but be exact).
@@ -411,11 +411,11 @@ def export_bop(
     Ks = np.concatenate([s.annotations.K for s in shards])
     if not np.allclose(Ks, K0[None], atol=1e-9):
         summary.notes.append("K differs between images: camera.json holds the first image's K (per-image K is in "
-                             "scene_camera.json)")  # fmt: skip
+                             "scene_camera.json)")
     if any(s.image_size != (H, W) for s in shards):
         summary.notes.append("image sizes differ between shards: camera.json holds shard 0's")
     camera = {"cx": float(K0[0, 2]), "cy": float(K0[1, 2]), "depth_scale": scale, "fx": float(K0[0, 0]),
-              "fy": float(K0[1, 1]), "height": int(H), "width": int(W)}  # fmt: skip
+              "fy": float(K0[1, 1]), "height": int(H), "width": int(W)}
     _write_bop_json(out / "camera.json", camera)
     split_rec["complete"] = True
     summary.seconds = time.time() - t0
@@ -425,7 +425,7 @@ def export_bop(
 
 
 def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[np.ndarray, np.ndarray]],
-                  scale: float, ext: str, bar: Any) -> int:  # fmt: skip
+                  scale: float, ext: str, bar: Any) -> int:
     """Write one shard as BOP scene ``split_dir/name`` (built in a temporary folder, renamed into place)."""
     tmp = split_dir / f".tmp-{name}-{os.getpid()}-{secrets.token_hex(3)}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
@@ -471,7 +471,7 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
                     "cam_R_m2c": inst.T_cam_obj[:3, :3].reshape(-1).tolist(),  # row-major
                     "cam_t_m2c": (inst.T_cam_obj[:3, 3] * 1000.0).tolist(),  # mm
                     "obj_id": int(inst.obj_id),
-                })  # fmt: skip
+                })
                 infos.append({
                     "bbox_obj": bbox_to_bop(inst.bbox_obj),
                     "bbox_visib": bbox_to_bop(inst.bbox_visib),
@@ -479,7 +479,7 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
                     "px_count_valid": int((full & valid).sum()),
                     "px_count_visib": int(inst.px_count_visib),
                     "visib_fract": float(inst.visib_fract),
-                })  # fmt: skip
+                })
             scene_gt[str(f)] = gts
             scene_gt_info[str(f)] = infos
             n_inst += len(gts)

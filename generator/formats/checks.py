@@ -104,22 +104,22 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
         safe_relpath(root, _want(o, "mesh", lambda x: isinstance(x, str), "a string", path, where), path)
         for k in ("collision", "texture"):
             rel = _want(o, k, lambda x: x is None or isinstance(x, str), "a string or null", path, where,
-                        required=False)  # fmt: skip
+                        required=False)
             if rel is not None:
                 safe_relpath(root, rel, path)
         _want(o, "diameter_m", lambda x: _is_num(x) and x > 0, "a number > 0", path, where)
         _want(o, "scale", lambda x: _is_num(x) and x > 0, "a number > 0", path, where, required=False)
         _want(o, "frame", lambda x: x in ("canonical", "source"), '"canonical" or "source"', path, where,
-              required=False)  # fmt: skip
+              required=False)
         for k in ("bbox_min", "bbox_max"):
             _want(o, k, _is_vec3, "a list of 3 numbers", path, where, required=False)
         _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where, required=False)
         _want(o, "symmetry", lambda x: x is None or isinstance(x, dict), "an object or null", path, where,
-              required=False)  # fmt: skip
+              required=False)
     lib = _want(d, "library", lambda x: isinstance(x, dict), "an object", path, required=False)
     if lib is not None:
         chosen = _want(lib, "chosen", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x),
-                       "a list of objects", path, "library.", required=False)  # fmt: skip
+                       "a list of objects", path, "library.", required=False)
         for i, e in enumerate(chosen or []):
             for k in ("name", "category"):
                 _want(e, k, lambda x: isinstance(x, str), "a string", path, f"library.chosen[{i}].")
@@ -150,14 +150,14 @@ def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
         _want(m, k, *nonneg, mpath, required=False)
     _want(m, "image_size", lambda x: isinstance(x, list) and len(x) == 2 and
           all(_is_int(v) and 1 <= v <= MAX_IMAGE_SIDE for v in x),
-          f"[H, W] with integers in [1, {MAX_IMAGE_SIDE}]", mpath)  # fmt: skip
+          f"[H, W] with integers in [1, {MAX_IMAGE_SIDE}]", mpath)
     if "files" not in m:
         raise ShardFormatError(f"{mpath}: missing key 'files'")
     _check_file_list(m["files"], shard_dir, mpath)
     if m["num_frames"] > len(m["files"]):  # every frame is a listed file: keeps loops over frames bounded
         raise ShardFormatError(f"{mpath}: num_frames {m['num_frames']} but only {len(m['files'])} files listed")
     _want(m, "skipped", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x), "a list of objects",
-          mpath, required=False)  # fmt: skip
+          mpath, required=False)
     for k in ("software", "timings"):
         _want(m, k, lambda x: isinstance(x, dict), "an object", mpath, required=False)
     _want(m, "created_unix", _is_num, "a number", mpath, required=False)

@@ -90,7 +90,7 @@ def exr_image_size(path: Path) -> tuple[int, int]:
 
 
 def read_frame_exr(path: Path, keys: tuple[str, ...] | None = None, *,
-                   image_size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+                   image_size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """Decode a frame EXR into the arrays the writer took (see ``IMAGE_CHANNELS`` for dtypes).
 
     With ``image_size`` (the manifest's ``(H, W)``), the header is checked against it before any pixel is decoded.

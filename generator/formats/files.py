@@ -126,7 +126,7 @@ def _check_depth(d: Any, path: Path) -> None:
 def canonical_json_sha256(d: Any) -> str:
     """SHA-256 of the canonical JSON of ``d`` (sorted keys, no whitespace, ASCII): what ``self_sha256`` records."""
     return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                                     allow_nan=False).encode()).hexdigest()  # fmt: skip
+                                     allow_nan=False).encode()).hexdigest()
 
 
 def software_versions() -> dict[str, str]:

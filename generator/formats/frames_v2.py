@@ -45,7 +45,7 @@ __all__ = ["decode_frame_v2", "encode_frame_v2", "read_frame", "write_frame"]
 
 #: Which member carries which reader key.
 _KEY_MEMBERS = {"rgb": "rgb.webp", "depth": "depth.webp", "instance": "instance.png", "uv": "uv.webp",
-                "normal": "normal.png"}  # fmt: skip
+                "normal": "normal.png"}
 _REQUIRED_MEMBERS = ("rgb.webp", "depth.webp", "instance.png", "uv.webp")
 MAX_WEBP_SIDE = 16383  # WebP's limit
 WEBP_METHOD = 2  # libwebp's effort, 0..6: 2 is within 3 % of 6's size at a tenth of its encoding time
@@ -65,7 +65,7 @@ def _webp(a: np.ndarray) -> bytes:
 
     b = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(a, dtype=np.uint8)).save(b, format="WEBP", lossless=True, quality=100,
-                                                                  method=WEBP_METHOD, exact=True)  # fmt: skip
+                                                                  method=WEBP_METHOD, exact=True)
     return b.getvalue()
 
 
@@ -169,7 +169,7 @@ def _decode(name: str, data: bytes, path: Path) -> np.ndarray:
 
 
 def decode_frame_v2(data: bytes, path: Path, keys: tuple[str, ...] | None = None, *,
-                    image_size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+                    image_size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """The arrays of a version-2 frame file's bytes: the keys, dtypes and shapes version 1's reader returns."""
     try:
         z = zipfile.ZipFile(io.BytesIO(data))
@@ -246,7 +246,7 @@ def write_frame(path: Path, images: dict[str, np.ndarray], version: int) -> None
 
 
 def read_frame(path: Path, keys: tuple[str, ...] | None = None, *, image_size: tuple[int, int] | None = None,
-               version: int) -> dict[str, np.ndarray]:  # fmt: skip
+               version: int) -> dict[str, np.ndarray]:
     """Decode a frame file of shard format ``version`` (one file read either way)."""
     if version == 1:
         return read_frame_exr(path, keys, image_size=image_size)

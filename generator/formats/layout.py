@@ -51,7 +51,7 @@ FRAME_KEYS = ("scene_id", "view_id", "K", "T_world_cam")
 INSTANCE_KEYS = (
     "inst_frame", "inst_id", "obj_id", "T_cam_obj", "bbox_obj", "bbox_visib",
     "px_count_all", "px_count_visib", "visib_fract",
-)  # fmt: skip
+)
 
 
 class ShardFormatError(Exception):

@@ -124,7 +124,7 @@ def _migrate_shard(shard, sdir: Path, drop_normals: bool, summary: MigrateSummar
         m = dict(shard.manifest)
         m.update(schema_version=SHARD_SCHEMA_VERSION, files=files,
                  migrated={"from_schema_version": int(shard.manifest["schema_version"]), "unix": time.time(),
-                           "normals_dropped": bool(drop_normals)})  # fmt: skip
+                           "normals_dropped": bool(drop_normals)})
         atomic_write_json(tmp / MANIFEST_FILE, m)
         fsync_dir(tmp)
     except BaseException:

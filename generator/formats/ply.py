@@ -27,7 +27,7 @@ _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
     "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
     "double": "f8", "float64": "f8",
-}  # fmt: skip
+}
 _UV_NAMES = (("texture_u", "texture_v"), ("u", "v"), ("s", "t"), ("texture_s", "texture_t"))
 
 
@@ -130,7 +130,7 @@ def _read_element_ascii(el: _PlyElement, tok: list[bytes], pos: int, path: Path)
 
 
 def _read_element_binary(el: _PlyElement, data: bytes, pos: int, endian: str,
-                         path: Path) -> tuple[dict[str, Any], int]:  # fmt: skip
+                         path: Path) -> tuple[dict[str, Any], int]:
     n, props = el.count, el.props
     try:
         if all(p[2] is None for p in props):
@@ -208,7 +208,7 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
         raise BopFormatError(f"{path}: PLY has no vertex x, y, z")
     V = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64).reshape(-1, 3)
     normals = np.stack([v["nx"], v["ny"], v["nz"]], axis=1).astype(np.float64) if all(
-        k in v for k in ("nx", "ny", "nz")) else None  # fmt: skip
+        k in v for k in ("nx", "ny", "nz")) else None
     uv = next((np.stack([v[a], v[b]], axis=1).astype(np.float64) for a, b in _UV_NAMES if a in v and b in v), None)
     fc = cols.get("face", {})
     key = "vertex_indices" if "vertex_indices" in fc else ("vertex_index" if "vertex_index" in fc else None)

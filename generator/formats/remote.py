@@ -28,7 +28,7 @@ from typing import Any
 from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, ShardFormatError
 
 __all__ = ["RemoteStore", "cached_url", "default_cache_dir", "is_url", "model_files", "upload_dataset_files",
-           "upload_shard"]  # fmt: skip
+           "upload_shard"]
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _MANIFEST = re.compile(rf"^{SHARDS_DIR}/(shard-\d{{6}})/{re.escape(MANIFEST_FILE)}$")

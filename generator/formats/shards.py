@@ -111,7 +111,7 @@ class ShardWriter:
     """
 
     def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None,
-                 format_version: int = SHARD_SCHEMA_VERSION) -> None:  # fmt: skip
+                 format_version: int = SHARD_SCHEMA_VERSION) -> None:
         if format_version not in SHARD_SCHEMA_VERSIONS_READ:
             raise ValueError(f"ShardWriter: unknown shard format version {format_version!r} "
                              f"(known: {SHARD_SCHEMA_VERSIONS_READ})")
@@ -256,7 +256,7 @@ class Shard:
     """A complete shard: its manifest, annotations (loaded on first use) and frame images (read on demand)."""
 
     def __init__(self, path: Path, manifest: dict[str, Any], known_obj_ids: set[int] | None = None,
-                 fetch: Callable[[str, int], Any] | None = None) -> None:  # fmt: skip
+                 fetch: Callable[[str, int], Any] | None = None) -> None:
         self.path = path
         self.manifest = manifest
         self._fetch = fetch  # a dataset read by URL: fetch(rel, size) brings a listed file into the local cache
@@ -376,7 +376,7 @@ class DatasetAccess:
                 yield s.index, f
 
     def read_frame(self, shard: int, frame: int, keys: tuple[str, ...] | None = None, *,
-                   verify: bool = False) -> Frame:  # fmt: skip
+                   verify: bool = False) -> Frame:
         return self.shard(shard).read_frame(frame, keys, verify=verify)
 
     def frame_annotation(self, shard: int, frame: int) -> FrameAnnotation:

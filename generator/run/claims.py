@@ -84,7 +84,7 @@ def process_space() -> dict[str, str]:
     except OSError:
         pid_ns = ""
     return {"host": socket.gethostname(), "boot_id": _read_first_line("/proc/sys/kernel/random/boot_id"),
-            "pid_ns": pid_ns}  # fmt: skip
+            "pid_ns": pid_ns}
 
 
 def same_process_space(info: dict[str, Any]) -> bool:
@@ -254,7 +254,7 @@ class ShardClaim:
     def _body(self, **extra: Any) -> str:
         return json.dumps({"token": self.token, "generation": self.generation, **process_space(), "pid": os.getpid(),
                            "since_unix": self.since, "heartbeat_unix": time.time(), "ttl_s": self.ttl_s,
-                           **extra})  # fmt: skip
+                           **extra})
 
     @classmethod
     def try_acquire(cls, root: Path, index: int, ttl_s: float = DEFAULT_CLAIM_TTL_S) -> ShardClaim | None:
@@ -327,7 +327,7 @@ class ShardClaim:
                 if watchdog_s is not None and time.monotonic() - self._last_progress > watchdog_s:
                     print(f"shard {self.index}: no scene finished in {watchdog_s:g} s (render.scene_timeout_s): "
                           f"stopping this worker (exit {EX_STALLED}) so that the shard is retried", file=sys.stderr,
-                          flush=True)  # fmt: skip
+                          flush=True)
                     os._exit(EX_STALLED)
                 if not self.heartbeat():
                     return

@@ -87,7 +87,7 @@ def _locked(path: Path, timeout_s: float = DATASET_LOCK_TIMEOUT_S):
 
 
 _OUTPUT_ERRNOS = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EROFS: "read-only file system",
-                  errno.EACCES: "permission denied", errno.EPERM: "operation not permitted"}  # fmt: skip
+                  errno.EACCES: "permission denied", errno.EPERM: "operation not permitted"}
 
 
 # What libraries that lose the errno (OpenEXR raises RuntimeError('Failed to write pixel data to image file "…".
@@ -175,10 +175,10 @@ def prepare_objects(cfg: GeneratorConfig, progress: bool) -> tuple[list[Any], di
     params = PrepareParams(size_range_m=(a.min_diameter_m, a.max_diameter_m), collision=a.collision,
                            max_faces=a.max_faces, prepare_timeout_s=a.prepare_timeout_s,
                            vhacd_timeout_s=a.vhacd_timeout_s, size_jitter=a.size_jitter,
-                           scale_mode=a.scale or scale, frame=a.frame or frame)  # fmt: skip
+                           scale_mode=a.scale or scale, frame=a.frame or frame)
     workers = max(1, min(4, os.cpu_count() or 1))  # V-HACD is ~1 s per mesh: use the cores, once (cached)
     prepared, report = prepare_library(source, Path(a.cache), max_objects=a.max_objects, seed=cfg.seed,
-                                       progress=progress, params=params, workers=workers)  # fmt: skip
+                                       progress=progress, params=params, workers=workers)
     if not prepared:
         reasons = "; ".join(f"{r}" for r in list(getattr(report, "rejected", []))[:5])
         raise InputError(f"no usable meshes in {a.meshes!r}: {report.n_records if hasattr(report, 'n_records') else 0} "
@@ -345,7 +345,7 @@ def open_or_create_dataset(
             fsync_dir(root)
     textures, hdris, *pbr = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
-                          textures=textures, hdris=hdris, pbr_sets=list(pbr[0]) if pbr else [])  # fmt: skip
+                          textures=textures, hdris=hdris, pbr_sets=list(pbr[0]) if pbr else [])
 
 
 def _check_models_sizes(root: Path, info: dict[str, Any]) -> None:

@@ -44,7 +44,7 @@ class RunSummary:
 
     def line(self) -> str:
         return (f"{len(self.done)} rendered, {len(self.skipped)} already complete, {len(self.busy)} being rendered "
-                f"by another worker, {len(self.failed)} failed")  # fmt: skip
+                f"by another worker, {len(self.failed)} failed")
 
 
 # ------------------------------------------------------------------------------------------------ local executor
@@ -58,7 +58,7 @@ def _shard_process(root: str, cfg_dict: dict[str, Any], index: int, q: Any, ttl_
         renderer = make_renderer(cfg)
         try:
             status = claim_and_render(ctx, index, renderer, progress=lambda n: q.put(("frames", index, n)),
-                                      ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s)  # fmt: skip
+                                      ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s)
         finally:
             renderer.close()
         q.put((status, index, ""))
@@ -90,7 +90,7 @@ def run_local(
         (summary.skipped if is_complete(root, i) else todo).append(i)
     fps = cfg.scene.scenes_per_shard * cfg.scene.views_per_scene
     bar = tqdm(total=len(todo) * fps, unit="frame", desc=f"render {len(todo)} shard(s)", file=sys.stderr,
-               disable=not progress or not todo, smoothing=0.05)  # fmt: skip
+               disable=not progress or not todo, smoothing=0.05)
     ctx = mp.get_context("spawn")  # never fork: Blender/OpenMP state must not be shared
     q = ctx.Queue()
     pending = list(todo)
@@ -113,7 +113,7 @@ def run_local(
             frames_done[i] = 0
             if summary.attempts[i] <= retries:
                 bar.write(f"shard {i}: attempt {summary.attempts[i]} failed ({msg.splitlines()[0] if msg else ''}); "
-                          "retrying")  # fmt: skip
+                          "retrying")
                 pending.append(i)
             else:
                 summary.failed.append((i, msg))
@@ -123,7 +123,7 @@ def run_local(
             while pending and len(running) < max(1, workers):
                 i = pending.pop(0)
                 p = ctx.Process(target=_shard_process, args=(str(root), cfg_dict, i, q, claim_ttl_s, make_renderer),
-                                daemon=True)  # fmt: skip
+                                daemon=True)
                 p.start()
                 running[i] = (p, time.monotonic())
             try:
@@ -194,7 +194,7 @@ def _ray_task(root: str, cfg_dict: dict[str, Any], index: int, ttl_s: float,
 
 def run_ray(root: Path, cfg, indices: list[int], *, address: str | None = None, timeout_s: float | None = None,
             retries: int = 1, progress: bool = True, num_cpus_per_task: float = 1.0,
-            claim_ttl_s: float = DEFAULT_CLAIM_TTL_S, make_renderer: RendererFactory) -> RunSummary:  # fmt: skip
+            claim_ttl_s: float = DEFAULT_CLAIM_TTL_S, make_renderer: RendererFactory) -> RunSummary:
     """One Ray task per shard. ``address=None`` starts a local Ray instance; ``"auto"`` joins a running cluster.
 
     Every node must see the dataset folder at the same path (a shared file system), as with any array job.
@@ -240,7 +240,7 @@ def run_ray(root: Path, cfg, indices: list[int], *, address: str | None = None, 
                     ray.cancel(ref, force=True)
                     refs.pop(ref)
                     _retry_or_fail(summary, i, f"timeout after {timeout_s:.0f} s (task cancelled)", retries, submit,
-                                   bar)  # fmt: skip
+                                   bar)
     finally:
         bar.close()
         if started_here:
@@ -275,8 +275,8 @@ def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_
     indices = list(range(start, start + shards))
     if executor == "ray":
         return run_ray(root, cfg, indices, address=ray_address, timeout_s=timeout_s, retries=retries,
-                       progress=progress, make_renderer=make_renderer)  # fmt: skip
+                       progress=progress, make_renderer=make_renderer)
     if workers <= 0:
         return run_inprocess(root, cfg, indices, progress=progress, make_renderer=make_renderer)
     return run_local(root, cfg, indices, workers=workers, timeout_s=timeout_s, retries=retries, progress=progress,
-                     make_renderer=make_renderer)  # fmt: skip
+                     make_renderer=make_renderer)

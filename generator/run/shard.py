@@ -132,7 +132,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
     with (output_errors(f"writing shard {index}", root),
           ShardWriter(root, index, seed=seed, config_hash=cfg.hash(),
-                      format_version=cfg.output.format_version) as w):  # fmt: skip
+                      format_version=cfg.output.format_version) as w):
         for k in range(cfg.scene.scenes_per_shard):
             scene_id = index * cfg.scene.scenes_per_shard + k
             for attempt in range(MAX_SCENE_ATTEMPTS):
@@ -141,7 +141,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 try:
                     t = time.perf_counter()
                     spec = sample_scene(cfg, ctx.objects, rng, scene_id=scene_id, seed=scene_seed,
-                                        textures=ctx.textures, hdris=ctx.hdris, pbr_sets=ctx.pbr_sets)  # fmt: skip
+                                        textures=ctx.textures, hdris=ctx.hdris, pbr_sets=ctx.pbr_sets)
                     timings["sample_s"] += time.perf_counter() - t
                     t = time.perf_counter()
                     spec, dropped, _ = _settle(spec, cfg, rng)
@@ -168,10 +168,10 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     raise  # the config or an input is wrong: resampling cannot help, and must not hide it
                 except (SceneSamplingError, RuntimeError, ValueError) as e:
                     w.record_skip(f"scene {scene_id} attempt {attempt}", f"{type(e).__name__}: {e}",
-                                  scene_id=scene_id, attempt=attempt)  # fmt: skip
+                                  scene_id=scene_id, attempt=attempt)
                     if attempt == MAX_SCENE_ATTEMPTS - 1:
                         raise RuntimeError(f"shard {index}: scene {scene_id} failed {MAX_SCENE_ATTEMPTS} times; "
-                                           f"last error: {e}") from e  # fmt: skip
+                                           f"last error: {e}") from e
             for inst_id, reason in dropped:
                 w.record_skip(f"scene {scene_id} instance {inst_id}", str(reason), scene_id=scene_id)
             t = time.perf_counter()

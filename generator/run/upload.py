@@ -45,7 +45,7 @@ def scratch_dir(url: str) -> Path:
 
 
 def render_shard_to_url(url: str, index: int, config: Callable[[Path | None], Any], make_renderer,
-                        *, progress: bool = False) -> str:  # fmt: skip
+                        *, progress: bool = False) -> str:
     """Render shard ``index`` of the dataset at ``url`` and upload it. ``config(local_root)`` returns the config
     (``local_root`` is the scratch copy when the dataset exists there, else None). Returns ``"complete"`` (it was
     there already), ``"done"`` or ``"busy"``."""

@@ -66,19 +66,19 @@ def procedural_objects(cache: Path, n: int = 6, seed: int = 0) -> list[SimpleNam
             object_id=name, category=kind, source="procedural", mesh_path=str(path), collision_path=None,
             texture_path=None, scale=1.0, diameter_m=d, bbox_min=V.min(0), bbox_max=V.max(0), n_faces=len(F),
             content_hash=hashlib.sha256(path.read_bytes()).hexdigest(),
-        ))  # fmt: skip
+        ))
     return out
 
 
 def fake_config(*, seed: int = 0, width: int = 64, height: int = 48, scenes_per_shard: int = 2,
                 views_per_scene: int = 4, objects_per_scene: tuple[int, int] = (2, 4),
-                overrides: tuple[str, ...] = ()) -> GeneratorConfig:  # fmt: skip
+                overrides: tuple[str, ...] = ()) -> GeneratorConfig:
     fx = 60.0 * width / 64
     return load_config("fake", [
         f"seed={seed}", f"camera.width={width}", f"camera.height={height}", f"camera.fx={fx}", f"camera.fy={fx}",
         f"scene.scenes_per_shard={scenes_per_shard}", f"scene.views_per_scene={views_per_scene}",
         f"scene.objects_per_scene=[{objects_per_scene[0]}, {objects_per_scene[1]}]", *overrides,
-    ])  # fmt: skip
+    ])
 
 
 def make_fake_dataset(
@@ -104,7 +104,7 @@ def make_fake_dataset(
     root = Path(root)
     cfg = fake_config(seed=seed, width=width, height=height, scenes_per_shard=scenes_per_shard,
                       views_per_scene=views_per_scene, objects_per_scene=objects_per_scene,
-                      overrides=overrides)  # fmt: skip
+                      overrides=overrides)
     objs = procedural_objects(root / ".procedural", n=num_objects, seed=seed)
     ctx = open_or_create_dataset(root, cfg, progress=progress, prepared=objs, pools=([], []))
     r = FakeRenderer()

@@ -34,7 +34,7 @@ def box_mesh(size: tuple[float, float, float], walls: bool = True) -> tuple[np.n
         ]
     V = np.array([p for q in quads for p in q], dtype=np.float64)
     F = np.array([[4 * i, 4 * i + 1, 4 * i + 2] for i in range(len(quads))]
-                 + [[4 * i, 4 * i + 2, 4 * i + 3] for i in range(len(quads))])  # fmt: skip
+                 + [[4 * i, 4 * i + 2, 4 * i + 3] for i in range(len(quads))])
     return V, F
 
 

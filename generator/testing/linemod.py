@@ -33,7 +33,7 @@ def _write_json(path: Path, content: Any) -> None:
 
 def make_linemod_like_bop(work: str | Path, *, shards: int = 2, scenes_per_shard: int = 3, views_per_scene: int = 4,
                           width: int = 64, height: int = 48, seed: int = 2,
-                          min_visib: float = 0.3) -> Path:  # fmt: skip
+                          min_visib: float = 0.3) -> Path:
     """Build ``WORK/lm`` (see the module docstring) and return its path. ``WORK/ds`` (the fake render) and
     ``WORK/export`` (its BOP export) are kept beside it. Instances with ``visib_fract < min_visib`` are left out
     (LineMOD's images show their object)."""
@@ -43,7 +43,7 @@ def make_linemod_like_bop(work: str | Path, *, shards: int = 2, scenes_per_shard
     work = Path(work)
     src = make_fake_dataset(work / "ds", shards=shards, num_objects=len(FAKE_TO_LINEMOD), width=width, height=height,
                             scenes_per_shard=scenes_per_shard, views_per_scene=views_per_scene,
-                            objects_per_scene=(3, 5), seed=seed)  # fmt: skip
+                            objects_per_scene=(3, 5), seed=seed)
     exp = work / "export"
     export_bop(src, exp, progress=False)
     lm = work / "lm"

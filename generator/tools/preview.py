@@ -29,7 +29,7 @@ def colorize_depth(depth: np.ndarray) -> np.ndarray:
     t = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
     t = 1.0 - t  # near = warm
     stops = np.array([[48, 18, 59], [70, 130, 250], [30, 220, 180], [180, 240, 50], [250, 180, 40], [200, 30, 10]],
-                     dtype=np.float64)  # fmt: skip
+                     dtype=np.float64)
     x = t * (len(stops) - 1)
     i = np.clip(np.floor(x).astype(int), 0, len(stops) - 2)
     f = (x - i)[..., None]
@@ -46,7 +46,7 @@ def _palette(n: int) -> np.ndarray:
 
 
 def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames: int = 8, shard: int | None = None,
-                  min_tile_width: int = 256) -> Path:  # fmt: skip
+                  min_tile_width: int = 256) -> Path:
     from PIL import Image, ImageDraw
 
     from generator.core.meshio import load_obj
@@ -102,10 +102,10 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
                     verts[ia.obj_id] = np.zeros((0, 3))
             x, y, w, h = (int(v) for v in ia.bbox_obj)
             draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
-                           outline=tuple(int(c) for c in pal[ia.inst_id % len(pal)]), width=1)  # fmt: skip
+                           outline=tuple(int(c) for c in pal[ia.inst_id % len(pal)]), width=1)
             x, y, w, h = (int(v) for v in ia.bbox_visib)
             draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
-                           outline=(255, 255, 255), width=2)  # fmt: skip
+                           outline=(255, 255, 255), width=2)
             draw.text((ox + x * scale + 2, oy + y * scale + 2), f"{ia.obj_id}:{ia.visib_fract:.2f}", fill=(255, 255, 0))
         draw.text((4, row * th + 4), f"shard {s} frame {f}", fill=(255, 255, 255))
     out.parent.mkdir(parents=True, exist_ok=True)

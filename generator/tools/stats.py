@@ -32,7 +32,7 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
     vf = np.asarray(t["visib_fract"], dtype=float)
     hist, edges = np.histogram(vf, bins=10, range=(0.0, 1.0))
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
-                   if int(o) in ds.objects)  # fmt: skip
+                   if int(o) in ds.objects)
     if ds.url is None:
         size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
     else:  # a URL: what the manifests and dataset.json list (nothing is downloaded for this)

@@ -79,7 +79,7 @@ def _verify_dataset_files(ds: Dataset, report: VerifyReport) -> None:
                 report.problems.append(f"{p}: missing (listed in {dpath})")
             elif p.stat().st_size != e["size"]:
                 report.problems.append(f"{p}: size {p.stat().st_size} B differs from the {e['size']} B listed in "
-                                       f"{dpath}")  # fmt: skip
+                                       f"{dpath}")
             elif sha256_file(p) != e["sha256"]:
                 report.problems.append(f"{p}: checksum mismatch (listed in {dpath}): changed or corrupted")
         except OSError as err:
@@ -264,7 +264,7 @@ def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path |
 
 
 def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False,
-                   cache_dir: str | Path | None = None) -> VerifyReport:  # fmt: skip
+                   cache_dir: str | Path | None = None) -> VerifyReport:
     """Verify every complete shard of the dataset at ``root`` (a folder, or a URL read through the local cache in
     ``cache_dir``); never raises for bad data, reports it."""
     from tqdm import tqdm

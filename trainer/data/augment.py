@@ -97,7 +97,7 @@ def apply_uv_texture(
     B, _, H, W = rgb.shape
     if uv.shape != (B, H, W, 2) or mask.shape != (B, H, W) or textures.ndim != 4 or textures.shape[:2] != (B, 3):
         raise ValueError(f"apply_uv_texture: uv {tuple(uv.shape)}, mask {tuple(mask.shape)}, textures "
-                         f"{tuple(textures.shape)} do not fit rgb {tuple(rgb.shape)}")  # fmt: skip
+                         f"{tuple(textures.shape)} do not fit rgb {tuple(rgb.shape)}")
     uv = uv.to(dtype=textures.dtype)
     # Wrap coordinates outside [0, 1] (tiling); keep exactly 0 and 1 as they are (edges of the image).
     uv = torch.where((uv >= 0) & (uv <= 1), uv, uv - torch.floor(uv))
@@ -159,7 +159,7 @@ class TextureBank:
 
     @staticmethod
     def from_pool(cache_dir: str | Path | None = None, size: int = 256, max_textures: int | None = None,
-                  source: str | Path | None = None) -> TextureBank:  # fmt: skip
+                  source: str | Path | None = None) -> TextureBank:
         """Textures of ``generator.assets.textures.texture_pool(source, cache_dir)`` (paths or arrays)."""
         from generator.assets import textures as tx  # written by the asset engineer; optional at import time
 
@@ -223,7 +223,7 @@ class FolderTextureBank:
             dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
             rel = os.path.relpath(dirpath, self.root)
             files += [os.path.normpath(os.path.join(rel, f)) for f in filenames
-                      if not f.startswith(".") and f.lower().endswith(TEXTURE_IMAGE_SUFFIXES)]  # fmt: skip
+                      if not f.startswith(".") and f.lower().endswith(TEXTURE_IMAGE_SUFFIXES)]
         if not files:
             raise FileNotFoundError(f"data.texture_dir: no {'/'.join(TEXTURE_IMAGE_SUFFIXES)} image under {self.root}")
         self.files = sorted(files)
@@ -268,7 +268,7 @@ class FolderTextureBank:
                 warnings.warn(f"data.texture_dir: skipped unreadable image(s) {'; '.join(bad)}", stacklevel=3)
             return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))
         raise FileNotFoundError(f"data.texture_dir: no readable image at or after {self.root / self.files[i]}: "
-                                + "; ".join(bad))  # fmt: skip
+                                + "; ".join(bad))
 
     def take(self, ids: torch.Tensor) -> torch.Tensor:
         """(n, 3, s, s) float32 textures ``ids`` ((n,) int64) in [0, 1], ImageNet-normalised for ``normalized()``."""
@@ -323,7 +323,7 @@ def blend_episode_textures(
     tex = tex[:, None].expand(E, V, *tex.shape[1:]).reshape(E * V, *tex.shape[1:])
     m = mask & apply.to(mask.device).view(E, 1, 1, 1)
     out = apply_uv_texture(rgb.reshape(E * V, *rgb.shape[2:]), uv.reshape(E * V, *uv.shape[2:]),
-                           m.reshape(E * V, *mask.shape[2:]), tex)  # fmt: skip
+                           m.reshape(E * V, *mask.shape[2:]), tex)
     return out.view(E, V, *rgb.shape[2:])
 
 

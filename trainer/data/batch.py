@@ -152,7 +152,7 @@ def episode_neighbours(ep: EpisodeNp, spec: NeighbourSpec) -> dict[str, torch.Te
 
 
 def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | None = None,
-                       neighbours: NeighbourSpec | None = None) -> Episode:  # fmt: skip
+                       neighbours: NeighbourSpec | None = None) -> Episode:
     """``EpisodeNp`` -> ``Episode``: stack the views, blend the texture ``ep.texture_id`` (if any) into the object's
     pixels of every view, normalise RGB with ImageNet statistics; with ``neighbours``, the backbone's
     neighbourhoods of every view (``episode_neighbours``)."""
@@ -172,7 +172,7 @@ def episode_to_tensors(ep: EpisodeNp, bank: TextureBank | FolderTextureBank | No
         uv_t = torch.from_numpy(np.stack([ep.query.uv] + [s.uv for s in sup]))  # (1 + k, S, S, 2)
         mask_t = torch.from_numpy(np.stack([ep.query.mask] + [s.mask for s in sup]))  # (1 + k, S, S)
         rgb_t = blend_episode_textures(rgb_t[None], uv_t[None], mask_t[None], bank.normalized(),
-                                       torch.tensor([ep.texture_id]), torch.tensor([True]))[0]  # fmt: skip
+                                       torch.tensor([ep.texture_id]), torch.tensor([True]))[0]
     f32, i64 = torch.float32, torch.int64
     return Episode(
         obj_id=torch.tensor(ep.obj_id, dtype=i64),
@@ -238,7 +238,7 @@ class EpisodeDataset(TorchDataset):
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, textures: TextureBank | FolderTextureBank | None = None, seed: int = 0,
                  max_retries: int = 8, cache_frames: int | None = None, split: str | None = None,
-                 neighbours: NeighbourSpec | None = None) -> None:  # fmt: skip
+                 neighbours: NeighbourSpec | None = None) -> None:
         self.cfg = cfg
         self.textures = textures
         self.seed = int(seed)
@@ -248,7 +248,7 @@ class EpisodeDataset(TorchDataset):
         self.neighbours = neighbours
         self.builder = EpisodeBuilder(root, cfg, obj_ids, augment=augment,
                                       num_textures=len(textures) if textures is not None else 0,
-                                      cache_frames=cache_frames, split=split)  # fmt: skip
+                                      cache_frames=cache_frames, split=split)
 
     def __len__(self) -> int:
         return len(self.builder)
@@ -373,7 +373,7 @@ def make_episode_datasets(
             textures = TextureBank.from_pool(cache_dir or root / ".cache", d.texture_size)
     nb = NeighbourSpec.from_model_config(cfg.model) if cfg.data.loader_neighbours else None
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
-                           split=data_split, neighbours=nb)  # fmt: skip
+                           split=data_split, neighbours=nb)
     test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split,
-                          neighbours=nb)  # fmt: skip
+                          neighbours=nb)
     return train, test, split

@@ -76,12 +76,12 @@ _SCENE_DIR = re.compile(r"^\d+$")
 
 #: Object names of the BOP versions of LineMOD (LM, LM-O share ids) and YCB-Video, by BOP obj_id.
 _LM_NAMES = ("ape", "benchvise", "bowl", "camera", "can", "cat", "cup", "driller", "duck", "eggbox", "glue",
-             "holepuncher", "iron", "lamp", "phone")  # fmt: skip
+             "holepuncher", "iron", "lamp", "phone")
 _YCBV_NAMES = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
                "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
                "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl", "025_mug",
                "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker", "051_large_clamp",
-               "052_extra_large_clamp", "061_foam_brick")  # fmt: skip
+               "052_extra_large_clamp", "061_foam_brick")
 KNOWN_OBJECT_NAMES: dict[str, dict[int, str]] = {
     "lm": dict(enumerate(_LM_NAMES, start=1)),
     "lmo": dict(enumerate(_LM_NAMES, start=1)),
@@ -152,7 +152,7 @@ class BopDataset(DatasetAccess):
             "schema": "bop", "name": self.root.name, "split": self.split, "models": self.models_name,
             "units": "metres (converted from BOP millimetres)", "format_doc": BOP_FORMAT_DOC,
             "camera": self.camera, "objects": list(self.objects.values()),
-        }  # fmt: skip
+        }
         self._shards: dict[int, BopScene] | None = None
 
     def __repr__(self) -> str:
@@ -180,7 +180,7 @@ class BopDataset(DatasetAccess):
                 "source": f"bop:{self.root.name}",
                 "mesh": f"{self.models_name}/obj_{obj_id:06d}.ply", "diameter_m": diameter_m,
                 "bbox_min": lo.tolist(), "bbox_max": (lo + size).tolist(), "symmetry": _symmetry_m(v),
-            }  # fmt: skip
+            }
         return out
 
     def object_mesh_path(self, obj_id: int) -> Path:
@@ -303,7 +303,7 @@ def default_split(root: str | os.PathLike, role: str, protocol: str | None) -> t
             if name in splits:
                 return name, f"the {protocol} protocol's {role} split"
         raise BopFormatError(f"{root}: no {' or '.join(repr(n) for n in names)} split for the {role} views of the "
-                             f"{protocol} protocol (splits here: {splits}); add it or pass {flag}")  # fmt: skip
+                             f"{protocol} protocol (splits here: {splits}); add it or pass {flag}")
     if len(splits) == 1:
         return splits[0], "the folder's only split"
     raise BopFormatError(f"{root}: several splits {splits} and no default for this dataset: pass {flag}")
@@ -326,7 +326,7 @@ def open_any(path: str | os.PathLike, split: str | None = None, *, models: str =
         root, split = p.parent, split or p.name
     if not is_bop(root):
         raise BopFormatError(f"{p}: neither our dataset (no dataset.json) nor a BOP dataset (no camera.json or "
-                             f"models/models_info.json); see docs/FORMAT.md or {BOP_FORMAT_DOC}")  # fmt: skip
+                             f"models/models_info.json); see docs/FORMAT.md or {BOP_FORMAT_DOC}")
     if split is None:
         splits = _list_splits(root)
         if len(splits) == 1:
@@ -335,5 +335,5 @@ def open_any(path: str | os.PathLike, split: str | None = None, *, models: str =
             raise BopFormatError(f"{root}: no split folder with scenes (SPLIT/NNNNNN/scene_camera.json)")
         else:
             raise BopFormatError(f"{root}: several splits {splits}: say which one (split=; trainer eval: "
-                                 "--support-split / --query-split, trainer fit: --split)")  # fmt: skip
+                                 "--support-split / --query-split, trainer fit: --split)")
     return BopDataset(root, split, models=models)

@@ -132,7 +132,7 @@ class BopScene:
     def manifest(self) -> dict[str, Any]:
         """A stand-in for our shard manifest (BOP has none): index, frame count and image size."""
         return {"shard_index": self.index, "num_frames": self.num_frames, "image_size": list(self.image_size),
-                "files": [], "source": "bop"}  # fmt: skip
+                "files": [], "source": "bop"}
 
     def scenes(self) -> list[dict[str, Any]]:
         """Scene specs (``generator.core.spec``): BOP has none."""
@@ -194,7 +194,7 @@ class BopScene:
         scene_id, view_id = self._our_ids()
         dt = {"inst_frame": np.int32, "inst_id": np.int32, "obj_id": np.int32, "T_cam_obj": np.float64,
               "bbox_obj": np.int32, "bbox_visib": np.int32, "px_count_all": np.int32, "px_count_visib": np.int32,
-              "visib_fract": np.float32}  # fmt: skip
+              "visib_fract": np.float32}
         shapes = {"T_cam_obj": (-1, 4, 4), "bbox_obj": (-1, 4), "bbox_visib": (-1, 4)}
         cols = {k: np.array(v, dtype=dt[k]).reshape(shapes.get(k, (-1,))) for k, v in rows.items()}
         return ShardAnnotations(scene_id=scene_id, view_id=view_id, K=K, T_world_cam=T_wc, **cols)

@@ -143,7 +143,7 @@ class EpisodeBuilder:
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, num_textures: int = 0, cache_frames: int | None = None,
-                 split: str | None = None) -> None:  # fmt: skip
+                 split: str | None = None) -> None:
         self.root = Path(root)
         self.split = split
         self.cfg = cfg
@@ -176,7 +176,7 @@ class EpisodeBuilder:
         big = ix.px_count_visib >= c.min_px_visib
         support_ok = allowed & big & (ix.visib_fract >= c.support_visib_min)
         self.support_rows: dict[int, np.ndarray] = {o: np.flatnonzero(support_ok & (ix.obj_id == o))
-                                                    for o in self.obj_ids}  # fmt: skip
+                                                    for o in self.obj_ids}
         # Rotations of the support candidates as quaternions, once (farthest rotation sampling needs them per episode)
         self.quats = np.zeros((len(ix), 4))
         if support_ok.any():
@@ -250,7 +250,7 @@ class EpisodeBuilder:
         crop = crop_view(images, ix.K[row], int(ix.inst_id[row]), box, c.crop_size, depth_max_m=c.depth_max_m)
         if not crop.mask.any():
             raise EpisodeError(f"instance {int(ix.inst_id[row])} of shard {int(ix.shard[row])} frame "
-                               f"{int(ix.frame[row])}: object not visible in its crop")  # fmt: skip
+                               f"{int(ix.frame[row])}: object not visible in its crop")
         return crop
 
     def query_view(self, row: int, rng: np.random.Generator) -> QueryView:
@@ -260,7 +260,7 @@ class EpisodeBuilder:
         return QueryView(rgb=crop.rgb, mask=crop.mask, depth=crop.depth, uv=crop.uv, K=crop.K,
                          T_cam_obj=self.index.T_cam_obj[row].copy(), points=crop.points_at(pix),
                          normals=crop.normals_at(pix), pix=pix, valid=valid, on_obj=crop.mask.reshape(-1)[pix],
-                         box=crop.box)  # fmt: skip
+                         box=crop.box)
 
     def support_view(self, row: int, rng: np.random.Generator) -> SupportView:
         crop = self._crop(row, rng)
@@ -298,11 +298,11 @@ class EpisodeBuilder:
         # Background query points never match: the ground truth of a background point is the dustbin.
         s2q, q2s = mutual_nearest_matches_views(np.stack([s.points_obj for s in supports]), q_obj, thr,
                                                 valid_supports=np.stack([s.valid for s in supports]),
-                                                valid_query=query.valid & query.on_obj)  # fmt: skip
+                                                valid_query=query.valid & query.on_obj)
 
         ep = EpisodeNp(obj_id=obj_id, query=query, supports=supports, match_s2q=s2q, match_q2s=q2s,
                        query_ref=self.ref(q_row), support_ref=np.stack([self.ref(int(r)) for r in sel]),
-                       diameter_m=diameter, corr_threshold_m=thr)  # fmt: skip
+                       diameter_m=diameter, corr_threshold_m=thr)
         if self.augment and c.deform_range > 0 and rng.random() < c.deform_prob:
             deform_episode(ep, sample_axis_scales(rng, c.deform_range))
         if self.augment and self.num_textures > 0 and rng.random() < c.texture_blend_prob:

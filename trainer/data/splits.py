@@ -143,7 +143,7 @@ def make_split(obj_ids: Iterable[int], cfg: SplitConfig) -> Split:
     if mode == "all_test":
         return Split((), tuple(ids))
     groups = make_groups(ids, mode, cfg.num_groups, seed=cfg.seed, groups=cfg.groups, preset=cfg.preset,
-                         unlisted=cfg.unlisted)  # fmt: skip
+                         unlisted=cfg.unlisted)
     if not 0 <= cfg.test_group < len(groups):
         raise ConfigError(f"split.test_group {cfg.test_group} out of range: the split has {len(groups)} groups")
     split = split_from_groups(groups, cfg.test_group)

@@ -121,7 +121,7 @@ class SupportView(CroppedView):
 
 
 def make_support_view(crop: ViewCrop, T_cam_obj: np.ndarray, num_points: int,
-                      rng: np.random.Generator) -> SupportView:  # fmt: skip
+                      rng: np.random.Generator) -> SupportView:
     """Sample ``num_points`` distinct points inside the instance mask of a crop and map them into the object frame."""
     pix, valid = sample_points(crop.mask & crop.unique, num_points, rng)
     T_obj_cam = invert_T(T_cam_obj)
@@ -131,4 +131,4 @@ def make_support_view(crop: ViewCrop, T_cam_obj: np.ndarray, num_points: int,
     n_obj = n_cam @ T_obj_cam[:3, :3].T  # normals rotate only
     return SupportView(rgb=crop.rgb, mask=crop.mask, depth=crop.depth, uv=crop.uv, K=crop.K,
                        T_cam_obj=np.asarray(T_cam_obj, dtype=np.float64), points_obj=p_obj, normals_obj=n_obj,
-                       pix=pix, valid=valid, box=crop.box)  # fmt: skip
+                       pix=pix, valid=valid, box=crop.box)

@@ -179,7 +179,7 @@ def _first_of_each_source(src: np.ndarray, coord: np.ndarray) -> np.ndarray:
 
 
 def _bilinear_rgb(rgb: np.ndarray, u: np.ndarray, v: np.ndarray, inside_u: np.ndarray,
-                  inside_v: np.ndarray) -> np.ndarray:  # fmt: skip
+                  inside_v: np.ndarray) -> np.ndarray:
     """Separable bilinear resampling of (H, W, 3) uint8 at column coords u (S,) and row coords v (S,)."""
     H, W = rgb.shape[:2]
     uc = np.clip(u, 0.0, W - 1.0)
@@ -244,7 +244,7 @@ def crop_view(
     src_v, src_u = np.broadcast_to(svc[:, None], (S, S)), np.broadcast_to(suc[None, :], (S, S))
     return ViewCrop(rgb=rgb, depth=d, mask=mask, uv=uv, unique=unique, src_v=src_v, src_u=src_u,
                     K=box.crop_K(K, S), K_src=np.asarray(K, dtype=np.float64), box=box,
-                    normal_src=images.get("normal"))  # fmt: skip
+                    normal_src=images.get("normal"))
 
 
 def sample_points(

@@ -32,7 +32,7 @@ def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, An
                 rebuilt.load_state_dict(ckpt["model"])
             except RuntimeError as e:
                 raise ConfigError(f"{checkpoint}: the --set model.* overrides change the network's shape; its "
-                                  f"weights do not fit ({str(e).splitlines()[0]})") from e  # fmt: skip
+                                  f"weights do not fit ({str(e).splitlines()[0]})") from e
             model = rebuilt
     return model, cfg
 
@@ -86,7 +86,7 @@ def _run_eval(args: Any) -> int:
                             baselines=baselines, seed=args.seed, support_split=args.support_split,
                             query_split=args.query_split, targets=args.targets, symmetric_from=args.symmetric_from,
                             protocol=args.protocol, batch_size=args.batch_size, views=args.views,
-                            ransac_iters=args.ransac_iters)  # fmt: skip
+                            ransac_iters=args.ransac_iters)
     try:
         if not data.exists():
             raise FileNotFoundError(f"{data}: no such folder")
@@ -108,12 +108,12 @@ def _run_eval(args: Any) -> int:
         print(f"error: no objects to evaluate in {data} (split {cfg.split})", file=sys.stderr)
         return 2
     device = "cuda" if args.device == "auto" and torch.cuda.is_available() else ("cpu" if args.device == "auto"
-                                                                                  else args.device)  # fmt: skip
+                                                                                  else args.device)
     matcher = GroundTruthMatcher() if model is None else ModelMatcher(model, device)
     name = "gt_matches" if model is None else "fs6d_dpm"
     try:
         r = evaluate(data, cfg.data, obj_ids, args.out, matcher=matcher, method_name=name, settings=settings,
-                     progress=not args.quiet)  # fmt: skip
+                     progress=not args.quiet)
     except (EvalError, BopFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -151,23 +151,23 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--checkpoint", type=Path, help="a checkpoint of `python -m trainer fit` (best.pt / last.pt)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--objects", choices=("test-group", "all"), default="test-group",
-                   help="test-group: the checkpoint split's held-out objects; all: every object is novel")  # fmt: skip
+                   help="test-group: the checkpoint split's held-out objects; all: every object is novel")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override the checkpoint's config, e.g. --set split.test_group=1")  # fmt: skip
+                   help="override the checkpoint's config, e.g. --set split.test_group=1")
     p.add_argument("--config", default=None, help="with --oracle: the config preset/file (data settings)")
     p.add_argument("--oracle", action="store_true", help="no model: ground-truth matches (the solver's upper bound)")
     p.add_argument("--support-split", default=None, metavar="SPLIT",
                    help="BOP folders: the split of the support views (default: LineMOD train, else train_real; YCB-V "
-                   "train_real; a folder's only split otherwise)")  # fmt: skip
+                   "train_real; a folder's only split otherwise)")
     p.add_argument("--query-split", default=None, metavar="SPLIT",
                    help="BOP folders: the split of the queries (default: test for LineMOD / YCB-V)")
     p.add_argument("--targets", choices=("auto", "bop19", "all"), default="auto",
                    help="queries on a BOP split: bop19 = the instances of test_targets_bop19.json, all = every "
-                   "annotated instance; auto = bop19 on the test split when the file exists")  # fmt: skip
+                   "annotated instance; auto = bop19 on the test split when the file exists")
     p.add_argument("--symmetric-from", choices=("auto", "paper", "models_info", "none"), default="auto",
                    help="objects that use ADD-S in the ADD(S) columns: paper = LineMOD eggbox+glue / YCB-V PoseCNN set "
                    "(024, 036, 051, 052, 061); models_info = the dataset's symmetries; auto = paper for LineMOD / "
-                   "YCB-V, models_info otherwise")  # fmt: skip
+                   "YCB-V, models_info otherwise")
     p.add_argument("--protocol", choices=("auto", "linemod", "ycbv", "none"), default="auto",
                    help="the paper layout and numbers to compare with (auto: from the BOP folder name, lm / ycbv)")
     p.add_argument("--k", type=int, default=16, help="support views per object (paper: 16)")
@@ -179,14 +179,14 @@ def add_eval_parser(sub: Any) -> None:
                    "99.9%% confidence); the same solver for the method and the ground-truth-match oracle")
     p.add_argument("--icp", action="store_true",
                    help="also report the method's poses refined by point-to-point ICP, as a separate '+icp' row (the "
-                   "paper compares every method without refinement)")  # fmt: skip
+                   "paper compares every method without refinement)")
     p.add_argument("--max-queries", type=int, default=None, metavar="N",
                    help="at most N queries per object: a seeded sample over all of the object's query images")
     p.add_argument("--baselines", default="tp_ub,gt_matches,fpfh",
-                   help="comma-separated: tp_ub, gt_matches, fpfh (fpfh needs open3d: make setup-bench)")  # fmt: skip
+                   help="comma-separated: tp_ub, gt_matches, fpfh (fpfh needs open3d: make setup-bench)")
     p.add_argument("--batch-size", type=int, default=EvalSettings.batch_size, metavar="B",
                    help="queries of one object per network and solver call (default %(default)s); the support views' "
-                   "features are computed once per object")  # fmt: skip
+                   "features are computed once per object")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")

@@ -237,14 +237,14 @@ def per_object_table(records: Iterable[PoseErrorRecord | Mapping[str, Any]], max
 #: The metric keys of ``per_object_table`` rows and their column labels (percent).
 METRIC_KEYS = ("adds_auc", "add_auc", "add_s_auc", "add_01d", "add_s_01d")
 METRIC_LABELS = {"adds_auc": "ADD-S AUC", "add_auc": "ADD AUC", "add_s_auc": "ADD(S) AUC", "add_01d": "ADD-0.1d",
-                 "add_s_01d": "ADD(S)-0.1d"}  # fmt: skip
+                 "add_s_01d": "ADD(S)-0.1d"}
 
 
 def format_table(rows: list[dict]) -> str:
     """Rows of ``per_object_table`` -> a Markdown table (percent, two decimals; symmetric objects starred: their
     ADD(S) columns use ADD-S)."""
     lines = ["| object | n | " + " | ".join(METRIC_LABELS[k] for k in METRIC_KEYS) + " |",
-             "|---|---:|" + "---:|" * len(METRIC_KEYS)]  # fmt: skip
+             "|---|---:|" + "---:|" * len(METRIC_KEYS)]
     for r in rows:
         name = f"{r['obj_id']}{'*' if r['symmetric'] else ''}"
         lines.append(f"| {name} | {r['n']} | " + " | ".join(f"{r[k]:.2f}" for k in METRIC_KEYS) + " |")

@@ -86,7 +86,7 @@ def _images(view: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndar
 
 def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndarray], matcher, data_cfg: Any,
                  *, settings: Any = None, seed: int = 0, diameter: float | None = None,
-                 diameter_source: str = "given") -> tuple[np.ndarray, dict[str, Any], EpisodeNp]:  # fmt: skip
+                 diameter_source: str = "given") -> tuple[np.ndarray, dict[str, Any], EpisodeNp]:
     """Pose of the query's object from the matcher's dense matches (batched RANSAC over views, best view wins).
 
     ``diameter`` (metres): the object's, e.g. its CAD model's (``dataset_diameter``); None = the merged support
@@ -101,15 +101,15 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
     for s in supports:
         images, box = _images(s)
         crop = crop_view(images, s["K"], 1, relaxed_box(box, data_cfg.bbox_enlarge), S,
-                         depth_max_m=data_cfg.depth_max_m)  # fmt: skip
+                         depth_max_m=data_cfg.depth_max_m)
         sv.append(make_support_view(crop, s["T_cam_obj"], N, rng))
     images, box = _images(query)
     crop = crop_view(images, query["K"], 1, relaxed_box(box, data_cfg.bbox_enlarge), S,
-                     depth_max_m=data_cfg.depth_max_m)  # fmt: skip
+                     depth_max_m=data_cfg.depth_max_m)
     pix, valid = sample_points((crop.depth > 0) & crop.unique, N, rng)
     qv = QueryView(rgb=crop.rgb, mask=crop.mask, depth=crop.depth, uv=crop.uv, K=crop.K, T_cam_obj=np.eye(4),
                    points=crop.points_at(pix), normals=crop.normals_at(pix), pix=pix, valid=valid,
-                   on_obj=crop.mask.reshape(-1)[pix], box=crop.box)  # fmt: skip
+                   on_obj=crop.mask.reshape(-1)[pix], box=crop.box)
     k = len(sv)
     pts = np.concatenate([s.points_obj[s.valid] for s in sv])
     estimate = float(np.linalg.norm(pts.max(0) - pts.min(0)))  # support cloud's box diagonal: the object's size
@@ -119,7 +119,7 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
     none = -np.ones((k, N), dtype=np.int64)
     ep = EpisodeNp(obj_id=0, query=qv, supports=sv, match_s2q=none, match_q2s=none.copy(),
                    query_ref=np.zeros(3, np.int64), support_ref=np.zeros((k, 3), np.int64), diameter_m=diameter,
-                   corr_threshold_m=correspondence_radius(data_cfg.corr_threshold, diameter))  # fmt: skip
+                   corr_threshold_m=correspondence_radius(data_cfg.corr_threshold, diameter))
     batch = collate([episode_to_tensors(ep)])
     with torch.no_grad():
         m = matcher(batch, matcher.prepare(batch))
@@ -132,7 +132,7 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
 
 
 def write_overlay(path: Path, query: dict[str, np.ndarray], T_cam_obj: np.ndarray, points_obj: np.ndarray,
-                  axis_len: float) -> None:  # fmt: skip
+                  axis_len: float) -> None:
     """Query RGB with the support points placed by the predicted pose (green) and the object's axes (x r, y g, z b)."""
     from PIL import Image, ImageDraw
 
@@ -173,7 +173,7 @@ def views_from_dataset(
     src = resolve_sources(root, EvalSettings(support_split=support_split, query_split=query_split))
     qb = EpisodeBuilder(root, data_cfg, [obj_id], augment=False, split=src.query_split)
     sb = qb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, [obj_id], augment=False,
-                                                                 split=src.support_split)  # fmt: skip
+                                                                 split=src.support_split)
     qix, six = qb.index, sb.index
     scene, im_id = query_ref
     try:
@@ -183,7 +183,7 @@ def views_from_dataset(
     rows = np.flatnonzero((qix.shard == scene) & (qix.frame == frame) & (qix.obj_id == obj_id))
     if len(rows) == 0:
         raise ValueError(f"object {obj_id} is not annotated in scene {scene} image {im_id}"
-                         f"{f' of split {src.query_split!r}' if src.query_split else ''}")  # fmt: skip
+                         f"{f' of split {src.query_split!r}' if src.query_split else ''}")
     q = int(rows[0])
     cands = sb.support_rows.get(obj_id, np.zeros(0, np.int64))
     if src.rule == "disjoint-scenes":
@@ -219,7 +219,7 @@ def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *
     objs = [int(obj_id)] if obj_id is not None else sorted(int(o) for o in open_any(root, src.query_split).objects)
     qb = EpisodeBuilder(root, data_cfg, objs, augment=False, split=src.query_split)
     sb = qb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, objs, augment=False,
-                                                                 split=src.support_split)  # fmt: skip
+                                                                 split=src.support_split)
     qix, six, c = qb.index, sb.index, data_cfg
     ok = np.isin(qix.obj_id, objs) & (qix.px_count_visib >= c.min_px_visib) & (qix.visib_fract >= c.query_visib_min)
     best: tuple[int, float, int] | None = None
@@ -233,11 +233,11 @@ def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *
     if best is None:
         what = f"object {obj_id}" if obj_id is not None else "any object"
         raise ValueError(f"no query of {what} in {root} has a support view under the protocol's rule "
-                         f"({src.rule}); pass --object and --query-ref explicitly")  # fmt: skip
+                         f"({src.rule}); pass --object and --query-ref explicitly")
     q = -best[3]
     ref = image_ids(qb.dataset, int(qix.shard[q]), int(qix.frame[q]))
     among = "" if obj_id is not None else (" among the checkpoint's novel (held-out) objects" if best[0] else
-                                           " among all objects")  # fmt: skip
+                                           " among all objects")
     why = f"the best-visible query (visible fraction {best[2]:.2f}) with {best[1]} support candidate(s){among}"
     return int(qix.obj_id[q]), ref, why
 
@@ -295,7 +295,7 @@ def _run_predict(args: Any) -> int:
             if args.query_ref is None:
                 args.object, (scene, im_id), why = default_query(
                     args.from_dataset, cfg.data, args.object, args.k, support_split=args.support_split,
-                    query_split=args.query_split, prefer=_novel_objects(args.from_dataset, cfg))  # fmt: skip
+                    query_split=args.query_split, prefer=_novel_objects(args.from_dataset, cfg))
                 print(f"predict: object {args.object}, --query-ref {scene}:{im_id}: {why}")
             else:
                 if args.object is None:
@@ -308,7 +308,7 @@ def _run_predict(args: Any) -> int:
                     return 2
             supports, query, T_gt = views_from_dataset(args.from_dataset, args.object, (scene, im_id), args.k,
                                                        cfg.data, seed=args.seed, support_split=args.support_split,
-                                                       query_split=args.query_split)  # fmt: skip
+                                                       query_split=args.query_split)
             diameter, dsrc = dataset_diameter(args.from_dataset, args.object, _bop_query_split(args))
         else:
             if not args.support or not args.query:
@@ -327,7 +327,7 @@ def _run_predict(args: Any) -> int:
         return 2
     matcher = ModelMatcher(model, "cuda" if torch.cuda.is_available() else "cpu")
     T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=EvalSettings(icp=args.icp),
-                               seed=args.seed, diameter=diameter, diameter_source=dsrc)  # fmt: skip
+                               seed=args.seed, diameter=diameter, diameter_source=dsrc)
     print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")
     out = Path(args.out)
     res = save_prediction(out, T, info, T_gt)
@@ -358,7 +358,7 @@ def _bop_query_split(args: Any) -> str | None:
     if not is_bop_folder(args.from_dataset):
         return None
     return resolve_sources(args.from_dataset, EvalSettings(support_split=args.support_split,
-                                                           query_split=args.query_split)).query_split  # fmt: skip
+                                                           query_split=args.query_split)).query_split
 
 
 def add_predict_parser(sub: Any) -> None:
@@ -383,7 +383,7 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--query-split", default=None, help="with a BOP --from-dataset: the split of the query")
     p.add_argument("--diameter", type=float, default=None, metavar="M",
                    help="the object's diameter in metres (default: the dataset's model with --from-dataset, else "
-                   "estimated from the support points)")  # fmt: skip
+                   "estimated from the support points)")
     p.add_argument("--k", type=int, default=16, help="with --from-dataset: support views (farthest rotation sampling)")
     p.add_argument("--icp", action="store_true", help="refine with ICP")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

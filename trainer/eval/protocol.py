@@ -91,7 +91,7 @@ from trainer.eval.sources import (
 from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
 __all__ = ["EvalError", "EvalSettings", "EvalSources", "GroundTruthMatcher", "Matcher", "ModelMatcher", "evaluate",
-           "resolve_sources", "write_bop_csv"]  # fmt: skip
+           "resolve_sources", "write_bop_csv"]
 
 
 
@@ -141,10 +141,10 @@ def evaluate(
     print(f"eval: {src.describe()}", flush=True)
     data_cfg = dataclasses.replace(data_cfg, k_support=cfg.k_support)
     sb = EpisodeBuilder(root, data_cfg, obj_ids, augment=False, num_textures=0, cache_frames=cfg.k_support + 4,
-                        split=src.support_split)  # fmt: skip
+                        split=src.support_split)
     qb = sb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, obj_ids, augment=False,
                                                                  num_textures=0, cache_frames=4,
-                                                                 split=src.query_split)  # fmt: skip
+                                                                 split=src.query_split)
     ds = qb.dataset
     sym_ids, sym_source = _symmetric_ids(ds, obj_ids, cfg.symmetric_from, src.protocol)
     matcher = matcher or GroundTruthMatcher()
@@ -174,7 +174,7 @@ def evaluate(
         if len(cands) == 0:
             where = f"split {src.support_split!r}" if src.support_split else "the dataset"
             skipped.append(f"object {oid}: no view in {where} visible enough to be a support view "
-                           f"(data.support_visib_min={data_cfg.support_visib_min})")  # fmt: skip
+                           f"(data.support_visib_min={data_cfg.support_visib_min})")
             continue
         q = query_cands.get(oid, np.zeros(0, dtype=np.int64))
         if src.rule == "disjoint-scenes":
@@ -190,7 +190,7 @@ def evaluate(
             q = q[~np.isin(qix.scene[q], list(set(six.scene[sup].tolist())))]
             if len(q) == 0:
                 skipped.append(f"object {oid}: no query frame outside the support views' scenes (one split: pass "
-                               "--support-split and --query-split to take them from two)")  # fmt: skip
+                               "--support-split and --query-split to take them from two)")
                 continue
         else:
             sup = cands[select_support_views(None, cfg.k_support, rng, quats=sb.quats[cands])]
@@ -209,7 +209,7 @@ def evaluate(
         supports = [sb.support_view(int(r), rng) for r in sup]
         support_views[oid] = [dict(zip(("scene_id", "im_id"), image_ids(sb.dataset, int(six.shard[r]),
                                                                          int(six.frame[r])), strict=True),
-                                   split=src.support_split or "shards") for r in sup]  # fmt: skip
+                                   split=src.support_split or "shards") for r in sup]
         pts = _model_points(ds, oid, cfg.max_model_points, rng)
         info = ds.objects.get(oid, {})
         diameter = float(info.get("diameter_m") or sb.diameter(oid, pts))
@@ -240,7 +240,7 @@ def evaluate(
                 s2q, q2s = mutual_nearest_matches_views(sup_obj, q_obj, thr, valid_supports=sup_valid, valid_query=on)
                 eps.append(EpisodeNp(obj_id=oid, query=query, supports=supports, match_s2q=s2q, match_q2s=q2s,
                                      query_ref=qb.ref(q_row), support_ref=sup_ref, diameter_m=diameter,
-                                     corr_threshold_m=thr))  # fmt: skip
+                                     corr_threshold_m=thr))
                 items.append((shard, frame, *image_ids(ds, shard, frame), query, T_gt, on, t_pre))
             nb = len(eps)
             t1 = time.perf_counter()
@@ -269,10 +269,10 @@ def evaluate(
                 timing["pose_s"].append(t_pose)
                 timing["total_s"].append(t_inst)
                 base = {"obj_id": oid, "scene_id": scene_id, "im_id": im_id, "shard": shard, "frame": frame,
-                        "diameter": diameter, "symmetric": symmetric}  # fmt: skip
+                        "diameter": diameter, "symmetric": symmetric}
                 records[method_name].append({**base, **_errors(T, T_gt, pts)})
                 pred = {"scene_id": scene_id, "im_id": im_id, "obj_id": oid, "score": sinfo["score"],
-                        "R": T[:3, :3], "t": T[:3, 3], "time_instance": t_inst, "method": method_name}  # fmt: skip
+                        "R": T[:3, :3], "t": T[:3, 3], "time_instance": t_inst, "method": method_name}
                 predictions.append(pred)
                 if cfg.icp:
                     t4 = time.perf_counter()
@@ -281,7 +281,7 @@ def evaluate(
                     timing["icp_s"].append(t_icp)
                     records[icp_name].append({**base, **_errors(Ti, T_gt, pts)})
                     icp_predictions.append({**pred, "R": Ti[:3, :3], "t": Ti[:3, 3], "time_instance": t_inst + t_icp,
-                                            "method": icp_name})  # fmt: skip
+                                            "method": icp_name})
                 if gt_base:
                     records["gt_matches"].append({**base, **_errors(solved[1][b][0], T_gt, pts)})
                 if "tp_ub" in methods:
@@ -295,7 +295,7 @@ def evaluate(
                     # No ICP: FS6D §4.3 compares every method without iterative refinement.
                     r = fpfh_ransac_registration(merged_support, query.points[on],
                                                  voxel_size=max(0.002, diameter / 40), icp=False,
-                                                 seed=cfg.seed)  # fmt: skip
+                                                 seed=cfg.seed)
                     Tf = np.eye(4)
                     Tf[:3, :3], Tf[:3, 3] = r.R, r.t
                     records["fpfh"].append({**base, **_errors(Tf, T_gt, pts)})
@@ -316,7 +316,7 @@ def evaluate(
         "symmetric": {"obj_ids": sorted(sym_ids), "source": sym_source},
         "skipped": skipped,
         "timing_ms": {k: {"mean": 1000 * float(np.mean(v)), "median": 1000 * float(np.median(v))}
-                      for k, v in timing.items() if v},  # fmt: skip
+                      for k, v in timing.items() if v},
         "support_prepare_ms_per_object": 1000 * float(np.mean(support_s)) if support_s else 0.0,
         "support_views": {str(k): v for k, v in support_views.items()},
         "method": method_name,
@@ -325,4 +325,4 @@ def evaluate(
     _write_outputs(out, summary, records, predictions, icp_predictions, ds)
     return {"tables": tables, "timing": summary["timing_ms"], "predictions": predictions, "records": records,
             "skipped": skipped, "sources": src, "support_views": support_views, "symmetric": sorted(sym_ids),
-            "icp_predictions": icp_predictions}  # fmt: skip
+            "icp_predictions": icp_predictions}

@@ -72,7 +72,7 @@ def _method_table_md(tables: dict[str, list[dict[str, Any]]], names: dict[int, s
 
 
 def _paper_table_md(protocol: str, tables: dict[str, list[dict[str, Any]]], names: dict[int, str],
-                    method: str) -> tuple[str, dict[str, Any]]:  # fmt: skip
+                    method: str) -> tuple[str, dict[str, Any]]:
     """The layout of FS6D's Table 2 (YCB-V: ADD-S and ADD AUC per object) or Table 3 / ``tab:lm_details``
     (LineMOD: ADD(S)-0.1d per object and per group), a "paper" column of FS6D-DPM's own numbers beside ours.
     Returns the Markdown and the paper numbers shown (for summary.json)."""
@@ -136,14 +136,14 @@ def _paper_table_md(protocol: str, tables: dict[str, list[dict[str, Any]]], name
         vals = {m: {c: _mean([group_means[g][0][m][c] for g in real]) for c in cols} for m in methods}
         full = len(real) == 3 and all(shown["groups"][str(g)]["complete"] for g in real)
         pv = {"add_s_01d": paper.LINEMOD_GROUP_MEAN_ADD01D if full else _mean([group_means[g][1]["add_s_01d"]
-                                                                              for g in real])}  # fmt: skip
+                                                                              for g in real])}
         shown["mean_of_groups"] = pv
         lines.append("| all | **mean of the groups** | " + " | ".join(cells(vals, pv)) + " |")
     if protocol == "ycbv" and len(real) > 1:  # Table 2's "MEAN": over the objects
         vals = {m: {c: rows_of[m]["mean"][c] if "mean" in rows_of[m] else None for c in cols} for m in methods}
         full = set(objs) == set(paper.YCBV_ADDS_AUC)
         pv = ({"adds_auc": paper.YCBV_MEAN[0], "add_auc": paper.YCBV_MEAN[1]} if full else
-              {c: _mean([per_obj[c][o] for o in objs if o in per_obj[c]]) for c in cols})  # fmt: skip
+              {c: _mean([per_obj[c][o] for o in objs if o in per_obj[c]]) for c in cols})
         shown["mean"] = pv
         lines.append("| all | **MEAN** | " + " | ".join(cells(vals, pv)) + " |")
     return "\n".join(lines), shown
@@ -168,7 +168,7 @@ def _paper_note(protocol: str) -> str:
 
 def _write_outputs(out: Path, summary: dict[str, Any], records: dict[str, list[dict[str, Any]]],
                    predictions: list[dict[str, Any]], icp_predictions: list[dict[str, Any]],
-                   ds: Any) -> None:  # fmt: skip
+                   ds: Any) -> None:
     names = {int(k): str(v.get("name", "")) for k, v in ds.objects.items()}
     tables = summary["tables"]
     sp = summary["splits"]
@@ -184,7 +184,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], records: dict[str, list[d
     sym = summary["symmetric"]
     sym_txt = ", ".join(_label(o, names, False) for o in sym["obj_ids"]) or "none"
     layout = {"linemod": "FS6D Table 3 / appendix `tab:lm_details` (LineMOD)",
-              "ycbv": "FS6D Table 2 (YCB-V)"}.get(protocol or "", "per object, every metric")  # fmt: skip
+              "ycbv": "FS6D Table 2 (YCB-V)"}.get(protocol or "", "per object, every metric")
     icp = [m for m in tables if m.endswith("+icp")]
     md = ["# Evaluation", "",
           f"- dataset `{summary['dataset']}`, protocol: {protocol or 'none'} (table layout: {layout})",
@@ -196,7 +196,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], records: dict[str, list[d
           f"- symmetric objects (ADD-S in the ADD(S) columns, bold): {sym_txt} ({sym['source']})",
           "- AUC of the accuracy-threshold curve up to 10 cm (%); ADD-0.1d recall (%); ADD = plain ADD for every "
           "object, ADD(S) = ADD-S for the symmetric ones", "",
-          table_md, ""]  # fmt: skip
+          table_md, ""]
     if paper_shown is not None:
         md += [_paper_note(protocol), ""]
         summary["paper"] = paper_shown
@@ -208,7 +208,7 @@ def _write_outputs(out: Path, summary: dict[str, Any], records: dict[str, list[d
     (out / "results.md").write_text("\n".join(md) + "\n")
     (out / "results.json").write_text(json.dumps(summary, indent=1, default=float))
     brief = {k: summary[k] for k in ("dataset", "protocol", "splits", "objects", "queries", "symmetric", "skipped",
-                                     "timing_ms", "support_prepare_ms_per_object", "method")}  # fmt: skip
+                                     "timing_ms", "support_prepare_ms_per_object", "method")}
     brief["means"] = {m: {k: r[-1][k] for k in METRIC_KEYS} for m, r in tables.items() if r}
     if paper_shown is not None:
         brief["paper"] = paper_shown

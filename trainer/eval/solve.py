@@ -29,7 +29,7 @@ def _model_points(ds: Any, obj_id: int, n: int, rng: np.random.Generator) -> np.
 
 
 def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, cfg: EvalSettings,
-                  gen: torch.Generator) -> list[list[tuple[np.ndarray, dict[str, Any]]]]:  # fmt: skip
+                  gen: torch.Generator) -> list[list[tuple[np.ndarray, dict[str, Any]]]]:
     """B queries of one object, G match sets each (e.g. the method's and the ground-truth oracle's), all in ONE
     batched RANSAC call over ``B * G * k`` views; per query and set the best view wins (no refinement). With
     ``cfg.views == "pooled"`` the k views' matches form one set per query (``info["view"]`` is then -1).
@@ -51,7 +51,7 @@ def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, 
     elif cfg.views != "best":
         raise ValueError(f"views must be 'best' or 'pooled', got {cfg.views!r}")
     res = ransac_umeyama(src, dst, mask, iters=cfg.ransac_iters, threshold=cfg.ransac_threshold * diameter,
-                         generator=gen)  # (B, G, k)  # fmt: skip
+                         generator=gen)  # (B, G, k)
     best, pose = select_best_view(res)  # (B, G)
     R, t = pose.R.cpu().numpy(), pose.t.cpu().numpy()
     out: list[list[tuple[np.ndarray, dict[str, Any]]]] = [[] for _ in range(G)]
@@ -60,26 +60,26 @@ def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, 
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R[b, g], t[b, g]
             info = {"view": int(best[b, g]) if cfg.views == "best" else -1, "inliers": int(pose.num_inliers[b, g]),
-                    "score": float(pose.inlier_ratio[b, g]), "valid": bool(pose.valid[b, g])}  # fmt: skip
+                    "score": float(pose.inlier_ratio[b, g]), "valid": bool(pose.valid[b, g])}
             out[g].append((T, info))
     return out
 
 
 def _ransac(batch: Episode, s2q: torch.Tensor, diameter: float, cfg: EvalSettings,
-            gen: torch.Generator) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+            gen: torch.Generator) -> tuple[np.ndarray, dict[str, Any]]:
     """Matches (1, k, N) of a one-query batch -> pose (4, 4) via batched RANSAC over the k views (``_ransac_batch``)."""
     return _ransac_batch(batch, [s2q], diameter, cfg, gen)[0][0]
 
 
 def _icp_refine(batch: Episode, T: np.ndarray, diameter: float, cfg: EvalSettings,
-                query_mask: torch.Tensor | None = None, b: int = 0) -> np.ndarray:  # fmt: skip
+                query_mask: torch.Tensor | None = None, b: int = 0) -> np.ndarray:
     """Point-to-point ICP from the support points to the query points of episode ``b``, starting at ``T``."""
     sp = batch.support_points[b].double()
     qp = batch.query_points[b].double()
     qm = batch.query_valid[b] if query_mask is None else query_mask
     icp = icp_point_to_point(sp.reshape(-1, 3), qp, torch.as_tensor(T[:3, :3], dtype=sp.dtype),
                              torch.as_tensor(T[:3, 3], dtype=sp.dtype), max_dist=cfg.icp_max_dist * diameter,
-                             src_mask=batch.support_valid[b].reshape(-1), dst_mask=qm)  # fmt: skip
+                             src_mask=batch.support_valid[b].reshape(-1), dst_mask=qm)
     out = np.eye(4)
     out[:3, :3] = icp.R.cpu().numpy()
     out[:3, 3] = icp.t.cpu().numpy()
@@ -87,7 +87,7 @@ def _icp_refine(batch: Episode, T: np.ndarray, diameter: float, cfg: EvalSetting
 
 
 def _solve(batch: Episode, s2q: torch.Tensor, diameter: float, cfg: EvalSettings, gen: torch.Generator,
-           query_mask: torch.Tensor | None = None) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+           query_mask: torch.Tensor | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """RANSAC pose, refined by ICP when ``cfg.icp`` (``predict``; ``evaluate`` keeps the two apart)."""
     T, info = _ransac(batch, s2q, diameter, cfg, gen)
     if cfg.icp:
@@ -97,6 +97,6 @@ def _solve(batch: Episode, s2q: torch.Tensor, diameter: float, cfg: EvalSettings
 
 def _errors(T: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> dict[str, float]:
     return {"add": add(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts),
-            "adds": adds(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts)}  # fmt: skip
+            "adds": adds(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts)}
 
 

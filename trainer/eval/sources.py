@@ -40,14 +40,14 @@ class EvalSources:
     def describe(self) -> str:
         if self.kind == "shards":
             return ("supports and queries from our shards, disjoint scenes (half of each object's scenes, seeded, "
-                    "hold the support candidates; the other scenes' frames are the queries)")  # fmt: skip
+                    "hold the support candidates; the other scenes' frames are the queries)")
         q = {"bop19": f"the BOP19 targets ({self.targets_file})", "all": "every annotated instance",
-             "visible": "the instances visible enough"}[self.targets]  # fmt: skip
+             "visible": "the instances visible enough"}[self.targets]
         if self.rule == "disjoint-scenes":
             return (f"supports and queries from split {self.query_split!r} ({self.why.get('query', 'given')}), "
-                    f"disjoint scenes; queries: {q}")  # fmt: skip
+                    f"disjoint scenes; queries: {q}")
         return (f"supports from split {self.support_split!r} ({self.why.get('support', 'given')}), queries from split "
-                f"{self.query_split!r} ({self.why.get('query', 'given')}): {q}")  # fmt: skip
+                f"{self.query_split!r} ({self.why.get('query', 'given')}): {q}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -76,11 +76,11 @@ def resolve_sources(root: str | Path, cfg: EvalSettings) -> EvalSources:
     if not is_bop_folder(root):
         if cfg.support_split or cfg.query_split:
             raise EvalError(f"{root} is our shard dataset, which has no splits: --support-split / --query-split are "
-                            "for BOP folders (shards use disjoint scenes)")  # fmt: skip
+                            "for BOP folders (shards use disjoint scenes)")
         if cfg.targets == "bop19":
             raise EvalError(f"--targets bop19: {root} is our shard dataset (no {TARGETS_BOP19})")
         return EvalSources("shards", str(root), _protocol(root, cfg.protocol, False), None, None, "disjoint-scenes",
-                           "visible")  # fmt: skip
+                           "visible")
     protocol = _protocol(root, cfg.protocol, True)
     splits = bop_splits(root)
     why: dict[str, str] = {}
@@ -99,7 +99,7 @@ def resolve_sources(root: str | Path, cfg: EvalSettings) -> EvalSources:
             raise EvalError(f"--targets bop19: {tfile} does not exist (--targets all evaluates every instance)")
         if chosen["query"] != "test":
             raise EvalError(f"--targets bop19: {TARGETS_BOP19} lists images of the test split, but the queries come "
-                            f"from split {chosen['query']!r} (--query-split test, or --targets all)")  # fmt: skip
+                            f"from split {chosen['query']!r} (--query-split test, or --targets all)")
         targets = "bop19"
     elif cfg.targets == "all":
         targets = "all"
@@ -108,7 +108,7 @@ def resolve_sources(root: str | Path, cfg: EvalSettings) -> EvalSources:
     if rule == "disjoint-scenes" and targets == "all":
         targets = "visible"
     return EvalSources("bop", str(root), protocol, chosen["support"], chosen["query"], rule, targets,
-                       str(tfile) if targets == "bop19" else None, why)  # fmt: skip
+                       str(tfile) if targets == "bop19" else None, why)
 
 
 def _image_ids(b: EpisodeBuilder) -> np.ndarray:
@@ -127,7 +127,7 @@ def _image_ids(b: EpisodeBuilder) -> np.ndarray:
 
 
 def _query_candidates(qb: EpisodeBuilder, src: EvalSources, obj_ids: list[int], min_px: int,
-                      notes: list[str]) -> dict[int, np.ndarray]:  # fmt: skip
+                      notes: list[str]) -> dict[int, np.ndarray]:
     """Query rows of ``qb``'s index per object: the BOP19 targets, every annotated instance, or (disjoint-scenes
     rule without targets) the builder's visible-enough query rows."""
     ix = qb.index
@@ -141,7 +141,7 @@ def _query_candidates(qb: EpisodeBuilder, src: EvalSources, obj_ids: list[int], 
             n_small = int(np.count_nonzero((ix.obj_id == o) & ~big))
             if n_small:
                 notes.append(f"object {o}: {n_small} instance(s) with fewer than data.min_px_visib={min_px} visible "
-                             "pixels not evaluated")  # fmt: skip
+                             "pixels not evaluated")
         return out
     from trainer.data.bop import read_bop19_targets
 
@@ -170,7 +170,7 @@ def _query_candidates(qb: EpisodeBuilder, src: EvalSources, obj_ids: list[int], 
             notes.append(f"object {o}: {missing[o]} BOP19 target(s) not annotated in split {src.query_split!r}")
         if small[o]:
             notes.append(f"object {o}: {small[o]} BOP19 target instance(s) with fewer than data.min_px_visib={min_px} "
-                         "visible pixels not evaluated")  # fmt: skip
+                         "visible pixels not evaluated")
     return {o: np.asarray(sorted(r), dtype=np.int64) for o, r in rows.items()}
 
 

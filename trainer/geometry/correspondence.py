@@ -76,7 +76,7 @@ def mutual_nearest_matches_views(p_supports: np.ndarray, p_query: np.ndarray, th
         raise ValueError(f"mutual_nearest_matches_views: need (k,N_s,3) and (N_q,3), got {ps.shape}, {pq.shape}")
     iq, tree = _query_tree(pq, valid_query)
     out = [_match(ps[v], pq, threshold, None if valid_supports is None else valid_supports[v], iq, tree)
-           for v in range(len(ps))]  # fmt: skip
+           for v in range(len(ps))]
     if not out:
         return np.zeros((0, ps.shape[1]), np.int64), np.zeros((0, len(pq)), np.int64)
     return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
@@ -89,7 +89,7 @@ def _query_tree(pq: np.ndarray, valid_query: np.ndarray | None) -> tuple[np.ndar
 
 
 def _match(ps: np.ndarray, pq: np.ndarray, threshold: float, valid_support: np.ndarray | None, iq: np.ndarray,
-           tree: cKDTree | None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+           tree: cKDTree | None) -> tuple[np.ndarray, np.ndarray]:
     """Core of the matching; ``tree`` is a KD-tree over ``pq[iq]`` (the valid query points)."""
     vs = np.ones(len(ps), bool) if valid_support is None else np.asarray(valid_support, bool)
     s2q = np.full(len(ps), -1, dtype=np.int64)

@@ -213,13 +213,13 @@ def ransac_umeyama(
 
 def _ransac(src: Tensor, dst: Tensor, mask: Tensor | None, counts: Tensor | None, H: int, confidence: float,
             threshold: float, min_inliers: int, generator: torch.Generator | None, refit_iters: int,
-            round_size: int, max_chunk_elems: int | None) -> PoseResult:  # fmt: skip
+            round_size: int, max_chunk_elems: int | None) -> PoseResult:
     batch, N, device, dtype = src.shape[:-2], src.shape[-2], src.device, src.dtype
     src = src.reshape(-1, N, 3)
     dst = dst.reshape(-1, N, 3)
     B = src.shape[0]
     valid = _valid_matches(src, dst, None if mask is None else mask.reshape(B, N),
-                           None if counts is None else counts.reshape(B))  # fmt: skip
+                           None if counts is None else counts.reshape(B))
     if generator is None:
         generator = torch.Generator().manual_seed(0)
     n_valid = valid.sum(-1)  # (B,)

@@ -88,12 +88,12 @@ class LinearAttentionLayer(nn.Module):
         self.v_proj = nn.Linear(d_model, d_model, bias=False)
         self.merge = nn.Linear(d_model, d_model, bias=False)
         self.mlp = nn.Sequential(nn.Linear(2 * d_model, 2 * d_model, bias=False), nn.ReLU(inplace=True),
-                                 nn.Linear(2 * d_model, d_model, bias=False))  # fmt: skip
+                                 nn.Linear(2 * d_model, d_model, bias=False))
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, x_mask: torch.Tensor | None = None,
-                source_mask: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+                source_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x: (B, L, C), source: (B, S, C), masks (B, L) / (B, S) bool -> (B, L, C)."""
         B, L, C = x.shape
         H, D = self.num_heads, self.head_dim
@@ -139,7 +139,7 @@ class DensePrototypeTransformer(nn.Module):
 
     def forward(self, feat_s: torch.Tensor, feat_q: torch.Tensor, mask_s: torch.Tensor | None = None,
                 mask_q: torch.Tensor | None = None, *, start: int = 0
-                ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """feat_s: (B, Ns, C), feat_q: (B, Nq, C), masks (B, Ns) / (B, Nq) bool -> the updated pair.
         ``start``: skip the first ``start`` layers (leading self layers already applied by ``encode_side``)."""
         for layer, name in list(zip(self.layers, self.layer_names, strict=True))[start:]:

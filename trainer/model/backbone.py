@@ -61,7 +61,7 @@ def _groups(c: int) -> int:
 
 @torch.no_grad()
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int, ref_valid: torch.Tensor | None = None,
-        block_elems: int = KNN_BLOCK_ELEMS) -> torch.Tensor:  # fmt: skip
+        block_elems: int = KNN_BLOCK_ELEMS) -> torch.Tensor:
     """Indices of the k nearest ``ref`` points of every ``query`` point (Euclidean), invalid refs last.
 
     Args:
@@ -107,7 +107,7 @@ def stage_cells(pix: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
 
 @torch.no_grad()
 def cell_point_neighbours(pix: torch.Tensor, valid: torch.Tensor, S: int, H: int, W: int,
-                          k: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                          k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The k nearest valid points (in image space) of every cell of an (H, W) map of an S x S crop.
 
     Returns:
@@ -128,7 +128,7 @@ def cell_point_neighbours(pix: torch.Tensor, valid: torch.Tensor, S: int, H: int
 class ConvGNAct(nn.Sequential):
     def __init__(self, c_in: int, c_out: int, k: int = 3, stride: int = 1, act: bool = True) -> None:
         layers: list[nn.Module] = [nn.Conv2d(c_in, c_out, k, stride, k // 2, bias=False),
-                                   nn.GroupNorm(_groups(c_out), c_out)]  # fmt: skip
+                                   nn.GroupNorm(_groups(c_out), c_out)]
         if act:
             layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
@@ -141,7 +141,7 @@ class BasicBlock(nn.Module):
         super().__init__()
         self.body = nn.Sequential(ConvGNAct(c_in, c_out, 3, stride), ConvGNAct(c_out, c_out, 3, 1, act=False))
         self.shortcut = (nn.Identity() if stride == 1 and c_in == c_out
-                         else ConvGNAct(c_in, c_out, 1, stride, act=False))  # fmt: skip
+                         else ConvGNAct(c_in, c_out, 1, stride, act=False))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.body(x) + self.shortcut(x))
@@ -224,7 +224,7 @@ class BidirectionalFusion(nn.Module):
         self.img2pt = PointMLP(c_pt + c_img, c_pt)
 
     def forward(self, x: torch.Tensor, p: torch.Tensor, cell: torch.Tensor, cell_nbr: torch.Tensor,
-                cell_ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                cell_ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (V, Ci, H, W) image features, p (V, M, Cp) point features, cell (V, M) each point's cell,
         cell_nbr / cell_ok (V, H*W, Kf) each cell's nearest points -> the fused (x, p)."""
         V, Ci, H, W = x.shape
@@ -246,7 +246,7 @@ class FFB6DBackbone(nn.Module):
     """
 
     def __init__(self, cnn_widths: list[int], cnn_depths: list[int], point_widths: list[int], point_ratio: int,
-                 knn: int, fusion_knn: int, in_point_features: int) -> None:  # fmt: skip
+                 knn: int, fusion_knn: int, in_point_features: int) -> None:
         super().__init__()
         cw, pw = list(cnn_widths), list(point_widths)
         n = len(cw)
@@ -256,7 +256,7 @@ class FFB6DBackbone(nn.Module):
         self.fusion_k = int(fusion_knn)
         self.stem = ConvGNAct(3, cw[0], 3, stride=2)
         self.cnn_enc = nn.ModuleList([_cnn_stage(cw[max(s - 1, 0)], cw[s], cnn_depths[s], 1 if s == 0 else 2)
-                                      for s in range(n)])  # fmt: skip
+                                      for s in range(n)])
         self.pt_stem = PointMLP(in_point_features, pw[0] // 2)
         self.pt_enc = nn.ModuleList([LocalFeatureAggregation(pw[s - 1] if s else pw[0] // 2, pw[s]) for s in range(n)])
         self.fuse_enc = nn.ModuleList([BidirectionalFusion(cw[s], pw[s]) for s in range(n)])
@@ -298,7 +298,7 @@ class FFB6DBackbone(nn.Module):
         return out
 
     def forward(self, rgb: torch.Tensor, xyz: torch.Tensor, feats: torch.Tensor, pix: torch.Tensor,
-                valid: torch.Tensor, neighbours: dict[str, torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
+                valid: torch.Tensor, neighbours: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Per-point features of V views.
 
         Args:

@@ -45,7 +45,7 @@ NEG = -1e4
 
 
 def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: torch.Tensor,
-                   log_nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                   log_nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One log-space Sinkhorn iteration (SuperGlue ``log_sinkhorn_iterations``): rows, then columns."""
     u = log_mu - torch.logsumexp(Z + v[..., None, :], dim=-1)  # (*, M+1)
     v = log_nu - torch.logsumexp(Z + u[..., :, None], dim=-2)  # (*, N+1)
@@ -222,7 +222,7 @@ class MatchCounts:
     def summary(self) -> dict[str, float]:
         return {"precision": self.precision, "recall": self.recall, "f1": self.f1,
                 "precision_exact": self.precision_exact, "recall_exact": self.recall_exact,
-                "predicted": self.predicted, "gt": self.gt}  # fmt: skip
+                "predicted": self.predicted, "gt": self.gt}
 
 
 @torch.no_grad()
@@ -251,4 +251,4 @@ def match_counts(
     gt = gt_s2q >= 0
     return MatchCounts(predicted=float(has.sum()), correct=float(correct.sum()), correct_exact=float(exact.sum()),
                        gt=float(gt.sum()), recovered=float((gt & correct).sum()),
-                       recovered_exact=float((gt & exact).sum()))  # fmt: skip
+                       recovered_exact=float((gt & exact).sum()))

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = ["NeighbourSpec", "cell_point_neighbours", "cnn_map_sizes", "knn", "point_stage_sizes",
-           "valid_first_order", "view_neighbours"]  # fmt: skip
+           "valid_first_order", "view_neighbours"]
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ def cell_point_neighbours(pix: np.ndarray, valid: np.ndarray, S: int, H: int, W:
 
 
 def view_neighbours(xyz: np.ndarray, pix: np.ndarray, valid: np.ndarray, S: int,
-                    spec: NeighbourSpec) -> dict[str, np.ndarray]:  # fmt: skip
+                    spec: NeighbourSpec) -> dict[str, np.ndarray]:
     """Every index array the backbone's forward needs for one view.
 
     Args:

@@ -108,13 +108,13 @@ class MatchOutput:
         default the model's ``match_threshold`` (``self.threshold``); pass one only to measure another rule."""
         threshold = self.threshold if threshold is None else threshold
         s2q = predict_matches(self.log_assign, threshold, self.support_valid,
-                              self.query_valid[:, None].expand_as(self.support_valid), self.top_k)  # fmt: skip
+                              self.query_valid[:, None].expand_as(self.support_valid), self.top_k)
         pad = self.num_points - s2q.shape[-1]
         return torch.nn.functional.pad(s2q, (0, pad), value=-1) if pad else s2q
 
 
 def frame_agnostic_geometry(points: torch.Tensor, valid: torch.Tensor, scale: torch.Tensor | None,
-                            R: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+                            R: torch.Tensor | None = None) -> torch.Tensor:
     """Rotate (optional), centre on the mean of the valid points, divide by ``scale``.
 
     Args:
@@ -154,12 +154,12 @@ class FS6DModel(nn.Module):
         self.cfg = cfg
         in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points
         self.backbone = FFB6DBackbone(cfg.cnn_widths, cfg.cnn_depths, cfg.point_widths, cfg.point_ratio, cfg.knn,
-                                      cfg.fusion_knn, in_pf)  # fmt: skip
+                                      cfg.fusion_knn, in_pf)
         d = cfg.feat_dim
         # FFB6D's dense fusion of the two branches' per-point features into one descriptor.
         # LayerNorm last: unit-scale descriptors into the transformer whatever the backbone's depth.
         self.fuse = nn.Sequential(nn.Linear(self.backbone.out_dim, d), nn.LayerNorm(d), nn.ReLU(inplace=True),
-                                  nn.Linear(d, d), nn.LayerNorm(d))  # fmt: skip
+                                  nn.Linear(d, d), nn.LayerNorm(d))
         self.transformer = DensePrototypeTransformer(d, cfg.num_heads, cfg.attention_layers)
         self.final_proj = nn.Linear(d, d)  # SuperGlue's final projection before the scores
         # Small initial scores: matching starts near-uniform instead of confidently wrong (similar-looking points have
@@ -172,7 +172,7 @@ class FS6DModel(nn.Module):
     # -- backbone
     def _encode_views(self, rgb: torch.Tensor, pix: torch.Tensor, valid: torch.Tensor, pts: torch.Tensor,
                       nrm: torch.Tensor, R: torch.Tensor, scale: torch.Tensor | None,
-                      nb: dict[str, torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
+                      nb: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Backbone + fusion of V independent views: rgb (V, 3, S, S), pix / valid (V, N), pts / nrm (V, N, 3),
         R (V, 3, 3) each view's rotation into its camera's orientation, scale (V,) or None, nb the views'
         neighbourhoods from the loader (``trainer.model.neighbours``; None: the backbone computes them) -> (V, N, C)."""
@@ -205,10 +205,10 @@ class FS6DModel(nn.Module):
         if supports is not None:
             q = self._encode_views(batch.query_rgb, batch.query_pix, batch.query_valid, batch.query_points,
                                    batch.query_normals, eye.expand(B, 3, 3), self._scale(batch, 1),
-                                   None if nb is None else {n: t[:, 0] for n, t in nb.items()})  # fmt: skip
+                                   None if nb is None else {n: t[:, 0] for n, t in nb.items()})
             if supports.feat.shape[:2] != (k, N):
                 raise ValueError(f"supports: cached features of {tuple(supports.feat.shape[:2])} (views, points), "
-                                 f"the batch has {(k, N)}")  # fmt: skip
+                                 f"the batch has {(k, N)}")
             return supports.feat[None].expand(B, *supports.feat.shape), q
         V = B * (1 + k)
         rgb = torch.cat([batch.query_rgb[:, None], batch.support_rgb], dim=1).reshape(V, 3, S, S)
@@ -232,14 +232,14 @@ class FS6DModel(nn.Module):
         f = self._encode_views(batch.support_rgb[0], batch.support_pix[0], batch.support_valid[0],
                                batch.support_points[0], batch.support_normals[0],
                                batch.support_T_cam_obj[0, :, :3, :3], scale,
-                               None if nb is None else {n: t[0, 1:] for n, t in nb.items()})  # fmt: skip
+                               None if nb is None else {n: t[0, 1:] for n, t in nb.items()})
         M = min(self.cfg.match_points or N, N)
         side = self.transformer.encode_side(f[:, :M], batch.support_valid[0, :, :M])
         return SupportCache(feat=f, valid=batch.support_valid[0], side=side)
 
     # -- dense prototypes + matching
     def forward_head(self, support_feat: torch.Tensor, query_feat: torch.Tensor, support_valid: torch.Tensor,
-                     query_valid: torch.Tensor, support_side: torch.Tensor | None = None) -> MatchOutput:  # fmt: skip
+                     query_valid: torch.Tensor, support_side: torch.Tensor | None = None) -> MatchOutput:
         """support_feat (B, k, N, C), query_feat (B, N, C), support_valid (B, k, N), query_valid (B, N).
 
         The transformer's leading self layers see one side only: they run once per support view and once per query
@@ -266,12 +266,12 @@ class FS6DModel(nn.Module):
         return MatchOutput(log_assign=log_P.view(B, k, M + 1, M + 1), support_desc=ds.view(B, k, M, C),
                            query_desc=dq.view(B, k, M, C), support_valid=vs, query_valid=vq,
                            num_points=N, threshold=float(self.cfg.match_threshold),
-                           top_k=int(self.cfg.match_top_k))  # fmt: skip
+                           top_k=int(self.cfg.match_top_k))
 
     def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
         sup, qry = self.forward_features(batch, supports)
         return self.forward_head(sup, qry, batch.support_valid, batch.query_valid,
-                                 None if supports is None else supports.side)  # fmt: skip
+                                 None if supports is None else supports.side)
 
     @torch.no_grad()
     def predict(self, batch, supports: SupportCache | None = None) -> torch.Tensor:
@@ -302,7 +302,7 @@ def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, margin: float
-                        ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Unmatched points too close to the other view to call unmatched: (B, k, M) bool for support and query.
 
     A support point without a ground-truth partner whose nearest on-object query point is within ``margin`` times
@@ -328,7 +328,7 @@ def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, mar
 
 
 def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margin: float = 1.0
-                  ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """NLL of the ground-truth assignment over all (query, view) pairs (SuperGlue eq. 10, FS6D §3.3.4).
 
     Args:
@@ -355,21 +355,21 @@ def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margi
     matched = assignment_nll(out.log_assign, s2q, q2s, pos, torch.zeros_like(vq)) * n_pos  # (B, k) sums
     unmatched = assignment_nll(out.log_assign, s2q, q2s, neg_s, vq) * n_neg
     return (balance * matched.sum() / n_pos.sum().clamp(min=1)
-            + (1.0 - balance) * unmatched.sum() / n_neg.sum().clamp(min=1)), s2q  # fmt: skip
+            + (1.0 - balance) * unmatched.sum() / n_neg.sum().clamp(min=1)), s2q
 
 
 @torch.no_grad()
 def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold: float | None = None
-                       ) -> MatchCounts:  # fmt: skip
+                       ) -> MatchCounts:
     """Match counts of one batch against its ground truth ``gt_s2q`` (B, k, M) (``trainer.model.matching.match_counts``:
     precision / recall definitions there), predictions by ``predict_matches`` on the M matched points with the
     model's threshold (``out.threshold``); ``threshold`` only for another rule (0 = every mutual argmax)."""
     M = out.match_points
     threshold = out.threshold if threshold is None else threshold
     pred = predict_matches(out.log_assign, threshold, out.support_valid,
-                           out.query_valid[:, None].expand_as(out.support_valid), out.top_k)  # fmt: skip
+                           out.query_valid[:, None].expand_as(out.support_valid), out.top_k)
     return match_counts(pred, gt_s2q, batch.support_points[:, :, :M], query_points_object_frame(batch)[:, :M],
-                        batch.corr_threshold_m)  # fmt: skip
+                        batch.corr_threshold_m)
 
 
 def build_model(cfg: TrainerConfig | ModelConfig) -> FS6DModel:

@@ -20,7 +20,7 @@ def main(argv: list[str]) -> int:
         cid = pb.connect(pb.DIRECT)
         try:
             pb.vhacd(mesh, out, log, resolution=int(resolution), concavity=float(concavity),
-                     maxNumVerticesPerCH=int(max_vertices), physicsClientId=cid)  # fmt: skip
+                     maxNumVerticesPerCH=int(max_vertices), physicsClientId=cid)
         finally:
             pb.disconnect(cid)
     return 0 if Path(out).is_file() else 1

@@ -50,10 +50,10 @@ def make_collision(mesh_path: str | os.PathLike, out_path: str | os.PathLike, pa
             # deadline (killed past it), which also keeps pybullet's C-level printing out of our output.
             cmd = [sys.executable, "-m", "generator.assets.prepare._vhacd", str(mesh_path), str(tmp), str(log),
                    str(int(params.vhacd_resolution)), repr(float(params.vhacd_concavity)),
-                   str(int(params.vhacd_max_vertices_per_hull))]  # fmt: skip
+                   str(int(params.vhacd_max_vertices_per_hull))]
             timeout = params.vhacd_timeout_s if params.vhacd_timeout_s > 0 else None
             subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                           timeout=timeout, check=True, env=child_env())  # fmt: skip
+                           timeout=timeout, check=True, env=child_env())
             if tmp.is_file():
                 Vc, Fc, _ = load_obj(tmp)
                 if len(Vc) >= 4 and len(Fc) >= 4:

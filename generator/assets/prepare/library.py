@@ -103,7 +103,7 @@ def _build_canonical(record: MeshRecord, target_d: float, params: PrepareParams,
                 f"read as {units} ({raw_d:.4g} raw units); use assets.scale=table to rescale it"
             raise MeshRejectedError("too_large" if d_m > hi_m else "too_small",
                                     f"diameter {d_m:.4g} m with assets.scale={params.scale_mode} is outside "
-                                    f"[{lo_m:g}, {hi_m:g}] m ({hint})")  # fmt: skip
+                                    f"[{lo_m:g}, {hi_m:g}] m ({hint})")
     if scale != 1.0:
         V = V * scale
 
@@ -147,7 +147,7 @@ def _build_canonical(record: MeshRecord, target_d: float, params: PrepareParams,
         out_dir / "model.obj", V, F, uv, mtllib=mtllib, material="material_0" if mtllib else None,
         header=f"canonical mesh of {record.object_id} (metres, "
                f"{'bbox-centred' if params.frame == 'canonical' else 'source frame'}, scale {scale:.9g})",
-    )  # fmt: skip
+    )
 
     meta: dict[str, Any] = {"uv_source": uv_source, "notes": notes, "n_vertices": int(len(V))}
     if params.scale_mode != "table":  # (table objects keep the facts they had: cached entries stay valid)
@@ -315,7 +315,7 @@ def prepare_library(
     records = balanced_subset(candidates, max_objects, seed)
     report = PrepareReport(n_records=len(records), n_candidates=len(candidates),
                            candidate_categories=dict(sorted(Counter(r.category for r in candidates).items())),
-                           chosen=[(r.object_id, r.category) for r in records])  # fmt: skip
+                           chosen=[(r.object_id, r.category) for r in records])
     results: list[tuple[str, Any, bool] | None] = [None] * len(records)
     prep = preparer or _prepare_safe
 

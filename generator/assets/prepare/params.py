@@ -54,7 +54,7 @@ CATEGORY_DIAMETER_M: dict[str, float] = {
     # embedded pybullet_data models (generator.assets.meshes.PYBULLET_MODELS)
     "duck": 0.12, "teddy": 0.20, "ball": 0.18, "torus": 0.12, "bunny": 0.15, "sphere": 0.10, "lego": 0.06,
     "block": 0.08, "domino": 0.06, "toy": 0.08,
-}  # fmt: skip
+}
 
 #: ``scale_mode`` values: ``table`` scales to ``target_diameter`` (the category table, else ``size_range_m``), ``keep``
 #: takes the raw units as metres, ``auto`` detects metres vs millimetres (``source_units``) and keeps the size.
