@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MAX_LINES = 600  # "no module over ~500 lines": a margin for docstrings, not for a second concern
+MAX_LINES = 520  # "no module over ~500 lines": a small margin for docstrings, not for a second concern
 
 
 def _modules(pkg: str) -> dict[str, Path]:
