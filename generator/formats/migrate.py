@@ -41,11 +41,13 @@ OLD_PREFIX = ".migrate-old-"
 
 @dataclass
 class MigrateSummary:
-    migrated: list[int] = field(default_factory=list)
-    already: list[int] = field(default_factory=list)
-    restored: list[int] = field(default_factory=list)
+    """What one ``migrate`` run did: bytes of the shards it rewrote, before and after; shard indices by outcome."""
+
     bytes_before: int = 0
     bytes_after: int = 0
+    migrated: list[int] = field(default_factory=list)
+    already: list[int] = field(default_factory=list)  # already format 2
+    restored: list[int] = field(default_factory=list)  # shards a killed run had set aside, renamed back
 
     def line(self) -> str:
         ratio = f", frames+files {self.bytes_before / 2**20:.1f} -> {self.bytes_after / 2**20:.1f} MiB" \
