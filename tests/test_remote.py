@@ -172,3 +172,13 @@ def test_a_url_without_a_dataset(s3, tmp_path, monkeypatch, capsys):
     url = f"s3://{BUCKET}/nothing-here"
     assert cli_main(["stats", url]) == 1
     assert f"error: {url}/dataset.json: missing" in capsys.readouterr().err
+
+
+def test_object_storage_requests_have_deadlines(tmp_path):
+    """No request to object storage waits forever: the S3 client carries explicit connect and read timeouts."""
+    pytest.importorskip("s3fs")
+    from generator.formats.remote import NETWORK_TIMEOUT_S, RemoteStore
+
+    store = RemoteStore("s3://some-bucket/ds", cache_dir=tmp_path / "cache")  # constructing it opens no connection
+    assert store.fs.config_kwargs["connect_timeout"] == NETWORK_TIMEOUT_S
+    assert store.fs.config_kwargs["read_timeout"] == NETWORK_TIMEOUT_S

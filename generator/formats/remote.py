@@ -46,6 +46,24 @@ def cached_url(folder: Any) -> str | None:
         return None
 
 
+#: Seconds a connection attempt or a read of object storage may wait before the client retries or fails (no
+#: request waits forever; s3fs / botocore retry a few times on top of this).
+NETWORK_TIMEOUT_S = 60
+
+
+def _timeouts(url: str) -> dict[str, Any]:
+    """Explicit per-request deadlines for the backends that take them (s3fs via botocore; aiohttp for http(s))."""
+    scheme = url.split("://", 1)[0].lower()
+    if scheme in ("s3", "s3a"):
+        return {"config_kwargs": {"connect_timeout": NETWORK_TIMEOUT_S, "read_timeout": NETWORK_TIMEOUT_S}}
+    if scheme in ("http", "https"):
+        import aiohttp
+
+        return {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, connect=NETWORK_TIMEOUT_S,
+                                                                   sock_read=NETWORK_TIMEOUT_S)}}
+    return {}
+
+
 def is_url(root: Any) -> bool:
     """``root`` names a dataset by URL (``s3://...``, ``gs://...``, ``https://...``, ``memory://...``), not a folder."""
     return isinstance(root, str) and _URL.match(root) is not None and not root.startswith("file://")
@@ -67,7 +85,7 @@ class RemoteStore:
                                    "pip install 'shapenet6d-factory[remote]'") from e
         self.url = url.rstrip("/")
         try:
-            self.fs, self.path = fsspec.core.url_to_fs(self.url)
+            self.fs, self.path = fsspec.core.url_to_fs(self.url, **_timeouts(self.url))
         except (ImportError, ValueError) as e:
             raise ShardFormatError(f"{url}: no file system for this URL: {e}") from e
         self.path = self.path.rstrip("/")
