@@ -356,6 +356,33 @@ def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):
             assert min(quat_distance(q[chosen[step]], q[c]) for c in chosen[:step]) == pytest.approx(max(score))
 
 
+def test_supports_can_start_from_the_view_nearest_the_query(root, split):
+    from generator.core.conventions import matrix_to_quat, quat_distance
+
+    c = load_config("tiny", ['data.support_start="nearest"'])
+    ds = _dataset(root, c, split.train_obj_ids, augment=False)
+    b = ds.builder
+    ix = b.index
+    refs = zip(ix.shard, ix.frame, ix.inst_id, strict=True)
+    row_of = {(int(s), int(f), int(i)): r for r, (s, f, i) in enumerate(refs)}
+    q = matrix_to_quat(ix.T_cam_obj[:, :3, :3])
+    checked = 0
+    for i in range(len(ds)):
+        ep = ds.episode_np(i)
+        q_row = int(b.query_rows[i])
+        cands = b._support_candidates(q_row)
+        other = cands[ix.scene[cands] != ix.scene[q_row]]
+        pool = other if len(other) else cands
+        first = row_of[tuple(ep.support_ref[0].tolist())]
+        d = quat_distance(q[pool], q[q_row][None])
+        assert quat_distance(q[first], q[q_row]) == pytest.approx(d.min())
+        assert ix.scene[first] != ix.scene[q_row] or not len(other)
+        checked += len(other) > 0
+    assert checked > 0  # the fixture has other-scene candidates, so the rule was exercised
+    # The rest of the list is still farthest rotation sampling (from that start), and the default is a random start.
+    assert load_config("tiny").data.support_start == "random"
+
+
 def test_supports_can_exclude_the_query_scene(root, split):
     c = load_config("tiny", ["data.support_exclude_same_scene=true"])
     ds = _dataset(root, c, split.train_obj_ids, augment=False)

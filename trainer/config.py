@@ -119,6 +119,11 @@ class DataConfig:
     bbox_enlarge: float = 1.25  # crop side = enlarge * max(w, h) of bbox_visib
     bbox_jitter: float = 0.05  # training: centre shift and side scale jitter, fraction of the side
     support_exclude_same_scene: bool = False  # True: supports never come from the query's scene
+    # How an episode's k support views start (fit's episodes only; eval picks its own, FS6D's protocol): "random"
+    # = farthest rotation sampling from a random candidate; "nearest" = from the candidate nearest in rotation to
+    # the query (another scene's when there is one), so every episode holds the pair a k = 16 test set would hold
+    # (its nearest view) beside far ones that teach the dustbin.
+    support_start: str = "random"
     corr_threshold: float = 0.02  # correspondence radius as a fraction of the object diameter
     texture_blend_prob: float = 0.5  # per episode (query and supports share the texture, FS6D §3.2)
     texture_size: int = 256  # textures are resampled to this square size in the bank
@@ -129,6 +134,9 @@ class DataConfig:
     deform_range: float = 0.2  # per-axis scale factors in [1 - r, 1 + r] (FS-Net box-cage deformation)
     deform_prob: float = 0.5
     depth_max_m: float = 10.0  # depths beyond this are treated as invalid
+    # Without a normal pass (BOP datasets; our shards unless output.normals): the points' normals estimated from the
+    # depth image (trainer.geometry.normals, as FFB6D does); false: zeros.
+    estimate_normals: bool = False
     # Decoded frames kept per loader worker (an LRU by bytes, keyed by (shard, frame)): episodes share frames (the
     # supports of an object come from the same few images). 0 = no cache.
     frame_cache_mb: float = 256.0
@@ -152,6 +160,7 @@ class DataConfig:
         if not 0.0 <= self.bbox_jitter < 0.5:
             raise ConfigError(f"data.bbox_jitter must be in [0, 0.5), got {self.bbox_jitter}")
         _pos("data.corr_threshold", self.corr_threshold)
+        _choice("data.support_start", self.support_start, ("random", "nearest"))
         if not 0.0 <= self.deform_range < 1.0:
             raise ConfigError(f"data.deform_range must be in [0, 1), got {self.deform_range}")
 

@@ -45,6 +45,7 @@ __all__ = [
     "T_CV_FROM_GL",
     "random_rotation",
     "backproject_depth",
+    "backproject_pixels",
     "derive_seed",
     "invert_T",
     "is_rotation",
@@ -274,4 +275,17 @@ def backproject_depth(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
     y = (v - K[1, 2]) / K[1, 1] * d
     x = (u - K[0, 2] - K[0, 1] * y / np.where(d > 0, d, 1.0)) / K[0, 0] * d
+    return np.stack([x, y, d], axis=-1)
+
+
+def backproject_pixels(depth_m: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Camera-frame points of pixels (v, u) with planar depths ``depth_m`` -> (*, 3) float64.
+
+    The same formula as ``backproject_depth`` (including skew), evaluated at given integer
+    pixel centres only.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    d = np.asarray(depth_m, dtype=np.float64)
+    y = (np.asarray(v, dtype=np.float64) - K[1, 2]) / K[1, 1] * d
+    x = (np.asarray(u, dtype=np.float64) - K[0, 2] - K[0, 1] * y / np.where(d > 0, d, 1.0)) / K[0, 0] * d
     return np.stack([x, y, d], axis=-1)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from generator.core.conventions import invert_T, matrix_to_quat
+from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
 from generator.formats.shards import Dataset
 from trainer.config import DataConfig
 from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
@@ -202,6 +202,19 @@ class EpisodeBuilder:
         # never the query's own frame (the same image would make matching trivial)
         return rows[~((ix.shard[rows] == ix.shard[q_row]) & (ix.frame[rows] == ix.frame[q_row]))]
 
+    def _nearest_candidate(self, q_row: int, cands: np.ndarray) -> int | None:
+        """``data.support_start == "nearest"``: the index into ``cands`` of the view nearest in rotation to the
+        query's, among another scene's candidates when there are any; else None (a random start)."""
+        if self.cfg.support_start != "nearest":
+            return None
+        ix = self.index
+        q = matrix_to_quat(ix.T_cam_obj[q_row, :3, :3])[None]
+        d = quat_distance(self.quats[cands], q)
+        other = ix.scene[cands] != ix.scene[q_row]
+        if other.any():
+            d = np.where(other, d, np.inf)
+        return int(np.argmin(d))
+
     def __len__(self) -> int:
         return int(len(self.query_rows))
 
@@ -247,7 +260,8 @@ class EpisodeBuilder:
         images = self.read_images(int(ix.shard[row]), int(ix.frame[row]))
         jitter = c.bbox_jitter if self.augment else 0.0
         box = relaxed_box(ix.bbox_visib[row], c.bbox_enlarge, jitter=jitter, rng=rng)
-        crop = crop_view(images, ix.K[row], int(ix.inst_id[row]), box, c.crop_size, depth_max_m=c.depth_max_m)
+        crop = crop_view(images, ix.K[row], int(ix.inst_id[row]), box, c.crop_size, depth_max_m=c.depth_max_m,
+                         estimate_normals=c.estimate_normals)
         if not crop.mask.any():
             raise EpisodeError(f"instance {int(ix.inst_id[row])} of shard {int(ix.shard[row])} frame "
                                f"{int(ix.frame[row])}: object not visible in its crop")
@@ -285,7 +299,8 @@ class EpisodeBuilder:
         query = self.query_view(q_row, rng)
 
         cands = self._support_candidates(q_row)
-        sel = cands[select_support_views(None, c.k_support, rng, quats=self.quats[cands])]
+        sel = cands[select_support_views(None, c.k_support, rng, quats=self.quats[cands],
+                                         start=self._nearest_candidate(q_row, cands))]
         if not np.all(ix.obj_id[sel] == obj_id):
             raise AssertionError("support views of another object")
         supports = [self.support_view(int(r), rng) for r in sel]

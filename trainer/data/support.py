@@ -67,12 +67,14 @@ def select_support_views(
     rng: np.random.Generator,
     *,
     quats: np.ndarray | None = None,
+    start: int | None = None,
 ) -> np.ndarray:
     """Choose k of M candidate views of one object by farthest rotation sampling of their ``T_cam_obj`` rotations.
 
     Args:
         T_cam_obj: (M, 4, 4) the candidates' poses (already filtered: visib_fract >= threshold, not the query).
         quats: instead of ``T_cam_obj``, their rotations as (M, 4) wxyz quaternions (precomputed once per dataset).
+        start: the candidate the sampling starts from (default: a random one, drawn from ``rng``).
 
     Returns:
         (k,) int64 indices into the candidates. With M < k every candidate is used and the list is filled by
@@ -83,7 +85,7 @@ def select_support_views(
         quats = matrix_to_quat(T[:, :3, :3]) if len(T) else np.zeros((0, 4))
     if len(quats) == 0:
         raise ValueError("select_support_views: no candidate views")
-    idx = farthest_rotation_sampling(quats, k, rng)
+    idx = farthest_rotation_sampling(quats, k, rng, start=start)
     if len(idx) < k:
         idx = np.resize(idx, k)  # cycles: [a, b, c] -> [a, b, c, a, b, ...]
     return idx

@@ -31,6 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from generator.core.conventions import backproject_pixels
+from trainer.geometry.normals import estimate_normals_at
+
 __all__ = [
     "CropBox",
     "EpisodeError",
@@ -94,19 +97,6 @@ def relaxed_box(
     return CropBox(cu - side / 2.0, cv - side / 2.0, side)
 
 
-def backproject_pixels(depth_m: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Camera-frame points of pixels (v, u) with planar depths ``depth_m`` -> (*, 3) float64.
-
-    The same formula as ``generator.core.conventions.backproject_depth`` (including skew), evaluated at given integer
-    pixel centres only.
-    """
-    K = np.asarray(K, dtype=np.float64)
-    d = np.asarray(depth_m, dtype=np.float64)
-    y = (np.asarray(v, dtype=np.float64) - K[1, 2]) / K[1, 1] * d
-    x = (np.asarray(u, dtype=np.float64) - K[0, 2] - K[0, 1] * y / np.where(d > 0, d, 1.0)) / K[0, 0] * d
-    return np.stack([x, y, d], axis=-1)
-
-
 @dataclass
 class ViewCrop:
     """An S x S crop of one frame around one instance (numpy, see the module docstring for the resampling).
@@ -134,10 +124,13 @@ class ViewCrop:
     K_src: np.ndarray
     box: CropBox
     normal_src: np.ndarray | None = None  # (H, W, 3) the frame's normal pass, if any
+    # (H, W) the frame's depth (metres, invalid = 0): without a normal pass, normals are estimated from it
+    # (``trainer.geometry.normals``); None = no normals (zeros)
+    depth_src: np.ndarray | None = None
 
     @property
     def has_normals(self) -> bool:
-        return self.normal_src is not None
+        return self.normal_src is not None or self.depth_src is not None
 
     def points_at(self, pix: np.ndarray) -> np.ndarray:
         """(n,) flat crop indices -> (n, 3) float64 camera-frame points (exact back-projection, 0 where invalid)."""
@@ -147,10 +140,15 @@ class ViewCrop:
         return p
 
     def normals_at(self, pix: np.ndarray) -> np.ndarray:
-        """(n,) flat crop indices -> (n, 3) float64 camera-frame normals (0 without a normal pass or outside)."""
-        if self.normal_src is None:
+        """(n,) flat crop indices -> (n, 3) float64 camera-frame normals: the frame's normal pass, else estimated
+        from its depth (``trainer.geometry.normals.estimate_normals_at``), else 0; 0 outside the depth."""
+        sv, su = self.src_v.reshape(-1)[pix], self.src_u.reshape(-1)[pix]
+        if self.normal_src is not None:
+            n = self.normal_src[sv, su].astype(np.float64)
+        elif self.depth_src is not None:
+            n = estimate_normals_at(self.depth_src, self.K_src, sv, su)
+        else:
             return np.zeros((len(pix), 3))
-        n = self.normal_src[self.src_v.reshape(-1)[pix], self.src_u.reshape(-1)[pix]].astype(np.float64)
         n[self.depth.reshape(-1)[pix] == 0] = 0.0
         return n
 
@@ -207,6 +205,7 @@ def crop_view(
     size: int,
     *,
     depth_max_m: float = np.inf,
+    estimate_normals: bool = True,
 ) -> ViewCrop:
     """Crop and resample one frame's images around a box (see the module docstring for the conventions).
 
@@ -215,6 +214,8 @@ def crop_view(
             ``instance`` (H, W) uint16, ``uv`` (H, W, 2) float32, optional ``normal`` (H, W, 3) float32).
         K: (3, 3) the frame's intrinsics. inst_id: the instance's id in the mask. box: the crop box.
         size: S, the output side. depth_max_m: depths beyond it count as invalid (0).
+        estimate_normals: without a ``normal`` image, estimate normals from the depth (``ViewCrop.normals_at``);
+            False: zeros.
     """
     depth = images["depth"]
     H, W = depth.shape
@@ -244,7 +245,14 @@ def crop_view(
     src_v, src_u = np.broadcast_to(svc[:, None], (S, S)), np.broadcast_to(suc[None, :], (S, S))
     return ViewCrop(rgb=rgb, depth=d, mask=mask, uv=uv, unique=unique, src_v=src_v, src_u=src_u,
                     K=box.crop_K(K, S), K_src=np.asarray(K, dtype=np.float64), box=box,
-                    normal_src=images.get("normal"))
+                    normal_src=images.get("normal"),
+                    depth_src=_valid_depth(depth, depth_max_m) if estimate_normals and "normal" not in images else None)
+
+
+def _valid_depth(depth: np.ndarray, depth_max_m: float) -> np.ndarray:
+    """The frame's depth with what counts as invalid (non-finite, <= 0, beyond ``depth_max_m``) set to 0."""
+    ok = np.isfinite(depth) & (depth > 0) & (depth <= depth_max_m)
+    return depth if ok.all() else np.where(ok, depth, 0.0).astype(depth.dtype)
 
 
 def sample_points(

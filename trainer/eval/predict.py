@@ -101,11 +101,11 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
     for s in supports:
         images, box = _images(s)
         crop = crop_view(images, s["K"], 1, relaxed_box(box, data_cfg.bbox_enlarge), S,
-                         depth_max_m=data_cfg.depth_max_m)
+                         depth_max_m=data_cfg.depth_max_m, estimate_normals=data_cfg.estimate_normals)
         sv.append(make_support_view(crop, s["T_cam_obj"], N, rng))
     images, box = _images(query)
     crop = crop_view(images, query["K"], 1, relaxed_box(box, data_cfg.bbox_enlarge), S,
-                     depth_max_m=data_cfg.depth_max_m)
+                     depth_max_m=data_cfg.depth_max_m, estimate_normals=data_cfg.estimate_normals)
     pix, valid = sample_points((crop.depth > 0) & crop.unique, N, rng)
     qv = QueryView(rgb=crop.rgb, mask=crop.mask, depth=crop.depth, uv=crop.uv, K=crop.K, T_cam_obj=np.eye(4),
                    points=crop.points_at(pix), normals=crop.normals_at(pix), pix=pix, valid=valid,
