@@ -176,6 +176,8 @@ class ModelConfig:
     with bidirectional pixel<->point fusion after every encoder and decoder stage (``fusion_knn``: the nearest points
     each pixel pools from). Both lists need the same length. ``feat_dim``: the per-point descriptor width.
     Geometry is frame-agnostic (``geom_scale``: ``"diameter"`` divides the centred cloud by the object diameter).
+    ``point_descriptors="fpfh"`` adds each point's FPFH (``trainer.model.fpfh``, rotation invariant; needs normals:
+    a normal pass or ``data.estimate_normals``) to the point net's inputs.
 
     Dense prototypes (FS6D §3.3, LoFTR's linear-attention encoder): ``attention_layers`` of ``"self"`` / ``"cross"``
     with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` log-space iterations with a learned
@@ -199,6 +201,7 @@ class ModelConfig:
     fusion_knn: int = 3
     use_rgb_points: bool = True
     use_normals: bool = True
+    point_descriptors: str = "none"  # "fpfh": FPFH of each point's neighbourhood as 33 more inputs (trainer.model.fpfh)
     geom_scale: str = "diameter"
     feat_dim: int = 128
     num_heads: int = 4
@@ -235,6 +238,7 @@ class ModelConfig:
         for i, n in enumerate(self.attention_layers):
             _choice(f"model.attention_layers[{i}]", n, ("self", "cross"))
         _choice("model.geom_scale", self.geom_scale, ("diameter", "none"))
+        _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
         if self.match_points < 0:
             raise ConfigError(f"model.match_points must be >= 0 (0 = all points), got {self.match_points}")
         _prob("model.match_threshold", self.match_threshold)

@@ -44,6 +44,7 @@ from trainer.config import ModelConfig, TrainerConfig
 from trainer.geometry.correspondence import assignment_nll
 from trainer.model.attention import DensePrototypeTransformer
 from trainer.model.backbone import FFB6DBackbone
+from trainer.model.fpfh import FPFH_BINS, FPFH_DIM, fpfh
 from trainer.model.matching import (
     MatchCounts,
     log_optimal_transport,
@@ -152,7 +153,7 @@ class FS6DModel(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points
+        in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points + FPFH_DIM * (cfg.point_descriptors == "fpfh")
         self.backbone = FFB6DBackbone(cfg.cnn_widths, cfg.cnn_depths, cfg.point_widths, cfg.point_ratio, cfg.knn,
                                       cfg.fusion_knn, in_pf)
         d = cfg.feat_dim
@@ -185,6 +186,13 @@ class FS6DModel(nn.Module):
                 feats.append(torch.einsum("vij,vnj->vni", R, nrm))
         if c.use_rgb_points:
             feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
+        if c.point_descriptors == "fpfh":  # on the stage-0 neighbourhoods, in each view's own frame (invariant)
+            if nb is None:
+                nb = self.backbone.neighbours(xyz, pix, valid, rgb.shape[-1])
+            nbr = nb["nbr0"].long()
+            ok = valid.gather(1, nbr.flatten(1)).view(nbr.shape)
+            n_rot = torch.einsum("vij,vnj->vni", R, nrm)
+            feats.append(fpfh(xyz, n_rot, nbr, ok) * FPFH_BINS)  # (V, N, 33): ~1 per bin for a flat histogram
         return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid, nb))  # (V, N, C)
 
     def _scale(self, batch, n: int) -> torch.Tensor | None:
