@@ -226,3 +226,59 @@ def test_model_reads_the_batchs_neighbourhoods_in_its_view_layout(tiny_batch):
         # the loader's (k-d tree) neighbourhoods: the same network output up to ties (see the module docstring)
         loader = model(batch)
         assert loader.log_assign.shape == ref.log_assign.shape and torch.isfinite(loader.log_assign).all()
+
+
+def test_3d_fusion_keeps_object_and_background_apart_at_the_silhouette():
+    """A 16 x 16 crop, left half an object 0.5 m away, right half a wall at 1.0 m: with ``fusion="3d"`` every cell
+    pools points of one surface only, and every point reads cells of its own surface; the image rule mixes them."""
+    from trainer.model.backbone import cell_point_neighbours, fusion_neighbourhoods_3d, knn, stage_cells
+
+    side = 16
+    r, c = np.divmod(np.arange(side * side), side)
+    obj = c < side // 2
+    xyz = np.stack([c * 0.01, r * 0.01, np.where(obj, 0.5, 1.0)], -1)  # 1 cm pixels: 3D gaps of 50 cm between layers
+    x = torch.tensor(xyz[None], dtype=torch.float32)
+    pix = torch.arange(side * side)[None]
+    valid = torch.ones(1, side * side, dtype=torch.bool)
+    H = 5  # cells of 3.2 px: the middle column of cells straddles the silhouette
+    cell_nbr, cell_ok = cell_point_neighbours(pix, valid, side, H, H, 3)
+    nbr = knn(x, x, 8, valid)
+    own = stage_cells(pix, side, H, H)
+    point_cells, c3, c3_ok, p_ok = fusion_neighbourhoods_3d(own, cell_nbr, cell_ok, nbr, valid[:, :, None].expand_as(
+        nbr), 3)
+    assert c3_ok.all() and p_ok.all()
+    is_obj = torch.tensor(obj)
+    # every cell's 3D pool is one surface, that of its nearest image point
+    assert (is_obj[c3[0]] == is_obj[cell_nbr[0, :, :1]]).all()
+    # the image rule pools both surfaces in some cell (what the 3D rule fixes)
+    mixed = is_obj[cell_nbr[0]].any(-1) & ~is_obj[cell_nbr[0]].all(-1)
+    assert mixed.any()
+    # each point's cells are those of its own surface's points (itself first)
+    assert (point_cells[0, :, 0] == own[0]).all()
+    assert (is_obj[nbr[0, :, :3]] == is_obj[:, None]).all()
+
+
+def test_3d_fusion_model_reads_the_same_neighbourhoods_both_ways(tiny_batch):
+    cfg, batch = tiny_batch
+    c3 = dataclasses.replace(cfg.model, fusion="3d")
+    torch.manual_seed(0)
+    model = build_model(c3).eval()
+    torch.manual_seed(0)
+    image = build_model(cfg.model).eval()
+    seen = {}
+    orig = model.backbone.neighbours
+
+    def spy(*args):
+        seen["nb"] = orig(*args)
+        return seen["nb"]
+
+    plain = dataclasses.replace(batch, neighbours=None)
+    with torch.no_grad():
+        model.backbone.neighbours = spy
+        ref = model(plain).log_assign
+        model.backbone.neighbours = orig
+        B, k = batch.support_points.shape[:2]
+        own = {n: t.view(B, 1 + k, *t.shape[1:]) for n, t in seen["nb"].items()}
+        torch.testing.assert_close(model(dataclasses.replace(batch, neighbours=own)).log_assign, ref, rtol=0, atol=0)
+        assert torch.isfinite(model(batch).log_assign).all()
+        assert not torch.allclose(image(plain).log_assign, ref)  # the same weights, another fusion

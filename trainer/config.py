@@ -174,7 +174,10 @@ class ModelConfig:
     (``cnn_widths`` / ``cnn_depths`` per stage; stage s works at stride ``2 ** (s + 1)``) and a RandLA-Net point
     encoder-decoder (``point_widths`` per stage, ``point_ratio`` sub-sampling between stages, ``knn`` neighbours),
     with bidirectional pixel<->point fusion after every encoder and decoder stage (``fusion_knn``: the nearest points
-    each pixel pools from). Both lists need the same length. ``feat_dim``: the per-point descriptor width.
+    each pixel pools from; ``fusion``: ``"image"`` = nearest in the image, each point reads its own pixel's cell,
+    ``"3d"`` = FFB6D's neighbourhoods in 3D: a point max-pools the cells of its ``fusion_knn`` nearest points in 3D,
+    a cell the 3D neighbours of its nearest point, so silhouettes do not mix object and background). Both lists
+    need the same length. ``feat_dim``: the per-point descriptor width.
     Geometry is frame-agnostic (``geom_scale``: ``"diameter"`` divides the centred cloud by the object diameter).
     ``point_descriptors="fpfh"`` adds each point's FPFH (``trainer.model.fpfh``, rotation invariant; needs normals:
     a normal pass or ``data.estimate_normals``) to the point net's inputs.
@@ -199,6 +202,7 @@ class ModelConfig:
     point_ratio: int = 4
     knn: int = 16
     fusion_knn: int = 3
+    fusion: str = "image"  # "3d": the fusion's neighbourhoods in 3D (FFB6D), see trainer.model.backbone
     use_rgb_points: bool = True
     use_normals: bool = True
     point_descriptors: str = "none"  # "fpfh": FPFH of each point's neighbourhood as 33 more inputs (trainer.model.fpfh)
@@ -239,6 +243,7 @@ class ModelConfig:
             _choice(f"model.attention_layers[{i}]", n, ("self", "cross"))
         _choice("model.geom_scale", self.geom_scale, ("diameter", "none"))
         _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
+        _choice("model.fusion", self.fusion, ("image", "3d"))
         if self.match_points < 0:
             raise ConfigError(f"model.match_points must be >= 0 (0 = all points), got {self.match_points}")
         _prob("model.match_threshold", self.match_threshold)

@@ -19,7 +19,10 @@ it, with one set of weights for the support views and the query (Siamese). Here,
   feature of its pixel's cell at the stage's stride (``*_pix`` = ``r * S + c``; cell ``(r * H_s // S,
   c * W_s // S)``); *point -> pixel* max-pools, for each cell of the stage's feature map, the features of its
   ``fusion_knn`` nearest valid points in image space (cell centre vs the points' pixel centres, in crop pixels).
-  Each side adds an MLP of ``[own, gathered]`` (residual).
+  Each side adds an MLP of ``[own, gathered]`` (residual). ``fusion="3d"`` finds both neighbourhoods in 3D, as
+  FFB6D does, from the stage's kNN graph (``nbr{s}``, no extra search): a point max-pools the cells of its
+  ``fusion_knn`` nearest points in 3D (itself first), a cell the features of the ``fusion_knn`` 3D neighbours of its
+  nearest point in the image, so a cell on the object's silhouette pools object points, not the table's behind it.
 
 Neighbourhoods are indices only: the data loader computes them per view (``trainer.model.neighbours``, a k-d tree)
 and ``forward`` takes them; without them it computes them itself (``FFB6DBackbone.neighbours``: ``torch.cdist`` +
@@ -44,6 +47,7 @@ __all__ = [
     "FFB6DBackbone",
     "LocalFeatureAggregation",
     "cell_point_neighbours",
+    "fusion_neighbourhoods_3d",
     "gather_rows",
     "knn",
     "stage_cells",
@@ -122,6 +126,27 @@ def cell_point_neighbours(pix: torch.Tensor, valid: torch.Tensor, S: int, H: int
     cells = torch.stack(torch.meshgrid(ii, jj, indexing="ij"), dim=-1).reshape(1, H * W, 2).expand(V, -1, -1)
     idx = knn(cells, pts, k, valid)  # (V, H*W, k')
     return idx, valid.gather(1, idx.reshape(V, -1)).view(idx.shape)
+
+
+def fusion_neighbourhoods_3d(own_cell: torch.Tensor, cell_nbr: torch.Tensor, cell_ok: torch.Tensor,
+                             nbr: torch.Tensor, nbr_ok: torch.Tensor, k: int) -> tuple[torch.Tensor, ...]:
+    """``fusion="3d"``'s neighbourhoods of one stage from its kNN graph (the module docstring).
+
+    Args:
+        own_cell: (V, M) each point's cell. cell_nbr / cell_ok: (V, H*W, Kf) each cell's nearest points in the image
+            (``cell_point_neighbours``), nearest first. nbr / nbr_ok: (V, M, K) each point's nearest points in 3D,
+            itself first. k: how many 3D neighbours each side pools.
+
+    Returns:
+        ``(point_cells, cell_points, cell_points_ok, point_cells_ok)``: (V, M, k') the cells of each point's k
+        nearest points in 3D and which count, (V, H*W, k') the k 3D neighbours of each cell's nearest image point
+        and which count (none for a cell without a valid point), k' = min(k, K).
+    """
+    p_nbr, p_ok = nbr[..., :k], nbr_ok[..., :k]  # (V, M, k')
+    anchor = cell_nbr[..., 0]  # (V, H*W) each cell's nearest point in the image
+    c3 = gather_rows(p_nbr, anchor)  # (V, H*W, k')
+    c3_ok = gather_rows(p_ok, anchor) & cell_ok[..., :1]
+    return own_cell.gather(1, p_nbr.flatten(1)).view(p_nbr.shape), c3, c3_ok, p_ok
 
 
 # ------------------------------------------------------------------------------------------------- CNN blocks
@@ -224,11 +249,16 @@ class BidirectionalFusion(nn.Module):
         self.img2pt = PointMLP(c_pt + c_img, c_pt)
 
     def forward(self, x: torch.Tensor, p: torch.Tensor, cell: torch.Tensor, cell_nbr: torch.Tensor,
-                cell_ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (V, Ci, H, W) image features, p (V, M, Cp) point features, cell (V, M) each point's cell,
-        cell_nbr / cell_ok (V, H*W, Kf) each cell's nearest points -> the fused (x, p)."""
+                cell_ok: torch.Tensor, point_cells_ok: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (V, Ci, H, W) image features, p (V, M, Cp) point features, cell (V, M) each point's cell -- or, with
+        ``point_cells_ok``, (V, M, Kf) cells each point max-pools, and (V, M, Kf) bool which of them count --,
+        cell_nbr / cell_ok (V, H*W, Kf) each cell's points -> the fused (x, p)."""
         V, Ci, H, W = x.shape
-        g_img = gather_rows(x.flatten(2).transpose(1, 2), cell)  # (V, M, Ci): pixel -> point
+        img = x.flatten(2).transpose(1, 2)  # (V, H*W, Ci)
+        if point_cells_ok is None:
+            g_img = gather_rows(img, cell)  # (V, M, Ci): pixel -> point, the point's own cell
+        else:
+            g_img = _masked_max(gather_rows(img, cell), point_cells_ok)  # (V, M, Ci): max over the point's cells
         g_pt = _masked_max(gather_rows(p, cell_nbr), cell_ok)  # (V, H*W, Cp): point -> pixel
         g_pt = g_pt.transpose(1, 2).reshape(V, -1, H, W)  # (V, Cp, H, W)
         x_new = x + self.pt2img(torch.cat([x, g_pt], dim=1))
@@ -246,8 +276,11 @@ class FFB6DBackbone(nn.Module):
     """
 
     def __init__(self, cnn_widths: list[int], cnn_depths: list[int], point_widths: list[int], point_ratio: int,
-                 knn: int, fusion_knn: int, in_point_features: int) -> None:
+                 knn: int, fusion_knn: int, in_point_features: int, fusion: str = "image") -> None:
         super().__init__()
+        if fusion not in ("image", "3d"):
+            raise ValueError(f"FFB6DBackbone: fusion must be 'image' or '3d', got {fusion!r}")
+        self.fusion = fusion
         cw, pw = list(cnn_widths), list(point_widths)
         n = len(cw)
         self.num_stages = n
@@ -336,11 +369,16 @@ class FFB6DBackbone(nn.Module):
         nbr_ok = [ok(s, nbr[s]) for s in range(n)]
         down_ok = [None] + [ok(s - 1, down[s]) for s in range(1, n)]
         cells = []
+        kf = self.fusion_k
         for s in range(n):
             c = nb[f"cell{s}"].long()
-            cells.append((stage_cells(P_pix[s], S, maps[s], maps[s]), c, ok(s, c)))
+            own = stage_cells(P_pix[s], S, maps[s], maps[s])  # (V, N_s) each point's cell
+            if self.fusion == "image":
+                cells.append((own, c, ok(s, c)))
+                continue
+            cells.append(fusion_neighbourhoods_3d(own, c, ok(s, c), nbr[s], nbr_ok[s], kf))
 
-        def cell_maps(s: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        def cell_maps(s: int, H: int, W: int) -> tuple[torch.Tensor, ...]:
             if (H, W) != (maps[s], maps[s]):
                 raise AssertionError(f"stage {s}: CNN map {(H, W)}, neighbourhoods for {(maps[s], maps[s])}")
             return cells[s]

@@ -155,7 +155,7 @@ class FS6DModel(nn.Module):
         self.cfg = cfg
         in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points + FPFH_DIM * (cfg.point_descriptors == "fpfh")
         self.backbone = FFB6DBackbone(cfg.cnn_widths, cfg.cnn_depths, cfg.point_widths, cfg.point_ratio, cfg.knn,
-                                      cfg.fusion_knn, in_pf)
+                                      cfg.fusion_knn, in_pf, cfg.fusion)
         d = cfg.feat_dim
         # FFB6D's dense fusion of the two branches' per-point features into one descriptor.
         # LayerNorm last: unit-scale descriptors into the transformer whatever the backbone's depth.
