@@ -59,7 +59,8 @@ def _optim_step_fn(cfg, device: torch.device):
     def step(batch) -> torch.Tensor:
         with torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
             out = model(batch)
-            loss, _ = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
+            loss, _ = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin,
+                                         cfg.model.match_positives)
         scaler.scale(loss).backward()
         scaler.unscale_(opt)
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip or 1e9)

@@ -395,6 +395,45 @@ def test_unmatched_margin_leaves_the_ignore_band_out_of_the_loss(cfg, episodes):
     torch.testing.assert_close(matching_loss(out, batch, 0.0, margin)[0], want)
 
 
+def test_radius_positives_count_every_correct_partner(cfg, episodes):
+    """``positives="radius"``: a matched support point's term is the assignment mass on the on-object query points
+    within the correspondence radius of its true position (checked point by point with numpy distances)."""
+    from trainer.model.net import radius_positive_rows
+
+    batch = collate(episodes[:2])
+    with torch.no_grad():
+        out = _model(cfg)(batch)
+    s2q = batch.match_s2q
+    B, k, N = s2q.shape
+    rows = radius_positive_rows(out, batch, s2q)
+    qo = query_points_object_frame(batch).double().numpy()
+    on_q = (batch.query_valid & batch.query_on_obj).numpy()
+    lp = out.log_assign.double().numpy()
+    more = 0
+    for b in range(B):
+        r = float(batch.corr_threshold_m[b])
+        for v in range(k):
+            sp = batch.support_points[b, v].double().numpy()
+            for i in np.flatnonzero(s2q[b, v].numpy() >= 0):
+                d = np.linalg.norm(qo[b] - sp[i], axis=-1)
+                near = on_q[b] & (d <= r + 1e-6)
+                near[int(s2q[b, v, i])] = True
+                more += near.sum() > 1
+                want = np.log(np.exp(lp[b, v, i, :N][near]).sum())
+                assert abs(float(rows[b, v, i]) - want) < 1e-3
+    assert more > 0, "some matched points should have more than one correct partner"
+    # The loss: radius rows replace the partner's entry; mass on other correct partners lowers the loss.
+    exact = matching_loss(out, batch, 0.5)[0]
+    radius = matching_loss(out, batch, 0.5, positives="radius")[0]
+    assert radius < exact
+    pos = batch.support_valid & (s2q >= 0)
+    neg = matching_loss(out, batch, 0.5)[0] * 2 - (-(out.log_assign[..., :N, :].gather(
+        -1, s2q.clamp(min=0)[..., None])[..., 0])[pos].mean())
+    torch.testing.assert_close(radius, 0.5 * (-rows[pos].mean()) + 0.5 * neg, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="positives"):
+        matching_loss(out, batch, 0.5, positives="nearest")
+
+
 def test_match_points_subset_model(cfg, episodes):
     c = load_config("tiny", {"model": {"match_points": 100}})
     model = _model(c)

@@ -194,6 +194,9 @@ class ModelConfig:
     (often few) matched pairs up (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a
     ground-truth partner but within this many correspondence radii of the other view's points are left out of the
     loss (SuperGlue's ignore band between its matched and unmatched thresholds; 1 = none left out).
+    ``match_positives``: ``"exact"`` = a matched point's loss term is its ground-truth partner's probability
+    (SuperGlue); ``"radius"`` = the probability mass on every on-object query point within the correspondence radius
+    of its true position (what the precision metric counts as correct; ``trainer.model.net.matching_loss``).
     """
 
     cnn_widths: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
@@ -218,6 +221,7 @@ class ModelConfig:
     match_top_k: int = 0
     match_loss_balance: float = 0.0
     unmatched_margin: float = 1.0
+    match_positives: str = "exact"
 
     def validate(self) -> None:
         if not self.cnn_widths or len(self.cnn_widths) != len(self.point_widths):
@@ -252,6 +256,7 @@ class ModelConfig:
                               f"{self.match_top_k}")
         if not 0.0 <= self.match_loss_balance < 1.0:
             raise ConfigError(f"model.match_loss_balance must be in [0, 1), got {self.match_loss_balance}")
+        _choice("model.match_positives", self.match_positives, ("exact", "radius"))
         if not self.unmatched_margin >= 1.0:
             raise ConfigError(f"model.unmatched_margin must be >= 1 (1 = no ignore band), got {self.unmatched_margin}")
 

@@ -224,7 +224,8 @@ def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist, 
         batch = batch.to(d.device)
         with torch.autocast(d.device.type, dtype=dtype, enabled=dtype is not None):
             out = model(batch)
-            loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
+            loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin,
+                                         cfg.model.match_positives)
         counts = counts + batch_match_counts(out, batch, gt)
         mnn = mnn + batch_match_counts(out, batch, gt, threshold=0.0)  # every mutual argmax, no probability threshold
         loss_sum += float(loss) * len(batch.obj_id)
@@ -362,7 +363,8 @@ def fit(opts: FitOptions) -> FitResult:
                 g["lr"] = lr
             with torch.autocast(d.device.type, dtype=dtype, enabled=dtype is not None):
                 out = model(batch)
-                loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin)
+                loss, gt = matching_loss(out, batch, cfg.model.match_loss_balance, cfg.model.unmatched_margin,
+                                         cfg.model.match_positives)
             scaler.scale(loss).backward()
             if cfg.optim.grad_clip > 0:
                 scaler.unscale_(optimizer)

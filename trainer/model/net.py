@@ -309,6 +309,32 @@ def ground_truth_matches(batch, M: int) -> tuple[torch.Tensor, torch.Tensor]:
     return mutual_nearest_matches_torch(batch.support_points[:, :, :M], q_obj, thr, batch.support_valid[:, :, :M], vq)
 
 
+def _object_frame_distances(batch, M: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, k, M, M) distances between the first M support points and the first M query points, both in the object
+    frame (the query's through the ground-truth pose), with (B, M) on-object valid query points and (B, k, M) valid
+    support points."""
+    B, k = batch.support_points.shape[:2]
+    sp = batch.support_points[:, :, :M].float()  # (B, k, M, 3) object frame
+    qp = query_points_object_frame(batch)[:, :M].float()  # (B, M, 3) object frame under the ground-truth pose
+    on_q = (batch.query_valid & batch.query_on_obj)[:, :M]  # (B, M)
+    d = torch.cdist(sp.reshape(B, k * M, 3), qp).view(B, k, M, M)  # (B, k, M_s, M_q)
+    return d, on_q, batch.support_valid[:, :, :M]
+
+
+def radius_positive_rows(out: MatchOutput, batch, s2q: torch.Tensor) -> torch.Tensor:
+    """(B, k, M) log-probability that each ground-truth-matched support point is assigned to *any* on-object query
+    point within the correspondence radius of its true position (``logsumexp`` of those entries of the assignment),
+    the exact partner included; -inf-free (the partner is always in the set). Rows without a match: their partner's
+    entry as ``assignment_nll`` reads it (unused by the loss)."""
+    M = out.match_points
+    d, on_q, _ = _object_frame_distances(batch, M)
+    pos = (d <= batch.corr_threshold_m.float()[:, None, None, None]) & on_q[:, None, None, :]  # (B, k, M, M)
+    has = s2q >= 0
+    pos |= torch.nn.functional.one_hot(s2q.clamp(min=0), M).bool() & has[..., None]  # the partner, whatever rounding
+    inner = out.log_assign[..., :M, :M]
+    return torch.logsumexp(inner.masked_fill(~pos, float("-inf")), dim=-1).where(has, inner[..., 0])
+
+
 def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, margin: float
                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """Unmatched points too close to the other view to call unmatched: (B, k, M) bool for support and query.
@@ -319,15 +345,10 @@ def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, mar
     (Sarlin et al. 2020, §5) leaves these out of the loss (matched below 3 px, unmatched above 5 px); so does
     ``matching_loss`` with ``margin > 1``. ``margin <= 1``: none are ambiguous.
     """
-    B, k = s2q.shape[:2]
     if margin <= 1.0:
         none = torch.zeros_like(s2q, dtype=torch.bool)
         return none, torch.zeros_like(q2s, dtype=torch.bool)
-    sp = batch.support_points[:, :, :M].float()  # (B, k, M, 3) object frame
-    qp = query_points_object_frame(batch)[:, :M].float()  # (B, M, 3) object frame under the ground-truth pose
-    on_q = (batch.query_valid & batch.query_on_obj)[:, :M]  # (B, M)
-    vs = batch.support_valid[:, :, :M]  # (B, k, M)
-    d = torch.cdist(sp.reshape(B, k * M, 3), qp).view(B, k, M, M)  # (B, k, M_s, M_q)
+    d, on_q, vs = _object_frame_distances(batch, M)
     inf = torch.finfo(d.dtype).max
     d_s = d.masked_fill(~on_q[:, None, None, :], inf).amin(-1)  # (B, k, M) nearest on-object query point
     d_q = d.masked_fill(~vs[..., None], inf).amin(-2)  # (B, k, M) nearest valid support point of each query point
@@ -335,8 +356,8 @@ def ambiguous_unmatched(batch, s2q: torch.Tensor, q2s: torch.Tensor, M: int, mar
     return (s2q < 0) & (d_s <= r), (q2s < 0) & on_q[:, None] & (d_q <= r)
 
 
-def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margin: float = 1.0
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margin: float = 1.0,
+                  positives: str = "exact") -> tuple[torch.Tensor, torch.Tensor]:
     """NLL of the ground-truth assignment over all (query, view) pairs (SuperGlue eq. 10, FS6D §3.3.4).
 
     Args:
@@ -346,6 +367,10 @@ def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margi
         unmatched_margin: unmatched points within this many correspondence radii of the other view are left out of
             the loss (``ambiguous_unmatched``; ``model.unmatched_margin``; 1 = every unmatched point is a dustbin
             term).
+        positives: ``"exact"`` = a matched support point's term is ``-log P`` of its ground-truth partner (SuperGlue);
+            ``"radius"`` = ``-log`` of the assignment mass on every on-object query point within the correspondence
+            radius of its true position (``radius_positive_rows``; ``model.match_positives``): the partner is only
+            the nearest of several points that count as correct, and the others are no negatives.
 
     Returns:
         ``(loss, gt_s2q)``: the scalar loss and the (B, k, M) ground truth it used.
@@ -355,13 +380,20 @@ def matching_loss(out: MatchOutput, batch, balance: float = 0.0, unmatched_margi
     amb_s, amb_q = ambiguous_unmatched(batch, s2q, q2s, out.match_points, unmatched_margin)
     vs = out.support_valid & ~amb_s  # (B, k, M)
     vq = out.query_valid[:, None].expand(B, k, -1) & ~amb_q  # (B, k, M)
-    if not balance:
+    if positives == "exact" and not balance:
         return assignment_nll(out.log_assign, s2q, q2s, vs, vq).mean(), s2q  # (B, k) -> ()
     pos = vs & (s2q >= 0)
     neg_s, neg_q = vs & (s2q < 0), vq & (q2s < 0)
     n_pos, n_neg = pos.sum(-1), neg_s.sum(-1) + neg_q.sum(-1)  # (B, k) term counts
-    matched = assignment_nll(out.log_assign, s2q, q2s, pos, torch.zeros_like(vq)) * n_pos  # (B, k) sums
+    if positives == "radius":
+        matched = -(radius_positive_rows(out, batch, s2q) * pos).sum(-1)  # (B, k) sums
+    elif positives == "exact":
+        matched = assignment_nll(out.log_assign, s2q, q2s, pos, torch.zeros_like(vq)) * n_pos  # (B, k) sums
+    else:
+        raise ValueError(f"matching_loss: positives must be 'exact' or 'radius', got {positives!r}")
     unmatched = assignment_nll(out.log_assign, s2q, q2s, neg_s, vq) * n_neg
+    if not balance:  # assignment_nll's means (all terms of a pair, then over pairs) with the radius rows
+        return ((matched + unmatched) / (n_pos + n_neg).clamp(min=1)).mean(), s2q
     return (balance * matched.sum() / n_pos.sum().clamp(min=1)
             + (1.0 - balance) * unmatched.sum() / n_neg.sum().clamp(min=1)), s2q
 
