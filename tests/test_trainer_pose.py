@@ -490,6 +490,45 @@ def test_select_best_view_prefers_clean_view_and_ranks_invalid_last():
     assert not bool(sel3.valid) and int(b3) == int(res3.alignment_loss().argmin())
 
 
+def test_cloud_fitness_ranks_the_true_pose_first_and_selects_by_it():
+    from trainer.geometry.pose_result import cloud_fitness_loss, select_by_fitness
+
+    rng = np.random.default_rng(5)
+    model = _surface_points(400, rng)  # object frame
+    R_gt = random_rotations(1, rng)[0]
+    t_gt = np.array([0.02, -0.01, 0.7])
+    scene_obj = model[model @ R_gt[2] < 0.01]  # roughly the camera-facing half is seen ...
+    bg = np.column_stack([rng.uniform(-0.2, 0.2, (300, 2)), np.full(300, 0.76)])  # ... in front of a wall
+    scene = np.concatenate([scene_obj @ R_gt.T + t_gt, bg])
+    tilt = random_rotations(3, np.random.default_rng(6))
+    Rs = np.stack([R_gt, tilt[0] @ R_gt, tilt[1] @ R_gt, R_gt])
+    ts = np.stack([t_gt, t_gt, t_gt, t_gt + [0.0, 0.0, 0.03]])
+    T = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
+    thr = 0.004
+    valid_m, valid_s = torch.ones(400, dtype=torch.bool), torch.ones(len(scene), dtype=torch.bool)
+    loss = cloud_fitness_loss(T(Rs), T(ts), T(model), valid_m, T(scene), valid_s, thr)
+    assert loss.shape == (4,) and (loss >= 0).all() and (loss <= thr + 1e-9).all()
+    assert int(loss.argmin()) == 0 and float(loss[0]) < 0.7 * float(loss[1:].min())
+    # by hand for the true pose: the seen half at distance 0, the rest truncated or at its nearest scene point
+    moved = model @ R_gt.T + t_gt
+    d = np.linalg.norm(moved[:, None] - scene[None], axis=-1).min(1)
+    assert float(loss[0]) == pytest.approx(np.minimum(d, thr).mean(), abs=1e-6)
+    # no valid model or scene point: the threshold
+    none = cloud_fitness_loss(T(Rs), T(ts), T(model), torch.zeros(400, dtype=torch.bool), T(scene), valid_s, thr)
+    assert torch.allclose(none, torch.full((4,), thr, dtype=none.dtype))
+    # selection among a query's views by this loss; an invalid view ranks last even with the best fitness
+    res = PoseResult(R=T(Rs), t=T(ts), num_inliers=torch.full((4,), 50), num_valid=torch.full((4,), 100),
+                     inlier_ratio=torch.full((4,), 0.5, dtype=torch.float64), residual=torch.full((4,), 0.001,
+                                                                                                  dtype=torch.float64),
+                     valid=torch.tensor([True, True, True, True]), inlier_mask=torch.ones(4, 100, dtype=torch.bool),
+                     iterations=torch.full((4,), 10), threshold=thr)
+    best, sel = select_by_fitness(res, T(model), valid_m, T(scene), valid_s, thr)
+    assert int(best) == 0 and torch.equal(sel.R, T(R_gt))
+    res.valid = torch.tensor([False, True, True, True])
+    best, _ = select_by_fitness(res, T(model), valid_m, T(scene), valid_s, thr)
+    assert int(best) == int(loss[1:].argmin()) + 1
+
+
 # ----------------------------------------------------------------------------------------------------------- ICP
 def _surface_points(n, rng, ext=(0.05, 0.03, 0.02)):
     """Points on the surface of a 10 x 6 x 4 cm box (area-weighted faces), object frame: edges and faces give

@@ -86,7 +86,7 @@ def _run_eval(args: Any) -> int:
                             baselines=baselines, seed=args.seed, support_split=args.support_split,
                             query_split=args.query_split, targets=args.targets, symmetric_from=args.symmetric_from,
                             protocol=args.protocol, batch_size=args.batch_size, views=args.views,
-                            ransac_iters=args.ransac_iters)
+                            ransac_iters=args.ransac_iters, select=args.select)
     try:
         if not data.exists():
             raise FileNotFoundError(f"{data}: no such folder")
@@ -174,6 +174,10 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--views", choices=("best", "pooled"), default="best",
                    help="best: a RANSAC pose per support view, the least alignment loss wins (the paper, §3.3.5); "
                    "pooled: one RANSAC over the matches of all views (not the paper's rule; every method row)")
+    p.add_argument("--select", choices=("loss", "fitness"), default="loss",
+                   help="with --views best, how the views' poses are ranked: loss = each pose's own matches' alignment "
+                   "loss (the paper, §3.3.5); fitness = the whole object (every support view's points) moved onto "
+                   "the query's points, mean truncated distance (Open3D's RANSAC fitness; every method row)")
     p.add_argument("--ransac-iters", type=int, default=EvalSettings.ransac_iters, metavar="N",
                    help="RANSAC hypotheses per support view at most (default %(default)s; each view stops early at "
                    "99.9%% confidence); the same solver for the method and the ground-truth-match oracle")

@@ -33,6 +33,10 @@ class EvalSettings:
     # with minimum loss"); "pooled": one RANSAC over the matches of all K views together (every support point is in
     # the object frame, so the K sets are one correspondence set), an alternative the paper does not use.
     views: str = "best"
+    # How "best" ranks the K views' poses: "loss" = their own correspondences' alignment loss (FS6D §3.3.5);
+    # "fitness" = the whole object's points (all K views) moved by each pose onto the query's points, mean truncated
+    # distance at ransac_threshold (trainer.geometry.pose_result.select_by_fitness; Open3D's RANSAC fitness).
+    select: str = "loss"
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None
     targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"

@@ -13,6 +13,7 @@ from trainer.eval.settings import (
     EvalSettings,
 )
 from trainer.geometry.pose import correspondences_from_matches, icp_point_to_point, ransac_umeyama, select_best_view
+from trainer.geometry.pose_result import select_by_fitness
 
 
 # ------------------------------------------------------------------------------------------------------ solver
@@ -52,7 +53,15 @@ def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, 
         raise ValueError(f"views must be 'best' or 'pooled', got {cfg.views!r}")
     res = ransac_umeyama(src, dst, mask, iters=cfg.ransac_iters, threshold=cfg.ransac_threshold * diameter,
                          generator=gen)  # (B, G, k)
-    best, pose = select_best_view(res)  # (B, G)
+    if cfg.select == "fitness" and cfg.views == "best":
+        model = batch.support_points.double().reshape(B, 1, k * N, 3).expand(B, G, k * N, 3)
+        model_ok = batch.support_valid.reshape(B, 1, k * N).expand(B, G, k * N)
+        best, pose = select_by_fitness(res, model, model_ok, qp, batch.query_valid[:, None].expand(B, G, N),
+                                       cfg.ransac_threshold * diameter)
+    elif cfg.select in ("loss", "fitness"):
+        best, pose = select_best_view(res)  # (B, G)
+    else:
+        raise ValueError(f"select must be 'loss' or 'fitness', got {cfg.select!r}")
     R, t = pose.R.cpu().numpy(), pose.t.cpu().numpy()
     out: list[list[tuple[np.ndarray, dict[str, Any]]]] = [[] for _ in range(G)]
     for g in range(G):

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["PoseResult", "select_best_view"]
+__all__ = ["PoseResult", "cloud_fitness_loss", "select_best_view", "select_by_fitness"]
 
 
 @dataclass
@@ -98,4 +98,49 @@ def select_best_view(results: PoseResult) -> tuple[Tensor, PoseResult]:
     penalty = 2.0 * results.threshold + 1.0
     loss = torch.where(results.valid, loss, loss + penalty)
     best = loss.argmin(dim=-1)  # first minimum on ties
+    return best, results.select(best)
+
+
+def cloud_fitness_loss(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor, scene: Tensor, scene_valid: Tensor,
+                       threshold: float) -> Tensor:
+    """How well poses put an object's points onto a scene cloud: the mean truncated distance from every valid
+    ``model`` point, moved by the pose, to its nearest valid ``scene`` point (``(1 / n) sum_i min(d_i, threshold)``;
+    the fitness of Open3D's RANSAC, as a cost).
+
+    Args:
+        R: (*, K, 3, 3), t: (*, K, 3) K poses per item. model: (*, M, 3) object-frame points (e.g. every support
+            view's), model_valid: (*, M) bool. scene: (*, Nq, 3) camera-frame points, scene_valid: (*, Nq) bool.
+
+    Returns:
+        (*, K) in [0, threshold]; ``threshold`` where the model or the scene has no valid point.
+    """
+    K = R.shape[-3]
+    sv = scene_valid.bool()
+    out = []
+    for j in range(K):  # one pose at a time: (*, M, Nq) distances stay small
+        moved = torch.einsum("...ij,...mj->...mi", R[..., j, :, :].to(model.dtype), model) + t[..., j, None, :]
+        # direct differences, not cdist's |a|^2 + |b|^2 - 2ab (which loses millimetres at a metre in float32)
+        d = torch.cdist(moved, scene.to(moved.dtype), compute_mode="donot_use_mm_for_euclid_dist")
+        d = d.masked_fill(~sv[..., None, :], float("inf")).amin(-1)  # (*, M)
+        d = d.clamp(max=threshold).masked_fill(~model_valid.bool(), 0.0)
+        n = model_valid.sum(-1)
+        out.append(torch.where(n > 0, d.sum(-1) / n.clamp(min=1), torch.full_like(d[..., 0], threshold)))
+    return torch.stack(out, dim=-1)
+
+
+def select_by_fitness(results: PoseResult, model: Tensor, model_valid: Tensor, scene: Tensor, scene_valid: Tensor,
+                      threshold: float) -> tuple[Tensor, PoseResult]:
+    """Like ``select_best_view``, but the K views' poses are ranked by ``cloud_fitness_loss`` of the whole object
+    (every support view's points) on the query cloud instead of by their own correspondences' loss: a geometric
+    check of each pose against all the points, the same for every view (not FS6D's rule; ``eval --select fitness``).
+    Views whose result is not ``valid`` rank after every valid one; ties go to the lowest view index.
+
+    Args:
+        results: batch shape (*, K). model / model_valid: (*, M, 3) / (*, M). scene / scene_valid: (*, Nq, 3) /
+            (*, Nq). threshold: the truncation distance, metres.
+    """
+    loss = cloud_fitness_loss(results.R, results.t, model, model_valid, scene, scene_valid, threshold).to(
+        results.R.dtype)
+    loss = torch.where(results.valid, loss, loss + 2.0 * threshold + 1.0)
+    best = loss.argmin(dim=-1)
     return best, results.select(best)
