@@ -326,8 +326,9 @@ def _run_predict(args: Any) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     matcher = ModelMatcher(model, "cuda" if torch.cuda.is_available() else "cpu")
-    T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=EvalSettings(icp=args.icp),
-                               seed=args.seed, diameter=diameter, diameter_source=dsrc)
+    T, info, ep = predict_pose(supports, query, matcher, cfg.data,
+                               settings=EvalSettings(icp=args.icp, select=args.select), seed=args.seed,
+                               diameter=diameter, diameter_source=dsrc)
     print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")
     out = Path(args.out)
     res = save_prediction(out, T, info, T_gt)
@@ -386,6 +387,9 @@ def add_predict_parser(sub: Any) -> None:
                    "estimated from the support points)")
     p.add_argument("--k", type=int, default=16, help="with --from-dataset: support views (farthest rotation sampling)")
     p.add_argument("--icp", action="store_true", help="refine with ICP")
+    p.add_argument("--select", choices=("loss", "fitness"), default="loss",
+                   help="how the support views' poses are ranked (as eval --select): loss = each pose's own matches' "
+                   "alignment loss (the paper, §3.3.5); fitness = the whole object moved onto the query's points")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="predict_out", help="output folder (pose.json, overlay.png)")
