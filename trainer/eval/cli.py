@@ -177,7 +177,8 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--select", choices=("loss", "fitness"), default="loss",
                    help="with --views best, how the views' poses are ranked: loss = each pose's own matches' alignment "
                    "loss (the paper, §3.3.5); fitness = the whole object (every support view's points) moved onto "
-                   "the query's points, mean truncated distance (Open3D's RANSAC fitness; every method row)")
+                   "the query's points, mean truncated distance (a cloud-to-cloud check like Open3D's "
+                   "evaluate_registration; every method row)")
     p.add_argument("--ransac-iters", type=int, default=EvalSettings.ransac_iters, metavar="N",
                    help="RANSAC hypotheses per support view at most (default %(default)s; each view stops early at "
                    "99.9%% confidence); the same solver for the method and the ground-truth-match oracle")

@@ -35,7 +35,8 @@ class EvalSettings:
     views: str = "best"
     # How "best" ranks the K views' poses: "loss" = their own correspondences' alignment loss (FS6D §3.3.5);
     # "fitness" = the whole object's points (all K views) moved by each pose onto the query's points, mean truncated
-    # distance at ransac_threshold (trainer.geometry.pose_result.select_by_fitness; Open3D's RANSAC fitness).
+    # distance at ransac_threshold (trainer.geometry.pose_result.select_by_fitness; a cloud check like Open3D's
+    # evaluate_registration).
     select: str = "loss"
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None

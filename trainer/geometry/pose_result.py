@@ -105,7 +105,8 @@ def cloud_fitness_loss(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor,
                        threshold: float) -> Tensor:
     """How well poses put an object's points onto a scene cloud: the mean truncated distance from every valid
     ``model`` point, moved by the pose, to its nearest valid ``scene`` point (``(1 / n) sum_i min(d_i, threshold)``;
-    the fitness of Open3D's RANSAC, as a cost).
+    the cloud-to-cloud check of Open3D's ``evaluate_registration``, whose fitness counts the points within the
+    distance, as a truncated cost).
 
     Args:
         R: (*, K, 3, 3), t: (*, K, 3) K poses per item. model: (*, M, 3) object-frame points (e.g. every support
