@@ -38,13 +38,15 @@ render: $(STAMP)
 	$(BIN)/python -m generator render --out $(OUT) --shards $(SHARDS) --config $(CONFIG) --workers $(WORKERS)
 
 # The CPU training demo (README): render the `small` preset (~5 min on 2 cores), train the `small` trainer preset
-# (~15 min), evaluate on the held-out objects (~5 min). DEMO=dir picks the dataset folder.
+# (~15 min), evaluate on the held-out objects (~5 min). DEMO=dir picks the dataset folder. Fit and eval run torch on
+# one thread: as fast as two on a 2-core machine, and the numbers do not depend on the machine's core count (float
+# sums are ordered by the thread count). The views' poses are ranked by fitness (README: ablations).
 DEMO    ?= data/small
 demo: $(STAMP)
 	$(BIN)/python -m generator render --out $(DEMO) --shards 40 --config small --workers $(WORKERS)
-	$(BIN)/python -m trainer fit --data $(DEMO) --out runs/small --config small
-	$(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt --out evals/small --max-queries 10 \
-	  --set model.match_threshold=0.0
+	OMP_NUM_THREADS=1 $(BIN)/python -m trainer fit --data $(DEMO) --out runs/small --config small
+	OMP_NUM_THREADS=1 $(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt --out evals/small \
+	  --max-queries 10 --set model.match_threshold=0.0 --select fitness
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
 bench: bench-render bench-data bench-io bench-pose bench-train bench-eval

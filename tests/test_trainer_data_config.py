@@ -22,6 +22,20 @@ def test_presets_load_and_differ():
     assert load_config("default").data == DataConfig()
 
 
+def test_saved_configs_keep_what_their_run_had():
+    """A run saved before ``data.estimate_normals`` existed trained on zero normals: its config reads as false, a
+    config of today reads as saved, and a fresh preset gets the default (true)."""
+    from trainer.config import SAVED_BEFORE_KEY, saved_config
+
+    now = load_config("small").to_dict()
+    old = json.loads(json.dumps(now))
+    del old["data"]["estimate_normals"]
+    assert saved_config(old).data.estimate_normals is False
+    assert saved_config(now) == load_config("small") and load_config("small").data.estimate_normals is True
+    assert ("data", "estimate_normals") in SAVED_BEFORE_KEY
+    assert "estimate_normals" not in old["data"]  # the input is not modified
+
+
 def test_file_with_base_and_overrides(tmp_path):
     f = tmp_path / "mine.json"
     f.write_text(json.dumps({"base": "tiny", "data": {"crop_size": 96}, "split": {"test_group": 2}}))

@@ -91,11 +91,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """``(model, cfg, ckpt)``: the network of a checkpoint rebuilt from its own resolved config, in eval mode."""
-    from trainer.config import config_from_dict
+    from trainer.config import saved_config
     from trainer.model.net import build_model
 
     ckpt = load_checkpoint(path, map_location)
-    cfg = config_from_dict(ckpt["config"])
+    cfg = saved_config(ckpt["config"])
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     return model.to(map_location).eval(), cfg, ckpt

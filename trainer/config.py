@@ -40,6 +40,7 @@ __all__ = [
     "parse_override",
     "preset_names",
     "save_config",
+    "saved_config",
 ]
 
 PRESET_DIR = Path(__file__).parent / "configs"
@@ -135,8 +136,9 @@ class DataConfig:
     deform_prob: float = 0.5
     depth_max_m: float = 10.0  # depths beyond this are treated as invalid
     # Without a normal pass (BOP datasets; our shards unless output.normals): the points' normals estimated from the
-    # depth image (trainer.geometry.normals, as FFB6D does); false: zeros.
-    estimate_normals: bool = False
+    # depth image (trainer.geometry.normals, as FFB6D does); false: zeros (what every run before this key had, so
+    # saved configs without it read as false: saved_config).
+    estimate_normals: bool = True
     # Decoded frames kept per loader worker (an LRU by bytes, keyed by (shard, frame)): episodes share frames (the
     # supports of an object come from the same few images). 0 = no cache.
     frame_cache_mb: float = 256.0
@@ -348,6 +350,20 @@ def load_config(
         overrides: ``["data.crop_size=64", ...]`` strings or a nested dict merged on top.
     """
     return config_from_dict(_LOADER.resolve(name_or_file, overrides))
+
+
+#: Keys added after runs were saved, with the value that reproduces such a run (not today's default): a saved config
+#: (``RUN/config.json``, a checkpoint's ``config``) lacking one meant that value.
+SAVED_BEFORE_KEY: dict[tuple[str, str], Any] = {("data", "estimate_normals"): False}
+
+
+def saved_config(d: dict[str, Any]) -> TrainerConfig:
+    """A run's saved, resolved config (a checkpoint's ``config``) as a ``TrainerConfig``: keys the run predates get
+    the value it ran with (``SAVED_BEFORE_KEY``), every other missing key its default."""
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    for (section, key), value in SAVED_BEFORE_KEY.items():
+        d.setdefault(section, {}).setdefault(key, value)
+    return config_from_dict(d)
 
 
 def config_from_dict(d: dict[str, Any]) -> TrainerConfig:

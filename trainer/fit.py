@@ -68,6 +68,7 @@ from trainer.config import (
     config_from_dict,
     load_config,
     save_config,
+    saved_config,
 )
 from trainer.data.batch import (
     Episode,
@@ -149,7 +150,7 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
         if not last.is_file():
             raise FitError(f"--resume: {last} does not exist (start the run without --resume first)")
         ckpt = load_checkpoint(last)
-        data = ckpt["config"]
+        data = saved_config(ckpt["config"]).to_dict()  # keys the run predates keep the value it ran with
         data = apply_overrides(data, opts.overrides)  # e.g. a longer schedule or another eval interval
         return config_from_dict(data), ckpt
     cfg = load_config(opts.config or "default", opts.overrides)
