@@ -37,8 +37,8 @@ lint: $(STAMP)
 render: $(STAMP)
 	$(BIN)/python -m generator render --out $(OUT) --shards $(SHARDS) --config $(CONFIG) --workers $(WORKERS)
 
-# The CPU training demo (README): render the `small` preset (~5 min on 2 cores), train the `small` trainer preset
-# (~15 min), evaluate on the held-out objects (~5 min). DEMO=dir picks the dataset folder. Fit and eval run torch on
+# The CPU training demo (README): render the `small` preset (~5-14 min on 2 cores), train the `small` trainer preset
+# (~21 min), evaluate on the held-out objects (~6 min). DEMO=dir picks the dataset folder. Fit and eval run torch on
 # one thread: as fast as two on a 2-core machine, and the numbers do not depend on the machine's core count (float
 # sums are ordered by the thread count). The views' poses are ranked by fitness (README: ablations).
 DEMO    ?= data/small
