@@ -182,8 +182,9 @@ class FS6DModel(nn.Module):
         with torch.autocast(device_type=rgb.device.type, enabled=False):  # geometry in full precision (mm in m)
             xyz = frame_agnostic_geometry(pts, valid, scale, R)
             feats = [xyz]
+            n_rot = torch.einsum("vij,vnj->vni", R, nrm)  # normals in the view's camera orientation
             if c.use_normals:
-                feats.append(torch.einsum("vij,vnj->vni", R, nrm))
+                feats.append(n_rot)
         if c.use_rgb_points:
             feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
         if c.point_descriptors == "fpfh":  # on the stage-0 neighbourhoods, in each view's own frame (invariant)
@@ -191,7 +192,6 @@ class FS6DModel(nn.Module):
                 nb = self.backbone.neighbours(xyz, pix, valid, rgb.shape[-1])
             nbr = nb["nbr0"].long()
             ok = valid.gather(1, nbr.flatten(1)).view(nbr.shape)
-            n_rot = torch.einsum("vij,vnj->vni", R, nrm)
             feats.append(fpfh(xyz, n_rot, nbr, ok) * FPFH_BINS)  # (V, N, 33): ~1 per bin for a flat histogram
         return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid, nb))  # (V, N, C)
 
