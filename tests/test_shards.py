@@ -127,6 +127,53 @@ def test_write_read_round_trip_every_field(dataset_dir, version):
     assert len(ds.instance_table()["obj_id"]) == 5
 
 
+@pytest.mark.parametrize("version", [1, 2])
+def test_background_writer_writes_the_same_bytes_and_waits_for_them(dataset_dir, tmp_path, version):
+    """``background=True`` (what ``render_shard`` uses): frames encoded on the writer's thread, in order, at most
+    ``max_pending`` waiting; the published files are byte for byte the foreground writer's."""
+    rng = np.random.default_rng(3)
+    frames = [(_images(rng, 24, 32), _ann(rng, 2, view_id=v)) for v in range(5)]
+    other = tmp_path / "fg"
+    shutil.copytree(dataset_dir, other)
+    paths = []
+    for root, bg in ((dataset_dir, True), (other, False)):
+        with ShardWriter(root, 0, seed=0, config_hash="abc", format_version=version, background=bg,
+                         max_pending=2) as w:
+            for im, a in frames:
+                mine = {k: v.copy() for k, v in im.items()}
+                w.add_frame(mine, a)
+                for v in mine.values():  # the caller may reuse its buffers at once: the writer has its own copy
+                    v[...] = 0
+                assert len(w._pending) <= 2
+            w.flush()
+            assert not w._pending
+            paths.append(w.finalize())
+    a, b = (json.loads((p / MANIFEST_FILE).read_text())["files"] for p in paths)
+    assert a == b and len(a) == 5 + 2  # frames, annotations, scenes
+    for f, (im, _) in enumerate(frames):
+        _assert_images_match(open_dataset(dataset_dir).read_frame(0, f).images, im, version)
+
+
+def test_a_failed_background_write_raises_and_publishes_nothing(dataset_dir, monkeypatch):
+    import generator.formats.shards as shards
+
+    rng = np.random.default_rng(4)
+
+    def broken(path, images, version):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shards, "write_frame", broken)
+    with pytest.raises(OSError, match="No space left"):
+        with ShardWriter(dataset_dir, 0, seed=0, background=True) as w:
+            w.add_frame(_images(rng), _ann(rng, 1))
+            w.finalize()
+    assert not (dataset_dir / "shards" / "shard-000000").exists()
+    assert not list((dataset_dir / "shards").glob(".tmp-*"))  # the temporary folder is gone too
+    with pytest.raises(ValueError, match="max_pending"):
+        ShardWriter(dataset_dir, 1, seed=0, background=True, max_pending=0)
+    assert not list((dataset_dir / "shards").glob(".tmp-*"))
+
+
 def test_annotations_without_images(dataset_dir):
     rng = np.random.default_rng(2)
     with ShardWriter(dataset_dir, 0, seed=0) as w:

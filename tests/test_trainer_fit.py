@@ -140,6 +140,18 @@ def test_same_seed_same_losses(straight, root, tmp_path):
     assert again.losses == straight.losses[:3]  # bit for bit on the CPU
 
 
+def test_loader_workers_do_not_change_the_run(straight, root, tmp_path):
+    """Episodes depend only on (seed, epoch, index), so a loader worker (the `small` preset's) gives the same
+    losses and validation as building them in the training process (the reference run has ``train.workers=0``)."""
+    assert load_config("tiny").train.workers == 0 and load_config("small").train.workers == 1
+    run = fit(_opts(root, tmp_path / "one-worker", "train.workers=1", steps=5))
+    assert run.losses == straight.losses[:5]
+    val = [json.loads(x) for x in (tmp_path / "one-worker" / "metrics.jsonl").read_text().splitlines()]
+    ref = [json.loads(x) for x in (straight.run_dir / "metrics.jsonl").read_text().splitlines()]
+    pick = lambda rows: [(r["step"], r["loss"]) for r in rows if r["kind"] == "val" and r["step"] == 4]  # noqa: E731
+    assert pick(val) == pick(ref) and len(pick(val)) == 1  # the validation at step 4: same episodes, same loss
+
+
 def test_resume_continues_step_optimiser_schedule_and_data(straight, root, tmp_path):
     run = tmp_path / "resumed"
     first = fit(_opts(root, run, steps=3))

@@ -516,6 +516,21 @@ def test_cloud_fitness_ranks_the_true_pose_first_and_selects_by_it():
     # no valid model or scene point: the threshold
     none = cloud_fitness_loss(T(Rs), T(ts), T(model), torch.zeros(400, dtype=torch.bool), T(scene), valid_s, thr)
     assert torch.allclose(none, torch.full((4,), thr, dtype=none.dtype))
+    # the k-d tree (the CPU default) and the dense distances agree, batched, with masks, and on empty items
+    rng2 = np.random.default_rng(9)
+    Rb = torch.stack([T(Rs), T(Rs[::-1].copy())])  # (2, 4, 3, 3)
+    tb = torch.stack([T(ts), T(ts + 0.002)])
+    mvb = torch.tensor(rng2.random((2, 400)) > 0.3)
+    svb = torch.tensor(rng2.random((2, len(scene))) > 0.2)
+    svb[1] = False  # no scene point: the threshold
+    args = (Rb, tb, T(model)[None].expand(2, 400, 3), mvb, T(scene)[None].expand(2, len(scene), 3), svb, thr)
+    kd, dense = cloud_fitness_loss(*args, method="kdtree"), cloud_fitness_loss(*args, method="dense")
+    assert kd.shape == dense.shape == (2, 4) and torch.allclose(kd, dense, rtol=0, atol=1e-15)
+    assert torch.equal(kd[1], torch.full((4,), thr, dtype=kd.dtype))
+    assert torch.allclose(cloud_fitness_loss(T(Rs), T(ts), T(model), valid_m, T(scene), valid_s, thr,
+                                             method="dense"), loss, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="method"):
+        cloud_fitness_loss(*args, method="octree")
     # selection among a query's views by this loss; an invalid view ranks last even with the best fitness
     res = PoseResult(R=T(Rs), t=T(ts), num_inliers=torch.full((4,), 50), num_valid=torch.full((4,), 100),
                      inlier_ratio=torch.full((4,), 0.5, dtype=torch.float64), residual=torch.full((4,), 0.001,

@@ -27,7 +27,9 @@ import secrets
 import shutil
 import socket
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,13 +110,22 @@ class ShardWriter:
         with ShardWriter(dataset_dir, index, seed=seed) as w:
             w.add_frame(images, annotation)
             w.finalize(software=..., timings=...)
+
+    ``background=True`` encodes and writes the frame files on one thread of its own, in order, while the caller
+    goes on (the renderer builds and settles the next scene meanwhile: libwebp and OpenEXR release the GIL). At most
+    ``max_pending`` frames wait (memory stays bounded; ``add_frame`` then waits for the oldest); a write that failed
+    raises in the next ``add_frame`` or in ``finalize``, which waits for every write before anything is checksummed.
+    The files are byte for byte those of a foreground writer.
     """
 
     def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None,
-                 format_version: int = SHARD_SCHEMA_VERSION) -> None:
+                 format_version: int = SHARD_SCHEMA_VERSION, background: bool = False,
+                 max_pending: int = 8) -> None:
         if format_version not in SHARD_SCHEMA_VERSIONS_READ:
             raise ValueError(f"ShardWriter: unknown shard format version {format_version!r} "
                              f"(known: {SHARD_SCHEMA_VERSIONS_READ})")
+        if max_pending < 1:
+            raise ValueError(f"ShardWriter: max_pending must be >= 1, got {max_pending}")
         self.format_version = int(format_version)
         self.dataset_dir = Path(dataset_dir)
         self.shard_index = int(shard_index)
@@ -135,6 +146,10 @@ class ShardWriter:
         self._t0 = time.time()
         self._done = False
         self._size: tuple[int, int] | None = None
+        self._max_pending = int(max_pending)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"shard-{shard_index}-writer") if background else None
+        self._pending: deque[Future] = deque()
+        self.wait_s = 0.0  # time the caller spent waiting for background writes (backpressure and finalize)
 
     def __enter__(self) -> ShardWriter:
         return self
@@ -155,9 +170,38 @@ class ShardWriter:
             self._size = size
         elif size != self._size:
             raise ValueError(f"shard {self.shard_index}: frame {f} is {size}, earlier frames are {self._size}")
-        write_frame(self.tmp_dir / frame_file(f, self.format_version), images, self.format_version)
+        path = self.tmp_dir / frame_file(f, self.format_version)
+        if self._pool is None:
+            write_frame(path, images, self.format_version)
+        else:
+            self._reap(keep=self._max_pending - 1)
+            own = {k: np.array(v) for k, v in images.items()}  # a copy: the caller may reuse its buffers
+            self._pending.append(self._pool.submit(write_frame, path, own, self.format_version))
         self._frames.append(annotation)
         return f
+
+    def flush(self) -> None:
+        """Wait until every frame added so far is on disk (raises a background write's failure)."""
+        self._reap(keep=0)
+
+    def _reap(self, keep: int) -> None:
+        """Collect finished background writes (raising the first failure), waiting for the oldest until at most
+        ``keep`` are still pending."""
+        while self._pending and (self._pending[0].done() or len(self._pending) > keep):
+            fut = self._pending[0]
+            if not fut.done():
+                t = time.perf_counter()
+                fut.result()
+                self.wait_s += time.perf_counter() - t
+            self._pending.popleft().result()
+
+    def _stop_pool(self) -> None:
+        if self._pool is not None:
+            for fut in self._pending:
+                fut.cancel()
+            self._pool.shutdown(wait=True)  # nothing writes into the folder after this returns
+            self._pending.clear()
+            self._pool = None
 
     def add_scene(self, spec_dict: dict[str, Any]) -> None:
         """Record the scene spec a group of frames came from (scenes.json)."""
@@ -168,6 +212,7 @@ class ShardWriter:
         self._skipped.append({"what": what, "reason": reason, **extra})
 
     def abort(self) -> None:
+        self._stop_pool()
         shutil.rmtree(self.tmp_dir, ignore_errors=True)
         self._done = True
 
@@ -183,6 +228,9 @@ class ShardWriter:
         """
         if self._done:
             raise RuntimeError("ShardWriter already finalized or aborted")
+        if self._pool is not None:
+            self._reap(keep=0)  # every frame file is on disk (or its error raised) before anything is hashed
+            self._stop_pool()
         if not self._frames:
             raise ValueError(f"shard {self.shard_index}: no frames to write")
         ann = ShardAnnotations.from_frames(self._frames)

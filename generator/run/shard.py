@@ -115,8 +115,13 @@ def _settle(spec: SceneSpec, cfg: GeneratorConfig, rng: np.random.Generator) -> 
     return res.spec, list(res.dropped), {"physics_s": getattr(res, "wall_time_s", 0.0)}
 
 
-def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, heartbeat=None) -> Path:
+def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, heartbeat=None,
+                 background_writes: bool = True) -> Path:
     """Render shard ``index`` of the dataset (skipped if complete). Returns the shard folder.
+
+    ``background_writes``: frames are encoded and written on the shard writer's thread while the next scene is
+    sampled, settled and rendered (``ShardWriter(background=True)``; the same bytes); False writes each scene's
+    frames before the next starts (``make bench-render`` times both).
 
     ``progress`` (optional) is called with the number of frames just written, for progress bars; ``heartbeat``
     (optional) after every scene, to keep a claim alive (``generator.run.executors``).
@@ -131,8 +136,10 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     seed = derive_seed(cfg.seed, index)
     timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
     with (output_errors(f"writing shard {index}", root),
-          ShardWriter(root, index, seed=seed, config_hash=cfg.hash(),
-                      format_version=cfg.output.format_version) as w):
+          ShardWriter(root, index, seed=seed, config_hash=cfg.hash(), format_version=cfg.output.format_version,
+                      background=background_writes) as w):
+        # Frames are encoded and written on the writer's thread while the next scene is sampled, settled and
+        # rendered; write_s is the time this loop spent handing frames over and waiting for them.
         for k in range(cfg.scene.scenes_per_shard):
             scene_id = index * cfg.scene.scenes_per_shard + k
             for attempt in range(MAX_SCENE_ATTEMPTS):
@@ -186,6 +193,9 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
             timings["write_s"] += time.perf_counter() - t
             if heartbeat:
                 heartbeat()
+        t = time.perf_counter()
+        w.flush()
+        timings["write_s"] += time.perf_counter() - t
         software = {}
         if hasattr(renderer, "versions"):
             software.update(renderer.versions())

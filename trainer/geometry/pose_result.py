@@ -102,7 +102,7 @@ def select_best_view(results: PoseResult) -> tuple[Tensor, PoseResult]:
 
 
 def cloud_fitness_loss(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor, scene: Tensor, scene_valid: Tensor,
-                       threshold: float) -> Tensor:
+                       threshold: float, *, method: str = "auto") -> Tensor:
     """How well poses put an object's points onto a scene cloud: the mean truncated distance from every valid
     ``model`` point, moved by the pose, to its nearest valid ``scene`` point (``(1 / n) sum_i min(d_i, threshold)``;
     the cloud-to-cloud check of Open3D's ``evaluate_registration``, whose fitness counts the points within the
@@ -111,10 +111,19 @@ def cloud_fitness_loss(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor,
     Args:
         R: (*, K, 3, 3), t: (*, K, 3) K poses per item. model: (*, M, 3) object-frame points (e.g. every support
             view's), model_valid: (*, M) bool. scene: (*, Nq, 3) camera-frame points, scene_valid: (*, Nq) bool.
+        method: ``"kdtree"`` (scipy's k-d tree on each item's scene cloud, all K poses' points in one query, float64;
+            ~10x faster than the dense distances on the CPU at eval's 16 views x 256 points), ``"dense"`` (all
+            pairwise distances in torch, on the tensors' device), ``"auto"``: the k-d tree for CPU tensors.
 
     Returns:
         (*, K) in [0, threshold]; ``threshold`` where the model or the scene has no valid point.
     """
+    if method == "auto":
+        method = "kdtree" if R.device.type == "cpu" else "dense"
+    if method == "kdtree":
+        return _fitness_kdtree(R, t, model, model_valid, scene, scene_valid, threshold)
+    if method != "dense":
+        raise ValueError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
     K = R.shape[-3]
     sv = scene_valid.bool()
     out = []
@@ -127,6 +136,33 @@ def cloud_fitness_loss(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor,
         n = model_valid.sum(-1)
         out.append(torch.where(n > 0, d.sum(-1) / n.clamp(min=1), torch.full_like(d[..., 0], threshold)))
     return torch.stack(out, dim=-1)
+
+
+def _fitness_kdtree(R: Tensor, t: Tensor, model: Tensor, model_valid: Tensor, scene: Tensor, scene_valid: Tensor,
+                    threshold: float) -> Tensor:
+    """``cloud_fitness_loss`` with a k-d tree per item (the same values, summed in another order)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    batch = R.shape[:-3]
+    K = R.shape[-3]
+    dt = torch.promote_types(R.dtype, model.dtype)
+    Rn = R.detach().to("cpu", torch.float64).reshape(-1, K, 3, 3).numpy()
+    tn = t.detach().to("cpu", torch.float64).reshape(-1, K, 3).numpy()
+    mn = model.detach().to("cpu", torch.float64).expand(*batch, *model.shape[-2:]).reshape(-1, model.shape[-2], 3)
+    mv = model_valid.detach().bool().cpu().expand(*batch, model_valid.shape[-1]).reshape(-1, model_valid.shape[-1])
+    sn = scene.detach().to("cpu", torch.float64).expand(*batch, *scene.shape[-2:]).reshape(-1, scene.shape[-2], 3)
+    svn = scene_valid.detach().bool().cpu().expand(*batch, scene_valid.shape[-1]).reshape(-1, scene_valid.shape[-1])
+    mn, mv, sn, svn = mn.numpy(), mv.numpy(), sn.numpy(), svn.numpy()
+    out = np.full((len(Rn), K), float(threshold))
+    for i in range(len(Rn)):
+        pts, cloud = mn[i][mv[i]], sn[i][svn[i]]
+        if len(pts) == 0 or len(cloud) == 0:
+            continue
+        moved = np.einsum("kij,mj->kmi", Rn[i], pts) + tn[i][:, None, :]  # (K, M', 3)
+        d, _ = cKDTree(cloud).query(moved.reshape(-1, 3), distance_upper_bound=threshold)
+        out[i] = np.minimum(d, threshold).reshape(K, len(pts)).sum(-1) / len(pts)
+    return torch.from_numpy(out).reshape(*batch, K).to(device=R.device, dtype=dt)
 
 
 def select_by_fitness(results: PoseResult, model: Tensor, model_valid: Tensor, scene: Tensor, scene_valid: Tensor,
