@@ -7,7 +7,9 @@ pose time includes its views in the same solver call):
 * ``no cache, B=1``: every query runs the Siamese backbone over its 1 + k views (the code before the cache);
 * ``no cache, B=--batch-size``: the same, queries batched;
 * ``cache, B=1`` and ``cache, B=--batch-size``: the support views' backbone features computed once per object
-  (``FS6DModel.encode_supports``), only the queries go through the backbone.
+  (``FS6DModel.encode_supports``), only the queries go through the backbone;
+* the cached runs again with ``model.sinkhorn_impl="matvec"`` (the Sinkhorn iterations as matrix-vector products,
+  ``trainer.model.matching``), their poses compared with the log-space runs'.
 
 Next to them: one view's forward pass (backbone + fusion on a single view, the unit of the goal "per-query network
 time within 2x of one view's forward pass") and the cached runs' poses compared with the uncached ones (they must
@@ -19,6 +21,7 @@ fake one rendered into a temporary folder (``generator.testing.make_fake_dataset
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -90,16 +93,19 @@ def main(argv: list[str] | None = None) -> int:
         one = collate([ep[0]])
         one_samples = []
         rows = []
-        for cache in (False, True):
-            for bs in sorted({1, int(args.batch_size)}):
+        plan = [(cache, bs, "log") for cache in (False, True) for bs in sorted({1, int(args.batch_size)})]
+        plan += [(True, bs, "matvec") for bs in sorted({1, int(args.batch_size)})]
+        for cache, bs, impl in plan:
+            if True:
+                model.cfg = dataclasses.replace(model.cfg, sinkhorn_impl=impl)
                 one_samples.append(_one_view_ms(model, one, device, repeats=5))  # beside every run: a busy machine
                 s = EvalSettings(k_support=args.views, max_queries_per_object=args.queries, baselines=("gt_matches",),
                                  batch_size=bs)
-                r = evaluate(root, cfg.data, obj_ids, Path(tmp) / f"out-{cache}-{bs}",
-                             matcher=ModelMatcher(model, device, cache_supports=cache), settings=s,
-                             progress=False)
-                summary = json.loads((Path(tmp) / f"out-{cache}-{bs}" / "summary.json").read_text())
-                rows.append((cache, bs, r, summary.get("support_prepare_ms_per_object", 0.0)))
+                out = Path(tmp) / f"out-{cache}-{bs}-{impl}"
+                r = evaluate(root, cfg.data, obj_ids, out, matcher=ModelMatcher(model, device, cache_supports=cache),
+                             settings=s, progress=False)
+                summary = json.loads((out / "summary.json").read_text())
+                rows.append((cache, bs, impl, r, summary.get("support_prepare_ms_per_object", 0.0)))
     print(f"\n{args.views} support views, {args.queries} queries x {args.objects} objects, tiny preset "
           f"(crop {cfg.data.crop_size}, {cfg.data.num_points} points), ms per query (median over queries)")
     one_ms = statistics.median(one_samples)
@@ -107,17 +113,21 @@ def main(argv: list[str] | None = None) -> int:
           f"{', '.join(f'{v:.1f}' for v in one_samples)})")
     print("| run | network | pose (+ gt oracle) | network / one view | supports, once per object |")
     print("|---|---:|---:|---:|---:|")
-    for cache, bs, r, sup in rows:
+    for cache, bs, impl, r, sup in rows:
         net, pose = r["timing"]["network_s"]["median"], r["timing"]["pose_s"]["median"]
-        print(f"| {'cache' if cache else 'no cache'}, B={bs} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | "
-              f"{f'{sup:.1f}' if cache else '-'} |")
-    ref = {bs: r for cache, bs, r, _ in rows if not cache}
-    for cache, bs, r, _ in rows:
-        if cache:
-            a = np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in r["predictions"]])
-            b = np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in ref[bs]["predictions"]])
-            print(f"cache vs no cache, B={bs}: max |pose difference| {np.abs(a - b).max():.2e} "
-                  f"({len(a)} queries)")
+        name = f"{'cache' if cache else 'no cache'}, B={bs}" + (", matrix-product Sinkhorn" if impl != "log" else "")
+        print(f"| {name} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | {f'{sup:.1f}' if cache else '-'} |")
+
+    def poses(r):
+        return np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in r["predictions"]])
+
+    ref = {(bs, impl): r for cache, bs, impl, r, _ in rows if not cache}
+    cached = {(bs, impl): r for cache, bs, impl, r, _ in rows if cache}
+    for (bs, impl), r in cached.items():
+        other = ref[(bs, "log")] if impl == "log" else cached[(bs, "log")]
+        label = "cache vs no cache" if impl == "log" else "matrix-product Sinkhorn vs log-space (cached)"
+        d = np.abs(poses(r) - poses(other)).max()
+        print(f"{label}, B={bs}: max |pose difference| {d:.2e} ({len(r['predictions'])} queries)")
     return 0
 
 

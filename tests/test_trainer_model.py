@@ -285,6 +285,61 @@ def test_sinkhorn_checkpointing_gives_the_same_values_and_gradients():
     assert torch.isfinite(s1.grad).all()
 
 
+def test_matvec_sinkhorn_equals_the_log_space_one_values_gradients_and_masks(monkeypatch):
+    """``impl="matvec"`` (one exp, matrix-vector products) is the same assignment as SuperGlue's log-space
+    iterations: values on live entries to float32 rounding, probability 0 where masked, the same gradients, the same
+    mutual argmax; scores spread too far for it fall back to the log-space iterations (identical output)."""
+    import trainer.model.matching as mt
+
+    g = torch.Generator().manual_seed(2)
+    s1 = (torch.randn(2, 5, 33, 29, generator=g) * 4).requires_grad_(True)
+    s2 = s1.detach().clone().requires_grad_(True)
+    a1, a2 = torch.tensor(0.8, requires_grad=True), torch.tensor(0.8, requires_grad=True)
+    ms = torch.rand(2, 5, 33, generator=g) > 0.2
+    mq = torch.rand(2, 5, 29, generator=g) > 0.3
+    ms[0, 1] = False  # a pair without support points
+    mq[1, 3] = False  # and one without query points
+    o1 = log_optimal_transport(s1, a1, 20, ms, mq)
+    o2 = log_optimal_transport(s2, a2, 20, ms, mq, impl="matvec")
+    live = o1 > -1000
+    assert torch.equal(live, o2 > -1000) and torch.isfinite(o2).all()
+    torch.testing.assert_close(o2[live], o1[live], atol=1e-4, rtol=0)
+    assert (o2[~live].exp() == 0).all()
+    P1, P2 = o1.exp(), o2.exp()
+    torch.testing.assert_close(P2.sum(-1), P1.sum(-1), atol=1e-4, rtol=1e-4)  # the marginals
+    pred1 = predict_matches(o1.detach(), 0.0, ms, mq)
+    pred2 = predict_matches(o2.detach(), 0.0, ms, mq)
+    assert torch.equal(pred1, pred2)
+    w = torch.randn(*o1.shape, generator=g)
+    (o1.clamp(min=-50) * w).sum().backward()
+    (o2.clamp(min=-50) * w).sum().backward()
+    torch.testing.assert_close(s2.grad, s1.grad, atol=1e-3, rtol=1e-3)
+    torch.testing.assert_close(a2.grad, a1.grad, atol=1e-3, rtol=1e-3)
+    # scores spread over ~200 nats (a confident model's): still the same assignment
+    wide = torch.randn(1, 12, 10, generator=g) * 30
+    lw, mw = log_optimal_transport(wide, torch.tensor(0.0), 10), log_optimal_transport(wide, torch.tensor(0.0), 10,
+                                                                                        impl="matvec")
+    assert torch.equal(predict_matches(lw, 0.0), predict_matches(mw, 0.0))
+    torch.testing.assert_close(mw.exp(), lw.exp(), atol=1e-5, rtol=0)
+    # a sum below the underflow guard: the log-space iterations' output, exactly
+    assert mt._sinkhorn_matvec(*_sinkhorn_inputs(wide), 10) is not None
+    monkeypatch.setattr(mt, "_MATVEC_MIN_SUM", 1e30)
+    assert mt._sinkhorn_matvec(*_sinkhorn_inputs(wide), 10) is None
+    assert torch.equal(log_optimal_transport(wide, torch.tensor(0.0), 10, impl="matvec"), lw)
+    with pytest.raises(ValueError, match="impl"):
+        log_optimal_transport(wide, torch.tensor(0.0), 10, impl="exp")
+
+
+def _sinkhorn_inputs(scores):
+    """Z, mask and log-marginals as ``log_optimal_transport`` builds them, for a mask-free (1, M, N) problem."""
+    M, N = scores.shape[-2:]
+    Z = torch.cat([torch.cat([scores, torch.zeros(1, M, 1)], -1), torch.zeros(1, 1, N + 1)], -2)
+    norm = -torch.log(torch.tensor(float(M + N)))
+    log_mu = torch.cat([torch.full((1, M), float(norm)), (torch.log(torch.tensor(float(N))) + norm).reshape(1, 1)], -1)
+    log_nu = torch.cat([torch.full((1, N), float(norm)), (torch.log(torch.tensor(float(M))) + norm).reshape(1, 1)], -1)
+    return Z, torch.ones(1, M + 1, N + 1, dtype=torch.bool), log_mu, log_nu
+
+
 def test_predict_matches_mutual_and_threshold():
     # 3 support x 3 query: 0<->1 confident, 1 -> 2 but 2's best is 2 (not mutual), 2<->2 weak.
     P = torch.full((4, 4), 1e-3)

@@ -187,8 +187,11 @@ class ModelConfig:
     Dense prototypes (FS6D §3.3, LoFTR's linear-attention encoder): ``attention_layers`` of ``"self"`` / ``"cross"``
     with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` log-space iterations with a learned
     dustbin score (``dustbin_init``); ``sinkhorn_checkpoint`` recomputes iterations in backward (memory ~ one
-    iteration instead of all; for large point counts). ``match_points``: how many of each view's points (the first
-    M, a uniform random subset) go through attention and matching (0 = all; the backbone always sees all).
+    iteration instead of all; for large point counts); ``sinkhorn_impl``: ``"log"`` (SuperGlue's log-sum-exps) or
+    ``"matvec"`` (the same iterations as matrix-vector products with one exp, equal up to float32 rounding; 1.6x
+    faster at 10 iterations and 256 points, 2.6x at 50 and 512 on one CPU thread; no gain in a training step).
+    ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
+    and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
     keeps, per (query, support view) pair, only the k most probable of the matches that pass it (0 = all).
     ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
@@ -217,6 +220,7 @@ class ModelConfig:
     attention_layers: list[str] = field(default_factory=lambda: ["self", "cross", "self"])
     sinkhorn_iters: int = 50
     sinkhorn_checkpoint: bool = True
+    sinkhorn_impl: str = "log"  # "matvec": one exp, then matrix-vector products (trainer.model.matching)
     dustbin_init: float = 1.0
     match_points: int = 0
     match_threshold: float = 0.2
@@ -248,6 +252,7 @@ class ModelConfig:
         for i, n in enumerate(self.attention_layers):
             _choice(f"model.attention_layers[{i}]", n, ("self", "cross"))
         _choice("model.geom_scale", self.geom_scale, ("diameter", "none"))
+        _choice("model.sinkhorn_impl", self.sinkhorn_impl, ("log", "matvec"))
         _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
         _choice("model.fusion", self.fusion, ("image", "3d"))
         if self.match_points < 0:

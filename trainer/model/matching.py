@@ -52,8 +52,49 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
     return u, v
 
 
+#: A matrix-product Sinkhorn sum below this (float32) may have lost its terms to underflow: the call falls back to the
+#: log-space iterations (``_sinkhorn_matvec``).
+_MATVEC_MIN_SUM = 1e-30
+
+
+def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                     iters: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The iterations of ``_sinkhorn_step`` with one ``exp`` of the scores instead of two per iteration: each
+    log-sum-exp becomes a matrix-vector product with ``K = exp(Z - rowmax)`` (masked entries exactly 0), the vector
+    shifted by its own maximum (``LSE_j(Z_ij + v_j) = c_i + max v + log sum_j K_ij exp(v_j - max v)``; the column
+    sums read a contiguous ``K^T``). Same ``u``, ``v`` as the log-space iterations up to float32 rounding; masked
+    rows / columns get what the log-space iteration gives them (``log mu_i - NEG - LSE(v)``). Returns None when a
+    sum came out below ``_MATVEC_MIN_SUM`` (terms may have underflowed: scores spread over more than ~60 nats),
+    and the caller runs the log-space iterations instead."""
+    row_ok, col_ok = ok.any(-1), ok.any(-2)  # (*, M+1), (*, N+1)
+    c = Z.masked_fill(~ok, float("-inf")).amax(-1)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
+    c = torch.where(row_ok, c, torch.zeros_like(c))
+    K = torch.exp(Z - c[..., None]).masked_fill(~ok, 0.0)  # (*, M+1, N+1), every entry in [0, 1]
+    Kt = K.transpose(-1, -2).contiguous()
+    neg = torch.tensor(NEG, dtype=Z.dtype, device=Z.device)
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    small = torch.zeros((), dtype=torch.bool, device=Z.device)
+    for _ in range(int(iters)):
+        vm = v.masked_fill(~col_ok, float("-inf")).amax(-1, keepdim=True)  # (*, 1)
+        s = (K @ torch.exp(v - vm).masked_fill(~col_ok, 0.0)[..., None])[..., 0]  # (*, M+1)
+        small = small | ((s < _MATVEC_MIN_SUM) & row_ok).any()
+        u = torch.where(row_ok, log_mu - (c + vm + torch.log(s.clamp(min=_MATVEC_MIN_SUM))),
+                        log_mu - neg - torch.logsumexp(v, -1, keepdim=True))
+        w = (c + u).masked_fill(~row_ok, float("-inf"))  # column sums: sum_i K_ij exp(c_i + u_i)
+        wm = w.amax(-1, keepdim=True)
+        s = (Kt @ torch.exp(w - wm).masked_fill(~row_ok, 0.0)[..., None])[..., 0]  # (*, N+1)
+        small = small | ((s < _MATVEC_MIN_SUM) & col_ok).any()
+        v = torch.where(col_ok, log_nu - (wm + torch.log(s.clamp(min=_MATVEC_MIN_SUM))),
+                        log_nu - neg - torch.logsumexp(u, -1, keepdim=True))
+    if bool(small):
+        return None
+    return u, v
+
+
 def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int, mask_s: torch.Tensor | None = None,
-                          mask_q: torch.Tensor | None = None, *, use_checkpoint: bool = False) -> torch.Tensor:
+                          mask_q: torch.Tensor | None = None, *, use_checkpoint: bool = False,
+                          impl: str = "log") -> torch.Tensor:
     """Masked log-space Sinkhorn with a dustbin (SuperGlue ``log_optimal_transport``, with padding masks).
 
     Args:
@@ -61,6 +102,11 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
         iters: Sinkhorn iterations. mask_s: (*, M) bool, mask_q: (*, N) bool (False = padding; default all valid).
         use_checkpoint: recompute each iteration in the backward pass (saves the (*, M+1, N+1) intermediates of
             every iteration; use it for large M, N) -- same values and gradients.
+        impl: ``"log"`` (SuperGlue's log-space iterations: two log-sum-exps over the whole matrix per iteration) or
+            ``"matvec"`` (``_sinkhorn_matvec``: one ``exp``, then matrix-vector products; the same assignment up to
+            float32 rounding, faster on the CPU; the log-space iterations whenever a sum might have underflowed;
+            ``use_checkpoint`` does not apply: it keeps two (*, M+1, N+1) matrices for the backward pass, not one
+            per iteration).
 
     Returns:
         (*, M+1, N+1) float32 log-assignment, last row/column = dustbin, scaled as SuperGlue's (``log P + log(m+n)``):
@@ -92,6 +138,12 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
         log_nu = torch.cat([torch.where(mq_mask, norm[..., None], torch.full_like(scores[..., 0, :], NEG)),
                             (log_m + norm)[..., None]], dim=-1)  # (*, N+1)
 
+        if impl == "matvec":
+            uv = _sinkhorn_matvec(Z, row_ok[..., :, None] & col_ok[..., None, :], log_mu, log_nu, iters)
+            if uv is not None:
+                return Z + uv[0][..., :, None] + uv[1][..., None, :] - norm[..., None, None]
+        elif impl != "log":
+            raise ValueError(f"impl must be 'log' or 'matvec', got {impl!r}")
         u = torch.zeros_like(log_mu)
         v = torch.zeros_like(log_nu)
         ckpt = use_checkpoint and torch.is_grad_enabled() and Z.requires_grad

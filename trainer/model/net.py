@@ -270,7 +270,8 @@ class FS6DModel(nn.Module):
         with torch.autocast(device_type=ds.device.type, enabled=False):  # scores in float32, as the Sinkhorn
             scores = torch.einsum("bmc,bnc->bmn", ds.float(), dq.float()) / C**0.5  # (B*k, M, M)  SuperGlue eq. 7
         log_P = log_optimal_transport(scores, self.bin_score, self.cfg.sinkhorn_iters, ms, mq,
-                                      use_checkpoint=self.cfg.sinkhorn_checkpoint)  # (B*k, M+1, M+1)
+                                      use_checkpoint=self.cfg.sinkhorn_checkpoint,
+                                      impl=self.cfg.sinkhorn_impl)  # (B*k, M+1, M+1)
         return MatchOutput(log_assign=log_P.view(B, k, M + 1, M + 1), support_desc=ds.view(B, k, M, C),
                            query_desc=dq.view(B, k, M, C), support_valid=vs, query_valid=vq,
                            num_points=N, threshold=float(self.cfg.match_threshold),
