@@ -128,7 +128,29 @@ def main(argv: list[str] | None = None) -> int:
         label = "cache vs no cache" if impl == "log" else "matrix-product Sinkhorn vs log-space (cached)"
         d = np.abs(poses(r) - poses(other)).max()
         print(f"{label}, B={bs}: max |pose difference| {d:.2e} ({len(r['predictions'])} queries)")
+    _sinkhorn_sizes()
     return 0
+
+
+def _sinkhorn_sizes() -> None:
+    """The Sinkhorn alone, log-space vs matrix products, 16 pairs, at the tiny preset's and the default's sizes."""
+    from trainer.model.matching import log_optimal_transport
+
+    print("\nSinkhorn alone, 16 (query, view) pairs, ms (best of 3), log-space vs matrix-product iterations:")
+    g = torch.Generator().manual_seed(0)
+    for n, iters in ((256, 10), (256, 50), (512, 50)):
+        sc = torch.randn(16, n, n, generator=g) * 3
+        ms, mq = torch.rand(16, n, generator=g) > 0.1, torch.rand(16, n, generator=g) > 0.1
+        t = {}
+        for impl in ("log", "matvec"):
+            runs = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                log_optimal_transport(sc, torch.tensor(1.0), iters, ms, mq, impl=impl)
+                runs.append(1000 * (time.perf_counter() - t0))
+            t[impl] = min(runs)
+        print(f"  {n} points, {iters} iterations: log {t['log']:.1f}, matvec {t['matvec']:.1f} "
+              f"({t['log'] / t['matvec']:.2f}x)")
 
 
 if __name__ == "__main__":

@@ -532,3 +532,26 @@ def test_overfits_one_episode(episodes):
     assert float(loss) * 5 <= first, (first, float(loss))
     assert c.precision >= 0.9, c.summary()
     assert math.isfinite(float(loss))
+
+
+def test_match_precision_report_partitions_the_matches_and_ranks_them(datasets, cfg, capsys):
+    """``python -m trainer.eval.match_precision``'s counts: categories partition the matches (primitive / other),
+    the top-100 % row is every match, the thresholds keep nested subsets, and every precision is correct/predicted."""
+    from trainer.eval.match_precision import PRIMITIVES, match_precision
+    from trainer.model.net import build_model
+
+    _, test = datasets
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    cats = {o: ("box" if o % 2 else "duck") for o in range(100)}
+    r = match_precision(model, test, cats, episodes=4, thresholds=(0.0, 0.01, 0.5), fractions=(0.5, 1.0))
+    by = r["by_category"]
+    ok, n = by["all"]
+    assert n > 0 and 0 <= ok <= n
+    assert by.get("primitive", (0, 0))[1] + by.get("other", (0, 0))[1] == n
+    assert sum(v[1] for c, v in by.items() if c not in ("all", "primitive", "other")) == n
+    assert all((c in PRIMITIVES) == (c == "box") for c in by if c not in ("all", "primitive", "other"))
+    (f_half, _, _, n_half), (f_all, pmin, prec_all, n_all) = r["top"]
+    assert n_all == n and prec_all == pytest.approx(ok / n) and pmin >= 0 and n_half == round(n / 2)
+    counts = [m for _, m, _ in r["above"]]
+    assert counts[0] == n and counts[0] >= counts[1] >= counts[2]

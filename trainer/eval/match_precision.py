@@ -1,0 +1,109 @@
+"""Held-out match precision of a checkpoint, by object category and by the matches' own probability.
+
+    python -m trainer.eval.match_precision --data data/small --checkpoint runs/small/best.pt [--episodes 150]
+
+The model's mutual-argmax matches (``match_threshold`` 0) on a seeded, evenly spaced sample of the held-out
+episodes (the split the checkpoint was trained with); a match is correct when its two points lie within the
+episode's correspondence radius in the object frame (``trainer.model.matching``). Printed: precision per object
+category (``dataset.json``'s ``category``; procedural primitives, whose shapes are symmetric and only their texture
+tells their sides apart, summed as ``primitive``), then the precision of the most probable matches (top 1 %, 5 %
+...) and of those above probability thresholds: whether the model knows which of its matches are right, and what a
+thresholded matcher (FS6D's 0.2) would keep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["PRIMITIVES", "main", "match_precision"]
+
+#: Categories of the embedded library's symmetric procedural shapes.
+PRIMITIVES = frozenset({"box", "capsule", "cylinder", "superquadric", "sphere", "ball"})
+
+
+def match_precision(model, dataset, categories: dict[int, str], episodes: int = 150,
+                    thresholds: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2),
+                    fractions: tuple[float, ...] = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0)) -> dict:
+    """Counts and precisions (module docstring) of ``model`` on ``episodes`` evenly spaced episodes of ``dataset``.
+
+    Returns ``{"by_category": {name: (correct, predicted)}, "top": [(fraction, min prob, precision, n)],
+    "above": [(threshold, n, precision)]}``; precision is None where nothing was predicted."""
+    from trainer.data.batch import collate
+    from trainer.model.matching import predict_matches
+    from trainer.model.net import query_points_object_frame
+
+    counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+    probs, oks = [], []
+    n = len(dataset)
+    step = max(1, n // max(1, episodes))
+    with torch.no_grad():
+        for i in range(0, n, step)[:episodes]:
+            b = collate([dataset[i]])
+            o = model(b)
+            pred = predict_matches(o.log_assign, 0.0, o.support_valid,
+                                   o.query_valid[:, None].expand_as(o.support_valid))  # (1, k, M)
+            has = pred >= 0
+            j = pred.clamp(min=0)
+            qo = query_points_object_frame(b)  # (1, N, 3)
+            M = pred.shape[2]
+            pq = qo[:, None].expand(1, pred.shape[1], *qo.shape[1:]).gather(2, j[..., None].expand(*j.shape, 3))
+            ok = has & ((b.support_points[:, :, :M] - pq).norm(dim=-1) <= b.corr_threshold_m)
+            p = o.log_assign[..., :-1, :-1].exp().gather(-1, j[..., None])[..., 0]
+            cat = categories.get(int(b.obj_id[0]), "?")
+            for key in ("all", "primitive" if cat in PRIMITIVES else "other", cat):
+                counts[key][0] += int(ok.sum())
+                counts[key][1] += int(has.sum())
+            probs.append(p[has].numpy())
+            oks.append(ok[has].numpy())
+    p = np.concatenate(probs) if probs else np.zeros(0)
+    k = np.concatenate(oks) if oks else np.zeros(0, bool)
+    order = np.argsort(-p, kind="stable")
+    top = []
+    for f in fractions:
+        sel = order[: max(1, int(round(f * len(p))))] if len(p) else order
+        top.append((f, float(p[sel].min()) if len(sel) else None, float(k[sel].mean()) if len(sel) else None,
+                    int(len(sel))))
+    above = [(t, int((p > t).sum()), float(k[p > t].mean()) if (p > t).any() else None) for t in thresholds]
+    return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top, "above": above}
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m trainer.eval.match_precision", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="the dataset folder the checkpoint was trained on")
+    ap.add_argument("--checkpoint", required=True, help="a trainer checkpoint (best.pt / last.pt)")
+    ap.add_argument("--episodes", type=int, default=150, help="held-out episodes, evenly spaced (default 150)")
+    args = ap.parse_args(argv)
+    from trainer.checkpoint import load_model
+    from trainer.fit_data import open_datasets
+
+    model, cfg, _ = load_model(args.checkpoint)
+    _, held_out, _ = open_datasets(Path(args.data), cfg)
+    info = json.loads((Path(args.data) / "dataset.json").read_text())
+    cats = {int(o["obj_id"]): str(o.get("category", "?")) for o in info.get("objects", [])}
+    r = match_precision(model, held_out, cats, args.episodes)
+    print(f"held-out mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes")
+    print("| objects | precision | matches |\n|---|---:|---:|")
+    for c, (ok, n) in sorted(r["by_category"].items(), key=lambda kv: -kv[1][1]):
+        print(f"| {c} | {_fmt(ok / n if n else None)} | {n} |")
+    print("\n| most probable matches | probability >= | precision |\n|---|---:|---:|")
+    for f, pmin, prec, n in r["top"]:
+        print(f"| top {100 * f:g} % ({n}) | {_fmt(pmin)} | {_fmt(prec)} |")
+    print("\n| probability > | matches | precision |\n|---|---:|---:|")
+    for t, n, prec in r["above"]:
+        print(f"| {t:g} | {n} | {_fmt(prec)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
