@@ -384,7 +384,7 @@ def test_disk_full_without_errno(tmp_path, monkeypatch):
     """OpenEXR reports a full disk as a RuntimeError without errno: the same message as the errno case."""
     import os
 
-    import generator.formats.shards as shards_mod
+    import generator.formats.writer as shards_mod
     from generator.errors import OutputError
     from generator.testing.fake_renderer import FakeRenderer
 

@@ -144,9 +144,9 @@ def test_background_writer_writes_the_same_bytes_and_waits_for_them(dataset_dir,
                 w.add_frame(mine, a)
                 for v in mine.values():  # the caller may reuse its buffers at once: the writer has its own copy
                     v[...] = 0
-                assert len(w._pending) <= 2
+                assert w.pending_writes <= 2
             w.flush()
-            assert not w._pending
+            assert w.pending_writes == 0
             paths.append(w.finalize())
     a, b = (json.loads((p / MANIFEST_FILE).read_text())["files"] for p in paths)
     assert a == b and len(a) == 5 + 2  # frames, annotations, scenes
@@ -155,7 +155,7 @@ def test_background_writer_writes_the_same_bytes_and_waits_for_them(dataset_dir,
 
 
 def test_a_failed_background_write_raises_and_publishes_nothing(dataset_dir, monkeypatch):
-    import generator.formats.shards as shards
+    import generator.formats.writer as shards
 
     rng = np.random.default_rng(4)
 
@@ -171,6 +171,7 @@ def test_a_failed_background_write_raises_and_publishes_nothing(dataset_dir, mon
     assert not list((dataset_dir / "shards").glob(".tmp-*"))  # the temporary folder is gone too
     with pytest.raises(ValueError, match="max_pending"):
         ShardWriter(dataset_dir, 1, seed=0, background=True, max_pending=0)
+    assert not (dataset_dir / "shards").exists() or not list((dataset_dir / "shards").glob(".tmp-*"))
     assert not list((dataset_dir / "shards").glob(".tmp-*"))
 
 
