@@ -79,9 +79,11 @@ def _report(args, mode: str, wall: float, m: dict) -> None:
           f"requested device {args.device}")
     print(f"rendered on: {device}")
     print(f"seconds per frame (wall): {wall / frames:.2f}")
-    for k in ("sample_s", "physics_s", "render_s", "cycles_sync_s", "cycles_path_trace_s", "annotate_s", "write_s"):
-        if k in t:
-            print(f"  {k[:-2]:<18} {t[k] / frames:8.3f} s/frame  {100 * t[k] / wall:5.1f} %")
+    for k in ("sample_s", "physics_s", "render_s", "renderer_build_s", "renderer_render_s", "cycles_sync_s",
+              "cycles_path_trace_s", "renderer_extract_s", "renderer_raster_s", "renderer_cleanup_s", "annotate_s",
+              "write_s"):
+        if k in t:  # renderer_render is Cycles' render call per view: sync + path tracing + what Blender adds
+            print(f"  {k[:-2]:<20} {t[k] / frames:8.3f} s/frame  {100 * t[k] / wall:5.1f} %")
     print(f"outside Cycles' path tracing (build, sync, physics, extraction, annotation, writing): "
           f"{100 * (wall - trace) / wall:.1f} % of wall time")
 

@@ -160,8 +160,10 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                     images = renderer.render(spec)
                     timings["render_s"] += time.perf_counter() - t
                     for name, v in (getattr(renderer, "last_timings", None) or {}).items():
-                        if name.startswith("cycles_"):  # Cycles' own sync / path-tracing time, for the benchmark
-                            timings[f"{name}_s"] = timings.get(f"{name}_s", 0.0) + float(v)
+                        # Cycles' own sync / path-tracing time and the renderer's stages, for the benchmark
+                        key = f"{name}_s" if name.startswith("cycles_") else f"renderer_{name}_s"
+                        if name != "total":
+                            timings[key] = timings.get(key, 0.0) + float(v)
                     # Texture coordinates repeat (tiled textures have UVs beyond [0, 1]): store them wrapped, which
                     # is what a repeating texture lookup does, so the UV pass is always in [0, 1).
                     uv = images["uv"]
