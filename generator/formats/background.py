@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -16,7 +15,7 @@ class BackgroundWrites:
 
     At most ``max_pending`` calls wait: ``submit`` first waits for the oldest (memory stays bounded). A call that
     raised re-raises its exception in the next ``submit`` or ``flush``; ``close`` cancels what has not started and
-    returns once nothing runs any more. ``wait_s``: seconds the caller spent waiting (backlog and flushes).
+    returns once nothing runs any more.
     """
 
     def __init__(self, name: str, max_pending: int = 8) -> None:
@@ -25,7 +24,6 @@ class BackgroundWrites:
         self.max_pending = int(max_pending)
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name_prefix=name)
         self._pending: deque[Future] = deque()
-        self.wait_s = 0.0
 
     def __len__(self) -> int:
         """Calls submitted and not yet collected."""
@@ -43,12 +41,7 @@ class BackgroundWrites:
 
     def _reap(self, keep: int) -> None:
         while self._pending and (self._pending[0].done() or len(self._pending) > keep):
-            fut = self._pending[0]
-            if not fut.done():
-                t = time.perf_counter()
-                fut.result()
-                self.wait_s += time.perf_counter() - t
-            self._pending.popleft().result()
+            self._pending.popleft().result()  # waits for the oldest, re-raises its failure
 
     def close(self) -> None:
         if self._pool is not None:

@@ -138,8 +138,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     with (output_errors(f"writing shard {index}", root),
           ShardWriter(root, index, seed=seed, config_hash=cfg.hash(), format_version=cfg.output.format_version,
                       background=background_writes) as w):
-        # Frames are encoded and written on the writer's thread while the next scene is sampled, settled and
-        # rendered; write_s is the time this loop spent handing frames over and waiting for them.
+        # write_s: the time this loop spends handing frames to the writer's thread and waiting for them
         for k in range(cfg.scene.scenes_per_shard):
             scene_id = index * cfg.scene.scenes_per_shard + k
             for attempt in range(MAX_SCENE_ATTEMPTS):
