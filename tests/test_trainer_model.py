@@ -330,6 +330,48 @@ def test_matvec_sinkhorn_equals_the_log_space_one_values_gradients_and_masks(mon
         log_optimal_transport(wide, torch.tensor(0.0), 10, impl="exp")
 
 
+def test_matvec_sinkhorn_backward_is_autograd_through_the_log_space_iterations():
+    """The analytic backward of the matrix-product iterations (``_MatvecSinkhorn``: one (M+1, 2T) x (2T, N+1)
+    product instead of a stored matrix per iteration) is the gradient of SuperGlue's log-space iterations, in float64
+    to 1e-9 on every live entry, with masked rows and columns (whose ``u``/``v`` depend on the other side through a
+    soft-max)."""
+    import trainer.model.matching as mt
+
+    g = torch.Generator().manual_seed(5)
+    B, M, N, T = 3, 7, 6, 6
+    ms = torch.ones(B, M, dtype=torch.bool)
+    mq = torch.ones(B, N, dtype=torch.bool)
+    ms[0, 2] = ms[1, 5] = False
+    mq[0, 1] = mq[2, 0] = mq[2, 4] = False
+    one = torch.ones(B, 1, dtype=torch.bool)
+    row_ok, col_ok = torch.cat([ms, one], -1), torch.cat([mq, one], -1)
+    ok = row_ok[..., :, None] & col_ok[..., None, :]
+    scores = torch.randn(B, M + 1, N + 1, generator=g, dtype=torch.float64) * 2
+    Z0 = scores.masked_fill(~ok, mt.NEG)
+    m, n = ms.sum(-1).double(), mq.sum(-1).double()
+    norm = -torch.log(m + n)
+    log_mu = torch.cat([torch.where(ms, norm[:, None], torch.full_like(norm[:, None], mt.NEG)),
+                        (torch.log(n) + norm)[:, None]], -1)
+    log_nu = torch.cat([torch.where(mq, norm[:, None], torch.full_like(norm[:, None], mt.NEG)),
+                        (torch.log(m) + norm)[:, None]], -1)
+    w_u, w_v = torch.randn(B, M + 1, generator=g, dtype=torch.float64), torch.randn(B, N + 1, generator=g,
+                                                                                    dtype=torch.float64)
+    Z1 = Z0.clone().requires_grad_(True)
+    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    for _ in range(T):
+        u, v = mt._sinkhorn_step(Z1, u, v, log_mu, log_nu)
+    ((u * w_u).sum() + (v * w_v).sum()).backward()
+    Z2 = Z0.clone().requires_grad_(True)
+    u2, v2 = mt._sinkhorn_matvec(Z2, ok, log_mu, log_nu, T)
+    ((u2 * w_u).sum() + (v2 * w_v).sum()).backward()
+    torch.testing.assert_close(u2, u.detach(), atol=1e-9, rtol=0)
+    torch.testing.assert_close(v2, v.detach(), atol=1e-9, rtol=0)
+    # Live entries: the same gradient. Masked ones are constants (``log_optimal_transport`` masked_fills them, so
+    # no gradient reaches the scores there); the log-space iterations' gradient on them is that of a NEG row.
+    torch.testing.assert_close(Z2.grad[ok], Z1.grad[ok], atol=1e-9, rtol=0)
+    assert Z2.grad[~ok].abs().max() == 0 and Z2.grad[ok].abs().max() > 1e-3
+
+
 def _sinkhorn_inputs(scores):
     """Z, mask and log-marginals as ``log_optimal_transport`` builds them, for a mask-free (1, M, N) problem."""
     M, N = scores.shape[-2:]

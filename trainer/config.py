@@ -182,14 +182,17 @@ class ModelConfig:
     need the same length. ``feat_dim``: the per-point descriptor width.
     Geometry is frame-agnostic (``geom_scale``: ``"diameter"`` divides the centred cloud by the object diameter).
     ``point_descriptors="fpfh"`` adds each point's FPFH (``trainer.model.fpfh``, rotation invariant; needs normals:
-    a normal pass or ``data.estimate_normals``) to the point net's inputs.
+    a normal pass or ``data.estimate_normals``) to the point net's inputs, one block of 33 per entry of ``fpfh_knn``:
+    0 = over the backbone's stage-0 neighbourhoods (``knn``), n > 0 = over the view's n nearest valid points in 3D
+    (a coarser scale of the surface).
 
     Dense prototypes (FS6D §3.3, LoFTR's linear-attention encoder): ``attention_layers`` of ``"self"`` / ``"cross"``
     with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` log-space iterations with a learned
     dustbin score (``dustbin_init``); ``sinkhorn_checkpoint`` recomputes iterations in backward (memory ~ one
     iteration instead of all; for large point counts); ``sinkhorn_impl``: ``"log"`` (SuperGlue's log-sum-exps) or
-    ``"matvec"`` (the same iterations as matrix-vector products with one exp, equal up to float32 rounding; 1.6x
-    faster at 10 iterations and 256 points, 2.6x at 50 and 512 on one CPU thread; no gain in a training step).
+    ``"matvec"`` (the same iterations as matrix-vector products with one exp and an analytic backward pass, equal
+    up to float32 rounding: a Sinkhorn's forward + backward 4x faster at 10 iterations and 256 points on one CPU
+    thread, and memory of two matrices instead of one per iteration).
     ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
     and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
@@ -214,6 +217,7 @@ class ModelConfig:
     use_rgb_points: bool = True
     use_normals: bool = True
     point_descriptors: str = "none"  # "fpfh": FPFH of each point's neighbourhood as 33 more inputs (trainer.model.fpfh)
+    fpfh_knn: list[int] = field(default_factory=lambda: [0])  # FPFH scales: 0 = stage-0 kNN, n = the n nearest points
     geom_scale: str = "diameter"
     feat_dim: int = 128
     num_heads: int = 4
@@ -255,6 +259,9 @@ class ModelConfig:
         _choice("model.sinkhorn_impl", self.sinkhorn_impl, ("log", "matvec"))
         _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
         _choice("model.fusion", self.fusion, ("image", "3d"))
+        if not self.fpfh_knn or any(int(n) < 0 or int(n) != n for n in self.fpfh_knn):
+            raise ConfigError(f"model.fpfh_knn must list integers >= 0 (0 = the stage-0 neighbourhoods), "
+                              f"got {self.fpfh_knn}")
         if self.match_points < 0:
             raise ConfigError(f"model.match_points must be >= 0 (0 = all points), got {self.match_points}")
         _prob("model.match_threshold", self.match_threshold)

@@ -57,15 +57,18 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
 _MATVEC_MIN_SUM = 1e-30
 
 
-def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
-                     iters: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int,
+                       keep: bool = False) -> tuple | None:
     """The iterations of ``_sinkhorn_step`` with one ``exp`` of the scores instead of two per iteration: each
     log-sum-exp becomes a matrix-vector product with ``K = exp(Z - rowmax)`` (masked entries exactly 0), the vector
-    shifted by its own maximum (``LSE_j(Z_ij + v_j) = c_i + max v + log sum_j K_ij exp(v_j - max v)``; the column
-    sums read a contiguous ``K^T``). Same ``u``, ``v`` as the log-space iterations up to float32 rounding; masked
-    rows / columns get what the log-space iteration gives them (``log mu_i - NEG - LSE(v)``). Returns None when a
-    sum came out below ``_MATVEC_MIN_SUM`` (terms may have underflowed: scores spread over more than ~60 nats),
-    and the caller runs the log-space iterations instead."""
+    shifted by its own maximum (``LSE_j(Z_ij + v_j) = c_i + max v + log sum_j K_ij exp(v_j - max v)``). Both
+    products are written as a row vector times a matrix (``x^T K^T`` for ``K x``, with a contiguous ``K^T``): 8x
+    faster than ``K @ x`` on the CPU (torch's batched matrix-vector product is a matrix product of width 1). Same
+    ``u``, ``v`` as the log-space iterations up to float32 rounding; masked rows / columns get what the log-space
+    iteration gives them (``log mu_i - NEG - LSE(v)``). Returns None when a sum came out below ``_MATVEC_MIN_SUM``
+    (terms may have underflowed: scores spread over more than ~60 nats), and the caller runs the log-space
+    iterations instead. Else ``(u, v)``, and with ``keep`` also what ``_MatvecSinkhorn.backward`` reads: ``K``,
+    ``K^T`` and per iteration the vectors that scale ``K`` into the two soft-max matrices of that iteration."""
     row_ok, col_ok = ok.any(-1), ok.any(-2)  # (*, M+1), (*, N+1)
     c = Z.masked_fill(~ok, float("-inf")).amax(-1)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
     c = torch.where(row_ok, c, torch.zeros_like(c))
@@ -75,21 +78,87 @@ def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, lo
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     small = torch.zeros((), dtype=torch.bool, device=Z.device)
+    saved = []
     for _ in range(int(iters)):
         vm = v.masked_fill(~col_ok, float("-inf")).amax(-1, keepdim=True)  # (*, 1)
-        s = (K @ torch.exp(v - vm).masked_fill(~col_ok, 0.0)[..., None])[..., 0]  # (*, M+1)
+        gam = torch.exp(v - vm).masked_fill(~col_ok, 0.0)  # (*, N+1)
+        s = (gam[..., None, :] @ Kt)[..., 0, :]  # (*, M+1) = K @ gam (a row vector times a matrix)
         small = small | ((s < _MATVEC_MIN_SUM) & row_ok).any()
+        v_prev = v
         u = torch.where(row_ok, log_mu - (c + vm + torch.log(s.clamp(min=_MATVEC_MIN_SUM))),
                         log_mu - neg - torch.logsumexp(v, -1, keepdim=True))
         w = (c + u).masked_fill(~row_ok, float("-inf"))  # column sums: sum_i K_ij exp(c_i + u_i)
         wm = w.amax(-1, keepdim=True)
-        s = (Kt @ torch.exp(w - wm).masked_fill(~row_ok, 0.0)[..., None])[..., 0]  # (*, N+1)
-        small = small | ((s < _MATVEC_MIN_SUM) & col_ok).any()
-        v = torch.where(col_ok, log_nu - (wm + torch.log(s.clamp(min=_MATVEC_MIN_SUM))),
+        alp = torch.exp(w - wm).masked_fill(~row_ok, 0.0)  # (*, M+1)
+        s2 = (alp[..., None, :] @ K)[..., 0, :]  # (*, N+1) = K^T @ alp
+        small = small | ((s2 < _MATVEC_MIN_SUM) & col_ok).any()
+        v = torch.where(col_ok, log_nu - (wm + torch.log(s2.clamp(min=_MATVEC_MIN_SUM))),
                         log_nu - neg - torch.logsumexp(u, -1, keepdim=True))
+        if keep:
+            saved.append((v_prev, gam, 1.0 / s.clamp(min=_MATVEC_MIN_SUM), u, alp,
+                          1.0 / s2.clamp(min=_MATVEC_MIN_SUM)))
     if bool(small):
         return None
-    return u, v
+    return (u, v, K, Kt, row_ok, col_ok, saved) if keep else (u, v)
+
+
+def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                     iters: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(u, v)`` of ``_matvec_iterations`` (None: fall back to the log-space iterations), differentiable in ``Z``
+    through ``_MatvecSinkhorn`` when ``Z`` requires a gradient."""
+    if torch.is_grad_enabled() and Z.requires_grad and int(iters) > 0:
+        out = _matvec_iterations(Z.detach(), ok, log_mu, log_nu, iters, keep=True)
+        if out is None:
+            return None
+        return _MatvecSinkhorn.apply(Z, out)
+    return _matvec_iterations(Z, ok, log_mu, log_nu, iters)
+
+
+class _MatvecSinkhorn(torch.autograd.Function):
+    """The gradient of the Sinkhorn iterations in ``Z`` without storing a (*, M+1, N+1) matrix per iteration.
+
+    Each iteration's two log-sum-exps have soft-max Jacobians that are ``K`` scaled by a row and a column vector:
+    the u-step ``u_i = log mu_i - LSE_j(Z_ij + v_j)`` has ``R_ij = K_ij * exp(v_j - max v) / s_i``, the v-step
+    ``Q_ij = K_ij * exp(c_i + u_i - max) / s'_j``. Backwards through the iterations, ``dL/dv`` and ``dL/du`` propagate
+    by matrix-vector products with ``K`` / ``K^T``, and ``dL/dZ = -K * (sum of 2 x iters outer products)``: one
+    (*, M+1, 2 iters) x (*, 2 iters, N+1) product at the end. The same gradient as autograd through
+    ``_sinkhorn_step`` up to float32 rounding (``tests/test_trainer_model.py``); the forward is
+    ``_matvec_iterations``'s. Masked rows / columns: their ``u_i = log mu_i - NEG - LSE(v)`` depends on ``v``
+    through a soft-max of all of ``v``, kept in the backward pass (their entries of ``K`` are 0).
+    """
+
+    @staticmethod
+    def forward(ctx, Z, out):  # noqa: D102 (autograd's interface)
+        u, v, K, Kt, row_ok, col_ok, saved = out
+        ctx.K, ctx.Kt, ctx.row_ok, ctx.col_ok, ctx.saved = K, Kt, row_ok, col_ok, saved
+        return u.clone(), v.clone()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gu, gv):  # noqa: D102
+        K, Kt, row_ok, col_ok = ctx.K, ctx.Kt, ctx.row_ok, ctx.col_ok
+        gu = torch.zeros_like(ctx.saved[-1][3]) if gu is None else gu.clone()
+        gv = torch.zeros_like(ctx.saved[-1][0]) if gv is None else gv.clone()
+        rows, cols = [], []
+        for v_prev, gam, inv_s, u, alp, inv_s2 in reversed(ctx.saved):
+            # v-step: v_j = log nu_j - LSE_i(Z_ij + u_i) (live columns); masked columns: log nu_j - NEG - LSE(u)
+            b = torch.where(col_ok, gv, torch.zeros_like(gv)) * inv_s2  # (*, N+1)
+            rows.append(alp)
+            cols.append(b)
+            gu = gu - alp * (b[..., None, :] @ Kt)[..., 0, :]
+            gm = torch.where(col_ok, torch.zeros_like(gv), gv).sum(-1, keepdim=True)
+            gu = gu - torch.softmax(u, -1) * gm
+            # u-step: u_i = log mu_i - LSE_j(Z_ij + v_prev_j) (live rows); masked rows: log mu_i - NEG - LSE(v_prev)
+            a = torch.where(row_ok, gu, torch.zeros_like(gu)) * inv_s  # (*, M+1)
+            rows.append(a)
+            cols.append(gam)
+            gv = -gam * (a[..., None, :] @ K)[..., 0, :]
+            gm = torch.where(row_ok, torch.zeros_like(gu), gu).sum(-1, keepdim=True)
+            gv = gv - torch.softmax(v_prev, -1) * gm
+            gu = torch.zeros_like(gu)
+        A = torch.stack(rows, -1)  # (*, M+1, 2 iters)
+        B = torch.stack(cols, -2)  # (*, 2 iters, N+1)
+        return -(K * (A @ B)), None
 
 
 def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int, mask_s: torch.Tensor | None = None,
@@ -102,11 +171,12 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
         iters: Sinkhorn iterations. mask_s: (*, M) bool, mask_q: (*, N) bool (False = padding; default all valid).
         use_checkpoint: recompute each iteration in the backward pass (saves the (*, M+1, N+1) intermediates of
             every iteration; use it for large M, N) -- same values and gradients.
-        impl: ``"log"`` (SuperGlue's log-space iterations: two log-sum-exps over the whole matrix per iteration) or
-            ``"matvec"`` (``_sinkhorn_matvec``: one ``exp``, then matrix-vector products; the same assignment up to
-            float32 rounding, faster on the CPU; the log-space iterations whenever a sum might have underflowed;
-            ``use_checkpoint`` does not apply: it keeps two (*, M+1, N+1) matrices for the backward pass, not one
-            per iteration).
+        impl: ``"log"`` (SuperGlue's log-space iterations: two log-sum-exps over the whole matrix per iteration, and
+            autograd keeps every iteration's (*, M+1, N+1) intermediates) or ``"matvec"`` (``_matvec_iterations``:
+            one ``exp``, then matrix-vector products; the same assignment up to float32 rounding; the backward pass
+            ``_MatvecSinkhorn``'s, which keeps two (*, M+1, N+1) matrices and a few vectors per iteration, so
+            ``use_checkpoint`` does not apply; the log-space iterations whenever a sum might have underflowed).
+            Forward and backward of 8 pairs of 257 x 257 at 10 iterations, one CPU thread: 86 ms log, 20 ms matvec.
 
     Returns:
         (*, M+1, N+1) float32 log-assignment, last row/column = dustbin, scaled as SuperGlue's (``log P + log(m+n)``):

@@ -153,7 +153,8 @@ class FS6DModel(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points + FPFH_DIM * (cfg.point_descriptors == "fpfh")
+        n_fpfh = len(cfg.fpfh_knn) * (cfg.point_descriptors == "fpfh")
+        in_pf = 3 + 3 * cfg.use_normals + 3 * cfg.use_rgb_points + FPFH_DIM * n_fpfh
         self.backbone = FFB6DBackbone(cfg.cnn_widths, cfg.cnn_depths, cfg.point_widths, cfg.point_ratio, cfg.knn,
                                       cfg.fusion_knn, in_pf, cfg.fusion)
         d = cfg.feat_dim
@@ -187,12 +188,16 @@ class FS6DModel(nn.Module):
                 feats.append(n_rot)
         if c.use_rgb_points:
             feats.append(rgb.flatten(2).gather(2, pix[:, None].expand(V, 3, N)).transpose(1, 2))  # (V, N, 3)
-        if c.point_descriptors == "fpfh":  # on the stage-0 neighbourhoods, in each view's own frame (invariant)
-            if nb is None:
-                nb = self.backbone.neighbours(xyz, pix, valid, rgb.shape[-1])
-            nbr = nb["nbr0"].long()
-            ok = valid.gather(1, nbr.flatten(1)).view(nbr.shape)
-            feats.append(fpfh(xyz, n_rot, nbr, ok) * FPFH_BINS)  # (V, N, 33): ~1 per bin for a flat histogram
+        if c.point_descriptors == "fpfh":  # in each view's own frame (invariant), one block per scale
+            for k in c.fpfh_knn:
+                if k == 0:  # the stage-0 neighbourhoods
+                    if nb is None:
+                        nb = self.backbone.neighbours(xyz, pix, valid, rgb.shape[-1])
+                    nbr = nb["nbr0"].long()
+                else:
+                    nbr = _nearest_valid(xyz, valid, int(k))
+                ok = valid.gather(1, nbr.flatten(1)).view(nbr.shape)
+                feats.append(fpfh(xyz, n_rot, nbr, ok) * FPFH_BINS)  # (V, N, 33): ~1 per bin for a flat histogram
         return self.fuse(self.backbone(rgb, xyz, torch.cat(feats, dim=-1), pix, valid, nb))  # (V, N, C)
 
     def _scale(self, batch, n: int) -> torch.Tensor | None:
@@ -287,6 +292,17 @@ class FS6DModel(nn.Module):
         """(B, k, N) int64 matches of the batch (-1 = none) by the model's own ``cfg.match_threshold``: what eval and
         predict use. ``supports``: ``encode_supports`` of the batch's support views (cached per object)."""
         return self(batch, supports).predict()
+
+
+@torch.no_grad()
+def _nearest_valid(xyz: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
+    """(V, N, k) indices of each point's k nearest valid points of its view (itself excluded where the view has
+    more than k valid points; fewer: repeated nearest ones, which ``fpfh`` counts once each as it does any list)."""
+    d = torch.cdist(xyz.float(), xyz.float())  # (V, N, N)
+    d = d.masked_fill(~valid[:, None, :], float("inf"))
+    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    k = min(k, xyz.shape[1] - 1)
+    return d.topk(k, dim=-1, largest=False).indices
 
 
 def _episode_neighbours(batch) -> dict[str, torch.Tensor] | None:
