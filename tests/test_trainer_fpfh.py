@@ -112,3 +112,34 @@ def test_model_with_fpfh_inputs_uses_the_loader_neighbourhoods_or_its_own(tmp_pa
         loader = model(a).log_assign  # the k-d tree's: the same up to neighbour ties and float rounding
     torch.testing.assert_close(got, ref, rtol=0, atol=0)
     assert torch.isfinite(loader).all() and (loader - ref).abs().max() < 0.05 * ref.abs().max()
+
+
+def test_fpfh_at_a_coarser_scale_uses_the_nearest_valid_points_and_stays_invariant():
+    """``model.fpfh_knn=[0, n]``: a second FPFH block over each point's n nearest valid points (brute force agrees,
+    itself and padding excluded), 33 more inputs, the same under a rigid motion of the view."""
+    from trainer.config import ConfigError
+    from trainer.model.net import _nearest_valid
+
+    g = torch.Generator().manual_seed(3)
+    xyz = torch.randn(2, 40, 3, generator=g)
+    valid = torch.rand(2, 40, generator=g) > 0.25
+    nbr = _nearest_valid(xyz, valid, 6)
+    for v in range(2):
+        d = np.linalg.norm(xyz[v].numpy()[:, None] - xyz[v].numpy()[None], axis=-1)
+        d[:, ~valid[v].numpy()] = np.inf
+        np.fill_diagonal(d, np.inf)
+        want = np.sort(d, axis=1)[:, :6]
+        got = np.take_along_axis(d, nbr[v].numpy(), axis=1)
+        np.testing.assert_allclose(np.sort(got, axis=1), want, rtol=1e-5)
+    cfg = load_config("tiny", ['model.point_descriptors="fpfh"', "model.fpfh_knn=[0,16]"])
+    assert build_model(cfg).backbone.pt_stem[0].in_features == 3 + 3 + 3 + 2 * FPFH_DIM
+    p, n = _sphere(200)
+    p, n = p.float() * torch.tensor([1.0, 0.6, 0.3]), n.float()  # an ellipsoid: the scale matters
+    ok, nb_ok = torch.ones(1, 200, dtype=torch.bool), torch.ones(1, 200, 16, dtype=torch.bool)
+    f1 = fpfh(p, n, _nearest_valid(p, ok, 16), nb_ok)
+    R = torch.as_tensor(random_rotation(np.random.default_rng(0)), dtype=torch.float32)
+    p2, n2 = p @ R.T + torch.tensor([0.3, -0.1, 2.0]), n @ R.T
+    f2 = fpfh(p2, n2, _nearest_valid(p2, ok, 16), nb_ok)
+    torch.testing.assert_close(f2, f1, atol=1e-4, rtol=0)
+    with pytest.raises(ConfigError, match="fpfh_knn"):
+        load_config("tiny", ["model.fpfh_knn=[-1]"])
