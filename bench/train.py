@@ -4,10 +4,15 @@ CPU: the ``tiny`` preset, (a) the whole training step as ``fit`` runs it (episod
 ``train.workers``) and (b) the optimiser step alone on one fixed batch (forward, NLL, backward, clip, AdamW);
 steps/s, episodes/s and memory: the process's peak RSS (``resource.getrusage``) and its growth over the timed steps.
 
+Both with each Sinkhorn implementation (``model.sinkhorn_impl``: ``"log"``, SuperGlue's log-space iterations with
+autograd through them, and ``"matvec"``, matrix-vector products with an analytic backward pass; same values up to
+float32 rounding), side by side in one run, and their ratio.
+
 GPU (when CUDA is available): each of ``--gpu-presets`` (default ``paper``) with its AMP setting (``train.amp``:
 bf16 where supported), the optimiser step on one fixed batch of ``train.batch_size`` episodes built once on the CPU
 (episode building for the paper preset is the data workers' job and not part of this number); steps/s, episodes/s,
-``torch.cuda.max_memory_allocated``. Without CUDA it prints one line saying the GPU part was skipped.
+``torch.cuda.max_memory_allocated``, for both Sinkhorn implementations. Without CUDA it prints one line saying the
+GPU part was skipped.
 
 Without ``--data`` a fake dataset is rendered into a temporary folder (``generator.testing.make_fake_dataset``).
 """
@@ -25,6 +30,9 @@ from pathlib import Path
 import torch
 
 __all__ = ["main"]
+
+#: The Sinkhorn implementations timed side by side (``model.sinkhorn_impl``).
+IMPLS = ("log", "matvec")
 
 
 def _rss_mb() -> float:
@@ -153,8 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     train, _, _ = make_episode_datasets(root, cfg)
     batch = collate([train[i % len(train)] for i in range(cfg.train.batch_size)])
     cpu = torch.device("cpu")
-    r = bench_fixed_batch(cfg, batch, cpu, args.steps, args.warmup)
-    print(f"cpu tiny, fixed batch of {cfg.train.batch_size}: {_fmt(r)}")
+    rate = {}
+    for impl in IMPLS:
+        r = bench_fixed_batch(load_config("tiny", [*args.overrides, f'model.sinkhorn_impl="{impl}"']), batch, cpu,
+                              args.steps, args.warmup)
+        rate[impl] = r["steps_per_s"]
+        print(f"cpu tiny, fixed batch of {cfg.train.batch_size}, sinkhorn_impl={impl}: {_fmt(r)}")
+    print(f"cpu tiny: matvec / log steps per second = {rate['matvec'] / rate['log']:.2f}x")
     r = bench_with_loader(cfg, train, args.steps, args.warmup)
     print(f"cpu tiny, with episode loading (workers={cfg.train.workers}): {_fmt(r)}")
 
@@ -170,15 +183,19 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         b = collate([ds[i % len(ds)] for i in range(c.train.batch_size)])
         t_build = time.perf_counter() - t0
-        try:
-            r = bench_fixed_batch(c, b, dev, args.gpu_steps, args.warmup)
-        except torch.OutOfMemoryError as e:
-            print(f"gpu {name}: out of memory at batch size {c.train.batch_size}: {str(e).splitlines()[0]}")
+        for impl in IMPLS:
+            ci = load_config(name, [*args.overrides, f'model.sinkhorn_impl="{impl}"'])
+            try:
+                r = bench_fixed_batch(ci, b, dev, args.gpu_steps, args.warmup)
+            except torch.OutOfMemoryError as e:
+                print(f"gpu {name}, sinkhorn_impl={impl}: out of memory at batch size {c.train.batch_size}: "
+                      f"{str(e).splitlines()[0]}")
+                torch.cuda.empty_cache()
+                continue
+            print(f"gpu {name}, sinkhorn_impl={impl}, fixed batch of {c.train.batch_size} (S={c.data.crop_size}, "
+                  f"N={c.data.num_points}, k={c.data.k_support}, M={c.model.match_points or c.data.num_points}; built "
+                  f"in {t_build:.1f} s on the CPU): {_fmt(r)}")
             torch.cuda.empty_cache()
-            continue
-        print(f"gpu {name}, fixed batch of {c.train.batch_size} (S={c.data.crop_size}, N={c.data.num_points}, "
-              f"k={c.data.k_support}, M={c.model.match_points or c.data.num_points}; built in {t_build:.1f} s on the "
-              f"CPU): {_fmt(r)}")
         del b
         torch.cuda.empty_cache()
     if tmp is not None:

@@ -187,12 +187,13 @@ class ModelConfig:
     (a coarser scale of the surface).
 
     Dense prototypes (FS6D §3.3, LoFTR's linear-attention encoder): ``attention_layers`` of ``"self"`` / ``"cross"``
-    with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` log-space iterations with a learned
-    dustbin score (``dustbin_init``); ``sinkhorn_checkpoint`` recomputes iterations in backward (memory ~ one
-    iteration instead of all; for large point counts); ``sinkhorn_impl``: ``"log"`` (SuperGlue's log-sum-exps) or
-    ``"matvec"`` (the same iterations as matrix-vector products with one exp and an analytic backward pass, equal
-    up to float32 rounding: a Sinkhorn's forward + backward 4x faster at 10 iterations and 256 points on one CPU
-    thread, and memory of two matrices instead of one per iteration).
+    with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` Sinkhorn iterations with a learned
+    dustbin score (``dustbin_init``); ``sinkhorn_impl``: ``"matvec"`` (the default: the iterations as matrix-vector
+    products with one exp and an analytic backward pass; a Sinkhorn's forward + backward 4x faster than ``"log"`` at
+    10 iterations and 256 points on one CPU thread, and the memory of two matrices instead of one per iteration) or
+    ``"log"`` (SuperGlue's log-sum-exps with autograd through every iteration; equal up to float32 rounding; the
+    default before; a checkpoint whose config names it keeps it); ``sinkhorn_checkpoint`` recomputes the
+    log-space iterations in backward (memory ~ one iteration instead of all; for large point counts; ``"log"`` only).
     ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
     and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
@@ -224,7 +225,7 @@ class ModelConfig:
     attention_layers: list[str] = field(default_factory=lambda: ["self", "cross", "self"])
     sinkhorn_iters: int = 50
     sinkhorn_checkpoint: bool = True
-    sinkhorn_impl: str = "log"  # "matvec": one exp, then matrix-vector products (trainer.model.matching)
+    sinkhorn_impl: str = "matvec"  # "log": SuperGlue's log-space iterations (trainer.model.matching)
     dustbin_init: float = 1.0
     match_points: int = 0
     match_threshold: float = 0.2
