@@ -8,8 +8,8 @@ pose time includes its views in the same solver call):
 * ``no cache, B=--batch-size``: the same, queries batched;
 * ``cache, B=1`` and ``cache, B=--batch-size``: the support views' backbone features computed once per object
   (``FS6DModel.encode_supports``), only the queries go through the backbone;
-* the cached runs again with ``model.sinkhorn_impl="matvec"`` (the Sinkhorn iterations as matrix-vector products,
-  ``trainer.model.matching``), their poses compared with the log-space runs'.
+* the cached runs again with ``model.sinkhorn_impl="log"`` (SuperGlue's log-space Sinkhorn iterations, the default
+  before the matrix-vector products of ``trainer.model.matching``), their poses compared with the default's.
 
 Next to them: one view's forward pass (backbone + fusion on a single view, the unit of the goal "per-query network
 time within 2x of one view's forward pass") and the cached runs' poses compared with the uncached ones (they must
@@ -93,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         one = collate([ep[0]])
         one_samples = []
         rows = []
-        plan = [(cache, bs, "log") for cache in (False, True) for bs in sorted({1, int(args.batch_size)})]
-        plan += [(True, bs, "matvec") for bs in sorted({1, int(args.batch_size)})]
+        plan = [(cache, bs, "matvec") for cache in (False, True) for bs in sorted({1, int(args.batch_size)})]
+        plan += [(True, bs, "log") for bs in sorted({1, int(args.batch_size)})]
         for cache, bs, impl in plan:
             if True:
                 model.cfg = dataclasses.replace(model.cfg, sinkhorn_impl=impl)
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|---:|")
     for cache, bs, impl, r, sup in rows:
         net, pose = r["timing"]["network_s"]["median"], r["timing"]["pose_s"]["median"]
-        name = f"{'cache' if cache else 'no cache'}, B={bs}" + (", matrix-product Sinkhorn" if impl != "log" else "")
+        name = f"{'cache' if cache else 'no cache'}, B={bs}" + (", log-space Sinkhorn" if impl == "log" else "")
         print(f"| {name} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | {f'{sup:.1f}' if cache else '-'} |")
 
     def poses(r):
@@ -124,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     ref = {(bs, impl): r for cache, bs, impl, r, _ in rows if not cache}
     cached = {(bs, impl): r for cache, bs, impl, r, _ in rows if cache}
     for (bs, impl), r in cached.items():
-        other = ref[(bs, "log")] if impl == "log" else cached[(bs, "log")]
-        label = "cache vs no cache" if impl == "log" else "matrix-product Sinkhorn vs log-space (cached)"
+        other = ref[(bs, "matvec")] if impl == "matvec" else cached[(bs, "matvec")]
+        label = "cache vs no cache" if impl == "matvec" else "log-space Sinkhorn vs matrix products (cached)"
         d = np.abs(poses(r) - poses(other)).max()
         print(f"{label}, B={bs}: max |pose difference| {d:.2e} ({len(r['predictions'])} queries)")
     _sinkhorn_sizes()
