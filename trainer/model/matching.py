@@ -1,12 +1,14 @@
-"""Matching support prototypes to query points: masked log-space Sinkhorn with a dustbin, predictions, metrics.
+"""Matching support prototypes to query points: masked Sinkhorn with a dustbin, predictions, metrics.
 
 FS6D (He et al., CVPR 2022, §3.3.4) matches the dense prototypes of a support view to the query points by optimal
 transport, as SuperGlue (Sarlin et al., CVPR 2020, §3.2): scores ``C(i, j) = <P_i, Q_j> / sqrt(d)`` (SuperGlue eq. 7)
 are augmented with a dustbin row and column holding one learned score ``alpha`` (eq. 8), and ``sinkhorn_iters``
-log-space Sinkhorn iterations find the soft partial assignment whose rows sum to 1 (valid support points), whose
+Sinkhorn iterations find the soft partial assignment whose rows sum to 1 (valid support points), whose
 columns sum to 1 (valid query points), and whose dustbin row / column absorb ``n`` / ``m`` units (eq. 9; ``m``,
-``n`` = the numbers of valid points). The training loss is the NLL of the ground-truth assignment
-(``trainer.geometry.correspondence.assignment_nll``, SuperGlue eq. 10).
+``n`` = the numbers of valid points). The iterations run as SuperGlue's log-sum-exps (``impl="log"``) or, the
+model's default, as matrix-vector products with one ``exp`` and an analytic backward pass (``impl="matvec"``,
+``_MatvecSinkhorn``): the same assignment up to float32 rounding. The training loss is the NLL of the ground-truth
+assignment (``trainer.geometry.correspondence.assignment_nll``, SuperGlue eq. 10).
 
 Masks: padding points (``*_valid`` False) get no mass: their rows/columns have marginal "log 0" (a large negative
 finite number, ``NEG``, so that no ``-inf - -inf`` NaN can appear in the forward or the backward pass) and their scores
