@@ -255,3 +255,18 @@ def test_torchrun_two_cpu_ranks(root, tmp_path):
     ckpt = load_checkpoint(run / "last.pt")
     assert ckpt["step"] == 2 and ckpt["world_size"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+
+
+def test_checkpoint_selection_ignores_a_metric_from_too_few_matches():
+    """One lucky match in 96 validation episodes (F1 0.0002) does not make a worse-loss checkpoint the best; a
+    metric from at least one match per episode does."""
+    from trainer.fit import _better, _metric_value
+
+    best = (0.0, 2.60)  # an earlier validation: no match above the threshold, loss 2.60
+    fluke = {"f1": 0.0002, "predicted": 1.0, "episodes": 96.0, "loss": 2.70}
+    assert _metric_value("f1", fluke) == 0.0 and not _better("f1", fluke, best)
+    assert _better("f1", {**fluke, "loss": 2.50}, best)  # still compared by loss
+    real = {"f1": 0.12, "predicted": 480.0, "episodes": 96.0, "loss": 2.70}
+    assert _metric_value("f1", real) == 0.12 and _better("f1", real, best)
+    assert not _better("f1", {**real, "f1": 0.11}, (0.12, 2.9))
+    assert _better("loss", {**fluke, "loss": 2.59}, best) and not _better("loss", fluke, best)

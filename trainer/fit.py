@@ -41,7 +41,8 @@ the same sample at every validation), no augmentation unless ``train.eval_augmen
 when it lies within the episode's correspondence radius of the ground truth after ground-truth alignment.
 ``precision`` / ``recall`` use the model's matches (mutual argmax with probability > ``model.match_threshold``);
 ``precision_mnn`` / ``recall_mnn`` every mutual argmax (threshold 0), which still says something while an early
-model is too unsure to pass the threshold. ``best.pt`` follows ``train.best_metric`` (ties: lower validation loss).
+model is too unsure to pass the threshold. ``best.pt`` follows ``train.best_metric`` (ties: lower validation loss;
+a precision / recall / F1 from fewer predicted matches than validation episodes counts as 0, ``_metric_value``).
 """
 
 from __future__ import annotations
@@ -240,14 +241,24 @@ def evaluate(model: FS6DModel, ds: EpisodeDataset, cfg: TrainerConfig, d: Dist, 
             "recall_mnn": mnn.recall, "predicted_mnn": mnn.predicted, "episodes": float(tot[-1])}
 
 
+def _metric_value(metric: str, val: dict[str, float]) -> float:
+    """``val[metric]`` as checkpoint selection reads it: a precision / recall / F1 from fewer predicted matches than
+    validation episodes (at the model's threshold) counts as 0 -- with one match in 96 episodes a lucky hit made a
+    half-trained checkpoint the best by F1 -- so such validations compete by loss alone."""
+    if metric != "loss" and val.get("predicted", 0.0) < val.get("episodes", 1.0):
+        return 0.0
+    return val[metric]
+
+
 def _better(metric: str, val: dict[str, float], best: tuple[float, float] | None) -> bool:
-    """``val`` beats ``best = (metric, loss)``: lower loss for ``"loss"``, else a higher metric, ties broken by the
-    lower loss (an untrained model predicts no match at all, so early F1s tie at 0)."""
+    """``val`` beats ``best = (metric, loss)``: lower loss for ``"loss"``, else a higher metric (``_metric_value``),
+    ties broken by the lower loss (an untrained model predicts no match at all, so early F1s tie at 0)."""
     if best is None:
         return True
     if metric == "loss":
         return val["loss"] < best[1]
-    return val[metric] > best[0] or (val[metric] == best[0] and val["loss"] < best[1])
+    v = _metric_value(metric, val)
+    return v > best[0] or (v == best[0] and val["loss"] < best[1])
 
 
 # -------------------------------------------------------------------------------------------------------- fit
@@ -332,7 +343,7 @@ def fit(opts: FitOptions) -> FitResult:
         val = evaluate(raw_model, val_ds, cfg, d, dtype, val_loader)
         improved = _better(cfg.train.best_metric, val, best)
         if improved:
-            best, best_step = (val[cfg.train.best_metric], val["loss"]), step
+            best, best_step = (_metric_value(cfg.train.best_metric, val), val["loss"]), step
         log.log(step, "val", val)
         if d.main:
             if improved:
