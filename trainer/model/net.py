@@ -43,7 +43,7 @@ from torch import nn
 from trainer.config import ModelConfig, TrainerConfig
 from trainer.geometry.correspondence import assignment_nll
 from trainer.model.attention import DensePrototypeTransformer
-from trainer.model.backbone import FFB6DBackbone
+from trainer.model.backbone import FFB6DBackbone, knn
 from trainer.model.fpfh import FPFH_BINS, FPFH_DIM, fpfh
 from trainer.model.matching import (
     MatchCounts,
@@ -298,11 +298,11 @@ class FS6DModel(nn.Module):
 def _nearest_valid(xyz: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
     """(V, N, k) indices of each point's k nearest valid points of its view (itself excluded where the view has
     more than k valid points; fewer: repeated nearest ones, which ``fpfh`` counts once each as it does any list)."""
-    d = torch.cdist(xyz.float(), xyz.float())  # (V, N, N)
-    d = d.masked_fill(~valid[:, None, :], float("inf"))
-    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    k = min(k, xyz.shape[1] - 1)
-    return d.topk(k, dim=-1, largest=False).indices
+    N = xyz.shape[1]
+    k = min(k, N - 1)
+    idx = knn(xyz, xyz, k + 1, valid)  # the backbone's blocked kNN (bounded memory at large N), nearest first
+    not_self = idx != torch.arange(N, device=idx.device)[None, :, None]
+    return idx.gather(-1, torch.argsort((~not_self).to(torch.int8), dim=-1, stable=True)[..., :k])
 
 
 def _episode_neighbours(batch) -> dict[str, torch.Tensor] | None:
