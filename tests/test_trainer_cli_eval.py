@@ -156,3 +156,22 @@ def test_eval_and_predict_checkpoint_errors(run, capsys, tmp_path):
         assert main([cmd, "--checkpoint", ckpt, "--out", str(tmp_path / cmd), "--set", "model.bogus=1", *extra]) == 2
         err = capsys.readouterr().err
         assert "error: config: " in err and "bogus" in err
+
+
+def test_match_precision_cli_applies_set_overrides(run, capsys, monkeypatch):
+    """``python -m trainer.eval.match_precision --set``: the model is rebuilt from the overridden config (here more
+    Sinkhorn iterations) and the report is printed; a bad override is a clear error, exit 2."""
+    import trainer.eval.match_precision as mp
+
+    root, d = run
+    seen = []
+    real = mp.match_precision
+    monkeypatch.setattr(mp, "match_precision", lambda model, *a, **k: (seen.append(model.cfg), real(model, *a, **k))[1])
+    base = ["--data", str(root), "--checkpoint", str(d / "run" / "last.pt"), "--episodes", "3"]
+    assert mp.main(base) == 0
+    assert mp.main(base + ["--set", "model.sinkhorn_iters=40"]) == 0
+    assert [c.sinkhorn_iters for c in seen] == [10, 40]  # the tiny preset's 10, then the override
+    out = capsys.readouterr().out
+    assert out.count("| all |") == 2 and out.count("| top 100 %") == 2
+    assert mp.main(base + ["--set", "model.no_such_key=1"]) == 2
+    assert "config" in capsys.readouterr().err

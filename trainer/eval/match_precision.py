@@ -1,6 +1,7 @@
 """Held-out match precision of a checkpoint, by object category and by the matches' own probability.
 
     python -m trainer.eval.match_precision --data data/small --checkpoint runs/small/best.pt [--episodes 150]
+        [--set model.sinkhorn_iters=50] [--set split.test_group=1]
 
 The model's mutual-argmax matches (``match_threshold`` 0) on a seeded, evenly spaced sample of the held-out
 episodes (the split the checkpoint was trained with); a match is correct when its two points lie within the
@@ -8,7 +9,8 @@ episode's correspondence radius in the object frame (``trainer.model.matching``)
 category (``dataset.json``'s ``category``; procedural primitives, whose shapes are symmetric and only their texture
 tells their sides apart, summed as ``primitive``), then the precision of the most probable matches (top 1 %, 5 %
 ...) and of those above probability thresholds: whether the model knows which of its matches are right, and what a
-thresholded matcher (FS6D's 0.2) would keep.
+thresholded matcher (FS6D's 0.2) would keep. ``--set`` overrides the checkpoint's config as ``trainer eval``'s does
+(the model is rebuilt from it: e.g. more Sinkhorn iterations at test time, or the episodes of another split).
 """
 
 from __future__ import annotations
@@ -83,11 +85,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", required=True, help="the dataset folder the checkpoint was trained on")
     ap.add_argument("--checkpoint", required=True, help="a trainer checkpoint (best.pt / last.pt)")
     ap.add_argument("--episodes", type=int, default=150, help="held-out episodes, evenly spaced (default 150)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override the checkpoint's config (repeatable), e.g. model.sinkhorn_iters=50")
     args = ap.parse_args(argv)
-    from trainer.checkpoint import load_model
+    from trainer.eval.cli import checkpoint_and_config
     from trainer.fit_data import open_datasets
 
-    model, cfg, _ = load_model(args.checkpoint)
+    loaded = checkpoint_and_config(Path(args.checkpoint), args.overrides)
+    if loaded is None:
+        return 2
+    model, cfg = loaded
     _, held_out, _ = open_datasets(Path(args.data), cfg)
     info = json.loads((Path(args.data) / "dataset.json").read_text())
     cats = {int(o["obj_id"]): str(o.get("category", "?")) for o in info.get("objects", [])}
