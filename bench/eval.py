@@ -9,7 +9,9 @@ pose time includes its views in the same solver call):
 * ``cache, B=1`` and ``cache, B=--batch-size``: the support views' backbone features computed once per object
   (``FS6DModel.encode_supports``), only the queries go through the backbone;
 * the cached runs again with ``model.sinkhorn_impl="log"`` (SuperGlue's log-space Sinkhorn iterations, the default
-  before the matrix-vector products of ``trainer.model.matching``), their poses compared with the default's.
+  before the matrix-vector products of ``trainer.model.matching``), their poses compared with the default's;
+* the cached runs again with ``model.head="union"`` (the query updated once from all k views instead of once per
+  pair: the same parameters, another network, so other poses; its accuracy is the README's ablation row).
 
 Next to them: one view's forward pass (backbone + fusion on a single view, the unit of the goal "per-query network
 time within 2x of one view's forward pass") and the cached runs' poses compared with the uncached ones (they must
@@ -93,19 +95,20 @@ def main(argv: list[str] | None = None) -> int:
         one = collate([ep[0]])
         one_samples = []
         rows = []
-        plan = [(cache, bs, "matvec") for cache in (False, True) for bs in sorted({1, int(args.batch_size)})]
-        plan += [(True, bs, "log") for bs in sorted({1, int(args.batch_size)})]
-        for cache, bs, impl in plan:
+        sizes = sorted({1, int(args.batch_size)})
+        plan = [(cache, bs, "matvec", "pairs") for cache in (False, True) for bs in sizes]
+        plan += [(True, bs, "log", "pairs") for bs in sizes] + [(True, bs, "matvec", "union") for bs in sizes]
+        for cache, bs, impl, head in plan:
             if True:
-                model.cfg = dataclasses.replace(model.cfg, sinkhorn_impl=impl)
+                model.cfg = dataclasses.replace(model.cfg, sinkhorn_impl=impl, head=head)
                 one_samples.append(_one_view_ms(model, one, device, repeats=5))  # beside every run: a busy machine
                 s = EvalSettings(k_support=args.views, max_queries_per_object=args.queries, baselines=("gt_matches",),
                                  batch_size=bs)
-                out = Path(tmp) / f"out-{cache}-{bs}-{impl}"
+                out = Path(tmp) / f"out-{cache}-{bs}-{impl}-{head}"
                 r = evaluate(root, cfg.data, obj_ids, out, matcher=ModelMatcher(model, device, cache_supports=cache),
                              settings=s, progress=False)
                 summary = json.loads((out / "summary.json").read_text())
-                rows.append((cache, bs, impl, r, summary.get("support_prepare_ms_per_object", 0.0)))
+                rows.append((cache, bs, impl, head, r, summary.get("support_prepare_ms_per_object", 0.0)))
     print(f"\n{args.views} support views, {args.queries} queries x {args.objects} objects, tiny preset "
           f"(crop {cfg.data.crop_size}, {cfg.data.num_points} points), ms per query (median over queries)")
     one_ms = statistics.median(one_samples)
@@ -113,16 +116,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{', '.join(f'{v:.1f}' for v in one_samples)})")
     print("| run | network | pose (+ gt oracle) | network / one view | supports, once per object |")
     print("|---|---:|---:|---:|---:|")
-    for cache, bs, impl, r, sup in rows:
+    for cache, bs, impl, head, r, sup in rows:
         net, pose = r["timing"]["network_s"]["median"], r["timing"]["pose_s"]["median"]
-        name = f"{'cache' if cache else 'no cache'}, B={bs}" + (", log-space Sinkhorn" if impl == "log" else "")
+        name = (f"{'cache' if cache else 'no cache'}, B={bs}" + (", log-space Sinkhorn" if impl == "log" else "")
+                + (", union head" if head == "union" else ""))
         print(f"| {name} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | {f'{sup:.1f}' if cache else '-'} |")
 
     def poses(r):
         return np.stack([np.r_[np.ravel(p["R"]), p["t"]] for p in r["predictions"]])
 
-    ref = {(bs, impl): r for cache, bs, impl, r, _ in rows if not cache}
-    cached = {(bs, impl): r for cache, bs, impl, r, _ in rows if cache}
+    ref = {(bs, impl): r for cache, bs, impl, head, r, _ in rows if not cache}
+    cached = {(bs, impl): r for cache, bs, impl, head, r, _ in rows if cache and head == "pairs"}
     for (bs, impl), r in cached.items():
         other = ref[(bs, "matvec")] if impl == "matvec" else cached[(bs, "matvec")]
         label = "cache vs no cache" if impl == "matvec" else "log-space Sinkhorn vs matrix products (cached)"

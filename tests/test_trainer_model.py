@@ -246,6 +246,54 @@ def test_transformer_ignores_padding():
     torch.testing.assert_close(a_q, b_q)
 
 
+def test_union_head_with_one_view_is_the_pairs_head_and_ignores_padding():
+    """``model.head="union"``: with one support view the query's union is that view, so it is the pairs head
+    exactly; with several, padding of any view does not leak into the valid points of the views or the query."""
+    torch.manual_seed(0)
+    tr = DensePrototypeTransformer(8, 2, ["self", "cross", "self", "cross"]).eval()
+    fs, fq = torch.randn(2, 6, 8), torch.randn(2, 5, 8)
+    ms = torch.tensor([[True] * 4 + [False] * 2, [True] * 6])
+    mq = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
+    for start in (0, 1):
+        p_s, p_q = tr(fs, fq, ms, mq, start=start)
+        u_s, u_q = tr.forward_union(fs[:, None], fq, ms[:, None], mq, start=start)
+        torch.testing.assert_close(u_s[:, 0], p_s)
+        torch.testing.assert_close(u_q, p_q)
+    fs3, ms3 = torch.randn(2, 3, 6, 8), torch.rand(2, 3, 6) > 0.3
+    a_s, a_q = tr.forward_union(fs3, fq, ms3, mq)
+    fs4, fq4 = fs3.clone(), fq.clone()
+    fs4[~ms3] = 100.0
+    fq4[~mq] = -100.0
+    b_s, b_q = tr.forward_union(fs4, fq4, ms3, mq)
+    torch.testing.assert_close(a_s[ms3], b_s[ms3])
+    torch.testing.assert_close(a_q[mq], b_q[mq])
+
+
+def test_union_head_model_views_are_exchangeable_and_cache_equal(cfg, episodes):
+    """The union head end to end: permuting the support views permutes the per-view assignments (the query's
+    update does not depend on the views' order), the cached supports give the same result, and it trains."""
+    c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head="union"))
+    model = _model(c).eval()
+    batch = _shared_supports(episodes[:2])
+    perm = torch.tensor([2, 0, 3, 1])
+    names = [f.name for f in dataclasses.fields(batch) if f.name.startswith("support_") or f.name.startswith("match_")]
+    permuted = dataclasses.replace(batch, **{n: getattr(batch, n)[:, perm] for n in names})
+    with torch.no_grad():
+        out = model(batch)
+        out_p = model(permuted)
+        cached = model(batch, model.encode_supports(batch))
+    assert out.log_assign.shape == (2, 4, cfg.data.num_points + 1, cfg.data.num_points + 1)
+    torch.testing.assert_close(out_p.log_assign, out.log_assign[:, perm], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(cached.log_assign, out.log_assign, atol=1e-4, rtol=1e-4)
+    pairs = _model(cfg).eval()
+    with torch.no_grad():
+        assert not torch.allclose(pairs(batch).log_assign, out.log_assign)  # a different network with k > 1
+    model.train()
+    loss, _ = matching_loss(model(batch), batch)
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in model.parameters())
+
+
 # ---------------------------------------------------------------------------------------------------- Sinkhorn
 def test_sinkhorn_marginals_with_dustbin_and_masks():
     g = torch.Generator().manual_seed(0)

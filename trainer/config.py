@@ -194,6 +194,12 @@ class ModelConfig:
     ``"log"`` (SuperGlue's log-sum-exps with autograd through every iteration; equal up to float32 rounding; the
     default before; a checkpoint whose config names it keeps it); ``sinkhorn_checkpoint`` recomputes the
     log-space iterations in backward (memory ~ one iteration instead of all; for large point counts; ``"log"`` only).
+    ``head``: ``"pairs"`` (FS6D's layout) = after the leading self layers, every (query, support view) pair runs the
+    remaining layers on its own, the query's copy once per pair; ``"union"`` = the query is one set updated once per
+    layer: a cross layer updates each view from the query (as in a pair) and then the query from the union of all k
+    updated views' points, a self layer the query once; the k views' updates, scores and Sinkhorns stay per view.
+    With k = 1 both are the same network; with k views the query side costs once instead of k times (eval, predict
+    at 16 views).
     ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
     and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
@@ -226,6 +232,7 @@ class ModelConfig:
     sinkhorn_iters: int = 50
     sinkhorn_checkpoint: bool = True
     sinkhorn_impl: str = "matvec"  # "log": SuperGlue's log-space iterations (trainer.model.matching)
+    head: str = "pairs"  # "union": the query is updated once from all k views' points (see the docstring)
     dustbin_init: float = 1.0
     match_points: int = 0
     match_threshold: float = 0.2
@@ -258,6 +265,7 @@ class ModelConfig:
             _choice(f"model.attention_layers[{i}]", n, ("self", "cross"))
         _choice("model.geom_scale", self.geom_scale, ("diameter", "none"))
         _choice("model.sinkhorn_impl", self.sinkhorn_impl, ("log", "matvec"))
+        _choice("model.head", self.head, ("pairs", "union"))
         _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
         _choice("model.fusion", self.fusion, ("image", "3d"))
         if not self.fpfh_knn or any(int(n) < 0 or int(n) != n for n in self.fpfh_knn):

@@ -93,13 +93,18 @@ class LinearAttentionLayer(nn.Module):
         self.norm2 = nn.LayerNorm(d_model)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, x_mask: torch.Tensor | None = None,
-                source_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """x: (B, L, C), source: (B, S, C), masks (B, L) / (B, S) bool -> (B, L, C)."""
+                source_mask: torch.Tensor | None = None, *, repeat: int = 1) -> torch.Tensor:
+        """x: (B, L, C), source: (B / repeat, S, C), masks (B, L) / (B / repeat, S) bool -> (B, L, C).
+        ``repeat``: each source serves ``repeat`` consecutive rows of x (projected once, not once per row)."""
         B, L, C = x.shape
         H, D = self.num_heads, self.head_dim
         q = self.q_proj(x).view(B, L, H, D)  # (B, L, H, D)
-        k = self.k_proj(source).view(B, -1, H, D)  # (B, S, H, D)
-        v = self.v_proj(source).view(B, -1, H, D)
+        k = self.k_proj(source).view(B // repeat, -1, H, D)  # (B / repeat, S, H, D)
+        v = self.v_proj(source).view(B // repeat, -1, H, D)
+        if repeat > 1:
+            k, v = (t.repeat_interleave(repeat, dim=0) for t in (k, v))
+            if source_mask is not None:
+                source_mask = source_mask.repeat_interleave(repeat, dim=0)
         msg = linear_attention(q, k, v, x_mask, source_mask).reshape(B, L, C)  # (B, L, C)
         msg = self.norm1(self.merge(msg))
         msg = self.norm2(self.mlp(torch.cat([x, msg], dim=-1)))
@@ -136,6 +141,22 @@ class DensePrototypeTransformer(nn.Module):
         for layer in self.layers[: self.num_leading_self]:
             feat = layer(feat, feat, mask, mask)
         return feat
+
+    def forward_union(self, feat_s: torch.Tensor, feat_q: torch.Tensor, mask_s: torch.Tensor, mask_q: torch.Tensor,
+                      *, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``"union"`` head (``ModelConfig.head``): feat_s (B, k, Ns, C) the k views, feat_q (B, Nq, C) one query
+        each, masks (B, k, Ns) / (B, Nq) -> the updated (B, k, Ns, C), (B, Nq, C). A view is updated from the query
+        as in a pair; the query once per layer, a cross layer's from the union of the k updated views' points."""
+        B, k, Ns, C = feat_s.shape
+        fs, ms = feat_s.reshape(B * k, Ns, C), mask_s.reshape(B * k, Ns)
+        for layer, name in list(zip(self.layers, self.layer_names, strict=True))[start:]:
+            if name == "self":
+                fs = layer(fs, fs, ms, ms)
+                feat_q = layer(feat_q, feat_q, mask_q, mask_q)
+            else:  # "cross"
+                fs = layer(fs, feat_q, ms, mask_q, repeat=k)  # the query's keys / values projected once
+                feat_q = layer(feat_q, fs.reshape(B, k * Ns, C), mask_q, mask_s.reshape(B, k * Ns))
+        return fs.view(B, k, Ns, C), feat_q
 
     def forward(self, feat_s: torch.Tensor, feat_q: torch.Tensor, mask_s: torch.Tensor | None = None,
                 mask_q: torch.Tensor | None = None, *, start: int = 0

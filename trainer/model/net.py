@@ -269,9 +269,15 @@ class FS6DModel(nn.Module):
             fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)  # (B*k, M, C): one row per pair
         else:
             fs = support_side[None].expand(B, k, M, C).reshape(B * k, M, C)
-        fq = tr.encode_side(query_feat[:, :M], vq)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
-        fs, fq = tr(fs, fq, ms, mq, start=tr.num_leading_self)  # FS6D §3.3: self / cross / self attention
-        ds, dq = self.final_proj(fs), self.final_proj(fq)  # (B*k, M, C)
+        fq1 = tr.encode_side(query_feat[:, :M], vq)  # (B, M, C)
+        if self.cfg.head == "union":  # the query updated once from all k views (ModelConfig.head)
+            fs, fq1 = tr.forward_union(fs.view(B, k, M, C), fq1, vs, vq, start=tr.num_leading_self)
+            ds = self.final_proj(fs.reshape(B * k, M, C))
+            dq = self.final_proj(fq1)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
+        else:
+            fq = fq1[:, None].expand(B, k, M, C).reshape(B * k, M, C)
+            fs, fq = tr(fs, fq, ms, mq, start=tr.num_leading_self)  # FS6D §3.3: self / cross / self attention
+            ds, dq = self.final_proj(fs), self.final_proj(fq)  # (B*k, M, C)
         with torch.autocast(device_type=ds.device.type, enabled=False):  # scores in float32, as the Sinkhorn
             scores = torch.einsum("bmc,bnc->bmn", ds.float(), dq.float()) / C**0.5  # (B*k, M, M)  SuperGlue eq. 7
         log_P = log_optimal_transport(scores, self.bin_score, self.cfg.sinkhorn_iters, ms, mq,
