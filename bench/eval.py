@@ -11,7 +11,10 @@ pose time includes its views in the same solver call):
 * the cached runs again with ``model.sinkhorn_impl="log"`` (SuperGlue's log-space Sinkhorn iterations, the default
   before the matrix-vector products of ``trainer.model.matching``), their poses compared with the default's;
 * the cached runs again with ``model.head="union"`` (the query updated once from all k views instead of once per
-  pair: the same parameters, another network, so other poses; its accuracy is the README's ablation row).
+  pair: the same parameters, another network, so other poses; its accuracy is the README's ablation row);
+* and with ``model.head="oneway"`` (cross layers update the query only, the views see themselves: the whole support
+  side -- features, attention, final descriptors -- is cached per object; per query the query's own layers, the k
+  score matrices and Sinkhorns remain).
 
 Next to them: one view's forward pass (backbone + fusion on a single view, the unit of the goal "per-query network
 time within 2x of one view's forward pass") and the cached runs' poses compared with the uncached ones (they must
@@ -98,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes = sorted({1, int(args.batch_size)})
         plan = [(cache, bs, "matvec", "pairs") for cache in (False, True) for bs in sizes]
         plan += [(True, bs, "log", "pairs") for bs in sizes] + [(True, bs, "matvec", "union") for bs in sizes]
+        plan += [(True, bs, "matvec", "oneway") for bs in sizes]
         for cache, bs, impl, head in plan:
             if True:
                 model.cfg = dataclasses.replace(model.cfg, sinkhorn_impl=impl, head=head)
@@ -119,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     for cache, bs, impl, head, r, sup in rows:
         net, pose = r["timing"]["network_s"]["median"], r["timing"]["pose_s"]["median"]
         name = (f"{'cache' if cache else 'no cache'}, B={bs}" + (", log-space Sinkhorn" if impl == "log" else "")
-                + (", union head" if head == "union" else ""))
+                + (f", {head} head" if head != "pairs" else ""))
         print(f"| {name} | {net:.1f} | {pose:.1f} | {net / one_ms:.1f}x | {f'{sup:.1f}' if cache else '-'} |")
 
     def poses(r):

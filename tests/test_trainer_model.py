@@ -294,6 +294,61 @@ def test_union_head_model_views_are_exchangeable_and_cache_equal(cfg, episodes):
     assert torch.isfinite(loss) and all(p.grad is not None for p in model.parameters())
 
 
+def test_oneway_head_shares_views_across_queries_and_ignores_padding():
+    """``model.head="oneway"``: the views' side is the self layers alone (a cross layer passes them on unchanged);
+    the query's path with one set of views shared by all B queries (G = 1) is the path with a copy per query; and
+    padding of views or query does not leak into valid points."""
+    torch.manual_seed(0)
+    tr = DensePrototypeTransformer(8, 2, ["self", "cross", "self", "cross"]).eval()
+    fs, ms = torch.randn(3, 6, 8), torch.rand(3, 6) > 0.3  # k = 3 views
+    fq, mq = torch.randn(2, 5, 8), torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
+    sources, final = tr.support_path(fs, ms)
+    ref = fs
+    for layer in (tr.layers[0], tr.layers[2]):
+        ref = layer(ref, ref, ms, ms)
+    torch.testing.assert_close(final, ref)
+    torch.testing.assert_close(sources[0], tr.layers[0](fs, fs, ms, ms))
+    torch.testing.assert_close(sources[1], ref)
+    shared = tr.query_path(fq, mq, [t[None] for t in sources], ms[None])
+    copies = tr.query_path(fq, mq, [t[None].expand(2, -1, -1, -1) for t in sources], ms[None].expand(2, -1, -1))
+    torch.testing.assert_close(shared, copies)
+    one = tr.query_path(fq[1:], mq[1:], [t[None] for t in sources], ms[None])
+    torch.testing.assert_close(one, shared[1:])
+    fs2, fq2 = fs.clone(), fq.clone()
+    fs2[~ms], fq2[~mq] = 100.0, -100.0
+    s2, f2 = tr.support_path(fs2, ms)
+    torch.testing.assert_close(f2[ms], final[ms])
+    b = tr.query_path(fq2, mq, [t[None] for t in s2], ms[None])
+    torch.testing.assert_close(b[mq], shared[mq])
+
+
+def test_oneway_head_model_supports_do_not_see_the_query_and_cache_equal(cfg, episodes):
+    """The oneway head end to end: the support descriptors are the same whatever the query, permuting the views
+    permutes the assignments, the cached object (whole support side once) gives the same result, and it trains."""
+    c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head="oneway"))
+    model = _model(c).eval()
+    batch = _shared_supports(episodes[:2])
+    perm = torch.tensor([2, 0, 3, 1])
+    names = [f.name for f in dataclasses.fields(batch) if f.name.startswith("support_") or f.name.startswith("match_")]
+    permuted = dataclasses.replace(batch, **{n: getattr(batch, n)[:, perm] for n in names})
+    with torch.no_grad():
+        out = model(batch)
+        out_p = model(permuted)
+        cache = model.encode_supports(batch)
+        cached = model(batch, cache)
+    assert cache.oneway is not None and len(cache.oneway[0]) == 1  # one cross layer in the tiny preset
+    assert out.log_assign.shape == (2, 4, cfg.data.num_points + 1, cfg.data.num_points + 1)
+    torch.testing.assert_close(out.support_desc[0], out.support_desc[1])  # two queries, the same prototypes
+    assert not torch.allclose(out.query_desc[0], out.query_desc[1])
+    torch.testing.assert_close(out_p.log_assign, out.log_assign[:, perm], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(cached.log_assign, out.log_assign, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(cached.support_desc, out.support_desc, atol=1e-5, rtol=1e-5)
+    model.train()
+    loss, _ = matching_loss(model(batch), batch)
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in model.parameters())
+
+
 # ---------------------------------------------------------------------------------------------------- Sinkhorn
 def test_sinkhorn_marginals_with_dustbin_and_masks():
     g = torch.Generator().manual_seed(0)

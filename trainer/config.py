@@ -200,6 +200,10 @@ class ModelConfig:
     updated views' points, a self layer the query once; the k views' updates, scores and Sinkhorns stay per view.
     With k = 1 both are the same network; with k views the query side costs once instead of k times (eval, predict
     at 16 views).
+    ``"oneway"`` = cross layers update the query only, from the union of all k views' points; the views see only
+    themselves (their self layers), so their whole side -- features and final descriptors -- depends on the object's
+    support views alone and eval / predict compute it once per object: per query only the query's own layers, the k
+    score matrices and Sinkhorns remain (``DensePrototypeTransformer.support_path`` / ``query_path``).
     ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
     and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
@@ -265,7 +269,7 @@ class ModelConfig:
             _choice(f"model.attention_layers[{i}]", n, ("self", "cross"))
         _choice("model.geom_scale", self.geom_scale, ("diameter", "none"))
         _choice("model.sinkhorn_impl", self.sinkhorn_impl, ("log", "matvec"))
-        _choice("model.head", self.head, ("pairs", "union"))
+        _choice("model.head", self.head, ("pairs", "union", "oneway"))
         _choice("model.point_descriptors", self.point_descriptors, ("none", "fpfh"))
         _choice("model.fusion", self.fusion, ("image", "3d"))
         if not self.fpfh_knn or any(int(n) < 0 or int(n) != n for n in self.fpfh_knn):

@@ -158,6 +158,37 @@ class DensePrototypeTransformer(nn.Module):
                 feat_q = layer(feat_q, fs.reshape(B, k * Ns, C), mask_q, mask_s.reshape(B, k * Ns))
         return fs.view(B, k, Ns, C), feat_q
 
+    def support_path(self, feat_s: torch.Tensor, mask_s: torch.Tensor, *, start: int = 0
+                     ) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """The ``"oneway"`` head's support side (``ModelConfig.head``): feat_s (V, Ns, C) views, mask (V, Ns) ->
+        (the views' features entering each cross layer, a list of (V, Ns, C); the final (V, Ns, C)). A self layer
+        updates each view from itself, a cross layer leaves the views as they are (it updates the query only, from
+        them): nothing here depends on the query, so eval computes it once per object."""
+        sources = []
+        for layer, name in list(zip(self.layers, self.layer_names, strict=True))[start:]:
+            if name == "self":
+                feat_s = layer(feat_s, feat_s, mask_s, mask_s)
+            else:  # "cross"
+                sources.append(feat_s)
+        return sources, feat_s
+
+    def query_path(self, feat_q: torch.Tensor, mask_q: torch.Tensor, sources: list[torch.Tensor],
+                   mask_s: torch.Tensor, *, start: int = 0) -> torch.Tensor:
+        """The ``"oneway"`` head's query side: feat_q (B, Nq, C), mask_q (B, Nq); ``sources`` ``support_path``'s
+        list, each (G, k, Ns, C) with mask_s (G, k, Ns), G = B (one set of views per query) or 1 (one set shared by
+        all B queries: projected once) -> (B, Nq, C). A self layer updates the query from itself, a cross layer from
+        the union of its k views' points."""
+        B = feat_q.shape[0]
+        G, k, Ns, C = sources[0].shape if sources else (B, 0, 0, feat_q.shape[-1])
+        src = iter(sources)
+        for layer, name in list(zip(self.layers, self.layer_names, strict=True))[start:]:
+            if name == "self":
+                feat_q = layer(feat_q, feat_q, mask_q, mask_q)
+            else:  # "cross"
+                feat_q = layer(feat_q, next(src).reshape(G, k * Ns, C), mask_q, mask_s.reshape(G, k * Ns),
+                               repeat=B // G)
+        return feat_q
+
     def forward(self, feat_s: torch.Tensor, feat_q: torch.Tensor, mask_s: torch.Tensor | None = None,
                 mask_q: torch.Tensor | None = None, *, start: int = 0
                 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -60,7 +60,8 @@ _MATVEC_MIN_SUM = 1e-30
 
 
 def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int,
-                       keep: bool = False) -> tuple | None:
+                       keep: bool = False, row_ok: torch.Tensor | None = None,
+                       col_ok: torch.Tensor | None = None) -> tuple | None:
     """The iterations of ``_sinkhorn_step`` with one ``exp`` of the scores instead of two per iteration: each
     log-sum-exp becomes a matrix-vector product with ``K = exp(Z - rowmax)`` (masked entries exactly 0), the vector
     shifted by its own maximum (``LSE_j(Z_ij + v_j) = c_i + max v + log sum_j K_ij exp(v_j - max v)``). Both
@@ -70,11 +71,14 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, 
     iteration gives them (``log mu_i - NEG - LSE(v)``). Returns None when a sum came out below ``_MATVEC_MIN_SUM``
     (terms may have underflowed: scores spread over more than ~60 nats), and the caller runs the log-space
     iterations instead. Else ``(u, v)``, and with ``keep`` also what ``_MatvecSinkhorn.backward`` reads: ``K``,
-    ``K^T`` and per iteration the vectors that scale ``K`` into the two soft-max matrices of that iteration."""
-    row_ok, col_ok = ok.any(-1), ok.any(-2)  # (*, M+1), (*, N+1)
-    c = Z.masked_fill(~ok, float("-inf")).amax(-1)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
-    c = torch.where(row_ok, c, torch.zeros_like(c))
-    K = torch.exp(Z - c[..., None]).masked_fill(~ok, 0.0)  # (*, M+1, N+1), every entry in [0, 1]
+    ``K^T`` and per iteration the vectors that scale ``K`` into the two soft-max matrices of that iteration.
+    ``row_ok`` / ``col_ok``: ``ok.any(-1)`` / ``ok.any(-2)`` when the caller has them (``ok`` is their outer
+    product there). ``Z`` is ``NEG`` where not ``ok`` (``log_optimal_transport``): a live row's maximum is over its
+    live entries (the dustbin column is always live and above ``NEG``)."""
+    row_ok = ok.any(-1) if row_ok is None else row_ok  # (*, M+1)
+    col_ok = ok.any(-2) if col_ok is None else col_ok  # (*, N+1)
+    c = torch.where(row_ok, Z.amax(-1), 0.0)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
+    K = torch.sub(Z, c[..., None]).exp_().masked_fill_(~ok, 0.0)  # (*, M+1, N+1), every entry in [0, 1]
     Kt = K.transpose(-1, -2).contiguous()
     neg = torch.tensor(NEG, dtype=Z.dtype, device=Z.device)
     u = torch.zeros_like(log_mu)
@@ -105,15 +109,16 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, 
 
 
 def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
-                     iters: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+                     iters: int, row_ok: torch.Tensor | None = None, col_ok: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``(u, v)`` of ``_matvec_iterations`` (None: fall back to the log-space iterations), differentiable in ``Z``
     through ``_MatvecSinkhorn`` when ``Z`` requires a gradient."""
     if torch.is_grad_enabled() and Z.requires_grad and int(iters) > 0:
-        out = _matvec_iterations(Z.detach(), ok, log_mu, log_nu, iters, keep=True)
+        out = _matvec_iterations(Z.detach(), ok, log_mu, log_nu, iters, keep=True, row_ok=row_ok, col_ok=col_ok)
         if out is None:
             return None
         return _MatvecSinkhorn.apply(Z, out)
-    return _matvec_iterations(Z, ok, log_mu, log_nu, iters)
+    return _matvec_iterations(Z, ok, log_mu, log_nu, iters, row_ok=row_ok, col_ok=col_ok)
 
 
 class _MatvecSinkhorn(torch.autograd.Function):
@@ -199,7 +204,8 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
         a = alpha.float().reshape(()).expand(*lead, 1, 1)
         Z = torch.cat([torch.cat([scores, a.expand(*lead, M, 1)], dim=-1),
                        torch.cat([a.expand(*lead, 1, N), a], dim=-1)], dim=-2)  # (*, M+1, N+1)  SuperGlue eq. 8
-        Z = Z.masked_fill(~(row_ok[..., :, None] & col_ok[..., None, :]), NEG)
+        ok = row_ok[..., :, None] & col_ok[..., None, :]  # (*, M+1, N+1)
+        Z = Z.masked_fill(~ok, NEG)
 
         # Marginals (SuperGlue eq. 9), normalised to total mass 1 in log space: mu = [1]*m + [n], nu = [1]*n + [m].
         norm = -torch.log((m + n).clamp(min=1.0))  # (*,)
@@ -211,9 +217,12 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
                             (log_m + norm)[..., None]], dim=-1)  # (*, N+1)
 
         if impl == "matvec":
-            uv = _sinkhorn_matvec(Z, row_ok[..., :, None] & col_ok[..., None, :], log_mu, log_nu, iters)
+            uv = _sinkhorn_matvec(Z, ok, log_mu, log_nu, iters, row_ok, col_ok)
             if uv is not None:
-                return Z + uv[0][..., :, None] + uv[1][..., None, :] - norm[..., None, None]
+                out = Z + uv[0][..., :, None]  # (the same sums as the log-space return below, in place)
+                out += uv[1][..., None, :]
+                out -= norm[..., None, None]
+                return out
         elif impl != "log":
             raise ValueError(f"impl must be 'log' or 'matvec', got {impl!r}")
         u = torch.zeros_like(log_mu)
@@ -249,12 +258,13 @@ def predict_matches(
         and i's best query point is j, and ``P_ij > threshold``.
     """
     inner = log_P[..., :-1, :-1]  # (*, Ns, Nq)
-    if valid_support is not None:
-        inner = inner.masked_fill(~valid_support.bool()[..., :, None], NEG * 2)
-    if valid_query is not None:
-        inner = inner.masked_fill(~valid_query.bool()[..., None, :], NEG * 2)
+    if valid_support is not None or valid_query is not None:  # one pass over the matrix, not one per mask
+        vs = torch.ones_like(inner[..., :, 0], dtype=torch.bool) if valid_support is None else valid_support.bool()
+        vq = torch.ones_like(inner[..., 0, :], dtype=torch.bool) if valid_query is None else valid_query.bool()
+        inner = inner.masked_fill(~(vs[..., :, None] & vq[..., None, :]), NEG * 2)
     best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
-    i_of_q = inner.argmax(dim=-2)  # (*, Nq): best support point of each query point
+    i_of_q = inner.max(dim=-2).indices  # (*, Nq): best support point of each query point (argmax's first maximum;
+    # max's reduction over -2 is 1.6x faster than argmax's on the CPU)
     ar = torch.arange(inner.shape[-2], device=log_P.device)
     mutual = i_of_q.gather(-1, j) == ar  # (*, Ns)
     ok = mutual & (best_q.exp() > threshold)

@@ -71,11 +71,14 @@ __all__ = [
 class SupportCache:
     """What depends only on an object's k support views (``FS6DModel.encode_supports``), computed once per object:
     feat (k, N, C) their backbone features after the fusion, valid (k, N), side (k, M, C) the first M points after
-    the transformer's leading self layers (``DensePrototypeTransformer.encode_side``)."""
+    the transformer's leading self layers (``DensePrototypeTransformer.encode_side``); oneway (``model.head=
+    "oneway"`` only) the whole support side of that head: the views' features entering each cross layer, each
+    (k, M, C), and their final descriptors (k, M, C) (``DensePrototypeTransformer.support_path``)."""
 
     feat: torch.Tensor
     valid: torch.Tensor
     side: torch.Tensor
+    oneway: tuple[list[torch.Tensor], torch.Tensor] | None = None
 
 
 @dataclass
@@ -247,17 +250,23 @@ class FS6DModel(nn.Module):
                                batch.support_T_cam_obj[0, :, :3, :3], scale,
                                None if nb is None else {n: t[0, 1:] for n, t in nb.items()})
         M = min(self.cfg.match_points or N, N)
-        side = self.transformer.encode_side(f[:, :M], batch.support_valid[0, :, :M])
-        return SupportCache(feat=f, valid=batch.support_valid[0], side=side)
+        tr, vs = self.transformer, batch.support_valid[0, :, :M]
+        side = tr.encode_side(f[:, :M], vs)
+        oneway = None
+        if self.cfg.head == "oneway":  # the head's whole support side is the object's: computed here, once
+            sources, final = tr.support_path(side, vs, start=tr.num_leading_self)
+            oneway = (sources, self.final_proj(final))
+        return SupportCache(feat=f, valid=batch.support_valid[0], side=side, oneway=oneway)
 
     # -- dense prototypes + matching
     def forward_head(self, support_feat: torch.Tensor, query_feat: torch.Tensor, support_valid: torch.Tensor,
-                     query_valid: torch.Tensor, support_side: torch.Tensor | None = None) -> MatchOutput:
+                     query_valid: torch.Tensor, supports: SupportCache | None = None) -> MatchOutput:
         """support_feat (B, k, N, C), query_feat (B, N, C), support_valid (B, k, N), query_valid (B, N).
 
         The transformer's leading self layers see one side only: they run once per support view and once per query
-        (then the query's result is shared by its k pairs), not once per pair. ``support_side`` (k, M, C): the
-        support views' result of those layers, cached per object (``SupportCache.side``)."""
+        (then the query's result is shared by its k pairs), not once per pair. ``supports``: the support views'
+        result of those layers (and, for the oneway head, of its whole support side), cached per object
+        (``encode_supports``)."""
         B, k, N, C = support_feat.shape
         M = min(self.cfg.match_points or N, N)
         vs = support_valid[:, :, :M]  # (B, k, M)
@@ -265,10 +274,22 @@ class FS6DModel(nn.Module):
         ms = vs.reshape(B * k, M)
         mq = vq[:, None].expand(B, k, M).reshape(B * k, M)
         tr = self.transformer
-        if support_side is None:
+        if self.cfg.head == "oneway":  # the views never see the query (ModelConfig.head): all but the query cacheable
+            if supports is None:
+                fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)
+                sources, final = tr.support_path(fs, ms, start=tr.num_leading_self)
+                sources, ds, G = [t.view(B, k, M, C) for t in sources], self.final_proj(final), B
+            else:
+                sources, ds, G = [t[None] for t in supports.oneway[0]], supports.oneway[1], 1
+                ds = ds[None].expand(B, k, M, C).reshape(B * k, M, C)
+            fq1 = tr.query_path(tr.encode_side(query_feat[:, :M], vq), vq, sources, vs[:G],
+                                start=tr.num_leading_self)
+            dq = self.final_proj(fq1)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
+            return self._match(ds, dq, ms, mq, vs, vq, N)
+        if supports is None:
             fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)  # (B*k, M, C): one row per pair
         else:
-            fs = support_side[None].expand(B, k, M, C).reshape(B * k, M, C)
+            fs = supports.side[None].expand(B, k, M, C).reshape(B * k, M, C)
         fq1 = tr.encode_side(query_feat[:, :M], vq)  # (B, M, C)
         if self.cfg.head == "union":  # the query updated once from all k views (ModelConfig.head)
             fs, fq1 = tr.forward_union(fs.view(B, k, M, C), fq1, vs, vq, start=tr.num_leading_self)
@@ -278,6 +299,13 @@ class FS6DModel(nn.Module):
             fq = fq1[:, None].expand(B, k, M, C).reshape(B * k, M, C)
             fs, fq = tr(fs, fq, ms, mq, start=tr.num_leading_self)  # FS6D §3.3: self / cross / self attention
             ds, dq = self.final_proj(fs), self.final_proj(fq)  # (B*k, M, C)
+        return self._match(ds, dq, ms, mq, vs, vq, N)
+
+    def _match(self, ds: torch.Tensor, dq: torch.Tensor, ms: torch.Tensor, mq: torch.Tensor, vs: torch.Tensor,
+               vq: torch.Tensor, N: int) -> MatchOutput:
+        """Scores and Sinkhorn of the (B*k) pairs' final descriptors ds / dq (B*k, M, C), masks ms / mq (B*k, M)."""
+        B, k, M = vs.shape
+        C = ds.shape[-1]
         with torch.autocast(device_type=ds.device.type, enabled=False):  # scores in float32, as the Sinkhorn
             scores = torch.einsum("bmc,bnc->bmn", ds.float(), dq.float()) / C**0.5  # (B*k, M, M)  SuperGlue eq. 7
         log_P = log_optimal_transport(scores, self.bin_score, self.cfg.sinkhorn_iters, ms, mq,
@@ -290,8 +318,7 @@ class FS6DModel(nn.Module):
 
     def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
         sup, qry = self.forward_features(batch, supports)
-        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid,
-                                 None if supports is None else supports.side)
+        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid, supports)
 
     @torch.no_grad()
     def predict(self, batch, supports: SupportCache | None = None) -> torch.Tensor:
