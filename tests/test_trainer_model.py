@@ -269,15 +269,20 @@ def test_union_head_with_one_view_is_the_pairs_head_and_ignores_padding():
     torch.testing.assert_close(a_q[mq], b_q[mq])
 
 
-def test_union_head_model_views_are_exchangeable_and_cache_equal(cfg, episodes):
-    """The union head end to end: permuting the support views permutes the per-view assignments (the query's
-    update does not depend on the views' order), the cached supports give the same result, and it trains."""
-    c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head="union"))
-    model = _model(c).eval()
+def _head_and_permuted_views(cfg, episodes, head):
+    """A model with ``model.head=head``, a batch of two queries sharing four support views, the same batch with the
+    views permuted, and the permutation."""
+    c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head=head))
     batch = _shared_supports(episodes[:2])
     perm = torch.tensor([2, 0, 3, 1])
     names = [f.name for f in dataclasses.fields(batch) if f.name.startswith("support_") or f.name.startswith("match_")]
-    permuted = dataclasses.replace(batch, **{n: getattr(batch, n)[:, perm] for n in names})
+    return _model(c).eval(), batch, dataclasses.replace(batch, **{n: getattr(batch, n)[:, perm] for n in names}), perm
+
+
+def test_union_head_model_views_are_exchangeable_and_cache_equal(cfg, episodes):
+    """The union head end to end: permuting the support views permutes the per-view assignments (the query's
+    update does not depend on the views' order), the cached supports give the same result, and it trains."""
+    model, batch, permuted, perm = _head_and_permuted_views(cfg, episodes, "union")
     with torch.no_grad():
         out = model(batch)
         out_p = model(permuted)
@@ -325,12 +330,7 @@ def test_oneway_head_shares_views_across_queries_and_ignores_padding():
 def test_oneway_head_model_supports_do_not_see_the_query_and_cache_equal(cfg, episodes):
     """The oneway head end to end: the support descriptors are the same whatever the query, permuting the views
     permutes the assignments, the cached object (whole support side once) gives the same result, and it trains."""
-    c = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head="oneway"))
-    model = _model(c).eval()
-    batch = _shared_supports(episodes[:2])
-    perm = torch.tensor([2, 0, 3, 1])
-    names = [f.name for f in dataclasses.fields(batch) if f.name.startswith("support_") or f.name.startswith("match_")]
-    permuted = dataclasses.replace(batch, **{n: getattr(batch, n)[:, perm] for n in names})
+    model, batch, permuted, perm = _head_and_permuted_views(cfg, episodes, "oneway")
     with torch.no_grad():
         out = model(batch)
         out_p = model(permuted)
