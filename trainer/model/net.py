@@ -274,23 +274,21 @@ class FS6DModel(nn.Module):
         ms = vs.reshape(B * k, M)
         mq = vq[:, None].expand(B, k, M).reshape(B * k, M)
         tr = self.transformer
-        if self.cfg.head == "oneway":  # the views never see the query (ModelConfig.head): all but the query cacheable
-            if supports is None:
-                fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)
-                sources, final = tr.support_path(fs, ms, start=tr.num_leading_self)
-                sources, ds, G = [t.view(B, k, M, C) for t in sources], self.final_proj(final), B
-            else:
-                sources, ds, G = [t[None] for t in supports.oneway[0]], supports.oneway[1], 1
-                ds = ds[None].expand(B, k, M, C).reshape(B * k, M, C)
-            fq1 = tr.query_path(tr.encode_side(query_feat[:, :M], vq), vq, sources, vs[:G],
-                                start=tr.num_leading_self)
-            dq = self.final_proj(fq1)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
-            return self._match(ds, dq, ms, mq, vs, vq, N)
-        if supports is None:
+        fq1 = tr.encode_side(query_feat[:, :M], vq)  # (B, M, C)
+        if self.cfg.head == "oneway" and supports is not None:  # the object's whole support side, cached
+            sources, ds, G = [t[None] for t in supports.oneway[0]], supports.oneway[1], 1
+            ds = ds[None].expand(B, k, M, C).reshape(B * k, M, C)
+        elif supports is None:
             fs = tr.encode_side(support_feat[:, :, :M].reshape(B * k, M, C), ms)  # (B*k, M, C): one row per pair
         else:
             fs = supports.side[None].expand(B, k, M, C).reshape(B * k, M, C)
-        fq1 = tr.encode_side(query_feat[:, :M], vq)  # (B, M, C)
+        if self.cfg.head == "oneway":  # the views never see the query (ModelConfig.head): all but the query cacheable
+            if supports is None:
+                sources, final = tr.support_path(fs, ms, start=tr.num_leading_self)
+                sources, ds, G = [t.view(B, k, M, C) for t in sources], self.final_proj(final), B
+            fq1 = tr.query_path(fq1, vq, sources, vs[:G], start=tr.num_leading_self)
+            dq = self.final_proj(fq1)[:, None].expand(B, k, M, C).reshape(B * k, M, C)
+            return self._match(ds, dq, ms, mq, vs, vq, N)
         if self.cfg.head == "union":  # the query updated once from all k views (ModelConfig.head)
             fs, fq1 = tr.forward_union(fs.view(B, k, M, C), fq1, vs, vq, start=tr.num_leading_self)
             ds = self.final_proj(fs.reshape(B * k, M, C))
