@@ -388,6 +388,36 @@ def test_sinkhorn_checkpointing_gives_the_same_values_and_gradients():
     assert torch.isfinite(s1.grad).all()
 
 
+def test_sinkhorn_fast_paths_are_the_reference_ops_bit_for_bit():
+    """The set-up's shortcuts change no bit: ``_fill_rows_cols_`` is ``masked_fill`` with the outer-product mask
+    (any leading shape, none), ``_masked_exp_`` is ``exp`` then ``masked_fill(~ok, 0)`` also where ``exp`` is denormal
+    or 0 (inputs down to -1e4, the masked entries' ``NEG``), and the Sinkhorn without autograd (its matrix written
+    once, its output summed in place, the mask work skipped when nothing is padded) returns what it returns with
+    autograd, masked or not."""
+    import trainer.model.matching as mt
+
+    g = torch.Generator().manual_seed(11)
+    for lead in ((), (3,), (2, 3)):
+        R, C = 37, 29
+        x = torch.randn(*lead, R, C, generator=g) * 40 - 60
+        x.view(-1)[torch.randint(0, x.numel(), (x.numel() // 7,), generator=g)] = mt.NEG
+        x.view(-1)[torch.randint(0, x.numel(), (x.numel() // 7,), generator=g)] = -88.5  # a denormal exp
+        row_ok, col_ok = torch.rand(*lead, R, generator=g) > 0.2, torch.rand(*lead, C, generator=g) > 0.3
+        ok = row_ok[..., :, None] & col_ok[..., None, :]
+        assert torch.equal(mt._fill_rows_cols_(x.clone(), row_ok, col_ok, -7.0), x.masked_fill(~ok, -7.0))
+        ref = x.exp().masked_fill(~ok, 0.0)
+        assert (ref[ok] == 0).any() and ((ref > 0) & (ref < torch.finfo(torch.float32).tiny)).any()
+        assert torch.equal(mt._masked_exp_(x.clone(), row_ok, col_ok).view(torch.int32), ref.view(torch.int32))
+    for padded in (True, False):
+        sc = torch.randn(4, 6, 40, 33, generator=g) * 6
+        ms, mq = torch.rand(4, 6, 40, generator=g) > 0.2 * padded, torch.rand(4, 6, 33, generator=g) > 0.3 * padded
+        for impl in ("matvec", "log"):
+            with torch.no_grad():
+                fast = log_optimal_transport(sc, torch.tensor(0.6), 10, ms, mq, impl=impl)
+            ref = log_optimal_transport(sc.clone().requires_grad_(True), torch.tensor(0.6), 10, ms, mq, impl=impl)
+            assert torch.equal(fast.view(torch.int32), ref.detach().view(torch.int32)), (padded, impl)
+
+
 def test_matvec_sinkhorn_equals_the_log_space_one_values_gradients_and_masks(monkeypatch):
     """``impl="matvec"`` (one exp, matrix-vector products) is the same assignment as SuperGlue's log-space
     iterations: values on live entries to float32 rounding, probability 0 where masked, the same gradients, the same

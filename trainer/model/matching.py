@@ -59,7 +59,41 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
 _MATVEC_MIN_SUM = 1e-30
 
 
-def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int,
+#: The float32 ``exp`` of an input below this is denormal or 0, and torch's vectorised CPU ``exp`` takes a slow path
+#: for such an element: measured on an AVX-512 CPU, one thread, 16 x 258 x 258 entries: 1.0 ms for inputs in
+#: [-87, 0], 20 ms at -1e4 (a masked entry), 56 ms at -88 (``_masked_exp_``).
+_EXP_FAST_MIN = -87.0
+
+
+def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor, value: float) -> torch.Tensor:
+    """``T`` (*, R, C) with ``value`` in place on every row where ``row_ok`` (*, R) is False and every column where
+    ``col_ok`` (*, C) is False: ``T.masked_fill_(~(row_ok[..., :, None] & col_ok[..., None, :]), value)`` without the
+    (*, R, C) boolean mask (torch's boolean kernels on such a matrix cost several times its float passes on the CPU);
+    the work is that of the masked entries. Differentiable as ``masked_fill_`` (no gradient reaches a filled entry)."""
+    T[(~row_ok).nonzero(as_tuple=True)] = value  # integer indices: with the boolean mask as the index, 10x slower
+    T.transpose(-1, -2)[(~col_ok).nonzero(as_tuple=True)] = value
+    return T
+
+
+def _masked_exp_(D: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor) -> torch.Tensor:
+    """``exp(D)`` in place on the live entries (``row_ok`` x ``col_ok``), exactly 0 on the others, bit for bit
+    ``D.exp().masked_fill(~ok, 0)``, in the time of a fast ``exp``: ``exp`` never sees a masked entry (set to 0 before,
+    to 0 after), and on the CPU the live entries below ``_EXP_FAST_MIN`` (denormal or 0 results: scores far below
+    their row's maximum) are clamped for the vectorised pass and their exact ``exp`` written back afterwards
+    (tests/test_trainer_model.py checks the bits against ``exp``)."""
+    _fill_rows_cols_(D, row_ok, col_ok, 0.0)
+    low = vals = None
+    if D.device.type == "cpu" and D.numel() and float(D.detach().amin()) < _EXP_FAST_MIN:
+        low = D < _EXP_FAST_MIN
+        vals = D[low]
+        D.clamp_(min=_EXP_FAST_MIN)
+    D.exp_()
+    if low is not None:
+        D[low] = vals.exp()
+    return _fill_rows_cols_(D, row_ok, col_ok, 0.0)
+
+
+def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int,
                        keep: bool = False, row_ok: torch.Tensor | None = None,
                        col_ok: torch.Tensor | None = None) -> tuple | None:
     """The iterations of ``_sinkhorn_step`` with one ``exp`` of the scores instead of two per iteration: each
@@ -72,43 +106,61 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, 
     (terms may have underflowed: scores spread over more than ~60 nats), and the caller runs the log-space
     iterations instead. Else ``(u, v)``, and with ``keep`` also what ``_MatvecSinkhorn.backward`` reads: ``K``,
     ``K^T`` and per iteration the vectors that scale ``K`` into the two soft-max matrices of that iteration.
-    ``row_ok`` / ``col_ok``: ``ok.any(-1)`` / ``ok.any(-2)`` when the caller has them (``ok`` is their outer
-    product there). ``Z`` is ``NEG`` where not ``ok`` (``log_optimal_transport``): a live row's maximum is over its
-    live entries (the dustbin column is always live and above ``NEG``)."""
+    ``ok`` (*, M+1, N+1): the live entries, always an outer product ``row_ok x col_ok``; a caller with ``row_ok``
+    (*, M+1) / ``col_ok`` (*, N+1) passes those instead (``ok`` None). ``Z`` is ``NEG`` where not ``ok``
+    (``log_optimal_transport``): a live row's maximum is over its live entries (the dustbin column is always live
+    and above ``NEG``). On the CPU (one thread, 16 pairs of 257 x 257, 10 iterations, no padding) the set-up's
+    passes over the matrix cost about as much as the iterations: ``_fill_rows_cols_`` and ``_masked_exp_`` keep
+    them to float passes and a fast ``exp`` (1.9x faster forward than with boolean masks and a plain ``exp``)."""
     row_ok = ok.any(-1) if row_ok is None else row_ok  # (*, M+1)
     col_ok = ok.any(-2) if col_ok is None else col_ok  # (*, N+1)
     c = torch.where(row_ok, Z.amax(-1), 0.0)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
-    K = torch.sub(Z, c[..., None]).exp_().masked_fill_(~ok, 0.0)  # (*, M+1, N+1), every entry in [0, 1]
+    K = _masked_exp_(torch.sub(Z, c[..., None]), row_ok, col_ok)  # (*, M+1, N+1), every entry in [0, 1]
     Kt = K.transpose(-1, -2).contiguous()
     neg = torch.tensor(NEG, dtype=Z.dtype, device=Z.device)
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     small = torch.zeros((), dtype=torch.bool, device=Z.device)
     saved = []
+    # Padding rows / columns (usually none): their masking and their log-space u / v only where there are some (the
+    # same values: a fill under an all-False mask and a where under an all-True one are the identity).
+    rows_all, cols_all = bool(row_ok.all()), bool(col_ok.all())
+    not_row, not_col = ~row_ok, ~col_ok
+    lows = []  # all rows / columns live: the smallest sums, compared with _MATVEC_MIN_SUM once at the end
     for _ in range(int(iters)):
-        vm = v.masked_fill(~col_ok, float("-inf")).amax(-1, keepdim=True)  # (*, 1)
-        gam = torch.exp(v - vm).masked_fill(~col_ok, 0.0)  # (*, N+1)
+        vm = (v if cols_all else v.masked_fill(not_col, float("-inf"))).amax(-1, keepdim=True)  # (*, 1)
+        gam = torch.exp(v - vm) if cols_all else torch.exp(v - vm).masked_fill_(not_col, 0.0)  # (*, N+1)
         s = (gam[..., None, :] @ Kt)[..., 0, :]  # (*, M+1) = K @ gam (a row vector times a matrix)
-        small = small | ((s < _MATVEC_MIN_SUM) & row_ok).any()
+        if rows_all:
+            lows.append(s.amin())
+        else:
+            small = small | ((s < _MATVEC_MIN_SUM) & row_ok).any()
         v_prev = v
-        u = torch.where(row_ok, log_mu - (c + vm + torch.log(s.clamp(min=_MATVEC_MIN_SUM))),
-                        log_mu - neg - torch.logsumexp(v, -1, keepdim=True))
-        w = (c + u).masked_fill(~row_ok, float("-inf"))  # column sums: sum_i K_ij exp(c_i + u_i)
+        u = log_mu - (c + vm + torch.log(s.clamp(min=_MATVEC_MIN_SUM)))
+        if not rows_all:
+            u = torch.where(row_ok, u, log_mu - neg - torch.logsumexp(v, -1, keepdim=True))
+        w = c + u if rows_all else (c + u).masked_fill_(not_row, float("-inf"))  # column sums: sum_i K_ij e^(c_i+u_i)
         wm = w.amax(-1, keepdim=True)
-        alp = torch.exp(w - wm).masked_fill(~row_ok, 0.0)  # (*, M+1)
+        alp = torch.exp(w - wm) if rows_all else torch.exp(w - wm).masked_fill_(not_row, 0.0)  # (*, M+1)
         s2 = (alp[..., None, :] @ K)[..., 0, :]  # (*, N+1) = K^T @ alp
-        small = small | ((s2 < _MATVEC_MIN_SUM) & col_ok).any()
-        v = torch.where(col_ok, log_nu - (wm + torch.log(s2.clamp(min=_MATVEC_MIN_SUM))),
-                        log_nu - neg - torch.logsumexp(u, -1, keepdim=True))
+        if cols_all:
+            lows.append(s2.amin())
+        else:
+            small = small | ((s2 < _MATVEC_MIN_SUM) & col_ok).any()
+        v = log_nu - (wm + torch.log(s2.clamp(min=_MATVEC_MIN_SUM)))
+        if not cols_all:
+            v = torch.where(col_ok, v, log_nu - neg - torch.logsumexp(u, -1, keepdim=True))
         if keep:
             saved.append((v_prev, gam, 1.0 / s.clamp(min=_MATVEC_MIN_SUM), u, alp,
                           1.0 / s2.clamp(min=_MATVEC_MIN_SUM)))
+    if lows:
+        small = small | (torch.stack(lows).amin() < _MATVEC_MIN_SUM)
     if bool(small):
         return None
     return (u, v, K, Kt, row_ok, col_ok, saved) if keep else (u, v)
 
 
-def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+def _sinkhorn_matvec(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.Tensor, log_nu: torch.Tensor,
                      iters: int, row_ok: torch.Tensor | None = None, col_ok: torch.Tensor | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``(u, v)`` of ``_matvec_iterations`` (None: fall back to the log-space iterations), differentiable in ``Z``
@@ -202,10 +254,16 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
         row_ok = torch.cat([ms_mask, one.expand(*lead, 1)], dim=-1)  # (*, M+1), dustbin row always present
         col_ok = torch.cat([mq_mask, one.expand(*lead, 1)], dim=-1)  # (*, N+1)
         a = alpha.float().reshape(()).expand(*lead, 1, 1)
-        Z = torch.cat([torch.cat([scores, a.expand(*lead, M, 1)], dim=-1),
-                       torch.cat([a.expand(*lead, 1, N), a], dim=-1)], dim=-2)  # (*, M+1, N+1)  SuperGlue eq. 8
-        ok = row_ok[..., :, None] & col_ok[..., None, :]  # (*, M+1, N+1)
-        Z = Z.masked_fill(~ok, NEG)
+        grad = torch.is_grad_enabled() and (scores.requires_grad or alpha.requires_grad)
+        if grad:  # (autograd's graph of the concatenation: the dustbin's gradient summed as it always was)
+            Z = torch.cat([torch.cat([scores, a.expand(*lead, M, 1)], dim=-1),
+                           torch.cat([a.expand(*lead, 1, N), a], dim=-1)], dim=-2)  # (*, M+1, N+1)  SuperGlue eq. 8
+        else:  # the same matrix, written once
+            Z = scores.new_empty(*lead, M + 1, N + 1)
+            Z[..., :M, :N] = scores
+            Z[..., :, N:] = a
+            Z[..., M:, :N] = a
+        Z = _fill_rows_cols_(Z, row_ok, col_ok, NEG)  # (padding rows / columns; ok = row_ok x col_ok)
 
         # Marginals (SuperGlue eq. 9), normalised to total mass 1 in log space: mu = [1]*m + [n], nu = [1]*n + [m].
         norm = -torch.log((m + n).clamp(min=1.0))  # (*,)
@@ -217,9 +275,9 @@ def log_optimal_transport(scores: torch.Tensor, alpha: torch.Tensor, iters: int,
                             (log_m + norm)[..., None]], dim=-1)  # (*, N+1)
 
         if impl == "matvec":
-            uv = _sinkhorn_matvec(Z, ok, log_mu, log_nu, iters, row_ok, col_ok)
+            uv = _sinkhorn_matvec(Z, None, log_mu, log_nu, iters, row_ok, col_ok)
             if uv is not None:
-                out = Z + uv[0][..., :, None]  # (the same sums as the log-space return below, in place)
+                out = (Z.add_ if not grad else Z.add)(uv[0][..., :, None])  # (the log-space return's sums, in place)
                 out += uv[1][..., None, :]
                 out -= norm[..., None, None]
                 return out
@@ -261,7 +319,7 @@ def predict_matches(
     if valid_support is not None or valid_query is not None:  # one pass over the matrix, not one per mask
         vs = torch.ones_like(inner[..., :, 0], dtype=torch.bool) if valid_support is None else valid_support.bool()
         vq = torch.ones_like(inner[..., 0, :], dtype=torch.bool) if valid_query is None else valid_query.bool()
-        inner = inner.masked_fill(~(vs[..., :, None] & vq[..., None, :]), NEG * 2)
+        inner = _fill_rows_cols_(inner.clone(), vs, vq, NEG * 2)
     best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
     i_of_q = inner.max(dim=-2).indices  # (*, Nq): best support point of each query point (argmax's first maximum;
     # max's reduction over -2 is 1.6x faster than argmax's on the CPU)
