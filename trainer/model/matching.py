@@ -316,10 +316,11 @@ def predict_matches(
         and i's best query point is j, and ``P_ij > threshold``.
     """
     inner = log_P[..., :-1, :-1]  # (*, Ns, Nq)
-    if valid_support is not None or valid_query is not None:  # one pass over the matrix, not one per mask
+    if valid_support is not None or valid_query is not None:  # padding rows / columns filled, only if there are any
         vs = torch.ones_like(inner[..., :, 0], dtype=torch.bool) if valid_support is None else valid_support.bool()
         vq = torch.ones_like(inner[..., 0, :], dtype=torch.bool) if valid_query is None else valid_query.bool()
-        inner = _fill_rows_cols_(inner.clone(), vs, vq, NEG * 2)
+        if not (bool(vs.all()) and bool(vq.all())):
+            inner = _fill_rows_cols_(inner.clone(), vs, vq, NEG * 2)
     best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
     i_of_q = inner.max(dim=-2).indices  # (*, Nq): best support point of each query point (argmax's first maximum;
     # max's reduction over -2 is 1.6x faster than argmax's on the CPU)
