@@ -59,12 +59,6 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
 _MATVEC_MIN_SUM = 1e-30
 
 
-#: The float32 ``exp`` of an input below this is denormal or 0, and torch's vectorised CPU ``exp`` takes a slow path
-#: for such an element: measured on an AVX-512 CPU, one thread, 16 x 258 x 258 entries: 1.0 ms for inputs in
-#: [-87, 0], 20 ms at -1e4 (a masked entry), 56 ms at -88 (``_masked_exp_``).
-_EXP_FAST_MIN = -87.0
-
-
 def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor, value: float) -> torch.Tensor:
     """``T`` (*, R, C) with ``value`` in place on every row where ``row_ok`` (*, R) is False and every column where
     ``col_ok`` (*, C) is False: ``T.masked_fill_(~(row_ok[..., :, None] & col_ok[..., None, :]), value)`` without the
@@ -76,21 +70,14 @@ def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor
 
 
 def _masked_exp_(D: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor) -> torch.Tensor:
-    """``exp(D)`` in place on the live entries (``row_ok`` x ``col_ok``), exactly 0 on the others, bit for bit
-    ``D.exp().masked_fill(~ok, 0)``, in the time of a fast ``exp``: ``exp`` never sees a masked entry (set to 0 before,
-    to 0 after), and on the CPU the live entries below ``_EXP_FAST_MIN`` (denormal or 0 results: scores far below
-    their row's maximum) are clamped for the vectorised pass and their exact ``exp`` written back afterwards
-    (tests/test_trainer_model.py checks the bits against ``exp``)."""
+    """``exp(D)`` in place on the live entries (``row_ok`` x ``col_ok``), exactly 0 on the others: bit for bit
+    ``D.exp().masked_fill(~ok, 0)``, but ``exp`` never sees a masked entry (set to 0 before, to 0 after). A masked
+    entry is ``NEG`` minus its row's maximum, and torch's vectorised CPU ``exp`` takes a slow path for every input
+    whose result is denormal or 0 (below about -87.3): measured on an AVX-512 CPU, one thread, 16 x 258 x 258
+    entries, 1.0 ms for inputs in [-87, 0], 20 ms at -1e4, 56 ms at -88. (A live entry that far below its row's
+    maximum still pays it: its denormal result is what the iterations have always used.)"""
     _fill_rows_cols_(D, row_ok, col_ok, 0.0)
-    low = vals = None
-    if D.device.type == "cpu" and D.numel() and float(D.detach().amin()) < _EXP_FAST_MIN:
-        low = D < _EXP_FAST_MIN
-        vals = D[low]
-        D.clamp_(min=_EXP_FAST_MIN)
-    D.exp_()
-    if low is not None:
-        D[low] = vals.exp()
-    return _fill_rows_cols_(D, row_ok, col_ok, 0.0)
+    return _fill_rows_cols_(D.exp_(), row_ok, col_ok, 0.0)
 
 
 def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int,
@@ -111,7 +98,7 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.T
     (``log_optimal_transport``): a live row's maximum is over its live entries (the dustbin column is always live
     and above ``NEG``). On the CPU (one thread, 16 pairs of 257 x 257, 10 iterations, no padding) the set-up's
     passes over the matrix cost about as much as the iterations: ``_fill_rows_cols_`` and ``_masked_exp_`` keep
-    them to float passes and a fast ``exp`` (1.9x faster forward than with boolean masks and a plain ``exp``)."""
+    them to float passes and an ``exp`` of live entries only (1.8x faster forward than with boolean masks)."""
     row_ok = ok.any(-1) if row_ok is None else row_ok  # (*, M+1)
     col_ok = ok.any(-2) if col_ok is None else col_ok  # (*, N+1)
     c = torch.where(row_ok, Z.amax(-1), 0.0)  # (*, M+1) row maxima (a masked row: 0, its K row is 0)
