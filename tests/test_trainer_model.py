@@ -390,10 +390,10 @@ def test_sinkhorn_checkpointing_gives_the_same_values_and_gradients():
 
 def test_sinkhorn_fast_paths_are_the_reference_ops_bit_for_bit():
     """The set-up's shortcuts change no bit: ``_fill_rows_cols_`` is ``masked_fill`` with the outer-product mask
-    (any leading shape, none), ``_masked_exp_`` is ``exp`` then ``masked_fill(~ok, 0)`` also where ``exp`` is denormal
-    or 0 (inputs down to -1e4, the masked entries' ``NEG``), and the Sinkhorn without autograd (its matrix written
-    once, its output summed in place, the mask work skipped when nothing is padded) returns what it returns with
-    autograd, masked or not."""
+    (any leading shape, none; both of its ways), ``_masked_exp_`` is ``exp`` then ``masked_fill(~ok, 0)`` also
+    where ``exp`` is denormal or 0 (inputs down to -1e4, the masked entries' ``NEG``), and the Sinkhorn without
+    autograd (its matrix written once, its output summed in place, the mask work skipped when nothing is padded)
+    returns what it returns with autograd, masked or not."""
     import trainer.model.matching as mt
 
     g = torch.Generator().manual_seed(11)
@@ -404,7 +404,8 @@ def test_sinkhorn_fast_paths_are_the_reference_ops_bit_for_bit():
         x.view(-1)[torch.randint(0, x.numel(), (x.numel() // 7,), generator=g)] = -88.5  # a denormal exp
         row_ok, col_ok = torch.rand(*lead, R, generator=g) > 0.2, torch.rand(*lead, C, generator=g) > 0.3
         ok = row_ok[..., :, None] & col_ok[..., None, :]
-        assert torch.equal(mt._fill_rows_cols_(x.clone(), row_ok, col_ok, -7.0), x.masked_fill(~ok, -7.0))
+        for by_index in (True, False):  # the CPU's integer indices, the GPU's mask
+            assert torch.equal(mt._fill_rows_cols_(x.clone(), row_ok, col_ok, -7.0, by_index), x.masked_fill(~ok, -7.0))
         ref = x.exp().masked_fill(~ok, 0.0)
         assert (ref[ok] == 0).any() and ((ref > 0) & (ref < torch.finfo(torch.float32).tiny)).any()
         assert torch.equal(mt._masked_exp_(x.clone(), row_ok, col_ok).view(torch.int32), ref.view(torch.int32))

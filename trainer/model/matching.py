@@ -59,11 +59,16 @@ def _sinkhorn_step(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: to
 _MATVEC_MIN_SUM = 1e-30
 
 
-def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor, value: float) -> torch.Tensor:
+def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor, value: float,
+                     by_index: bool | None = None) -> torch.Tensor:
     """``T`` (*, R, C) with ``value`` in place on every row where ``row_ok`` (*, R) is False and every column where
-    ``col_ok`` (*, C) is False: ``T.masked_fill_(~(row_ok[..., :, None] & col_ok[..., None, :]), value)`` without the
-    (*, R, C) boolean mask (torch's boolean kernels on such a matrix cost several times its float passes on the CPU);
-    the work is that of the masked entries. Differentiable as ``masked_fill_`` (no gradient reaches a filled entry)."""
+    ``col_ok`` (*, C) is False: ``T.masked_fill_(~(row_ok[..., :, None] & col_ok[..., None, :]), value)``. On the CPU
+    (``by_index`` None: ``T``'s device decides) without the (*, R, C) boolean mask -- torch's boolean kernels on
+    such a matrix cost several times its float passes there -- through integer indices, the work that of the masked
+    entries; elsewhere the mask (``nonzero`` would wait for the GPU). Differentiable as ``masked_fill_`` (no
+    gradient reaches a filled entry)."""
+    if not (T.device.type == "cpu" if by_index is None else by_index):
+        return T.masked_fill_(~(row_ok[..., :, None] & col_ok[..., None, :]), value)
     T[(~row_ok).nonzero(as_tuple=True)] = value  # integer indices: with the boolean mask as the index, 10x slower
     T.transpose(-1, -2)[(~col_ok).nonzero(as_tuple=True)] = value
     return T
@@ -109,9 +114,10 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.T
     v = torch.zeros_like(log_nu)
     small = torch.zeros((), dtype=torch.bool, device=Z.device)
     saved = []
-    # Padding rows / columns (usually none): their masking and their log-space u / v only where there are some (the
-    # same values: a fill under an all-False mask and a where under an all-True one are the identity).
-    rows_all, cols_all = bool(row_ok.all()), bool(col_ok.all())
+    # Padding rows / columns (usually none): on the CPU their masking and their log-space u / v only where there are
+    # some (the same values: a fill under an all-False mask and a where under an all-True one are the identity).
+    cpu = Z.device.type == "cpu"  # (on a GPU the general path: reading the masks would wait for the device)
+    rows_all, cols_all = cpu and bool(row_ok.all()), cpu and bool(col_ok.all())
     not_row, not_col = ~row_ok, ~col_ok
     lows = []  # all rows / columns live: the smallest sums, compared with _MATVEC_MIN_SUM once at the end
     for _ in range(int(iters)):
@@ -306,7 +312,7 @@ def predict_matches(
     if valid_support is not None or valid_query is not None:  # padding rows / columns filled, only if there are any
         vs = torch.ones_like(inner[..., :, 0], dtype=torch.bool) if valid_support is None else valid_support.bool()
         vq = torch.ones_like(inner[..., 0, :], dtype=torch.bool) if valid_query is None else valid_query.bool()
-        if not (bool(vs.all()) and bool(vq.all())):
+        if inner.device.type != "cpu" or not (bool(vs.all()) and bool(vq.all())):
             inner = _fill_rows_cols_(inner.clone(), vs, vq, NEG * 2)
     best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
     i_of_q = inner.max(dim=-2).indices  # (*, Nq): best support point of each query point (argmax's first maximum;
