@@ -175,3 +175,29 @@ def test_match_precision_cli_applies_set_overrides(run, capsys, monkeypatch):
     assert out.count("| all |") == 2 and out.count("| top 100 %") == 2
     assert mp.main(base + ["--set", "model.no_such_key=1"]) == 2
     assert "config" in capsys.readouterr().err
+
+
+def test_match_precision_query_on_object_leaves_the_background_out(run, monkeypatch):
+    """``--query-on-object``: the model sees the query with its off-object points as padding (ground-truth
+    segmentation), every other point as before; without it, the relaxed box's points, their on-object share reported."""
+    import torch
+
+    import trainer.eval.match_precision as mp
+    from trainer.eval.cli import checkpoint_and_config
+    from trainer.fit_data import open_datasets
+
+    root, d = run
+    model, cfg = checkpoint_and_config(d / "run" / "last.pt", [])
+    _, held_out, _ = open_datasets(root, cfg)
+    seen = []
+    real_forward = type(model).forward
+    monkeypatch.setattr(type(model), "forward", lambda self, b, *a: (seen.append(b), real_forward(self, b, *a))[1])
+    box = mp.match_precision(model, held_out, {}, episodes=2)
+    seg = mp.match_precision(model, held_out, {}, episodes=2, query_on_object=True)
+    (b0, b1), (s0, s1) = seen[:2], seen[2:]
+    for b, sb in ((b0, s0), (b1, s1)):
+        assert torch.equal(sb.query_points, b.query_points) and torch.equal(sb.support_valid, b.support_valid)
+        assert torch.equal(sb.query_valid, b.query_valid & b.query_on_obj)
+        assert bool((b.query_valid & ~b.query_on_obj).any())  # the box has background points: the test means something
+    frac = np.mean([float((b.query_valid & b.query_on_obj).sum() / b.query_valid.sum()) for b in (b0, b1)])
+    assert box["query_on_object"] == pytest.approx(frac) and seg["query_on_object"] == pytest.approx(frac)

@@ -11,6 +11,9 @@ tells their sides apart, summed as ``primitive``), then the precision of the mos
 ...) and of those above probability thresholds: whether the model knows which of its matches are right, and what a
 thresholded matcher (FS6D's 0.2) would keep. ``--set`` overrides the checkpoint's config as ``trainer eval``'s does
 (the model is rebuilt from it: e.g. more Sinkhorn iterations at test time, or the episodes of another split).
+``--query-on-object``: the query's points off the object's mask are left out (padding) -- the query as FS6D's
+appendix gives it with ground-truth segmentation (Table "with ground truth segmentation", LatentFusion's setting)
+instead of the relaxed box: how much of the matcher's error the background causes.
 """
 
 from __future__ import annotations
@@ -31,22 +34,30 @@ PRIMITIVES = frozenset({"box", "capsule", "cylinder", "superquadric", "sphere", 
 
 def match_precision(model, dataset, categories: dict[int, str], episodes: int = 150,
                     thresholds: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2),
-                    fractions: tuple[float, ...] = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0)) -> dict:
-    """Counts and precisions (module docstring) of ``model`` on ``episodes`` evenly spaced episodes of ``dataset``.
+                    fractions: tuple[float, ...] = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0),
+                    query_on_object: bool = False) -> dict:
+    """Counts and precisions (module docstring) of ``model`` on ``episodes`` evenly spaced episodes of ``dataset``;
+    ``query_on_object``: only the query's points on the object's mask take part (the others are padding).
 
     Returns ``{"by_category": {name: (correct, predicted)}, "top": [(fraction, min prob, precision, n)],
-    "above": [(threshold, n, precision)]}``; precision is None where nothing was predicted."""
+    "above": [(threshold, n, precision)], "query_on_object": fraction of the query's valid points on the object}``;
+    precision is None where nothing was predicted."""
+    import dataclasses
+
     from trainer.data.batch import collate
     from trainer.model.matching import predict_matches
     from trainer.model.net import query_points_object_frame
 
     counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
-    probs, oks = [], []
+    probs, oks, on = [], [], []
     n = len(dataset)
     step = max(1, n // max(1, episodes))
     with torch.no_grad():
         for i in range(0, n, step)[:episodes]:
             b = collate([dataset[i]])
+            on.append(float((b.query_valid & b.query_on_obj).sum()) / max(1.0, float(b.query_valid.sum())))
+            if query_on_object:
+                b = dataclasses.replace(b, query_valid=b.query_valid & b.query_on_obj)
             o = model(b)
             pred = predict_matches(o.log_assign, 0.0, o.support_valid,
                                    o.query_valid[:, None].expand_as(o.support_valid))  # (1, k, M)
@@ -72,7 +83,8 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
         top.append((f, float(p[sel].min()) if len(sel) else None, float(k[sel].mean()) if len(sel) else None,
                     int(len(sel))))
     above = [(t, int((p > t).sum()), float(k[p > t].mean()) if (p > t).any() else None) for t in thresholds]
-    return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top, "above": above}
+    return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top, "above": above,
+            "query_on_object": float(np.mean(on)) if on else 0.0}
 
 
 def _fmt(x: float | None) -> str:
@@ -87,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=150, help="held-out episodes, evenly spaced (default 150)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override the checkpoint's config (repeatable), e.g. model.sinkhorn_iters=50")
+    ap.add_argument("--query-on-object", action="store_true",
+                    help="leave out the query's points off the object's mask (ground-truth segmentation, FS6D's "
+                         "appendix) instead of all of its relaxed box: how much the background costs the matcher")
     args = ap.parse_args(argv)
     from trainer.eval.cli import checkpoint_and_config
     from trainer.fit_data import open_datasets
@@ -98,8 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     _, held_out, _ = open_datasets(Path(args.data), cfg)
     info = json.loads((Path(args.data) / "dataset.json").read_text())
     cats = {int(o["obj_id"]): str(o.get("category", "?")) for o in info.get("objects", [])}
-    r = match_precision(model, held_out, cats, args.episodes)
-    print(f"held-out mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes")
+    r = match_precision(model, held_out, cats, args.episodes, query_on_object=args.query_on_object)
+    print(f"held-out mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes; query points: "
+          + ("those on the object's mask only (ground-truth segmentation)" if args.query_on_object else
+             f"the relaxed box's, {100 * r['query_on_object']:.0f} % of them on the object"))
     print("| objects | precision | matches |\n|---|---:|---:|")
     for c, (ok, n) in sorted(r["by_category"].items(), key=lambda kv: -kv[1][1]):
         print(f"| {c} | {_fmt(ok / n if n else None)} | {n} |")
