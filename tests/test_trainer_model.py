@@ -417,6 +417,20 @@ def test_sinkhorn_fast_paths_are_the_reference_ops_bit_for_bit():
                 fast = log_optimal_transport(sc, torch.tensor(0.6), 10, ms, mq, impl=impl)
             ref = log_optimal_transport(sc.clone().requires_grad_(True), torch.tensor(0.6), 10, ms, mq, impl=impl)
             assert torch.equal(fast.view(torch.int32), ref.detach().view(torch.int32)), (padded, impl)
+    # Nothing padded: the shortcut that skips the mask work gives the general path's bits, values and gradients.
+    sc = torch.randn(3, 4, 40, 33, generator=g) * 6
+    ms, mq = torch.ones(3, 4, 40, dtype=torch.bool), torch.ones(3, 4, 33, dtype=torch.bool)
+    runs = []
+    for shortcut in (True, False):
+        with pytest.MonkeyPatch.context() as mp:
+            if not shortcut:
+                mp.setattr(mt, "_all_live", lambda mask: False)
+            s = sc.clone().requires_grad_(True)
+            out = log_optimal_transport(s, torch.tensor(0.6), 10, ms, mq, impl="matvec")
+            (out.clamp(min=-50) * torch.linspace(-1, 1, out.shape[-1])).sum().backward()
+            runs.append((out.detach(), s.grad, predict_matches(out.detach(), 0.0, ms, mq)))
+    for a, b in zip(*runs, strict=True):
+        assert torch.equal(a, b)
 
 
 def test_matvec_sinkhorn_equals_the_log_space_one_values_gradients_and_masks(monkeypatch):

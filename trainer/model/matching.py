@@ -74,6 +74,13 @@ def _fill_rows_cols_(T: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor
     return T
 
 
+def _all_live(mask: torch.Tensor) -> bool:
+    """True when no entry of ``mask`` is padding and it is on the CPU: the mask work may be skipped, as the values are
+    the same (a fill under an all-False mask, a ``where`` under an all-True one are the identity). On a GPU always
+    False: reading the mask would wait for the device, and the general path costs little there."""
+    return mask.device.type == "cpu" and bool(mask.all())
+
+
 def _masked_exp_(D: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor) -> torch.Tensor:
     """``exp(D)`` in place on the live entries (``row_ok`` x ``col_ok``), exactly 0 on the others: bit for bit
     ``D.exp().masked_fill(~ok, 0)``, but ``exp`` never sees a masked entry (set to 0 before, to 0 after). A masked
@@ -116,8 +123,7 @@ def _matvec_iterations(Z: torch.Tensor, ok: torch.Tensor | None, log_mu: torch.T
     saved = []
     # Padding rows / columns (usually none): on the CPU their masking and their log-space u / v only where there are
     # some (the same values: a fill under an all-False mask and a where under an all-True one are the identity).
-    cpu = Z.device.type == "cpu"  # (on a GPU the general path: reading the masks would wait for the device)
-    rows_all, cols_all = cpu and bool(row_ok.all()), cpu and bool(col_ok.all())
+    rows_all, cols_all = _all_live(row_ok), _all_live(col_ok)
     not_row, not_col = ~row_ok, ~col_ok
     lows = []  # all rows / columns live: the smallest sums, compared with _MATVEC_MIN_SUM once at the end
     for _ in range(int(iters)):
@@ -312,7 +318,7 @@ def predict_matches(
     if valid_support is not None or valid_query is not None:  # padding rows / columns filled, only if there are any
         vs = torch.ones_like(inner[..., :, 0], dtype=torch.bool) if valid_support is None else valid_support.bool()
         vq = torch.ones_like(inner[..., 0, :], dtype=torch.bool) if valid_query is None else valid_query.bool()
-        if inner.device.type != "cpu" or not (bool(vs.all()) and bool(vq.all())):
+        if not (_all_live(vs) and _all_live(vq)):
             inner = _fill_rows_cols_(inner.clone(), vs, vq, NEG * 2)
     best_q, j = inner.max(dim=-1)  # (*, Ns): best query of each support point
     i_of_q = inner.max(dim=-2).indices  # (*, Nq): best support point of each query point (argmax's first maximum;
