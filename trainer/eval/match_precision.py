@@ -19,6 +19,7 @@ instead of the relaxed box: how much of the matcher's error the background cause
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -42,8 +43,6 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
     Returns ``{"by_category": {name: (correct, predicted)}, "top": [(fraction, min prob, precision, n)],
     "above": [(threshold, n, precision)], "query_on_object": fraction of the query's valid points on the object}``;
     precision is None where nothing was predicted."""
-    import dataclasses
-
     from trainer.data.batch import collate
     from trainer.model.matching import predict_matches
     from trainer.model.net import query_points_object_frame

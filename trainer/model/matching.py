@@ -87,8 +87,10 @@ def _masked_exp_(D: torch.Tensor, row_ok: torch.Tensor, col_ok: torch.Tensor) ->
     entry is ``NEG`` minus its row's maximum, and torch's vectorised CPU ``exp`` takes a slow path for every input
     whose result is denormal or 0 (below about -87.3): measured on an AVX-512 CPU, one thread, 16 x 258 x 258
     entries, 1.0 ms for inputs in [-87, 0], 20 ms at -1e4, 56 ms at -88. (A live entry that far below its row's
-    maximum still pays it: its denormal result is what the iterations have always used.)"""
-    _fill_rows_cols_(D, row_ok, col_ok, 0.0)
+    maximum still pays it: its denormal result is what the iterations have always used.) A GPU's ``exp`` has no such
+    path: there the masked entries are only zeroed afterwards."""
+    if D.device.type == "cpu":
+        _fill_rows_cols_(D, row_ok, col_ok, 0.0)
     return _fill_rows_cols_(D.exp_(), row_ok, col_ok, 0.0)
 
 
