@@ -18,6 +18,7 @@ def test_presets_load_and_differ():
     small = load_config("small")  # the CPU demo: tiny's network, the radius and loss of a run that learns
     assert (small.name, small.model.feat_dim, small.data.corr_threshold, small.model.unmatched_margin) == (
         "small", tiny.model.feat_dim, 0.12, 1.5)
+    assert (small.data.bbox_enlarge, tiny.data.bbox_enlarge) == (1.05, 1.25)  # the demo's tighter crop (README)
     # The JSON presets spell out every data key of the defaults they document.
     assert load_config("default").data == DataConfig()
 
