@@ -745,3 +745,26 @@ def test_match_precision_report_partitions_the_matches_and_ranks_them(datasets, 
     assert n_all == n and prec_all == pytest.approx(ok / n) and pmin >= 0 and n_half == round(n / 2)
     counts = [m for _, m, _ in r["above"]]
     assert counts[0] == n and counts[0] >= counts[1] >= counts[2]
+    # Pooled over the partner's neighbours within the radius (the partner among them): never below the match's own
+    # probability (more matches above every threshold), and a partner has itself at least within the radius.
+    pooled = [m for _, m, _ in r["pooled_above"]]
+    assert pooled[0] == n and pooled[0] >= pooled[1] >= pooled[2]
+    assert all(a >= b for a, b in zip(pooled, counts, strict=True))
+    med, mean = r["partners_within_radius"]
+    assert 1 <= med and 1 <= mean
+
+
+def test_pooled_within_radius_sums_the_row_over_the_live_points_near_the_partner():
+    """Worked by hand: query points at x = 0, 1, 2.5, 10 cm (the third not live), radius 1.5 cm. A match to the first
+    pools points 0 and 1; to the second, 0 and 1 (2 is within 1.5 but not live); to the fourth, itself alone."""
+    from trainer.eval.match_precision import pooled_within_radius
+
+    q = torch.tensor([[0.0, 0, 0], [0.01, 0, 0], [0.025, 0, 0], [0.10, 0, 0]])
+    live = torch.tensor([True, True, False, True])
+    assign = torch.tensor([[[0.30, 0.20, 0.40, 0.05], [0.10, 0.50, 0.25, 0.05], [0.02, 0.03, 0.05, 0.60]]])
+    partner = torch.tensor([[0, 1, 3]])
+    pool, count = pooled_within_radius(assign, partner, q, live, 0.015)
+    assert torch.allclose(pool, torch.tensor([[0.50, 0.60, 0.60]])) and count.tolist() == [[2, 2, 1]]
+    pool0, count0 = pooled_within_radius(assign, partner, q, live, 0.0)  # radius 0: the match's own probability
+    own = assign[0].gather(-1, partner[0, :, None])[:, 0][None]
+    assert torch.allclose(pool0, own) and count0.tolist() == [[1, 1, 1]]

@@ -9,8 +9,11 @@ episode's correspondence radius in the object frame (``trainer.model.matching``)
 category (``dataset.json``'s ``category``; procedural primitives, whose shapes are symmetric and only their texture
 tells their sides apart, summed as ``primitive``), then the precision of the most probable matches (top 1 %, 5 %
 ...) and of those above probability thresholds: whether the model knows which of its matches are right, and what a
-thresholded matcher (FS6D's 0.2) would keep. ``--set`` overrides the checkpoint's config as ``trainer eval``'s does
-(the model is rebuilt from it: e.g. more Sinkhorn iterations at test time, or the episodes of another split).
+thresholded matcher (FS6D's 0.2) would keep; beside them the same thresholds on each match's probability pooled over
+the query points within the correspondence radius of its partner, and how many such points a partner has (any
+would be as correct a partner: a matcher that cannot tell them apart keeps every single probability low). ``--set``
+overrides the checkpoint's config as ``trainer eval``'s does (the model is rebuilt from it: e.g. more Sinkhorn
+iterations at test time, or the episodes of another split).
 ``--query-on-object``: the query's points off the object's mask are left out (padding) -- the query as FS6D's
 appendix gives it with ground-truth segmentation (Table "with ground truth segmentation", LatentFusion's setting)
 instead of the relaxed box: how much of the matcher's error the background causes.
@@ -27,10 +30,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["PRIMITIVES", "main", "match_precision"]
+__all__ = ["PRIMITIVES", "main", "match_precision", "pooled_within_radius"]
 
 #: Categories of the embedded library's symmetric procedural shapes.
 PRIMITIVES = frozenset({"box", "capsule", "cylinder", "superquadric", "sphere", "ball"})
+
+
+def pooled_within_radius(assign: torch.Tensor, partner: torch.Tensor, query_points: torch.Tensor,
+                         live: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each match's probability pooled over the live query points within ``radius`` of its partner, and their number.
+
+    ``assign`` (k, M, N) probabilities (dustbin dropped), ``partner`` (k, M) the query index of each support point's
+    match, ``query_points`` (N, 3) in any one rigid frame (the camera's: distances are the object frame's),
+    ``live`` (N,) the query points that take part. Returns (k, M) float and (k, M) int. The partner itself counts
+    when it is live (distance 0)."""
+    within = (torch.cdist(query_points[partner].reshape(-1, 3), query_points) <= radius) & live
+    within = within.reshape(*partner.shape, -1)
+    return (assign * within).sum(-1), within.sum(-1)
 
 
 def match_precision(model, dataset, categories: dict[int, str], episodes: int = 150,
@@ -40,15 +56,22 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
     """Counts and precisions (module docstring) of ``model`` on ``episodes`` evenly spaced episodes of ``dataset``;
     ``query_on_object``: only the query's points on the object's mask take part (the others are padding).
 
+    Also, per match, the probability pooled over the query points within the correspondence radius of its partner
+    (the partner included; no ground truth needed: the radius is the episode's, the points are the query's own) and
+    how many such points there are -- any of them would be as correct a partner, so a matcher that cannot
+    tell them apart spreads its mass over them and its own probability stays near one over their number.
+
     Returns ``{"by_category": {name: (correct, predicted)}, "top": [(fraction, min prob, precision, n)],
-    "above": [(threshold, n, precision)], "query_on_object": fraction of the query's valid points on the object}``;
-    precision is None where nothing was predicted."""
+    "above": [(threshold, n, precision)], "pooled_above": [(threshold, n, precision)] (the pooled probability),
+    "partners_within_radius": (median, mean) query points within the radius of a match's partner,
+    "query_on_object": fraction of the query's valid points on the object}``; precision is None where nothing was
+    predicted."""
     from trainer.data.batch import collate
     from trainer.model.matching import predict_matches
     from trainer.model.net import query_points_object_frame
 
     counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
-    probs, oks, on = [], [], []
+    probs, oks, on, pooled, near = [], [], [], [], []
     n = len(dataset)
     step = max(1, n // max(1, episodes))
     with torch.no_grad():
@@ -66,7 +89,13 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
             M = pred.shape[2]
             pq = qo[:, None].expand(1, pred.shape[1], *qo.shape[1:]).gather(2, j[..., None].expand(*j.shape, 3))
             ok = has & ((b.support_points[:, :, :M] - pq).norm(dim=-1) <= b.corr_threshold_m)
-            p = o.log_assign[..., :-1, :-1].exp().gather(-1, j[..., None])[..., 0]
+            assign = o.log_assign[..., :-1, :-1].exp()  # (1, k, M, N)
+            p = assign.gather(-1, j[..., None])[..., 0]
+            pool, count = pooled_within_radius(assign[0], j[0], b.query_points[0, : assign.shape[-1]],
+                                               o.query_valid[0, : assign.shape[-1]],
+                                               float(b.corr_threshold_m.reshape(-1)[0]))
+            pooled.append(pool[has[0]].numpy())
+            near.append(count[has[0]].numpy())
             cat = categories.get(int(b.obj_id[0]), "?")
             for key in ("all", "primitive" if cat in PRIMITIVES else "other", cat):
                 counts[key][0] += int(ok.sum())
@@ -82,7 +111,13 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
         top.append((f, float(p[sel].min()) if len(sel) else None, float(k[sel].mean()) if len(sel) else None,
                     int(len(sel))))
     above = [(t, int((p > t).sum()), float(k[p > t].mean()) if (p > t).any() else None) for t in thresholds]
+    pp = np.concatenate(pooled) if pooled else np.zeros(0)
+    nn = np.concatenate(near) if near else np.zeros(0)
+    pooled_above = [(t, int((pp > t).sum()), float(k[pp > t].mean()) if (pp > t).any() else None)
+                    for t in thresholds]
     return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top, "above": above,
+            "pooled_above": pooled_above,
+            "partners_within_radius": (float(np.median(nn)), float(nn.mean())) if len(nn) else (0.0, 0.0),
             "query_on_object": float(np.mean(on)) if on else 0.0}
 
 
@@ -122,9 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| most probable matches | probability >= | precision |\n|---|---:|---:|")
     for f, pmin, prec, n in r["top"]:
         print(f"| top {100 * f:g} % ({n}) | {_fmt(pmin)} | {_fmt(prec)} |")
-    print("\n| probability > | matches | precision |\n|---|---:|---:|")
-    for t, n, prec in r["above"]:
-        print(f"| {t:g} | {n} | {_fmt(prec)} |")
+    print("\n| probability > | matches | precision | pooled within the radius > | matches | precision |")
+    print("|---|---:|---:|---|---:|---:|")
+    for (t, n, prec), (_, n_pool, prec_pool) in zip(r["above"], r["pooled_above"], strict=True):
+        print(f"| {t:g} | {n} | {_fmt(prec)} | {t:g} | {n_pool} | {_fmt(prec_pool)} |")
+    med, mean = r["partners_within_radius"]
+    print(f"\na match's partner has {med:g} query points (median; mean {mean:.1f}) within the correspondence radius, "
+          "any of which would be as correct a partner: the pooled columns sum the match's probability over them")
     return 0
 
 
