@@ -40,8 +40,9 @@ render: $(STAMP)
 # The CPU training demo (README): render the `small` preset (5-6 min on 2 idle cores with WORKERS=2), train the
 # `small` trainer preset (14-20 min: one torch thread, one loader worker), evaluate on the held-out objects (1 min);
 # 27 min 25 s in all from a fresh clone on a 2-core AVX-512 EPYC (20 min 7 s on a faster AVX2 machine). DEMO=dir
-# picks the dataset folder. Fit and eval run torch on one thread: as fast as two on a 2-core machine, and the numbers do not depend on the machine's core count (float sums are ordered by the
-# thread count). The views' poses are ranked by fitness (README: ablations).
+# picks the dataset folder. Fit and eval run torch on one thread: as fast as two on a 2-core machine, and the
+# numbers do not depend on the machine's core count (float sums are ordered by the thread count). The views' poses
+# are ranked by fitness (README: ablations).
 DEMO    ?= data/small
 demo: $(STAMP)
 	$(BIN)/python -m generator render --out $(DEMO) --shards 40 --config small --workers $(WORKERS)
