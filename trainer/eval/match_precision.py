@@ -110,15 +110,17 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
         sel = order[: max(1, int(round(f * len(p))))] if len(p) else order
         top.append((f, float(p[sel].min()) if len(sel) else None, float(k[sel].mean()) if len(sel) else None,
                     int(len(sel))))
-    above = [(t, int((p > t).sum()), float(k[p > t].mean()) if (p > t).any() else None) for t in thresholds]
     pp = np.concatenate(pooled) if pooled else np.zeros(0)
     nn = np.concatenate(near) if near else np.zeros(0)
-    pooled_above = [(t, int((pp > t).sum()), float(k[pp > t].mean()) if (pp > t).any() else None)
-                    for t in thresholds]
-    return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top, "above": above,
-            "pooled_above": pooled_above,
+    return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top,
+            "above": _above(p, k, thresholds), "pooled_above": _above(pp, k, thresholds),
             "partners_within_radius": (float(np.median(nn)), float(nn.mean())) if len(nn) else (0.0, 0.0),
             "query_on_object": float(np.mean(on)) if on else 0.0}
+
+
+def _above(p: np.ndarray, ok: np.ndarray, thresholds: tuple[float, ...]) -> list[tuple[float, int, float | None]]:
+    """(threshold, matches with ``p`` above it, their precision; None where none) per threshold."""
+    return [(t, int((p > t).sum()), float(ok[p > t].mean()) if (p > t).any() else None) for t in thresholds]
 
 
 def _fmt(x: float | None) -> str:
