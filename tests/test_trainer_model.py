@@ -14,7 +14,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from generator.testing import make_fake_dataset  # noqa: E402
-from trainer.config import load_config  # noqa: E402
+from trainer.config import ConfigError, load_config  # noqa: E402
 from trainer.data.batch import EpisodeDataset, collate  # noqa: E402
 from trainer.data.splits import make_split  # noqa: E402
 from trainer.geometry.correspondence import mutual_nearest_matches  # noqa: E402
@@ -26,6 +26,7 @@ from trainer.model.matching import (  # noqa: E402
     match_counts,
     mutual_nearest_matches_torch,
     predict_matches,
+    view_consensus,
 )
 from trainer.model.net import (  # noqa: E402
     ambiguous_unmatched,
@@ -549,6 +550,68 @@ def test_predict_matches_mutual_and_threshold():
     assert predict_matches(torch.stack([P, P.flip(0)]).log(), 0.0, top_k=1).tolist() == [[1, -1, -1], [-1, 2, -1]]
 
 
+def test_predict_matches_by_another_probability():
+    """``query_prob`` (a probability per query point of its best support point, e.g. the views' consensus) replaces
+    ``P_ij`` in the threshold and the top-k ranking; the mutual rule stays the assignment's."""
+    P = torch.full((4, 4), 1e-3)
+    P[0, 1], P[1, 2], P[2, 2], P[2, 3] = 0.9, 0.5, 0.6, 0.3  # mutual: 0 <-> 1 and 2 <-> 2, as above
+    qp = torch.tensor([0.0, 0.1, 0.9])
+    assert predict_matches(P.log(), 0.2, query_prob=qp).tolist() == [-1, -1, 2]
+    assert predict_matches(P.log(), 0.05, query_prob=qp).tolist() == [1, -1, 2]
+    assert predict_matches(P.log(), 0.0, top_k=1, query_prob=qp).tolist() == [-1, -1, 2]  # ranked by qp, not P
+
+
+def _log(p):
+    return torch.as_tensor(p, dtype=torch.float32).clamp(min=1e-30).log()
+
+
+def test_view_consensus_worked_by_hand():
+    """Two views in one object frame (x axis, metres), radius 1 cm. View 0's points at 0, 10, 20 cm, view 1's at
+    0.5, 20, 50 cm. Query 0: view 0 puts 0.6 on 0 cm, view 1 0.5 on 0.5 cm -> both views' best partners are the same
+    place, consensus (0.6 + 0.5) / 2. Query 1: view 0 puts 0.5 on 20 cm, view 1 0.4 on its 20 cm -> (0.5 + 0.4) / 2
+    for both. A view's mass elsewhere (or on the dustbin) adds nothing; an invalid point holds no mass."""
+    X = torch.tensor([[[0.0, 0, 0], [0.10, 0, 0], [0.20, 0, 0]], [[0.005, 0, 0], [0.20, 0, 0], [0.50, 0, 0]]])[None]
+    A = torch.zeros(1, 2, 4, 3)  # (B, k, M+1, N+1), the dustbin row / column ignored
+    A[0, 0, :3, 0] = torch.tensor([0.6, 0.1, 0.1])
+    A[0, 1, :3, 0] = torch.tensor([0.5, 0.1, 0.1])
+    A[0, 0, :3, 1] = torch.tensor([0.05, 0.05, 0.5])
+    A[0, 1, :3, 1] = torch.tensor([0.0, 0.4, 0.0])
+    partner, prob = view_consensus(_log(A), X, 0.01)
+    assert partner.tolist() == [[[0, 2], [0, 1]]]
+    assert torch.allclose(prob, torch.tensor([[[0.55, 0.45], [0.55, 0.45]]]), atol=1e-6)
+    # One view alone: its own mass within the radius of its partner.
+    p1 = view_consensus(_log(A[:, :1]), X[:, :1], 0.01)[1]
+    assert torch.allclose(p1, torch.tensor([[[0.6, 0.5]]]), atol=1e-6)
+    # View 1's point at 0.5 cm invalid: it is no partner and holds no mass (query 0 of view 1 -> its next best).
+    vs = torch.tensor([[[True, True, True], [False, True, True]]])
+    partner, prob = view_consensus(_log(A), X, 0.01, vs)
+    assert partner[0, 0].tolist() == [0, 2] and partner[0, 1, 1] == 1 and partner[0, 1, 0] != 0
+    assert prob[0, 0, 0] == pytest.approx(0.3, abs=1e-6) and prob[0, 0, 1] == pytest.approx(0.45, abs=1e-6)
+
+
+def test_view_consensus_is_invariant_to_the_object_frame_and_the_view_order():
+    """Distances in the object frame only: one rigid motion of every support point, or the views in another order
+    (their results permuted alike), change nothing; a radius of 0 leaves each partner's own mass / k (points
+    in general position)."""
+    g = torch.Generator().manual_seed(0)
+    B, k, M, N = 2, 5, 12, 9
+    X = torch.rand(B, k, M, 3, generator=g) * 0.1
+    logits = torch.randn(B, k, M + 1, N + 1, generator=g) * 2
+    log_P = logits.log_softmax(dim=-2)  # each column sums to 1 over the support points and the dustbin
+    r = torch.tensor([0.02, 0.03])
+    partner, prob = view_consensus(log_P, X, r)
+    th = torch.tensor(0.7)
+    R = torch.tensor([[torch.cos(th), -torch.sin(th), 0.0], [torch.sin(th), torch.cos(th), 0.0], [0.0, 0.0, 1.0]])
+    p2, q2 = view_consensus(log_P, X @ R.T + torch.tensor([0.3, -0.1, 2.0]), r)
+    assert torch.equal(p2, partner) and torch.allclose(q2, prob, atol=1e-6)
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    p3, q3 = view_consensus(log_P[:, perm], X[:, perm], r)
+    assert torch.equal(p3, partner[:, perm]) and torch.allclose(q3, prob[:, perm], atol=1e-6)
+    own = log_P[..., :M, :N].exp().gather(2, partner[:, :, None]).squeeze(2) / k
+    assert torch.allclose(view_consensus(log_P, X, 0.0)[1], own, atol=1e-6)
+    assert bool((prob >= own - 1e-7).all()) and bool((prob <= 1 + 1e-6).all())
+
+
 def test_torch_ground_truth_equals_numpy_matcher():
     rng = np.random.default_rng(0)
     ps, pq = rng.normal(size=(2, 40, 3)), rng.normal(size=(2, 50, 3))
@@ -750,8 +813,38 @@ def test_match_precision_report_partitions_the_matches_and_ranks_them(datasets, 
     pooled = [m for _, m, _ in r["pooled_above"]]
     assert pooled[0] == n and pooled[0] >= pooled[1] >= pooled[2]
     assert all(a >= b for a, b in zip(pooled, counts, strict=True))
+    # The k views' consensus of every mutual match: its own view gives it mass, so every match is above 0.
+    cons = [m for _, m, _ in r["consensus_above"]]
+    assert cons[0] == n and cons[0] >= cons[1] >= cons[2] and r["k"] == cfg.data.k_support
     med, mean = r["partners_within_radius"]
     assert 1 <= med and 1 <= mean
+
+
+def test_consensus_probability_thresholds_the_same_mutual_matches(datasets, cfg):
+    """``model.match_probability="consensus"``: the same network and mutual matches, thresholded by the views'
+    consensus (``view_consensus`` of the episode's support points and radius) instead of each pair's own entry; at
+    threshold 0 exactly the pair rule's matches (every mutual match's own view gives it mass), above it a subset."""
+    from trainer.model.net import build_model
+
+    train, _ = datasets
+    b = collate([train[i] for i in range(2)])
+    torch.manual_seed(0)
+    pair = build_model(cfg).eval()
+    cons_cfg = dataclasses.replace(cfg.model, match_probability="consensus")
+    cons = build_model(cons_cfg).eval()
+    cons.load_state_dict(pair.state_dict())
+    with torch.no_grad():
+        op, oc = pair(b), cons(b)
+    assert torch.equal(op.log_assign, oc.log_assign)
+    assert torch.equal(op.predict(0.0), oc.predict(0.0))
+    M = oc.match_points
+    want = predict_matches(oc.log_assign, 0.01, oc.support_valid, oc.query_valid[:, None].expand_as(oc.support_valid),
+                           query_prob=view_consensus(oc.log_assign, b.support_points[:, :, :M], b.corr_threshold_m,
+                                                     oc.support_valid)[1])
+    got = oc.predict(0.01)
+    assert torch.equal(got[..., :M], want) and bool(((got >= 0) <= (op.predict(0.0) >= 0)).all())
+    with pytest.raises(ConfigError, match="match_probability"):
+        dataclasses.replace(cfg.model, match_probability="views").validate()
 
 
 def test_pooled_within_radius_sums_the_row_over_the_live_points_near_the_partner():

@@ -208,6 +208,12 @@ class ModelConfig:
     and matching (0 = all; the backbone always sees all).
     ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
     keeps, per (query, support view) pair, only the k most probable of the matches that pass it (0 = all).
+    ``match_probability``: what a mutual match's probability is, for the threshold and ``match_top_k``:
+    ``"pair"`` = its entry of its (query, view) pair's assignment (SuperGlue, FS6D); ``"consensus"`` = the
+    probability that all k support views of the episode together give its place on the object (the mass of the
+    mixture of the k views' assignments of its query point within the correspondence radius of its support point,
+    in the object frame the views share: ``trainer.model.matching.view_consensus``; ours). Inference only: the loss
+    never reads it.
     ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
     assignments); w in (0, 1) = ``w * mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the
     (often few) matched pairs up (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a
@@ -241,6 +247,7 @@ class ModelConfig:
     match_points: int = 0
     match_threshold: float = 0.2
     match_top_k: int = 0
+    match_probability: str = "pair"  # "consensus": a match's probability from all k views (see the docstring)
     match_loss_balance: float = 0.0
     unmatched_margin: float = 1.0
     match_positives: str = "exact"
@@ -278,6 +285,7 @@ class ModelConfig:
         if self.match_points < 0:
             raise ConfigError(f"model.match_points must be >= 0 (0 = all points), got {self.match_points}")
         _prob("model.match_threshold", self.match_threshold)
+        _choice("model.match_probability", self.match_probability, ("pair", "consensus"))
         if self.match_top_k < 0:
             raise ConfigError(f"model.match_top_k must be >= 0 (0 = every match above the threshold), got "
                               f"{self.match_top_k}")

@@ -11,7 +11,11 @@ tells their sides apart, summed as ``primitive``), then the precision of the mos
 ...) and of those above probability thresholds: whether the model knows which of its matches are right, and what a
 thresholded matcher (FS6D's 0.2) would keep; beside them the same thresholds on each match's probability pooled over
 the query points within the correspondence radius of its partner, and how many such points a partner has (any
-would be as correct a partner: a matcher that cannot tell them apart keeps every single probability low). ``--set``
+would be as correct a partner: a matcher that cannot tell them apart keeps every single probability low), and the
+same thresholds on each match's k-view consensus (``trainer.model.matching.view_consensus``: the mass all k support
+views of the episode put within the radius of its support point, in the object frame they share -- what
+``--set model.match_probability='"consensus"'`` thresholds; ``--set data.k_support=16`` for the eval's 16 views
+instead of the training episodes' k). ``--set``
 overrides the checkpoint's config as ``trainer eval``'s does (the model is rebuilt from it: e.g. more Sinkhorn
 iterations at test time, or the episodes of another split).
 ``--query-on-object``: the query's points off the object's mask are left out (padding) -- the query as FS6D's
@@ -63,15 +67,17 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
 
     Returns ``{"by_category": {name: (correct, predicted)}, "top": [(fraction, min prob, precision, n)],
     "above": [(threshold, n, precision)], "pooled_above": [(threshold, n, precision)] (the pooled probability),
+    "consensus_above": the same for the k views' consensus (``view_consensus``),
     "partners_within_radius": (median, mean) query points within the radius of a match's partner,
     "query_on_object": fraction of the query's valid points on the object}``; precision is None where nothing was
     predicted."""
     from trainer.data.batch import collate
-    from trainer.model.matching import predict_matches
+    from trainer.model.matching import predict_matches, view_consensus
     from trainer.model.net import query_points_object_frame
 
     counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
-    probs, oks, on, pooled, near = [], [], [], [], []
+    k_views = 0
+    probs, oks, on, pooled, near, cons = [], [], [], [], [], []
     n = len(dataset)
     step = max(1, n // max(1, episodes))
     with torch.no_grad():
@@ -81,6 +87,7 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
             if query_on_object:
                 b = dataclasses.replace(b, query_valid=b.query_valid & b.query_on_obj)
             o = model(b)
+            k_views = int(o.log_assign.shape[1])
             pred = predict_matches(o.log_assign, 0.0, o.support_valid,
                                    o.query_valid[:, None].expand_as(o.support_valid))  # (1, k, M)
             has = pred >= 0
@@ -95,6 +102,9 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
                                                o.query_valid[0, : assign.shape[-1]],
                                                float(b.corr_threshold_m.reshape(-1)[0]))
             pooled.append(pool[has[0]].numpy())
+            c = view_consensus(o.log_assign, b.support_points[:, :, :M], b.corr_threshold_m.reshape(-1),
+                               o.support_valid)[1]  # (1, k, M): of each query point's best partner per view
+            cons.append(c.gather(-1, j)[has].numpy())  # a mutual match's partner is its query point's best
             near.append(count[has[0]].numpy())
             cat = categories.get(int(b.obj_id[0]), "?")
             for key in ("all", "primitive" if cat in PRIMITIVES else "other", cat):
@@ -112,10 +122,12 @@ def match_precision(model, dataset, categories: dict[int, str], episodes: int = 
                     int(len(sel))))
     pp = np.concatenate(pooled) if pooled else np.zeros(0)
     nn = np.concatenate(near) if near else np.zeros(0)
+    cc = np.concatenate(cons) if cons else np.zeros(0)
     return {"by_category": {c: tuple(v) for c, v in counts.items()}, "top": top,
             "above": _above(p, k, thresholds), "pooled_above": _above(pp, k, thresholds),
+            "consensus_above": _above(cc, k, thresholds),
             "partners_within_radius": (float(np.median(nn)), float(nn.mean())) if len(nn) else (0.0, 0.0),
-            "query_on_object": float(np.mean(on)) if on else 0.0}
+            "query_on_object": float(np.mean(on)) if on else 0.0, "k": k_views}
 
 
 def _above(p: np.ndarray, ok: np.ndarray, thresholds: tuple[float, ...]) -> list[tuple[float, int, float | None]]:
@@ -159,13 +171,18 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| most probable matches | probability >= | precision |\n|---|---:|---:|")
     for f, pmin, prec, n in r["top"]:
         print(f"| top {100 * f:g} % ({n}) | {_fmt(pmin)} | {_fmt(prec)} |")
-    print("\n| probability > | matches | precision | pooled within the radius > | matches | precision |")
-    print("|---|---:|---:|---|---:|---:|")
-    for (t, n, prec), (_, n_pool, prec_pool) in zip(r["above"], r["pooled_above"], strict=True):
-        print(f"| {t:g} | {n} | {_fmt(prec)} | {t:g} | {n_pool} | {_fmt(prec_pool)} |")
+    print("\n| probability > | matches | precision | pooled within the radius | matches | precision "
+          "| k-view consensus | matches | precision |")
+    print("|---|---:|---:|---|---:|---:|---|---:|---:|")
+    for (t, n, prec), (_, n_pool, prec_pool), (_, n_c, prec_c) in zip(r["above"], r["pooled_above"],
+                                                                       r["consensus_above"], strict=True):
+        print(f"| {t:g} | {n} | {_fmt(prec)} | > {t:g} | {n_pool} | {_fmt(prec_pool)} | > {t:g} | {n_c} "
+              f"| {_fmt(prec_c)} |")
     med, mean = r["partners_within_radius"]
     print(f"\na match's partner has {med:g} query points (median; mean {mean:.1f}) within the correspondence radius, "
-          "any of which would be as correct a partner: the pooled columns sum the match's probability over them")
+          "any of which would be as correct a partner: the pooled columns sum the match's probability over them; "
+          f"the consensus columns: the mass all {r['k']} support views of an episode put within the radius of the "
+          "match's support point (the object frame they share)")
     return 0
 
 

@@ -40,6 +40,7 @@ __all__ = [
     "match_counts",
     "mutual_nearest_matches_torch",
     "predict_matches",
+    "view_consensus",
 ]
 
 #: "log 0" of the masked Sinkhorn: exp(NEG) == 0 in float32, and NEG dominates any score.
@@ -301,6 +302,7 @@ def predict_matches(
     valid_support: torch.Tensor | None = None,
     valid_query: torch.Tensor | None = None,
     top_k: int = 0,
+    query_prob: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mutual-argmax matches above a probability threshold (SuperGlue's inference rule, LoFTR ``coarse_matching``).
 
@@ -310,6 +312,9 @@ def predict_matches(
             ``log_optimal_transport``'s output, where a certain match has probability 1).
         valid_support / valid_query: optional (*, Ns) / (*, Nq) bool; padding points never match.
         top_k: > 0 keeps, per pair, only the ``top_k`` most probable of those matches (ties at the cut are kept).
+        query_prob: optional (*, Nq) probability of each query point's best support point of its pair (e.g. the
+            views' consensus, ``view_consensus``): a mutual match is thresholded and ranked by it instead of by
+            ``P_ij`` (a mutual match's support point is its query point's best).
 
     Returns:
         (*, Ns) int64: for support point i of each pair, the query index it matches, -1 = none (the layout of
@@ -327,11 +332,12 @@ def predict_matches(
     # max's reduction over -2 is 1.6x faster than argmax's on the CPU)
     ar = torch.arange(inner.shape[-2], device=log_P.device)
     mutual = i_of_q.gather(-1, j) == ar  # (*, Ns)
-    ok = mutual & (best_q.exp() > threshold)
+    prob = best_q.exp() if query_prob is None else query_prob.gather(-1, j)
+    ok = mutual & (prob > threshold)
     if valid_support is not None:
         ok &= valid_support.bool()
     if 0 < top_k < ok.shape[-1]:
-        score = best_q.masked_fill(~ok, float("-inf"))
+        score = prob.masked_fill(~ok, float("-inf"))
         ok &= score >= score.topk(int(top_k), dim=-1).values[..., -1:]
     return torch.where(ok, j, torch.full_like(j, -1))
 
@@ -446,3 +452,47 @@ def match_counts(
     return MatchCounts(predicted=float(has.sum()), correct=float(correct.sum()), correct_exact=float(exact.sum()),
                        gt=float(gt.sum()), recovered=float((gt & correct).sum()),
                        recovered_exact=float((gt & exact).sum()))
+
+
+
+def view_consensus(log_P: torch.Tensor, support_points: torch.Tensor, radius: torch.Tensor | float,
+                   valid_support: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each view's best partner of every query point, and the probability all k views together give it.
+
+    The k support views of an episode share the object frame (their points are in it), so the k assignments of a
+    query point ``j`` (column ``j`` of each view's ``log_P``: its mass on each support point, the rest on the
+    dustbin) are one distribution over the object's surface: the mixture ``(1/k) sum_u P_u[:, j]`` of the views'
+    columns. Its *consensus* at a support point ``c`` is the mixture's mass within ``radius`` of ``c`` (every view's
+    support points there, ``c``'s own view included): the probability that ``j`` lies within the radius of ``c`` on
+    the object. Here ``c`` is view ``v``'s most probable support point of ``j`` (its column's argmax over the real
+    points: the partner of any mutual match of ``j`` in ``v``). Mass that the views put on one place adds up; a
+    view that sees nothing of ``j`` puts its mass on the dustbin and adds nothing -- a consensus above 0.2 needs
+    several views to agree (one view is ``1/k`` of the mixture).
+
+    Args:
+        log_P: (B, k, M+1, N+1) log-assignments (dustbin last; ``log_optimal_transport``'s scale: a column sums to 1).
+        support_points: (B, k, M, 3) the support points in the object frame. radius: (B,) or a float (metres).
+        valid_support: (B, k, M) bool (padding points hold no mass and are nobody's partner).
+
+    Returns:
+        ``(partner, prob)``: (B, k, N) int64 view ``v``'s best support point of each query point, and (B, k, N)
+        float32 its consensus probability.
+    """
+    B, k, M1, N1 = log_P.shape
+    M, N = M1 - 1, N1 - 1
+    P = log_P[..., :M, :N].float().exp()  # (B, k, M, N)
+    if valid_support is not None:
+        P = P * valid_support[..., None].to(P.dtype)
+    X = support_points[:, :, :M].float().reshape(B, k * M, 3)
+    r = torch.as_tensor(radius, dtype=X.dtype, device=X.device).reshape(-1).expand(B)
+    flat = P.reshape(B, k * M, N)  # (B, kM, N): query j's mass on every support point of every view
+    partner = P.argmax(dim=2)  # (B, k, N)
+    cand = partner + torch.arange(k, device=P.device)[None, :, None] * M  # flat indices
+    prob = torch.empty(B, k, N, dtype=P.dtype, device=P.device)
+    for b in range(B):  # one episode at a time: (k * N, kM) distances
+        # exact differences (not the |x|^2 + |y|^2 - 2xy product form): a point is at distance 0 of itself
+        near = torch.cdist(X[b][cand[b].reshape(-1)], X[b], compute_mode="donot_use_mm_for_euclid_dist") <= r[b]
+        if valid_support is not None:
+            near &= valid_support[b].reshape(1, k * M)
+        prob[b] = torch.einsum("vji,ij->vj", near.view(k, N, k * M).to(P.dtype), flat[b]) / k
+    return partner, prob

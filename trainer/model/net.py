@@ -35,6 +35,7 @@ pixel (ImageNet-normalised) is the third input group.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -51,6 +52,7 @@ from trainer.model.matching import (
     match_counts,
     mutual_nearest_matches_torch,
     predict_matches,
+    view_consensus,
 )
 
 __all__ = [
@@ -91,6 +93,10 @@ class MatchOutput:
     threshold: the model's ``match_threshold`` (``ModelConfig``), the probability rule of ``predict`` -- the model
     owns it, as SuperGlue's config does; callers never pass it around. top_k: the model's ``match_top_k`` (0 = every
     match that passes the threshold; else the k most probable per pair).
+    probability: the model's ``match_probability``: ``"pair"`` = a mutual match's probability is its pair's own
+    assignment entry (SuperGlue); ``"consensus"`` = the k views' consensus on it (``view_consensus``: the mass that
+    all k views of the episode put within ``radius`` of its support point, in the object frame they share), for
+    which ``forward`` keeps the episode's ``support_points`` (B, k, M, 3) and correspondence ``radius`` (B,).
     """
 
     log_assign: torch.Tensor
@@ -101,10 +107,23 @@ class MatchOutput:
     num_points: int
     threshold: float = 0.0
     top_k: int = 0
+    probability: str = "pair"
+    support_points: torch.Tensor | None = None
+    radius: torch.Tensor | None = None
 
     @property
     def match_points(self) -> int:
         return int(self.log_assign.shape[-2] - 1)
+
+    def query_prob(self) -> torch.Tensor | None:
+        """(B, k, M) the probability each query point's best support point of each view has under the model's
+        ``probability`` rule (``predict_matches``'s ``query_prob``); None for ``"pair"`` (the entries themselves)."""
+        if self.probability == "pair":
+            return None
+        if self.probability != "consensus" or self.support_points is None or self.radius is None:
+            raise ValueError(f"MatchOutput: probability {self.probability!r} needs 'pair', or 'consensus' with the "
+                             "support points and radius")
+        return view_consensus(self.log_assign, self.support_points, self.radius, self.support_valid)[1]
 
     def predict(self, threshold: float | None = None) -> torch.Tensor:
         """(B, k, N) int64 ``match_s2q``-style predictions in the episode's point indices (-1 = none); points
@@ -112,7 +131,8 @@ class MatchOutput:
         default the model's ``match_threshold`` (``self.threshold``); pass one only to measure another rule."""
         threshold = self.threshold if threshold is None else threshold
         s2q = predict_matches(self.log_assign, threshold, self.support_valid,
-                              self.query_valid[:, None].expand_as(self.support_valid), self.top_k)
+                              self.query_valid[:, None].expand_as(self.support_valid), self.top_k,
+                              self.query_prob())
         pad = self.num_points - s2q.shape[-1]
         return torch.nn.functional.pad(s2q, (0, pad), value=-1) if pad else s2q
 
@@ -316,7 +336,12 @@ class FS6DModel(nn.Module):
 
     def forward(self, batch, supports: SupportCache | None = None) -> MatchOutput:
         sup, qry = self.forward_features(batch, supports)
-        return self.forward_head(sup, qry, batch.support_valid, batch.query_valid, supports)
+        out = self.forward_head(sup, qry, batch.support_valid, batch.query_valid, supports)
+        if self.cfg.match_probability == "consensus":  # what the views' consensus needs (MatchOutput.query_prob)
+            out = dataclasses.replace(out, probability="consensus",
+                                      support_points=batch.support_points[:, :, :out.match_points],
+                                      radius=batch.corr_threshold_m.reshape(-1))
+        return out
 
     @torch.no_grad()
     def predict(self, batch, supports: SupportCache | None = None) -> torch.Tensor:
@@ -455,7 +480,7 @@ def batch_match_counts(out: MatchOutput, batch, gt_s2q: torch.Tensor, threshold:
     M = out.match_points
     threshold = out.threshold if threshold is None else threshold
     pred = predict_matches(out.log_assign, threshold, out.support_valid,
-                           out.query_valid[:, None].expand_as(out.support_valid), out.top_k)
+                           out.query_valid[:, None].expand_as(out.support_valid), out.top_k, out.query_prob())
     return match_counts(pred, gt_s2q, batch.support_points[:, :, :M], query_points_object_frame(batch)[:, :M],
                         batch.corr_threshold_m)
 
