@@ -454,7 +454,6 @@ def match_counts(
                        recovered_exact=float((gt & exact).sum()))
 
 
-
 def view_consensus(log_P: torch.Tensor, support_points: torch.Tensor, radius: torch.Tensor | float,
                    valid_support: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Each view's best partner of every query point, and the probability all k views together give it.
