@@ -11,11 +11,16 @@ whether this test runs it:
 
 Every bash block, run or not, has its commands checked: each ``python -m generator|trainer|bench.NAME ...`` names
 a subcommand that exists, and every ``--flag`` it passes is in that subcommand's ``--help`` (run once per
-subcommand, cached); each ``make TARGET VAR=...`` names a Makefile target and variable. ``.venv/bin/python`` and
-``python`` in a block run as this interpreter.
+subcommand, cached); in blocks that are not run, its ``--config PRESET --set KEY=VALUE`` load as that command's
+config (keys exist, values fit); each ``make TARGET VAR=...`` names a Makefile target and variable.
+``.venv/bin/python`` and ``python`` in a block run as this interpreter.
 
 Fenced ``python`` blocks are run too, unless their first line is ``# not run in tests: <why>``. A page's blocks
 that run share one such folder and run in page order, so a later block may use what an earlier one wrote.
+
+Also: README.md has at most 250 lines; no page speaks of the project's history (numbered work periods, issue
+numbers, commit hashes, "previous demo"); every relative link and image resolves (anchors included); every config
+key a page names (``section.key``) exists; docs/api.md names every public name of ``generator.shards``.
 """
 
 from __future__ import annotations
@@ -206,7 +211,7 @@ def _makefile() -> tuple[set[str], set[str]]:
 _HAS_TORCH = importlib.util.find_spec("torch") is not None
 
 
-def _check_command(words: list[str]) -> list[str]:
+def _check_command(words: list[str], check_sets: bool = True) -> list[str]:
     while words and re.match(r"[A-Za-z_][A-Za-z0-9_]*=", words[0]):  # VAR=value prefixes
         words = words[1:]
     if not words:
@@ -234,13 +239,35 @@ def _check_command(words: list[str]) -> list[str]:
     if rc != 0:
         return [f"{name}: --help failed (rc {rc}): {text[-300:]}"]
     known = set(re.findall(r"--[A-Za-z0-9][\w-]*", text))
-    return [f"{name}: no option {w.split('=')[0]}" for w in rest
-            if w.startswith("--") and w.split("=")[0] not in known]
+    errs = [f"{name}: no option {w.split('=')[0]}" for w in rest if w.startswith("--") and w.split("=")[0] not in known]
+    return errs + (_check_sets(module, subs, rest, name) if check_sets else [])
+
+
+def _check_sets(module: str, subs: tuple[str, ...], rest: list[str], name: str) -> list[str]:
+    """``--set KEY=VALUE`` overrides (and ``--config PRESET``) load as a config of that command: keys exist, values
+    fit (a shell variable stands for 0)."""
+    if module == "generator" and subs[:1] in (("render",), ("render-shard",)):
+        from generator.config import load_config
+    elif module == "trainer" and subs or module == "trainer.eval.match_precision":
+        from trainer.config import load_config
+    else:
+        return []
+    sets = [re.sub(r"\$\{?\w+\}?", "0", v) for k, v in zip(rest, rest[1:], strict=False) if k == "--set"]
+    preset = next((v for k, v in zip(rest, rest[1:], strict=False) if k == "--config"), "default")
+    if preset.endswith(".json") or not sets and preset == "default":
+        return []
+    try:
+        load_config(preset, sets)
+    except Exception as e:  # noqa: BLE001 (any refusal is the finding)
+        return [f"{name}: --config {preset} {' '.join('--set ' + v for v in sets)}: {e}"]
+    return []
 
 
 @pytest.mark.parametrize("block", BASH_BLOCKS, ids=lambda b: b.where)
 def test_commands_use_real_subcommands_and_flags(block):
-    errs = [f"{' '.join(c)}\n    {e}" for c in _commands(block.text) for e in _check_command(c)]
+    # a block that runs shows its own errors (and may show a refused value on purpose)
+    errs = [f"{' '.join(c)}\n    {e}" for c in _commands(block.text)
+            for e in _check_command(c, check_sets=not block.marker.startswith(RUN))]
     assert not errs, f"{block.where}:\n" + "\n".join(errs)
 
 
@@ -252,6 +279,8 @@ def test_the_command_parser_sees_flags():
                     ["python", "-m", "generator", "render-shard", "--quiet"]]
     assert _check_command(["python", "-m", "generator", "render", "--no-such-flag"]) == [
         "python -m generator render: no option --no-such-flag"]
+    assert _check_command(["python", "-m", "generator", "render", "--set", "camera.widht=3"])[0].startswith(
+        "python -m generator render: --config default --set camera.widht=3: ")
     assert _check_command(["make", "no-such-target", "NOSUCHVAR=1"]) == [
         "make: no variable NOSUCHVAR", "make: no target no-such-target"]
 
@@ -301,3 +330,34 @@ def test_api_page_names_every_public_name_of_generator_shards():
     text = (ROOT / "docs" / "api.md").read_text()
     missing = [n for n in shards.__all__ if not re.search(rf"`{re.escape(n)}[`(]", text)]
     assert not missing, f"docs/api.md does not document: {missing}"
+
+
+# ---------------------------------------------------------------------------------------------- config keys
+_FILE_SUFFIXES = {"json", "jsonl", "py", "md", "png", "pt", "npz", "zip", "csv", "txt", "obj", "ply", "exr", "yaml",
+                  "sh"}
+_DELIBERATELY_WRONG = {"camera.widht", "physics.bogus"}  # bad-input.md's unknown-key rows
+
+
+@functools.cache
+def _config_sections() -> dict[str, set[str]]:
+    import dataclasses
+
+    from generator.config import load_config as generator_config
+    from trainer.config import load_config as trainer_config
+
+    out: dict[str, set[str]] = {}
+    for cfg in (generator_config("default"), trainer_config("default")):
+        for f in dataclasses.fields(cfg):
+            section = getattr(cfg, f.name)
+            if dataclasses.is_dataclass(section):
+                out[f.name] = {g.name for g in dataclasses.fields(section)}
+    return out
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_config_keys_named_in_docs_exist(page):
+    sections = _config_sections()
+    rx = re.compile(rf"(?<![\w./-])({'|'.join(sections)})\.([a-z_][a-z0-9_]*)\b")
+    bad = sorted({f"{m.group(1)}.{m.group(2)}" for m in rx.finditer(page.read_text())
+                  if m.group(2) not in _FILE_SUFFIXES and m.group(2) not in sections[m.group(1)]} - _DELIBERATELY_WRONG)
+    assert not bad, f"{page.relative_to(ROOT)} names config keys that do not exist: {bad}"
