@@ -8,7 +8,21 @@ import os
 import sys
 from pathlib import Path
 
+from generator.errors import (
+    EXIT_DEADLINE,
+    EXIT_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_PROBLEMS,
+    EXIT_TEMPFAIL,
+    EXIT_USAGE,
+    error_line,
+)
+
 DEFAULT_OUT = "data/shapenet6d"
+MAX_SHARDS = 1_000_000  # shard indices have 6 digits (shard-NNNNNN)
+MAX_WORKERS = 1024  # local worker processes
+DEFAULT_WAIT_S = 3600.0  # render --wait: how long to wait for shards another worker holds
 INDEX_ENV = ("SHARD_INDEX", "SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX")
 
 
@@ -87,14 +101,33 @@ def cmd_render(args: argparse.Namespace) -> int:
         print(note, file=sys.stderr)
     if args.shards < 0 or args.start < 0 or args.workers < 0:
         print("error: --shards, --start and --workers must be >= 0", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    if args.start + args.shards > MAX_SHARDS or args.workers > MAX_WORKERS or args.retries < 0:
+        print(f"error: --start + --shards must be <= {MAX_SHARDS}, --workers <= {MAX_WORKERS} and --retries >= 0 "
+              f"(got --start {args.start} --shards {args.shards} --workers {args.workers} --retries {args.retries})",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.timeout is not None and not args.timeout > 0:
+        print(f"error: --timeout must be > 0 seconds, got {args.timeout}", file=sys.stderr)
+        return EXIT_USAGE
+    if not 0 <= args.wait <= 7 * 86400:
+        print(f"error: --wait must be in [0, {7 * 86400}] seconds, got {args.wait}", file=sys.stderr)
+        return EXIT_USAGE
     summary = render_dataset(args.out, cfg, args.shards, workers=args.workers, progress=not args.quiet,
                              start=args.start, executor=args.executor, timeout_s=args.timeout, retries=args.retries,
-                             ray_address=args.ray_address, make_renderer=make_renderer)
+                             ray_address=args.ray_address, make_renderer=make_renderer, wait_s=args.wait)
     print(f"{args.out}: {summary.line()}")
     for i, msg in summary.failed:
         print(f"  shard {i} FAILED: {msg.splitlines()[0] if msg else ''}", file=sys.stderr)
-    return 1 if summary.failed else 0
+    if summary.failed:
+        return EXIT_INPUT
+    if summary.busy:  # not complete yet: `render && trainer fit` must not start on a partial dataset
+        shown = ", ".join(str(i) for i in sorted(summary.busy)[:10]) + (", ..." if len(summary.busy) > 10 else "")
+        print(f"error: shard(s) {shown} of {args.out} are still being rendered by another worker: the dataset is not "
+              f"complete yet; exit {EXIT_TEMPFAIL}: rerun the same command later (it renders what is left)",
+              file=sys.stderr)
+        return EXIT_TEMPFAIL
+    return EXIT_OK
 
 
 def _index_from_env() -> int | None:
@@ -158,16 +191,25 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     from generator.tools.verify import verify_dataset
 
-    rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet)
+    if args.expect_shards is not None and not 0 <= args.expect_shards <= MAX_SHARDS:
+        print(f"error: --expect-shards must be in [0, {MAX_SHARDS}], got {args.expect_shards}", file=sys.stderr)
+        return EXIT_USAGE
+    rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet, expect_shards=args.expect_shards)
     for p in rep.problems:
         print(f"PROBLEM  {p}")
     for p in rep.incomplete:
         print(f"INCOMPLETE  {p} (no manifest: will be re-rendered on resume)")
+    source = "--expect-shards" if args.expect_shards is not None else "dataset.json num_shards"
+    for i in rep.missing:
+        print(f"MISSING  shard {i} (shards/shard-{i:06d}): no shard folder, {source} is {rep.expected_shards}")
+    missing = f", {len(rep.missing)} missing of {rep.expected_shards}" if rep.expected_shards is not None else ""
     print(f"{args.dir}: {len(rep.shards_ok)} shard(s) OK, {len(rep.problems)} problem(s), "
-          f"{len(rep.incomplete)} incomplete, {rep.frames_checked} frame(s) decoded")
+          f"{len(rep.incomplete)} incomplete{missing}, {rep.frames_checked} frame(s) decoded")
     if rep.problems:
-        return 1
-    return 3 if (rep.incomplete and args.strict) else 0
+        return EXIT_INPUT
+    if args.strict and (rep.incomplete or rep.missing):
+        return EXIT_PROBLEMS
+    return EXIT_PROBLEMS if (rep.missing and args.expect_shards is not None) else EXIT_OK
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
@@ -179,7 +221,14 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def cmd_preview(args: argparse.Namespace) -> int:
-    from generator.tools.preview import write_preview
+    from generator.tools.preview import MAX_PREVIEW_FRAMES, write_preview
+
+    if not 1 <= args.frames <= MAX_PREVIEW_FRAMES:
+        print(f"error: --frames must be in [1, {MAX_PREVIEW_FRAMES}], got {args.frames}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.shard is not None and args.shard < 0:
+        print(f"error: --shard must be >= 0, got {args.shard}", file=sys.stderr)
+        return EXIT_USAGE
 
     out = write_preview(args.dir, args.out, max_frames=args.frames, shard=args.shard)
     print(f"wrote {out}")
@@ -249,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ray-address", default=None, help="Ray cluster address ('auto' to join one); default: local")
     r.add_argument("--timeout", type=float, default=None, help="seconds per shard before its worker is killed")
     r.add_argument("--retries", type=int, default=1, help="further attempts for a failed shard (default 1)")
+    r.add_argument("--wait", type=float, default=DEFAULT_WAIT_S, metavar="SECONDS",
+                   help="wait this long for shards of the range that another worker is rendering (rendering them "
+                   "itself if that worker dies); exit 75 if some are still held then, 0 only when every shard of the "
+                   f"range is complete (default {DEFAULT_WAIT_S:g}; 0: do not wait)")
     common_config(r)
     r.set_defaults(func=cmd_render)
 
@@ -265,7 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("verify", help="check complete shards against their manifests; exit 1 on any problem")
     v.add_argument("dir", help="dataset folder or URL (s3://bucket/ds, ...: read through a local cache)")
     v.add_argument("--shallow", action="store_true", help="sizes/checksums/annotations only, do not decode images")
-    v.add_argument("--strict", action="store_true", help="exit 3 when incomplete shards exist")
+    v.add_argument("--strict", action="store_true", help="exit 3 when incomplete or missing shards exist")
+    v.add_argument("--expect-shards", type=int, default=None, metavar="N",
+                   help="the dataset should hold shards 0..N-1: list those missing and exit 3 when any is (default: "
+                   "the N of `render --shards N`, recorded in dataset.json, reported but exit 3 only with --strict)")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_verify)
 
@@ -321,10 +377,17 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"error: config: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except (ShardFormatError, UserError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        print(error_line(e), file=sys.stderr)
+        return EXIT_INPUT
+    except TimeoutError as e:  # a deadline of the project's own (generator.run.deadlines, a lock)
+        print(error_line(e), file=sys.stderr)
+        return EXIT_DEADLINE
+    except OSError as e:  # a path the user named that cannot be read or written
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_INPUT
     except KeyboardInterrupt:
         print("interrupted: complete shards are kept; rerun the same command to resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED

@@ -65,12 +65,24 @@ def _keys(section: str, bound: Bound, *names: str) -> dict[str, Bound]:
     return {f"{section}.{n}": bound for n in names}
 
 
+#: Counts and sizes that could exhaust a machine have an upper bound, checked when the config is read:
+#: ``camera.width`` / ``camera.height`` <= ``MAX_IMAGE_SIDE`` (16384, what the shard reader accepts),
+#: ``render.samples`` <= 65536, ``scene.scenes_per_shard`` and ``scene.views_per_scene`` <= 10000,
+#: ``lighting.extra_lights`` <= 64 (``scene.objects_per_scene`` <= 250 as before).
+MAX_IMAGE_SIDE = 16384  # generator.formats.layout.MAX_IMAGE_SIDE: the readers refuse larger images
+MAX_SAMPLES = 65536
+MAX_SCENES_PER_SHARD = 10000
+MAX_VIEWS_PER_SCENE = 10000
+MAX_EXTRA_LIGHTS = 64
+_SIDE = Bound(0, MAX_IMAGE_SIDE, lo_open=True, what="an image side in pixels")
+
 BOUNDS: dict[str, Bound] = {
-    "camera.width": _POSITIVE, "camera.height": _POSITIVE, "camera.fx": _POSITIVE, "camera.fy": _POSITIVE,
+    "camera.width": _SIDE, "camera.height": _SIDE, "camera.fx": _POSITIVE, "camera.fy": _POSITIVE,
     "camera.distance_m": Bound(0.05),
     "camera.elevation_deg": Bound(0, 90, lo_open=True),  # cameras look down at the floor (z up, elevation > 0)
     "camera.target_jitter_m": _NON_NEGATIVE, "camera.min_objects_in_view": _NON_NEGATIVE,
-    "scene.scenes_per_shard": _POSITIVE, "scene.views_per_scene": _POSITIVE,
+    "scene.scenes_per_shard": Bound(0, MAX_SCENES_PER_SHARD, lo_open=True, what="a count"),
+    "scene.views_per_scene": Bound(0, MAX_VIEWS_PER_SCENE, lo_open=True, what="a count"),
     "scene.objects_per_scene": Bound(1, 250), "scene.box_size_m": Bound(0.05), "scene.box_height_m": _POSITIVE,
     "materials.p_texture": _PROBABILITY, "materials.p_mesh_texture": _PROBABILITY,
     "materials.p_metallic": _PROBABILITY, "materials.p_wall_hdri": _PROBABILITY,
@@ -79,11 +91,11 @@ BOUNDS: dict[str, Bound] = {
     "materials.p_object_pbr": _PROBABILITY, "materials.p_bump": _PROBABILITY,
     "materials.bump_strength": _UNIT, "materials.normal_strength": Bound(0, 10),  # Blender's Bump / Normal Map
     "materials.pbr_tile_m": _POSITIVE,
-    "lighting.extra_lights": _NON_NEGATIVE,
+    "lighting.extra_lights": Bound(0, MAX_EXTRA_LIGHTS, what="a count"),
     "lighting.temperature_k": Bound(1000, 40000),  # the black-body fit's range (scene.kelvin_to_linear_rgb)
     "lighting.strength_w": _NON_NEGATIVE, "lighting.world_strength": _NON_NEGATIVE,
     "lighting.area_light_fraction": _PROBABILITY,
-    "render.samples": _POSITIVE, "render.adaptive_threshold": _UNIT,
+    "render.samples": Bound(0, MAX_SAMPLES, lo_open=True, what="a sample count"), "render.adaptive_threshold": _UNIT,
     "render.max_bounces": Bound(0, 1024),  # Cycles' own limits
     "render.filter_width": Bound(0, 10, what="a width in pixels"),  # Cycles' range is 0.01..10; 0 = 0.01
     "render.scene_timeout_s": _POSITIVE,
@@ -109,6 +121,8 @@ def _check_number(key: str, v: float, b: Bound) -> None:
     ok_lo = b.lo is None or (v > b.lo if b.lo_open else v >= b.lo)
     if ok_lo and (b.hi is None or v <= b.hi):
         return
+    if not ok_lo and b.lo_open and b.hi is not None:  # a positive count with a ceiling: say "> 0" first
+        raise ConfigError(f"{key} must be > {b.lo}, got {v!r} (and at most {b.hi})")
     if b.lo is not None and b.hi is not None:
         what = f"{b.what} " if b.what else ""
         raise ConfigError(f"{key} must be {what}in {'(' if b.lo_open else '['}{b.lo}, {b.hi}], got {v!r}")

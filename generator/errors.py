@@ -1,4 +1,44 @@
-"""Errors that are the user's to fix (bad input, unusable output folder): the CLI prints them without a traceback."""
+"""Errors that are the user's to fix (bad input, unusable output folder): the CLI prints them without a traceback.
+
+Exit statuses: one table for both command lines (``python -m generator`` and ``python -m trainer``). Every error
+the project can name is one ``error: ...`` line on stderr and one of these codes; a traceback is a bug.
+
+====  ====================  ========================================================================================
+code  name                  meaning
+====  ====================  ========================================================================================
+0     ``EXIT_OK``           done
+1     ``EXIT_INPUT``        a path or input that cannot be read or is invalid: a missing or corrupt dataset,
+                            checkpoint, mesh / HDRI / texture folder, an output path that cannot be written, a
+                            failed shard, ``verify`` problems
+2     ``EXIT_USAGE``        a usage or config value that is not allowed (argparse's own code, out-of-range flags,
+                            ``--set`` values outside their bounds, options that exclude each other)
+3     ``EXIT_PROBLEMS``     ``verify --strict``: incomplete or missing shards (``--expect-shards``)
+75    ``EXIT_TEMPFAIL``     retry later: a shard is held by another live worker (``render``, ``render-shard``)
+124   ``EXIT_DEADLINE``     a deadline passed (as ``timeout(1)``)
+130   ``EXIT_INTERRUPTED``  interrupted (Ctrl-C, SIGTERM): complete work is kept
+====  ====================  ========================================================================================
+"""
+
+EXIT_OK = 0
+EXIT_INPUT = 1
+EXIT_USAGE = 2
+EXIT_PROBLEMS = 3
+EXIT_TEMPFAIL = 75  # sysexits.h EX_TEMPFAIL
+EXIT_DEADLINE = 124  # timeout(1)
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+
+#: ``(code, name, meaning)`` of every exit status, for docs and tests.
+EXIT_CODES: tuple[tuple[int, str, str], ...] = (
+    (EXIT_OK, "EXIT_OK", "done"),
+    (EXIT_INPUT, "EXIT_INPUT", "a path or input that cannot be read or is invalid (missing or corrupt dataset, "
+     "checkpoint, asset folder; an output path that cannot be written; a failed shard; verify problems)"),
+    (EXIT_USAGE, "EXIT_USAGE", "a usage or config value that is not allowed (bad flag, out-of-range value, "
+     "options that exclude each other)"),
+    (EXIT_PROBLEMS, "EXIT_PROBLEMS", "verify --strict: incomplete or missing shards"),
+    (EXIT_TEMPFAIL, "EXIT_TEMPFAIL", "retry later: shards held by another live worker"),
+    (EXIT_DEADLINE, "EXIT_DEADLINE", "a deadline passed"),
+    (EXIT_INTERRUPTED, "EXIT_INTERRUPTED", "interrupted; complete work is kept"),
+)
 
 
 class UserError(RuntimeError):
@@ -11,3 +51,9 @@ class InputError(UserError):
 
 class OutputError(UserError):
     """The output folder cannot be written (read-only, full disk, permissions). Complete shards are kept."""
+
+
+def error_line(e: BaseException) -> str:
+    """``error: <message>``: an exception's text (its type when it has none), as both CLIs print it."""
+    text = str(e).strip() or type(e).__name__
+    return f"error: {text}"

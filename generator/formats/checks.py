@@ -116,6 +116,7 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
         _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where, required=False)
         _want(o, "symmetry", lambda x: x is None or isinstance(x, dict), "an object or null", path, where,
               required=False)
+    _want(d, "num_shards", lambda x: _is_int(x) and 0 <= x < 10**7, "an integer >= 0", path, required=False)
     lib = _want(d, "library", lambda x: isinstance(x, dict), "an object", path, required=False)
     if lib is not None:
         chosen = _want(lib, "chosen", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x),
@@ -203,6 +204,15 @@ def dataset_files(root: str | Path) -> list[dict[str, Any]]:
         if p.is_file():
             out.append({"path": p.relative_to(root).as_posix(), "size": p.stat().st_size, "sha256": sha256_file(p)})
     return out
+
+
+def check_shard_entry(p: Path) -> None:
+    """Refuse a ``shards/shard-*`` entry that is not a folder (a regular file, a dangling symlink): a shard that
+    was there is gone, which readers must not take for a shard that was never rendered."""
+    if not Path(p).is_dir():
+        what = "a dangling symlink" if Path(p).is_symlink() else "a file" if Path(p).is_file() else "not a folder"
+        raise ShardFormatError(f"{p}: shard path is {what}, not a shard folder (shard-NNNNNN/ with a manifest.json); "
+                               "move it out and render the shard again")
 
 
 def check_inside(root: Path, p: Path, what: str = "shard folder") -> None:

@@ -27,8 +27,8 @@ from typing import Any
 
 from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, ShardFormatError
 
-__all__ = ["RemoteStore", "cached_url", "default_cache_dir", "is_url", "model_files", "upload_dataset_files",
-           "upload_shard"]
+__all__ = ["RemoteAccessError", "RemoteStore", "cached_url", "default_cache_dir", "is_url", "model_files",
+           "remote_error", "upload_dataset_files", "upload_shard"]
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _MANIFEST = re.compile(rf"^{SHARDS_DIR}/(shard-\d{{6}})/{re.escape(MANIFEST_FILE)}$")
@@ -64,6 +64,57 @@ def _timeouts(url: str) -> dict[str, Any]:
     return {}
 
 
+#: What to set for a backend's credentials, by URL scheme (the one-line errors name it).
+_CREDENTIALS = {
+    "s3": "AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (or AWS_PROFILE, ~/.aws/credentials)",
+    "gs": "GOOGLE_APPLICATION_CREDENTIALS (a service-account key file) or `gcloud auth application-default login`",
+    "gcs": "GOOGLE_APPLICATION_CREDENTIALS (a service-account key file) or `gcloud auth application-default login`",
+    "az": "AZURE_STORAGE_ACCOUNT_NAME and AZURE_STORAGE_ACCOUNT_KEY (or AZURE_STORAGE_CONNECTION_STRING)",
+    "abfs": "AZURE_STORAGE_ACCOUNT_NAME and AZURE_STORAGE_ACCOUNT_KEY (or AZURE_STORAGE_CONNECTION_STRING)",
+}
+_ENDPOINT = {"s3": "AWS_ENDPOINT_URL (or FSSPEC_S3_ENDPOINT_URL) and AWS_DEFAULT_REGION"}
+
+
+class RemoteAccessError(ShardFormatError):
+    """A dataset URL cannot be reached: missing credentials, an unknown endpoint, no permission, a network error.
+    One line naming the URL and the setting to fix (a ``ShardFormatError``: every reader already reports those)."""
+
+
+def remote_error(where: str, verb: str, e: BaseException) -> RemoteAccessError:
+    """The one-line error for an exception of an object-storage client (botocore, google-auth, aiohttp, fsspec)
+    while ``verb``-ing ``where`` (a URL)."""
+    scheme = where.split("://", 1)[0].lower().replace("s3a", "s3")
+    name = type(e).__name__
+    names = {c.__name__ for c in type(e).__mro__}
+    first = (str(e).strip().splitlines() or [name])[0]
+    if names & {"NoCredentialsError", "PartialCredentialsError", "DefaultCredentialsError", "CredentialRetrievalError",
+                "NoAuthTokenError", "ClientAuthenticationError"} or ("credentials" in first.lower() and not isinstance(
+                    e, PermissionError)):
+        setting = _CREDENTIALS.get(scheme, "the credentials of this URL's file system")
+        return RemoteAccessError(f"{where}: cannot {verb}: no credentials for {scheme}:// ({first}); set {setting}")
+    if names & {"EndpointConnectionError", "ConnectTimeoutError", "ConnectionClosedError", "ClientConnectorError",
+                "ServerTimeoutError", "ConnectionError", "TimeoutError", "ProxyConnectionError", "InvalidRegionError",
+                "NoRegionError"}:
+        setting = _ENDPOINT.get(scheme, "the endpoint of this URL's file system")
+        return RemoteAccessError(f"{where}: cannot {verb}: cannot reach the storage endpoint ({first}); check the "
+                                 f"network and {setting}")
+    if isinstance(e, PermissionError) or names & {"AccessDenied", "Forbidden"} or "AccessDenied" in first:
+        setting = _CREDENTIALS.get(scheme, "the credentials of this URL's file system")
+        return RemoteAccessError(f"{where}: cannot {verb}: permission denied ({first}); the credentials in "
+                                 f"{setting.split(' (')[0]} need read{'/write' if verb == 'upload' else ''} access "
+                                 "to this bucket and prefix")
+    if isinstance(e, FileNotFoundError):
+        return RemoteAccessError(f"{where}: missing")
+    return RemoteAccessError(f"{where}: cannot {verb}: {name}: {first}")
+
+
+def _client_error(e: BaseException) -> bool:
+    """An exception of an object-storage client that ``RemoteStore`` turns into a one-line ``RemoteAccessError``:
+    OSError and whatever a backend raises that is not one (botocore's NoCredentialsError, google-auth's errors,
+    ...); not KeyboardInterrupt / SystemExit, not the project's own errors."""
+    return isinstance(e, Exception) and not isinstance(e, ShardFormatError)
+
+
 def is_url(root: Any) -> bool:
     """``root`` names a dataset by URL (``s3://...``, ``gs://...``, ``https://...``, ``memory://...``), not a folder."""
     return isinstance(root, str) and _URL.match(root) is not None and not root.startswith("file://")
@@ -88,6 +139,8 @@ class RemoteStore:
             self.fs, self.path = fsspec.core.url_to_fs(self.url, **_timeouts(self.url))
         except (ImportError, ValueError) as e:
             raise ShardFormatError(f"{url}: no file system for this URL: {e}") from e
+        except Exception as e:  # a backend that checks its settings when it is built (a malformed endpoint, ...)
+            raise remote_error(url, "open", e) from e
         self.path = self.path.rstrip("/")
         self.cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(self.url)
         self.cache.mkdir(parents=True, exist_ok=True)
@@ -104,8 +157,10 @@ class RemoteStore:
         try:
             self.fs.invalidate_cache(self.remote(rel))  # another worker may have written it since
             return bool(self.fs.exists(self.remote(rel)))
-        except OSError as e:
-            raise ShardFormatError(f"{self.url}/{rel}: cannot reach: {e}") from e
+        except Exception as e:
+            if not _client_error(e):
+                raise
+            raise remote_error(f"{self.url}/{rel}", "reach", e) from e
 
     def fetch(self, rel: str, size: int | None = None, *, refresh: bool = False) -> Path:
         """The local copy of ``rel`` (a path already checked as safe), downloaded unless cached with ``size``."""
@@ -119,8 +174,10 @@ class RemoteStore:
             os.replace(tmp, local)
         except FileNotFoundError as e:
             raise ShardFormatError(f"{self.url}/{rel}: missing") from e
-        except OSError as e:
-            raise ShardFormatError(f"{self.url}/{rel}: cannot download: {e}") from e
+        except Exception as e:
+            if not _client_error(e):
+                raise
+            raise remote_error(f"{self.url}/{rel}", "download", e) from e
         finally:
             tmp.unlink(missing_ok=True)
         return local
@@ -132,8 +189,10 @@ class RemoteStore:
             found = self.fs.find(self.remote(prefix), detail=True)
         except FileNotFoundError:
             return {}
-        except OSError as e:
-            raise ShardFormatError(f"{self.url}/{prefix}: cannot list: {e}") from e
+        except Exception as e:
+            if not _client_error(e):
+                raise
+            raise remote_error(f"{self.url}/{prefix}", "list", e) from e
         out = {}
         n = len(self.path) + 1
         for p, info in found.items():
@@ -158,8 +217,10 @@ class RemoteStore:
     def put_file(self, local: Path, rel: str) -> None:
         try:
             self.fs.put_file(str(local), self.remote(rel))
-        except OSError as e:
-            raise ShardFormatError(f"{self.url}/{rel}: cannot upload: {e}") from e
+        except Exception as e:
+            if not _client_error(e):
+                raise
+            raise remote_error(f"{self.url}/{rel}", "upload", e) from e
 
 
 def model_files(info: dict[str, Any]) -> list[tuple[str, int | None]]:

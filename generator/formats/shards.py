@@ -40,6 +40,7 @@ from generator.formats.checks import (  # noqa: F401
     check_inside,
     check_manifest,
     check_scenes,
+    check_shard_entry,
     dataset_files,
     read_dataset_info,
     read_manifest,
@@ -312,7 +313,10 @@ class Dataset(DatasetAccess):
         """Folders of complete shards: ``shards/shard-*`` with a manifest (for a URL: a manifest object, fetched)."""
         sdir = self.root / SHARDS_DIR
         if self.store is None:
-            return [p for p in sorted(sdir.glob("shard-*")) if (p / MANIFEST_FILE).exists()] if sdir.is_dir() else []
+            entries = sorted(sdir.glob("shard-*")) if sdir.is_dir() else []
+            for p in entries:  # a shard replaced by a file (or a dangling link) is damage, not "no shard"
+                check_shard_entry(p)
+            return [p for p in entries if (p / MANIFEST_FILE).exists()]
         manifests, _ = self.store.complete_shards()
         for name, size in sorted(manifests.items()):
             self.store.fetch(f"{SHARDS_DIR}/{name}/{MANIFEST_FILE}", size)

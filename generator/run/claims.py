@@ -361,12 +361,24 @@ class ShardClaim:
                     pass  # it expires after its TTL anyway
 
 
+class ParentGoneError(Exception):
+    """The process that started this worker died (``parent_pid`` is no longer its parent): stop rendering."""
+
+
+def parent_gone(parent_pid: int | None) -> bool:
+    """True when ``parent_pid`` is given and is no longer this process's parent (it died: the worker was
+    re-parented to init or a subreaper)."""
+    return parent_pid is not None and os.getppid() != parent_pid
+
+
 def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float = DEFAULT_CLAIM_TTL_S,
-                     watchdog_s: float | None = None) -> str:
+                     watchdog_s: float | None = None, parent_pid: int | None = None) -> str:
     """Render shard ``index`` if it is neither complete nor claimed by a live worker.
 
-    Returns ``"done"``, ``"complete"`` (nothing to do) or ``"busy"`` (another worker holds the claim, or took it
-    over while this one rendered).
+    Returns ``"done"``, ``"complete"`` (nothing to do), ``"busy"`` (another worker holds the claim, or took it
+    over while this one rendered) or ``"orphaned"``: ``parent_pid`` (a local executor's process) died, so this
+    worker stopped before its next scene and released the claim (nobody would collect its result; the next
+    ``render`` renders the shard again).
     """
 
     if is_complete(ctx.root, index):
@@ -376,13 +388,23 @@ def claim_and_render(ctx, index: int, renderer, *, progress=None, ttl_s: float =
     if claim is None:
         return "busy"
     claim.start_heartbeat(watchdog_s=watchdog_s)
+
+    def scene_done() -> None:  # after every scene: the claim is still ours, and our parent still waits for us
+        claim.check()
+        if parent_gone(parent_pid):
+            raise ParentGoneError(f"shard {index}: the parent process {parent_pid} died")
+
     try:
         if is_complete(ctx.root, index):  # finished by someone else between our check and our claim
             return "complete"
-        render_shard(ctx, index, renderer, progress=progress, heartbeat=claim.check)
+        if parent_gone(parent_pid):
+            return "orphaned"
+        render_shard(ctx, index, renderer, progress=progress, heartbeat=scene_done)
         return "done"
     except ClaimLostError:
         return "busy"
+    except ParentGoneError:
+        return "orphaned"
     finally:
         claim.release(complete=is_complete(ctx.root, index))
 

@@ -348,6 +348,28 @@ def open_or_create_dataset(
                           textures=textures, hdris=hdris, pbr_sets=list(pbr[0]) if pbr else [])
 
 
+def record_num_shards(root: str | Path, n: int) -> int | None:
+    """Record in ``dataset.json`` that the dataset should hold shards ``0 .. n-1`` (``num_shards``, an optional key:
+    the largest ``n`` any ``render --shards`` asked for; ``verify`` reports shards below it that are missing).
+    Version-2 files only (``self_sha256`` is recomputed; a version-1 file is never rewritten). Returns the value
+    recorded, None when nothing was (version 1)."""
+    root = Path(root)
+    dpath = root / DATASET_FILE
+    with output_errors(f"recording the shard count in {dpath}", root), _locked(root / ".dataset.lock"):
+        info = read_dataset_info(root)
+        if info["schema_version"] < 2:
+            return None
+        old = info.get("num_shards")
+        if isinstance(old, int) and old >= n:
+            return old
+        info.pop("self_sha256", None)
+        info["num_shards"] = int(n)
+        info["self_sha256"] = canonical_json_sha256(info)
+        atomic_write_json(dpath, info)
+        fsync_dir(root)
+        return int(n)
+
+
 def _check_models_sizes(root: Path, info: dict[str, Any]) -> None:
     """Resume only where ``dataset.json`` (version 2) describes the ``models/`` on disk: a dataset.json replaced by
     another run's (same config, another object table) would render new shards against the wrong meshes. Sizes

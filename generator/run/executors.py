@@ -17,6 +17,7 @@ both publish a shard.
 
 from __future__ import annotations
 
+import os
 import queue
 import socket
 import sys
@@ -28,8 +29,9 @@ from typing import Any
 
 from generator.config import GeneratorConfig, config_from_dict
 from generator.core.spec import RendererFactory
-from generator.run.claims import DEFAULT_CLAIM_TTL_S, claim_and_render, clean_stale_tmp
-from generator.run.dataset import open_or_create_dataset
+from generator.errors import OutputError
+from generator.run.claims import DEFAULT_CLAIM_TTL_S, ShardClaim, claim_and_render, clean_stale_tmp
+from generator.run.dataset import open_or_create_dataset, record_num_shards
 from generator.run.shard import is_complete
 
 
@@ -50,17 +52,21 @@ class RunSummary:
 # ------------------------------------------------------------------------------------------------ local executor
 def _shard_process(root: str, cfg_dict: dict[str, Any], index: int, q: Any, ttl_s: float,
                    make_renderer: RendererFactory) -> None:
-    """Body of one worker process: render one shard, report frames and the outcome on ``q``."""
+    """Body of one worker process: render one shard, report frames and the outcome on ``q``. When the parent
+    (``run_local``) dies -- killed with SIGKILL, so it could not stop its workers -- the worker stops before its next
+    scene and releases its claim (``claim_and_render``'s ``parent_pid``): no orphan keeps rendering."""
+    parent = os.getppid()
     try:
-
         cfg = config_from_dict(cfg_dict)
         ctx = open_or_create_dataset(root, cfg, progress=False)
         renderer = make_renderer(cfg)
         try:
             status = claim_and_render(ctx, index, renderer, progress=lambda n: q.put(("frames", index, n)),
-                                      ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s)
+                                      ttl_s=ttl_s, watchdog_s=cfg.render.scene_timeout_s, parent_pid=parent)
         finally:
             renderer.close()
+        if status == "orphaned":
+            return  # nobody reads the queue any more
         q.put((status, index, ""))
     except BaseException as e:  # report everything, including KeyboardInterrupt, then die
         q.put(("failed", index, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}"))
@@ -258,25 +264,69 @@ def _retry_or_fail(summary: RunSummary, i: int, msg: str, retries: int, submit, 
         bar.update(1)
 
 # ------------------------------------------------------------------------------------------------------ driver
+def wait_for_busy(root: Path, summary: RunSummary, wait_s: float, rerender, *, progress: bool = True,
+                  poll_s: float = 1.0) -> RunSummary:
+    """Shards of ``summary.busy`` (held by another live worker) are waited for, up to ``wait_s`` seconds: one that
+    becomes complete moves to ``skipped``, one whose claim is released or goes stale (its worker died) is rendered
+    by ``rerender(indices) -> RunSummary``. What is still held at the deadline stays in ``busy``."""
+    deadline = time.monotonic() + wait_s
+    told = False
+    while summary.busy and time.monotonic() < deadline:
+        if progress and not told:
+            print(f"waiting up to {wait_s:g} s for shard(s) {sorted(summary.busy)[:10]} that another worker is "
+                  "rendering (render --wait)", file=sys.stderr)
+            told = True
+        time.sleep(max(0.0, min(poll_s, deadline - time.monotonic())))
+        held, free = [], []
+        for i in summary.busy:
+            if is_complete(root, i):
+                summary.skipped.append(i)
+            elif ShardClaim.is_held(root, i):
+                held.append(i)
+            else:
+                free.append(i)
+        summary.busy = held
+        if free:
+            sub = rerender(free)
+            summary.done += sub.done
+            summary.skipped += sub.skipped
+            summary.busy += sub.busy
+            summary.failed += sub.failed
+            for i, n in sub.attempts.items():
+                summary.attempts[i] = summary.attempts.get(i, 0) + n
+    return summary
+
+
 def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_renderer: RendererFactory,
                    workers: int = 1, progress: bool = True, start: int = 0, executor: str = "local",
-                   timeout_s: float | None = None, retries: int = 1, ray_address: str | None = None) -> RunSummary:
+                   timeout_s: float | None = None, retries: int = 1, ray_address: str | None = None,
+                   wait_s: float = 0.0) -> RunSummary:
     """Render shards ``start .. start+shards-1`` that are not complete yet, each with a renderer from
     ``make_renderer(cfg)``; returns a ``RunSummary``.
 
     The dataset folder (object table, canonical meshes) is prepared here once, before any worker starts.
     ``workers == 0`` renders in this process; otherwise each shard runs in its own spawned process (``local``) or
-    Ray task (``ray``), with ``timeout_s`` per shard and ``retries`` further attempts.
+    Ray task (``ray``), with ``timeout_s`` per shard and ``retries`` further attempts. Shards another live worker
+    holds are waited for up to ``wait_s`` seconds (``wait_for_busy``); those still held after it are ``busy``.
     """
 
     root = Path(root)
     open_or_create_dataset(root, cfg, progress=progress)
+    try:  # what `verify` checks against: no shard goes missing unnoticed
+        record_num_shards(root, start + shards)
+    except OutputError as e:  # a full disk: the shards' own writes will say so; the next run records it
+        print(f"note: {e}", file=sys.stderr)
     clean_stale_tmp(root)
     indices = list(range(start, start + shards))
-    if executor == "ray":
-        return run_ray(root, cfg, indices, address=ray_address, timeout_s=timeout_s, retries=retries,
-                       progress=progress, make_renderer=make_renderer)
-    if workers <= 0:
-        return run_inprocess(root, cfg, indices, progress=progress, make_renderer=make_renderer)
-    return run_local(root, cfg, indices, workers=workers, timeout_s=timeout_s, retries=retries, progress=progress,
-                     make_renderer=make_renderer)
+
+    def run(indices: list[int]) -> RunSummary:
+        if executor == "ray":
+            return run_ray(root, cfg, indices, address=ray_address, timeout_s=timeout_s, retries=retries,
+                           progress=progress, make_renderer=make_renderer)
+        if workers <= 0:
+            return run_inprocess(root, cfg, indices, progress=progress, make_renderer=make_renderer)
+        return run_local(root, cfg, indices, workers=workers, timeout_s=timeout_s, retries=retries,
+                         progress=progress, make_renderer=make_renderer)
+
+    summary = run(indices)
+    return wait_for_busy(root, summary, wait_s, run, progress=progress) if wait_s > 0 else summary

@@ -13,9 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from generator.core.conventions import project_points, transform_points
+from generator.errors import InputError, OutputError
 from generator.formats.shards import Dataset
 
-__all__ = ["colorize_depth", "write_preview"]
+__all__ = ["MAX_PREVIEW_FRAMES", "colorize_depth", "write_preview"]
+
+MAX_PREVIEW_FRAMES = 256  # rows of the contact sheet (--frames): a few hundred MB of pixels at most
 
 
 def colorize_depth(depth: np.ndarray) -> np.ndarray:
@@ -51,11 +54,15 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
 
     from generator.core.meshio import load_obj
 
+    if not 1 <= int(max_frames) <= MAX_PREVIEW_FRAMES:
+        raise InputError(f"preview: max_frames must be in [1, {MAX_PREVIEW_FRAMES}], got {max_frames}")
     ds = Dataset(root)
     out = Path(out) if out else Path(root) / "preview.png"
     pairs = [(s, f) for s, f in ds.frames() if shard is None or s == shard]
     if not pairs:
-        raise SystemExit(f"{root}: no complete shards to preview")
+        which = f"no complete shard {shard} (complete: {ds.shard_indices})" if shard is not None else \
+            "no complete shards"
+        raise InputError(f"{root}: {which} to preview")
     step = max(1, len(pairs) // max_frames)
     pairs = pairs[::step][:max_frames]
     H, W = ds.shard(pairs[0][0]).image_size
@@ -108,6 +115,9 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
                            outline=(255, 255, 255), width=2)
             draw.text((ox + x * scale + 2, oy + y * scale + 2), f"{ia.obj_id}:{ia.visib_fract:.2f}", fill=(255, 255, 0))
         draw.text((4, row * th + 4), f"shard {s} frame {f}", fill=(255, 255, 255))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        sheet.save(out)
+    except (OSError, ValueError) as e:  # no such folder, read-only, full disk; an unknown image extension
+        raise OutputError(f"cannot write the preview {out}: {getattr(e, 'strerror', None) or e}") from e
     return out

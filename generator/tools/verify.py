@@ -27,12 +27,14 @@ from generator.formats.shards import (
     DATASET_FILE,
     MANIFEST_FILE,
     SCENES_FILE,
+    TMP_PREFIX,
     Dataset,
     ShardFormatError,
     canonical_json_sha256,
     check_config_hash,
     check_inside,
     check_scenes,
+    check_shard_entry,
     frame_file,
     load_annotations,
     read_frame,
@@ -51,6 +53,8 @@ class VerifyReport:
     problems: list[str] = field(default_factory=list)
     incomplete: list[str] = field(default_factory=list)
     frames_checked: int = 0
+    expected_shards: int | None = None  # --expect-shards, else dataset.json's num_shards (render --shards N)
+    missing: list[int] = field(default_factory=list)  # indices below expected_shards with no shard folder at all
 
     @property
     def ok(self) -> bool:
@@ -220,7 +224,8 @@ def _verify_shard(path: Path, deep: bool, report: VerifyReport, ds: Dataset) -> 
     return not bad
 
 
-def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path | None) -> VerifyReport:
+def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path | None,
+                   expect_shards: int | None = None) -> VerifyReport:
     """A dataset URL: every listed file is downloaded into the local cache and checked there as a folder is; objects
     under a complete shard's prefix that its manifest does not list, and shard prefixes without a manifest (a
     cut-off upload), are reported from the remote listing. Messages name the URL, not the cache."""
@@ -252,7 +257,7 @@ def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path |
         except ShardFormatError as err:
             if not str(err).endswith(": missing"):  # a missing object is reported below, as for a folder
                 report.problems.append(str(err))
-    local = verify_dataset(ds.root, deep=deep, progress=progress)
+    local = verify_dataset(ds.root, deep=deep, progress=progress, expect_shards=expect_shards)
     for s in shards:
         listed = {e["path"] for e in s.manifest["files"]} | {MANIFEST_FILE}
         for rel in sorted(set(remote_files.get(s.path.name, {})) - listed):
@@ -263,14 +268,33 @@ def _verify_remote(url: str, deep: bool, progress: bool, cache_dir: str | Path |
     return local
 
 
+def _missing_shards(report: VerifyReport, expected: int | None, present: set[int]) -> None:
+    report.expected_shards = expected
+    if expected is not None:
+        report.missing = [i for i in range(expected) if i not in present]
+
+
+def _index_of(name: str) -> int | None:
+    """The shard index of a ``shard-NNNNNN`` or ``.tmp-shard-NNNNNN-...`` folder name, else None."""
+    rest = name[len(TMP_PREFIX):] if name.startswith(TMP_PREFIX) else name[len("shard-"):] if name.startswith(
+        "shard-") else None
+    head = (rest or "").split("-", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
 def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False,
-                   cache_dir: str | Path | None = None) -> VerifyReport:
+                   cache_dir: str | Path | None = None, expect_shards: int | None = None) -> VerifyReport:
     """Verify every complete shard of the dataset at ``root`` (a folder, or a URL read through the local cache in
-    ``cache_dir``); never raises for bad data, reports it."""
+    ``cache_dir``); never raises for bad data, reports it. ``expect_shards`` (default: ``dataset.json``'s
+    ``num_shards``, which ``render --shards N`` records): shards ``0 .. N-1`` of which no folder exists at all are
+    listed in ``missing``."""
     from tqdm import tqdm
 
     if is_url(root):
-        return _verify_remote(str(root), deep, progress, cache_dir)
+        rep = _verify_remote(str(root), deep, progress, cache_dir, expect_shards)
+        unfinished = {_index_of(str(p).rstrip("/").rsplit("/", 1)[-1]) for p in rep.incomplete}
+        rep.missing = [i for i in rep.missing if i not in unfinished]  # prefixes without a manifest: incomplete
+        return rep
     report = VerifyReport()
     try:
         ds = Dataset(root)
@@ -289,10 +313,20 @@ def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = Fals
     except ShardFormatError as e:
         report.problems.append(str(e))
     sdir = Path(root) / "shards"
-    dirs = sorted(p for p in sdir.glob("shard-*") if p.is_dir()) if sdir.is_dir() else []
+    entries = sorted(sdir.glob("shard-*")) if sdir.is_dir() else []
+    dirs = []
+    for p in entries:
+        try:
+            check_shard_entry(p)  # a shard replaced by a file is a problem, never "no shard"
+            dirs.append(p)
+        except ShardFormatError as e:
+            report.problems.append(str(e))
     report.incomplete = [str(p) for p in ds.incomplete()]
     for p in tqdm(dirs, desc="verify", unit="shard", disable=not progress):
         if not (p / MANIFEST_FILE).exists():
             continue
         _verify_shard(p, deep, report, ds)
+    present = {i for i in (_index_of(p.name) for p in [*entries, *(sdir.glob(f"{TMP_PREFIX}*") if sdir.is_dir()
+                                                                     else [])]) if i is not None}
+    _missing_shards(report, expect_shards if expect_shards is not None else ds.info.get("num_shards"), present)
     return report
