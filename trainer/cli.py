@@ -5,7 +5,11 @@ adds its parser to argparse's sub-parser collection and sets ``func`` (the funct
 exit status). Adding ``eval`` or ``predict`` is writing one such function (here or in its own module) and appending
 one entry.
 
-Exit status: 0 done, 2 bad input (a message says what to do), 130 interrupted (after saving ``last.pt``).
+Exit status (``generator.errors``, one table for both command lines): 0 done; 1 a path or input that cannot be read
+or is invalid (a missing or corrupt checkpoint or dataset: ``CheckpointError``, ``ShardFormatError``); 2 a usage or
+config value that is not allowed (argparse, ``--set``, ``--steps -5``, ``FitError``, a ``--set model.*`` that the
+checkpoint's weights do not fit); 124 a deadline passed; 130 interrupted (after saving ``last.pt``). Every error the
+project can name is one ``error: ...`` line (``main``); a traceback is a bug.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
+
+from generator.errors import EXIT_DEADLINE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_USAGE
 
 __all__ = ["SUBCOMMANDS", "add_fit_parser", "build_parser", "main"]
 
@@ -39,6 +45,14 @@ def _run_fit(args: argparse.Namespace) -> int:
     from trainer.config import ConfigError
     from trainer.fit import FitError, FitOptions, fit
 
+    if args.steps is not None and args.steps < 0:
+        print(f"error: --steps must be >= 0 (0: start up, validate and save last.pt without a training step), got "
+              f"{args.steps}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.epochs is not None and args.epochs < 1:
+        print(f"error: --epochs must be >= 1, got {args.epochs}", file=sys.stderr)
+        return EXIT_USAGE
+
     opts = FitOptions(out=args.out, data=args.data, config=args.config, overrides=args.overrides,
                       resume=args.resume, init=args.init, split=args.split, steps=args.steps, epochs=args.epochs,
                       device=args.device,
@@ -52,9 +66,9 @@ def _run_fit(args: argparse.Namespace) -> int:
               file=sys.stderr)
     try:
         res = fit(opts)
-    except (FitError, ConfigError, FileNotFoundError) as e:
+    except (FitError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if res.interrupted:
         return 130
     if not res.is_main:
@@ -139,10 +153,48 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def exit_status(e: BaseException) -> int | None:
+    """The exit status of an error the project names (``generator.errors``' table), None for anything else (a bug:
+    its traceback is shown)."""
+    from generator.errors import UserError
+    from generator.formats.layout import ShardFormatError
+    from trainer.checkpoint import CheckpointError, WeightsMismatchError
+    from trainer.config import ConfigError
+    from trainer.fit_data import FitError
+
+    if isinstance(e, WeightsMismatchError | ConfigError | FitError):
+        return EXIT_USAGE
+    if isinstance(e, CheckpointError | ShardFormatError | UserError):
+        return EXIT_INPUT
+    if isinstance(e, TimeoutError):
+        return EXIT_DEADLINE
+    if isinstance(e, OSError):
+        return EXIT_INPUT
+    try:
+        from trainer.eval.settings import EvalError
+    except ImportError:  # pragma: no cover
+        return None
+    return EXIT_USAGE if isinstance(e, EvalError) else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     if getattr(args, "func", None) is None:
         ap.print_help(sys.stderr)
-        return 2
-    return int(args.func(args))
+        return EXIT_USAGE
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as e:
+        code = exit_status(e)
+        if code is None:
+            raise
+        from trainer.config import ConfigError
+
+        where = f"{e.filename}: " if isinstance(e, OSError) and getattr(e, "filename", None) else ""
+        text = (e.strerror if isinstance(e, OSError) and e.strerror else str(e).strip()) or type(e).__name__
+        print(f"error: {'config: ' if isinstance(e, ConfigError) else ''}{where}{text}", file=sys.stderr)
+        return code

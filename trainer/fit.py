@@ -61,7 +61,16 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from trainer.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
+from trainer.checkpoint import (
+    check_resumable,
+    config_diff,
+    format_diff,
+    get_rng_state,
+    load_checkpoint,
+    load_weights,
+    restore_training_state,
+    save_checkpoint,
+)
 from trainer.config import (
     OptimConfig,
     TrainerConfig,
@@ -150,10 +159,13 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
         last = run / "last.pt"
         if not last.is_file():
             raise FitError(f"--resume: {last} does not exist (start the run without --resume first)")
-        ckpt = load_checkpoint(last)
+        ckpt = check_resumable(load_checkpoint(last), last)
         data = saved_config(ckpt["config"]).to_dict()  # keys the run predates keep the value it ran with
-        data = apply_overrides(data, opts.overrides)  # e.g. a longer schedule or another eval interval
-        return config_from_dict(data), ckpt
+        new = apply_overrides(data, opts.overrides)  # e.g. a longer schedule or another eval interval
+        diff = config_diff(data, new)
+        if diff:
+            print(f"note: --resume: --set changes the run's config in {format_diff(diff)}", file=sys.stderr)
+        return config_from_dict(new), ckpt
     cfg = load_config(opts.config or "default", opts.overrides)
     run = run if run is not None else Path("runs") / cfg.name
     if (run / "last.pt").exists():
@@ -273,6 +285,8 @@ def fit(opts: FitOptions) -> FitResult:
         raise FitError("--steps and --epochs exclude each other (--epochs sets optim.max_steps)")
     if opts.epochs is not None and opts.epochs < 1:
         raise FitError(f"--epochs must be >= 1, got {opts.epochs}")
+    if opts.steps is not None and opts.steps < 0:
+        raise FitError(f"--steps must be >= 0 (0: start up, validate and save, no training step), got {opts.steps}")
     data_root = data_root_of(opts.data if opts.data is not None else ckpt["data"] if ckpt else DEFAULT_DATA)
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
                                                             else None)
@@ -297,15 +311,9 @@ def fit(opts: FitOptions) -> FitResult:
     scaler = torch.amp.GradScaler(d.device.type, enabled=dtype == torch.float16)
     step, best, best_step = 0, None, None  # best = (best metric, its validation loss)
     if ckpt is not None:  # --resume: weights, optimiser, LR schedule position, scaler, RNGs
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        if ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        step, best_step = int(ckpt["step"]), ckpt.get("best_step")
-        best = None if ckpt.get("best_metric") is None else (ckpt["best_metric"], ckpt["best_loss"])
-        set_rng_state(ckpt["rng"])
+        step, best, best_step = restore_training_state(ckpt, run / "last.pt", model, optimizer, scaler, cfg)
     elif opts.init is not None:  # --init: weights only (pretrain -> fine-tune); step, optimiser, best start afresh
-        model.load_state_dict(load_checkpoint(opts.init)["model"])
+        load_weights(model, load_checkpoint(opts.init), opts.init, cfg, "this run's config (--config, --set)")
     raw_model = model
     if d.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if d.device.type == "cuda"
