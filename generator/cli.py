@@ -238,6 +238,10 @@ def cmd_preview(args: argparse.Namespace) -> int:
 def cmd_export_bop(args: argparse.Namespace) -> int:
     from generator.formats.bop_export import export_bop
 
+    if args.depth_scale is not None and not 0 < args.depth_scale <= 1000:
+        print(f"error: --depth-scale must be in (0, 1000] mm per step, got {args.depth_scale}", file=sys.stderr)
+        return EXIT_USAGE
+
     summary = export_bop(args.dir, args.out, split=args.split, image_format=args.image_format,
                          ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
                          progress=not args.quiet)

@@ -43,9 +43,32 @@ def _params(args: argparse.Namespace, source=None):
     return PrepareParams(**kw)
 
 
+#: Bounds of the assets commands' counts (checked before anything is read): a bad value is exit 2.
+MAX_ASSET_WORKERS = 256
+
+
+def check_asset_args(args: argparse.Namespace) -> None:
+    """Raise ``ConfigError`` (exit 2) for an out-of-range count or size flag of ``assets list / prepare / stats``."""
+    from generator.config import ConfigError
+
+    checks = [
+        ("--max-objects", getattr(args, "max_objects", None), lambda v: v >= 1, ">= 1"),
+        ("--workers", getattr(args, "workers", None), lambda v: 0 <= v <= MAX_ASSET_WORKERS,
+         f"in [0, {MAX_ASSET_WORKERS}]"),
+        ("--prepare-timeout", getattr(args, "prepare_timeout", None), lambda v: v >= 0, ">= 0 (0: none)"),
+        ("--max-faces", getattr(args, "max_faces", None), lambda v: v >= 4, ">= 4"),
+        ("--size-jitter", getattr(args, "size_jitter", None), lambda v: 0 <= v <= 0.5, "in [0, 0.5]"),
+    ]
+    for flag, v, ok, what in checks:
+        if v is not None and not ok(v):
+            raise ConfigError(f"{flag} must be {what}, got {v}")
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     """Print the records of ``--meshes`` (id, category, source, path) and a per-category count."""
     from generator.assets.meshes import balanced_subset, open_source
+
+    check_asset_args(args)
 
     src = open_source(args.meshes, args.cache, seed=args.seed)
     recs = balanced_subset(src.records(), args.max_objects, args.seed)
@@ -69,6 +92,7 @@ def _prepare(args: argparse.Namespace):
     from generator.assets.meshes import open_source
     from generator.assets.prepare import prepare_library
 
+    check_asset_args(args)
     source = open_source(args.meshes, args.cache, seed=args.seed)
     return prepare_library(
         source, args.cache, max_objects=args.max_objects, seed=args.seed, workers=args.workers,
