@@ -20,7 +20,8 @@ that run share one such folder and run in page order, so a later block may use w
 
 Also: README.md has at most 250 lines; no page speaks of the project's history (numbered work periods, issue
 numbers, commit hashes, "previous demo"); every relative link and image resolves (anchors included); every config
-key a page names (``section.key``) exists; docs/api.md names every public name of ``generator.shards``.
+key a page names (``section.key``) exists; docs/api.md names every public name of ``generator.shards``;
+docs/bad-input.md lists every exit status of ``generator.errors.EXIT_CODES``.
 """
 
 from __future__ import annotations
@@ -361,3 +362,12 @@ def test_config_keys_named_in_docs_exist(page):
     bad = sorted({f"{m.group(1)}.{m.group(2)}" for m in rx.finditer(page.read_text())
                   if m.group(2) not in _FILE_SUFFIXES and m.group(2) not in sections[m.group(1)]} - _DELIBERATELY_WRONG)
     assert not bad, f"{page.relative_to(ROOT)} names config keys that do not exist: {bad}"
+
+
+def test_bad_input_page_lists_every_exit_status():
+    from generator.errors import EXIT_CODES
+
+    text = (ROOT / "docs" / "bad-input.md").read_text()
+    missing = [f"{code} {name}" for code, name, _ in EXIT_CODES if not re.search(rf"^\| {code} \| `{name}` \|", text,
+                                                                                   re.M)]
+    assert not missing, f"docs/bad-input.md's exit-status table lacks: {missing}"
