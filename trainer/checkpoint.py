@@ -224,9 +224,11 @@ def _check_keys(ckpt: Any, path: Path) -> dict[str, Any]:
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path} is not an FS6D-DPM checkpoint (found {type(ckpt).__name__!r})")
     if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not an FS6D-DPM checkpoint (found {str(ckpt.get('format'))[:60]!r})")
+        found = (f"format {repr(ckpt['format'])[:60]}" if "format" in ckpt else
+                 f"a dict without 'format', keys {sorted(map(str, ckpt))[:6]}")
+        raise CheckpointError(f"{path} is not an FS6D-DPM checkpoint (found {found})")
     if ckpt.get("version") not in CHECKPOINT_VERSIONS_READ:
-        raise CheckpointError(f"{path}: checkpoint version {str(ckpt.get('version'))[:20]!r}; this trainer reads "
+        raise CheckpointError(f"{path}: checkpoint version {repr(ckpt.get('version'))[:20]}; this trainer reads "
                               f"version(s) {list(CHECKPOINT_VERSIONS_READ)}")
     model = ckpt.get("model")
     if not isinstance(model, dict) or not model or not all(
