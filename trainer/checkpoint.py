@@ -27,7 +27,6 @@ another config (``--resume --set``, ``--init``) and, when they do not fit, says 
 from __future__ import annotations
 
 import os
-import pickle
 import random
 import re
 import socket
@@ -252,9 +251,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     _check_file(path)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, KeyError, ValueError, TypeError, AttributeError,
-            IndexError, ImportError, OSError, MemoryError, OverflowError, zipfile.BadZipFile,
-            UnicodeDecodeError) as e:
+    except Exception as e:  # whatever the decoder of an untrusted file raises (UnpicklingError, struct.error,
+        # RuntimeError from the zip reader, KeyError from a damaged opcode stream, ...) means "cannot be loaded"
         raise CheckpointError(f"checkpoint {path}: torch cannot load it ({type(e).__name__}: {_first_line(e)})") \
             from e
     return _check_keys(ckpt, path)
@@ -302,7 +300,7 @@ def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path,
     the checkpoint's config (``what`` says where ``cfg`` came from, e.g. ``"--set"``)."""
     try:
         model.load_state_dict(ckpt["model"])
-    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as e:
+    except Exception as e:  # size mismatches, missing or unexpected keys, tensors of another dtype
         from trainer.config import saved_config
 
         new = cfg if isinstance(cfg, dict) else cfg.to_dict()
@@ -337,7 +335,7 @@ def restore_training_state(ckpt: dict[str, Any], path: str | Path, model: torch.
         if ckpt.get("scaler"):
             scaler.load_state_dict(ckpt["scaler"])
         set_rng_state(ckpt["rng"])
-    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+    except Exception as e:  # untrusted state: whatever these setters raise on it means "cannot resume"
         raise CheckpointError(f"{path}: cannot resume from it: its optimiser, scaler or RNG state does not load "
                               f"({type(e).__name__}: {_first_line(e)})") from e
     step, best_step = int(ckpt["step"]), ckpt.get("best_step")
