@@ -221,3 +221,74 @@ def test_subprocess_prints_one_line(run, tmp_path):
     assert r.stderr.strip().splitlines() == [
         f"error: checkpoint {d}/bad/text.pt: not a checkpoint (not a zip archive: starts with b'hi\\n'; a checkpoint "
         "is what `trainer fit` writes, RUN/best.pt or RUN/last.pt)"]
+
+
+#: Rows whose exit status the documented table fixes but whose code lies in files this change does not touch
+#: (``trainer/eval/cli.py``, ``trainer/fit_data.py``): strict xfail, so the fix there turns them into failures to
+#: remove the marker.
+_ELSEWHERE = pytest.mark.xfail(strict=True, reason="a missing path is exit 1; the status 2 is set in "
+                               "trainer/eval/cli.py or trainer/fit_data.py (FitError)")
+
+# (id, argv given the dataset root, the run folder and tmp, expected status, text that must appear)
+TABLE = [
+    ("fit --steps -5", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--steps", -5], EXIT_USAGE,
+     "--steps must be >= 0"),
+    ("fit --epochs 0", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--epochs", 0], EXIT_USAGE,
+     "--epochs must be >= 1"),
+    ("fit --steps x", lambda r, d, t: ["fit", "--steps", "x"], EXIT_USAGE, "invalid int value"),
+    ("fit --resume --init", lambda r, d, t: ["fit", "--out", d / "run", "--resume", "--init", d / "run" / "best.pt"],
+     EXIT_USAGE, "--resume and --init exclude each other"),
+    ("fit --set bogus", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--config", "tiny", "--set",
+                                         "model.bogus=1"], EXIT_USAGE, "bogus"),
+    ("fit --resume without last.pt", lambda r, d, t: ["fit", "--out", t / "none", "--resume"], EXIT_INPUT,
+     "last.pt does not exist (start the run without --resume first)"),
+    ("fit --init text", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--config", "tiny", "--init",
+                                         d / "bad" / "text.pt"], EXIT_INPUT, "not a checkpoint"),
+    pytest.param("fit --data /no/such", lambda r, d, t: ["fit", "--data", t / "nope", "--out", t / "a", "--config",
+                                                         "tiny"], EXIT_INPUT, "does not exist", marks=_ELSEWHERE),
+    ("eval --checkpoint text", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "bad" / "text.pt",
+                                                "--out", t / "e"], EXIT_INPUT, "not a checkpoint"),
+    ("eval --k 0", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "run" / "best.pt", "--out", t / "e",
+                                    "--k", 0, *EVAL[2:]], EXIT_USAGE, "--k"),
+    ("eval --baselines nope", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "run" / "best.pt", "--out",
+                                               t / "e", "--baselines", "nope"], EXIT_USAGE, "--baselines"),
+    pytest.param("eval --checkpoint /no/such", lambda r, d, t: ["eval", "--data", r, "--checkpoint", t / "no.pt",
+                                                                "--out", t / "e"], EXIT_INPUT, "no such file",
+                 marks=_ELSEWHERE),
+    pytest.param("eval --data /no/such", lambda r, d, t: ["eval", "--data", t / "nope", "--checkpoint",
+                                                          d / "run" / "best.pt", "--out", t / "e"], EXIT_INPUT,
+                 "no such folder", marks=_ELSEWHERE),
+    ("predict --checkpoint text", lambda r, d, t: ["predict", "--checkpoint", d / "bad" / "text.pt",
+                                                   "--from-dataset", r, "--out", t / "p"], EXIT_INPUT,
+     "not a checkpoint"),
+    ("predict --k 0", lambda r, d, t: ["predict", "--checkpoint", d / "run" / "best.pt", "--from-dataset", r,
+                                       "--out", t / "p", "--k", 0], EXIT_USAGE, "--k"),
+    ("predict without views", lambda r, d, t: ["predict", "--checkpoint", d / "run" / "best.pt", "--out", t / "p"],
+     EXIT_USAGE, "give --support FILES... and --query FILE, or --from-dataset"),
+    pytest.param("predict --checkpoint /no/such", lambda r, d, t: ["predict", "--checkpoint", t / "no.pt",
+                                                                   "--from-dataset", r, "--out", t / "p"],
+                 EXIT_INPUT, "no such file", marks=_ELSEWHERE),
+    ("no subcommand", lambda r, d, t: [], EXIT_USAGE, "COMMAND"),
+]
+
+
+def _id(row) -> str:
+    return row.values[0] if hasattr(row, "marks") else row[0]  # a pytest.param, or a plain row
+
+
+@pytest.mark.parametrize("name, argv, code, text", TABLE,
+                         ids=[_id(r) for r in TABLE])
+def test_bad_input_table(name, argv, code, text, run, tmp_path, capsys):
+    root, d = run
+    rc, out, err = call(capsys, argv(root, d, tmp_path))
+    assert "Traceback" not in out + err
+    assert text in out + err, (rc, out, err)
+    assert len([ln for ln in err.splitlines() if ln.startswith("error:")]) <= 1, err
+    assert rc == code, (rc, err)
+
+
+def test_every_trainer_subcommand_has_a_row():
+    from trainer.cli import SUBCOMMANDS
+
+    ids = [_id(r) for r in TABLE]
+    assert {name for name, _ in SUBCOMMANDS} <= {i.split()[0] for i in ids}

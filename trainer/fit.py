@@ -62,6 +62,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from trainer.checkpoint import (
+    CheckpointError,
     check_resumable,
     config_diff,
     format_diff,
@@ -157,8 +158,8 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
     """The run's config and, on ``--resume``, its last checkpoint."""
     if opts.resume and run is not None:
         last = run / "last.pt"
-        if not last.is_file():
-            raise FitError(f"--resume: {last} does not exist (start the run without --resume first)")
+        if not last.is_file():  # a missing input (exit 1), as every missing checkpoint
+            raise CheckpointError(f"--resume: {last} does not exist (start the run without --resume first)")
         ckpt = check_resumable(load_checkpoint(last), last)
         data = saved_config(ckpt["config"]).to_dict()  # keys the run predates keep the value it ran with
         new = apply_overrides(data, opts.overrides)  # e.g. a longer schedule or another eval interval
