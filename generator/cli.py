@@ -207,9 +207,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
           f"{len(rep.incomplete)} incomplete{missing}, {rep.frames_checked} frame(s) decoded")
     if rep.problems:
         return EXIT_INPUT
-    if args.strict and (rep.incomplete or rep.missing):
-        return EXIT_PROBLEMS
-    return EXIT_PROBLEMS if (rep.missing and args.expect_shards is not None) else EXIT_OK
+    return EXIT_PROBLEMS if args.strict and (rep.incomplete or rep.missing) else EXIT_OK
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
@@ -324,8 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--shallow", action="store_true", help="sizes/checksums/annotations only, do not decode images")
     v.add_argument("--strict", action="store_true", help="exit 3 when incomplete or missing shards exist")
     v.add_argument("--expect-shards", type=int, default=None, metavar="N",
-                   help="the dataset should hold shards 0..N-1: list those missing and exit 3 when any is (default: "
-                   "the N of `render --shards N`, recorded in dataset.json, reported but exit 3 only with --strict)")
+                   help="the dataset should hold shards 0..N-1: list those missing (exit 3 with --strict; default: "
+                   "the N of `render --shards N`, recorded in dataset.json)")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_verify)
 
