@@ -37,18 +37,21 @@ lint: $(STAMP)
 render: $(STAMP)
 	$(BIN)/python -m generator render --out $(OUT) --shards $(SHARDS) --config $(CONFIG) --workers $(WORKERS)
 
-# The CPU training demo (README): render the `small` preset (5-6 min on 2 idle cores with WORKERS=2), train the
-# `small` trainer preset (14-20 min: one torch thread, one loader worker), evaluate on the held-out objects (1 min);
-# 27 min 25 s in all from a fresh clone on a 2-core AVX-512 EPYC (20 min 7 s on a faster AVX2 machine). DEMO=dir
-# picks the dataset folder. Fit and eval run torch on one thread: as fast as two on a 2-core machine, and the
-# numbers do not depend on the machine's core count (float sums are ordered by the thread count). The views' poses
-# are ranked by fitness (README: ablations).
+# The CPU training demo (docs/results.md): render the `small` preset's 60 objects drawn with seed 1 (--seed 1: a
+# draw of the embedded library on which no setting of the project was ever tuned), train the `small` trainer preset
+# on the training objects (validating and choosing best.pt on the validation objects), tune every eval-side option
+# and each baseline's settings on the validation objects (--objects val --sweep), then evaluate the test objects
+# once with what validation chose (--tuned) and print the table. The split (split.json): every third object is a
+# test object (20), a seeded quarter of the others validates (10), 30 train. Fit and eval run torch on one thread
+# (the numbers do not depend on the machine's core count). DEMO=dir picks the dataset folder.
 DEMO    ?= data/small
 demo: $(STAMP)
-	$(BIN)/python -m generator render --out $(DEMO) --shards 40 --config small --workers $(WORKERS)
+	$(BIN)/python -m generator render --out $(DEMO) --shards 40 --config small --workers $(WORKERS) --seed 1
 	OMP_NUM_THREADS=1 $(BIN)/python -m trainer fit --data $(DEMO) --out runs/small --config small
-	OMP_NUM_THREADS=1 $(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt --out evals/small \
-	  --max-queries 10 --set model.match_threshold=0.0 --select fitness
+	OMP_NUM_THREADS=1 $(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt --objects val \
+	  --sweep --max-queries 20 --out evals/small-val
+	OMP_NUM_THREADS=1 $(BIN)/python -m trainer eval --data $(DEMO) --checkpoint runs/small/best.pt \
+	  --tuned evals/small-val --max-queries 20 --out evals/small
 
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
 bench: bench-render bench-data bench-io bench-pose bench-train bench-eval

@@ -209,17 +209,28 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
             *_sets([*FAST, "train.batch_size=8", 'split.preset="linemod"', "split.test_group=0"])]
     assert main(argv) == 0
     err = capsys.readouterr().err
-    assert "split 'train'" in err and "26 training episodes" in err and "5 epochs = 15 steps" in err
-    assert json.loads((out / "split.json").read_text()) == {"train_obj_ids": [8, 10, 12, 13], "test_obj_ids": [1, 2]}
+    # Validation: a seeded quarter of the training groups' 'train' images, held out (never trained on); the test
+    # group's images are never read by fit.
+    assert "split 'train'" in err and "17 training episodes" in err and "9 validation episodes" in err
+    assert "5 epochs = 10 steps" in err
+    assert json.loads((out / "split.json").read_text()) == {
+        "train_obj_ids": [8, 10, 12, 13], "val_obj_ids": [8, 10, 12, 13], "test_obj_ids": [1, 2],
+        "val_images": {"fraction": 0.25, "seed": 0}}
     ck = load_checkpoint(out / "last.pt")
-    # --epochs 1: 26 episodes of the training groups in batches of 8 = 3 steps, the schedule's end too.
-    assert ck["data_split"] == "train" and ck["step"] == 3 and ck["config"]["optim"]["max_steps"] == 3
+    # --epochs 1: 17 episodes of the training groups in batches of 8 = 2 steps, the schedule's end too.
+    assert ck["data_split"] == "train" and ck["step"] == 2 and ck["config"]["optim"]["max_steps"] == 2
     cfg = load_config("tiny", ['split.preset="linemod"', "split.test_group=0"])
     train, val, split = open_datasets(lm, cfg, "train")
-    for ds, want in ((train, {8, 10, 12, 13}), (val, {1, 2})):
+    from trainer.data.splits import val_image_mask
+
+    for ds, held in ((train, False), (val, True)):
         b = ds.builder
         assert b.split == "train"  # never the test split that eval queries
-        assert set(b.index.obj_id[b.query_rows].tolist()) == want
+        assert set(b.index.obj_id[b.query_rows].tolist()) <= {8, 10, 12, 13}
+        assert (val_image_mask(b.index.shard[b.query_rows], b.index.frame[b.query_rows], split.val_images)
+                == held).all()
+        sup = np.concatenate(list(b.support_rows.values()))
+        assert not val_image_mask(b.index.shard[sup], b.index.frame[sup], split.val_images).any()
     assert train.textures is None  # BOP has no UV pass: no texture blending
     leaky = EpisodeDataset(lm, cfg.data, [1, 8], augment=False, split="train")
     with pytest.raises(FitError, match=r"object\(s\) \[1\]"):
@@ -227,8 +238,11 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
     check_training_objects(train, split)
 
 
-def test_predict_uses_the_cad_diameter_and_says_so(lm, pretrained, tmp_path, capsys):
+def test_predict_uses_the_support_views_size_not_the_cad_model(lm, pretrained, tmp_path, capsys):
+    """FS6D's setting gives predict no CAD model: the object's size is the support views' (the diameter of their
+    merged points), never models_info.json's, and pose.json says so."""
     from trainer.cli import main
+    from trainer.data.support import support_size
 
     out = tmp_path / "pred"
     im = 3  # a test image of object 1 (scene 1)
@@ -237,9 +251,10 @@ def test_predict_uses_the_cad_diameter_and_says_so(lm, pretrained, tmp_path, cap
     said = capsys.readouterr().out
     pose = json.loads((out / "pose.json").read_text())
     dia = json.loads((lm / "models" / "models_info.json").read_text())["1"]["diameter"] / 1000.0
-    assert pose["diameter_m"] == pytest.approx(dia, rel=1e-9)
-    assert "models_info.json" in pose["diameter_source"] and "CAD model" in said
-    assert pose["diameter_estimate_m"] != pytest.approx(dia)  # what the old code used: the support cloud's box
+    assert pose["diameter_m"] == pose["diameter_estimate_m"] != pytest.approx(dia, rel=1e-6)
+    assert "support views" in pose["diameter_source"] and "support views" in said
+    assert 0.5 * dia < pose["diameter_m"] <= dia * 1.001  # the visible surface spans most of the object
+    assert support_size(np.zeros((0, 3))) > 0
 
 
 def test_symmetric_set_choice(lm):

@@ -201,3 +201,46 @@ def test_match_precision_query_on_object_leaves_the_background_out(run, monkeypa
         assert bool((b.query_valid & ~b.query_on_obj).any())  # the box has background points: the test means something
     frac = np.mean([float((b.query_valid & b.query_on_obj).sum() / b.query_valid.sum()) for b in (b0, b1)])
     assert box["query_on_object"] == pytest.approx(frac) and seg["query_on_object"] == pytest.approx(frac)
+
+
+def test_sweep_on_validation_objects_then_tuned_test_eval(run, capsys):
+    """Choices on validation objects only: ``--objects val --sweep`` evaluates the validation objects (never a test
+    object), tries the method's eval options and every FPFH voxel, writes tuned.json; ``--tuned`` applies the winners
+    to the test objects; ``--sweep`` on the test objects is refused; flags are aliases of eval keys."""
+    from trainer.cli import main
+    from trainer.eval.cli import METHOD_GRID
+
+    root, d = run
+    ckpt = str(d / "run" / "best.pt")
+    split = json.loads((d / "run" / "split.json").read_text())
+    assert split["val_obj_ids"] and not set(split["val_obj_ids"]) & set(split["test_obj_ids"])
+    common = ["--data", str(root), "--checkpoint", ckpt, "--k", "4", "--max-queries", "2", "--device", "cpu",
+              "--quiet"]
+    pytest.importorskip("open3d")
+    assert main(["eval", *common, "--objects", "val", "--sweep", "--out", str(d / "val"),
+                 "--set", "eval.fpfh_sweep=[10, 20]"]) == 0
+    out = capsys.readouterr().out
+    assert "the validation objects" in out and "# Validation sweep" in out
+    res = json.loads((d / "val" / "results.json").read_text())
+    assert set(res["objects"]) <= set(split["val_obj_ids"])
+    assert {"fpfh@size/10", "fpfh@size/20", "fpfh_crop@size/10", "fpfh_crop@size/20"} <= set(res["tables"])
+    tuned = json.loads((d / "val" / "tuned.json").read_text())
+    assert tuned["val_obj_ids"] == split["val_obj_ids"]
+    keys = {o.split("=")[0] for o in tuned["overrides"]}
+    assert keys == {"eval.fpfh_voxel_div", "eval.fpfh_crop_voxel_div", "eval.views", "eval.select",
+                    "model.match_threshold"}
+    assert len(list((d / "val" / "sweep").iterdir())) == 2 * len(METHOD_GRID)  # threshold 0 and the model's own
+    assert main(["eval", *common, "--tuned", str(d / "val"), "--out", str(d / "test")]) == 0
+    out = capsys.readouterr().out
+    assert "settings tuned on the validation objects" in out and "the test objects" in out
+    res = json.loads((d / "test" / "results.json").read_text())
+    assert set(res["objects"]) <= set(split["test_obj_ids"])
+    for o in tuned["overrides"]:
+        k, v = o.split("=")
+        if k.startswith("eval."):
+            assert json.dumps(res["settings"][k[5:]]) == v or float(res["settings"][k[5:]]) == float(v)
+    assert {"fpfh", "fpfh_crop"} <= set(res["tables"]) and (d / "test" / "model_points.npz").exists()
+    assert main(["eval", *common, "--sweep", "--out", str(d / "bad")]) == 2
+    assert "--objects val" in capsys.readouterr().err
+    assert main(["eval", *common, "--k", "0", "--out", str(d / "bad")]) == 2
+    assert "eval.k_support" in capsys.readouterr().err

@@ -325,12 +325,13 @@ def test_dataset_pickles_without_open_files(root, cfg, split):
 def test_make_episode_datasets_with_the_texture_pool(root, cfg):
     pytest.importorskip("generator.assets.textures")
     c = load_config("tiny", ["data.texture_blend_prob=1.0"])
-    train, test, split = make_episode_datasets(root, c, cache_dir=root.parent / "tex-cache")
-    assert train.textures is not None and len(train.textures) > 3 and test.textures is None
-    assert train.augment and not test.augment
+    train, val, split = make_episode_datasets(root, c, cache_dir=root.parent / "tex-cache")
+    assert train.textures is not None and len(train.textures) > 3 and val.textures is None
+    assert train.augment and not val.augment
     assert set(train.builder.obj_ids) == set(split.train_obj_ids)
-    assert set(test.builder.obj_ids) == set(split.test_obj_ids)
-    assert int(train[0].texture_id) >= 0 and int(test[0].texture_id) == -1
+    assert set(val.builder.obj_ids) == set(split.val_obj_ids) and split.val_obj_ids  # validation objects, not test
+    assert not set(val.builder.obj_ids) & set(split.test_obj_ids)
+    assert int(train[0].texture_id) >= 0 and int(val[0].texture_id) == -1
 
 
 def test_episode_supports_are_farthest_rotation_samples(root, cfg, split):

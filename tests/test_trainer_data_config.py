@@ -124,10 +124,47 @@ def test_split_is_disjoint_and_all_test():
     with pytest.raises(ValueError, match="both"):
         Split((1, 2), (2, 3))
     s = make_split([1, 2, 3, 4, 5, 6], load_config("tiny").split)
-    assert not set(s.train_obj_ids) & set(s.test_obj_ids)
-    assert set(s.train_obj_ids) | set(s.test_obj_ids) == {1, 2, 3, 4, 5, 6}
+    tr, va, te = set(s.train_obj_ids), set(s.val_obj_ids), set(s.test_obj_ids)
+    assert not tr & te and not va & te and not tr & va
+    assert tr | va | te == {1, 2, 3, 4, 5, 6} and te == {3, 6} and len(va) == 1  # 0.25 of 4, at least one
     assert s.obj_ids("train") == s.train_obj_ids and s.obj_ids("test") == s.test_obj_ids
+    assert s.obj_ids("val") == s.val_obj_ids
     a = make_split([4, 2], load_config("tiny", ["split.mode=all_test"]).split)
     assert a == Split((), (2, 4))
     with pytest.raises(ConfigError, match="no objects"):
         make_split([3, 6], load_config("tiny", ["split.test_group=1"]).split)  # group 1 (id % 3 == 1) is empty
+
+
+def test_three_object_sets_validation_fraction_and_images():
+    """train / validation / test: disjoint, validation a seeded fraction of the training side (never the last
+    training object), none with val_fraction 0; on BOP folders (val_mode auto) the training objects' images are cut
+    instead, by a seeded hash that is the same in every call."""
+    import numpy as np
+
+    from trainer.data.splits import ValImages, val_image_mask
+
+    ids = list(range(1, 61))
+    s = make_split(ids, load_config("tiny").split)
+    assert (len(s.train_obj_ids), len(s.val_obj_ids), len(s.test_obj_ids)) == (30, 10, 20)
+    assert set(s.test_obj_ids) == {i for i in ids if i % 3 == 0}
+    assert not set(s.val_obj_ids) & set(s.train_obj_ids)
+    assert make_split(ids, load_config("tiny").split) == s  # seeded
+    other = make_split(ids, load_config("tiny", ["split.seed=1"]).split)
+    assert other.test_obj_ids == s.test_obj_ids and other.val_obj_ids != s.val_obj_ids
+    none = make_split(ids, load_config("tiny", ["split.val_fraction=0"]).split)
+    assert none.val_obj_ids == () and len(none.train_obj_ids) == 40
+    two = make_split([1, 2, 3], load_config("tiny").split)  # one test object, two training ones: one validates
+    assert len(two.train_obj_ids) == 1 and len(two.val_obj_ids) == 1
+    one = make_split([1, 3], load_config("tiny").split)  # a single training object is never taken
+    assert one.train_obj_ids == (1,) and one.val_obj_ids == ()
+    b = make_split(ids, load_config("tiny").split, bop=True)
+    assert b.val_images == ValImages(0.25, 0) and b.val_obj_ids == b.train_obj_ids and len(b.train_obj_ids) == 40
+    assert make_split(ids, load_config("tiny", ['split.val_mode="objects"']).split, bop=True).val_images is None
+    shard, frame = np.repeat(np.arange(20), 50), np.tile(np.arange(50), 20)
+    m = val_image_mask(shard, frame, b.val_images)
+    assert 0.2 < m.mean() < 0.3 and np.array_equal(m, val_image_mask(shard, frame, ValImages(0.25, 0)))
+    assert not np.array_equal(m, val_image_mask(shard, frame, ValImages(0.25, 1)))
+    with pytest.raises(ConfigError, match="val_fraction"):
+        load_config("tiny", ["split.val_fraction=1.0"])
+    with pytest.raises(ValueError, match="validation and the test"):
+        Split((1,), (2,), (2,))

@@ -74,11 +74,14 @@ def test_validation_is_a_seeded_sample_over_all_held_out_shards(root):
     import numpy as np
 
     from trainer import fit as fit_mod
-    from trainer.data.batch import make_episode_datasets
+    from trainer.data.batch import EpisodeDataset, make_episode_datasets
     from trainer.model.net import build_model
 
     cfg = load_config("tiny", [*FAST, "train.eval_episodes=3"])
-    _, val, _ = make_episode_datasets(root, cfg, textures=None)
+    _, v, split = make_episode_datasets(root, cfg, textures=None)
+    assert set(v.builder.obj_ids) == set(split.val_obj_ids) and not set(split.val_obj_ids) & set(split.test_obj_ids)
+    # validation_indices on a set of episodes that spans both shards (here: every object's)
+    val = EpisodeDataset(root, cfg.data, [1, 2, 3, 4, 5, 6], augment=False, seed=cfg.seed)
     b = val.builder
     n = len(val)
     shard_of = b.index.shard[b.query_rows]

@@ -66,10 +66,12 @@ def test_ycbv_preset_is_the_papers_group_table():
 
 
 def test_preset_alone_selects_it_as_in_the_fine_tuning_command():
-    # `--set split.preset='"linemod"' --set split.test_group=0` (README, issue 13): no split.mode needed.
+    # `--set split.preset='"linemod"' --set split.test_group=0` (docs/bop.md): no split.mode needed.
     cfg = load_config("tiny", ['split.preset="linemod"', "split.test_group=0"]).split
     s = make_split(range(1, 16), cfg)
-    assert s.test_obj_ids == (1, 2, 4, 5, 6) and s.train_obj_ids == (8, 9, 10, 11, 12, 13, 14, 15)
+    assert s.test_obj_ids == (1, 2, 4, 5, 6) and set(s.train_obj_ids) | set(s.val_obj_ids) == set(range(8, 16))
+    b = make_split(range(1, 16), cfg, bop=True)  # a BOP folder: validation on held-out images, all 8 train
+    assert b.test_obj_ids == (1, 2, 4, 5, 6) and b.train_obj_ids == (8, 9, 10, 11, 12, 13, 14, 15)
     cfg = load_config("tiny", {"split": {"mode": "preset", "preset": "linemod", "test_group": 2}}).split
     assert make_split(range(1, 16), cfg).test_obj_ids == (12, 13, 14, 15)
     with pytest.raises(ConfigError, match="contradicts"):

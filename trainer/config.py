@@ -27,7 +27,9 @@ from generator import typed_config
 __all__ = [
     "PRESET_DIR",
     "ConfigError",
+    "BASELINES",
     "DataConfig",
+    "EvalConfig",
     "ModelConfig",
     "OptimConfig",
     "SplitConfig",
@@ -70,6 +72,15 @@ class SplitConfig:
     dataset rendered from meshes never trained on). Setting ``preset`` while ``mode`` is left at its default
     ``"modulo"`` selects the preset (``--set split.preset='"linemod"'`` is enough); with ``"random"``, ``"lists"`` or
     ``"all_test"`` it is a contradiction and refused.
+
+    Three object sets (``trainer.data.splits.Split``): ``test_group`` is the test set (reported once per
+    configuration, never used for a choice); of the other groups' objects a seeded ``val_fraction`` (at least one
+    when it is > 0 and two or more are left) are the validation objects, never trained on: ``fit`` validates and
+    picks ``best.pt`` on them, ``trainer eval --objects val`` tunes every eval-side choice and the baselines' settings
+    on them. ``val_mode``: ``"objects"`` (that), ``"images"`` (the training objects' images are cut instead: a seeded
+    ``val_fraction`` of them hold the validation queries, never trained on -- for BOP folders, whose training groups
+    are too few objects to give some up: FS6D fine-tunes on all of them), ``"auto"`` (images on a BOP folder,
+    objects on our shards).
     """
 
     mode: str = "modulo"
@@ -79,6 +90,8 @@ class SplitConfig:
     groups: list[list[int]] | None = None  # mode "lists"
     preset: str | None = None  # mode "preset"
     unlisted: str = "drop"  # objects in no group ("lists"/"preset"): "drop" | "train" | "error"
+    val_fraction: float = 0.25  # of the training side's objects (or images): the validation set
+    val_mode: str = "auto"  # "objects" | "images" | "auto" (images on BOP folders, objects on our shards)
 
     @property
     def effective_mode(self) -> str:
@@ -88,6 +101,9 @@ class SplitConfig:
     def validate(self) -> None:
         _choice("split.mode", self.mode, ("modulo", "random", "lists", "preset", "all_test"))
         _choice("split.unlisted", self.unlisted, ("drop", "train", "error"))
+        _choice("split.val_mode", self.val_mode, ("objects", "images", "auto"))
+        if not 0.0 <= float(self.val_fraction) < 1.0:
+            raise ConfigError(f"split.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.preset and self.mode not in ("modulo", "preset"):
             raise ConfigError(f"split.preset {self.preset!r} contradicts split.mode {self.mode!r} (a preset is its own "
                               "grouping: leave split.mode at 'modulo' or set it to 'preset')")
@@ -355,6 +371,102 @@ class TrainConfig:
         _choice("train.best_metric", self.best_metric, ("f1", "precision", "recall", "loss"))
 
 
+#: The FPFH baseline's voxel sizes a validation sweep tries, as divisors of the object's support-view size
+#: (``trainer.data.support.support_size``): voxel = size / divisor; normal radius 2 voxels, feature radius 5.
+FPFH_SWEEP_DIVISORS = (10.0, 15.0, 20.0, 25.0, 30.0, 40.0)
+
+
+@dataclass
+class EvalConfig:
+    """``python -m trainer eval`` (and ``predict``): every setting in one place; each eval flag is an alias of one
+    key (``--k`` = ``eval.k_support``, ``--select`` = ``eval.select``, ...; ``--set eval.KEY=VALUE`` works too).
+    Training's ``data.k_support`` is a separate setting (the views of a training episode).
+
+    Object sets (``objects``): ``"test"`` (the split's test objects: evaluated once per configuration, never
+    used for a choice), ``"val"`` (the validation objects: where every eval-side choice and each baseline's
+    settings are decided, ``sweep``), ``"all"`` (every object of the dataset is novel: a dataset rendered from
+    meshes never trained on). Sizes and thresholds: fractions of the object's size as its support views give it
+    (``support_size``); the CAD model is read for the metrics only (surface samples, ``model_points`` of them,
+    and its diameter for ADD-0.1d).
+    """
+
+    objects: str = "test"
+    k_support: int = 16  # FS6D §4: 16 support views per object
+    ransac_iters: int = 1000
+    ransac_threshold: float = 0.04  # inlier distance as a fraction of the object's support-view size
+    icp: bool = False  # also report "<method>+icp" (the same poses refined by ICP) as a separate row
+    icp_max_dist: float = 0.02  # fraction of the object's support-view size
+    baselines: list[str] = field(default_factory=lambda: ["tp_ub", "gt_matches", "fpfh", "fpfh_crop"])
+    max_queries_per_object: int | None = None  # a seeded sample of this many of the object's queries
+    model_points: int = 2000  # metric points per object: seeded, area-weighted samples of the CAD surface
+    seed: int = 0
+    batch_size: int = 4  # queries of one object per network / solver call
+    # "best": one RANSAC pose per support view, the one of minimum alignment loss wins (FS6D §3.3.5, "Pose
+    # Parameters Estimation": "we can obtain K predicted pose parameters along with their losses. We select the one
+    # with minimum loss"); "pooled": one RANSAC over the matches of all K views together (every support point is in
+    # the object frame, so the K sets are one correspondence set), an alternative the paper does not use.
+    views: str = "best"
+    # How "best" ranks the K views' poses: "loss" = their own correspondences' alignment loss (FS6D §3.3.5);
+    # "fitness" = the whole object's points (all K views) moved by each pose onto the query's crop points, mean
+    # truncated distance at ransac_threshold (trainer.geometry.pose_result.select_by_fitness).
+    select: str = "loss"
+    # The FPFH baseline's voxel: the object's support-view size / this (normal radius 2 voxels, feature radius 5).
+    fpfh_voxel_div: float = 20.0
+    fpfh_crop_voxel_div: float = 20.0  # the same for FPFH on the method's crop (every crop point)
+    sweep: bool = False  # on validation objects: try every eval-side option and baseline setting, write tuned.json
+    fpfh_sweep: list[float] = field(default_factory=lambda: list(FPFH_SWEEP_DIVISORS))
+    support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
+    query_split: str | None = None
+    targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"
+    symmetric_from: str = "auto"  # "auto" (the paper's set for LineMOD / YCB-V, else models_info), "paper",
+    # "models_info", "none"
+    protocol: str = "auto"  # "auto" (from the BOP folder's name: lm, ycbv), "linemod", "ycbv", "none"
+
+    def validate(self) -> None:
+        _choice("eval.objects", self.objects, ("test", "val", "all"))
+        if not 1 <= int(self.k_support) <= 64:
+            raise ConfigError(f"eval.k_support (--k) must be in [1, 64], got {self.k_support}")
+        if not 1 <= int(self.ransac_iters) <= 1_000_000:
+            raise ConfigError(f"eval.ransac_iters must be in [1, 1000000], got {self.ransac_iters}")
+        if not 1 <= int(self.batch_size) <= 1024:
+            raise ConfigError(f"eval.batch_size must be in [1, 1024], got {self.batch_size}")
+        if self.max_queries_per_object is not None and not 1 <= int(self.max_queries_per_object) <= 10**7:
+            raise ConfigError(f"eval.max_queries_per_object (--max-queries) must be >= 1, got "
+                              f"{self.max_queries_per_object}")
+        if not 1 <= int(self.model_points) <= 10**6:
+            raise ConfigError(f"eval.model_points must be in [1, 1000000], got {self.model_points}")
+        for name in ("ransac_threshold", "icp_max_dist"):
+            if not 0 < float(getattr(self, name)) <= 10:
+                raise ConfigError(f"eval.{name} must be in (0, 10] (a fraction of the object size), got "
+                                  f"{getattr(self, name)}")
+        for name in ("fpfh_voxel_div", "fpfh_crop_voxel_div"):
+            if not 1 <= float(getattr(self, name)) <= 1000:
+                raise ConfigError(f"eval.{name} must be in [1, 1000], got {getattr(self, name)}")
+        if not self.fpfh_sweep or not all(1 <= float(v) <= 1000 for v in self.fpfh_sweep):
+            raise ConfigError(f"eval.fpfh_sweep must be a non-empty list of divisors in [1, 1000], got "
+                              f"{self.fpfh_sweep}")
+        unknown = sorted(set(self.baselines) - set(BASELINES))
+        if unknown:
+            raise ConfigError(f"eval.baselines (--baselines): unknown {unknown} (known: {', '.join(BASELINES)})")
+        _choice("eval.views", self.views, ("best", "pooled"))
+        _choice("eval.select", self.select, ("loss", "fitness"))
+        _choice("eval.targets", self.targets, ("auto", "bop19", "all"))
+        _choice("eval.symmetric_from", self.symmetric_from, ("auto", "paper", "models_info", "none"))
+        _choice("eval.protocol", self.protocol, ("auto", "linemod", "ycbv", "none"))
+
+
+#: The baselines ``trainer eval`` can put in its table, and what each receives beyond the method's inputs.
+BASELINES = {
+    "tp_ub": "TP-UB, an oracle: the support view whose rotation is nearest the query's ground truth, translated by "
+             "the shift between its points' centre and the query's ground-truth-mask points' centre",
+    "gt_matches": "our RANSAC solver on ground-truth matches (an upper bound of what matching can give)",
+    "fpfh": "Open3D FPFH + RANSAC, no ICP, from the merged support points to the query's points inside the "
+            "ground-truth mask (given the query's segmentation)",
+    "fpfh_crop": "Open3D FPFH + RANSAC, no ICP, from the merged support points to every point of the method's crop "
+                 "(the method's own input)",
+}
+
+
 @dataclass
 class TrainerConfig(typed_config.ConfigRoot):
     """All sections. Add a stage by adding a dataclass field here (see the module docstring)."""
@@ -366,6 +478,7 @@ class TrainerConfig(typed_config.ConfigRoot):
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def validate(self) -> TrainerConfig:
         self.validate_sections()
@@ -387,7 +500,9 @@ def load_config(
 
 #: Keys added after runs were saved, with the value that reproduces such a run (not today's default): a saved config
 #: (``RUN/config.json``, a checkpoint's ``config``) lacking one meant that value.
-SAVED_BEFORE_KEY: dict[tuple[str, str], Any] = {("data", "estimate_normals"): False}
+SAVED_BEFORE_KEY: dict[tuple[str, str], Any] = {("data", "estimate_normals"): False,
+                                                 # runs before validation objects validated on the test objects
+                                                 ("split", "val_fraction"): 0.0}
 
 
 def saved_config(d: dict[str, Any]) -> TrainerConfig:

@@ -1,16 +1,17 @@
-"""``python -m trainer fit``: train FS6D-DPM on few-shot episodes, validate on held-out objects, checkpoint.
+"""``python -m trainer fit``: train FS6D-DPM on few-shot episodes, validate on validation objects, checkpoint.
 
 Read ``fit`` top to bottom: resolve the config (a preset/file + ``--set``, or the run's own config on ``--resume``),
 open the dataset and its object split, build the model and AdamW, restore a checkpoint (``--resume``: everything;
 ``--init``: weights only), then loop: learning rate from ``get_lr(step)`` (warmup + cosine, nanoGPT), forward under
 autocast (CUDA), NLL of the ground-truth assignment, backward (GradScaler for fp16), clip, step; log every
-``train.log_every`` steps, validate every ``train.eval_every`` steps on the held-out objects, write ``last.pt`` every
+``train.log_every`` steps, validate every ``train.eval_every`` steps on the validation objects (never the test
+objects: ``trainer.data.splits``), write ``last.pt`` every
 ``train.ckpt_every`` steps and at the end, ``best.pt`` whenever the validation metric improves.
 
 Run folder (``--out RUN``)::
 
     RUN/config.json     the resolved config (what ``--resume`` uses)
-    RUN/split.json      the object split (training and held-out objects)
+    RUN/split.json      the object split (training, validation and test objects)
     RUN/last.pt         the latest checkpoint (``trainer.checkpoint``), RUN/best.pt the best validation so far
     RUN/metrics.jsonl   one JSON line per log/validation event (also in TensorBoard, RUN/tb, when installed)
 
@@ -31,7 +32,8 @@ BOP dataset folders (``--data data/bop/lm``, FS6D's fine-tuning, §4.4: "fine-tu
 epochs"): one split is read (``--split``; default: the protocol's training images, ``train`` for LineMOD,
 ``train_real`` for YCB-V, ``trainer.data.bop.default_split``). Training episodes come from the training objects' images
 of that split only -- checked before the first step (``check_training_objects``) and on every episode
-(``trainer.data.episodes``) -- and validation episodes from the held-out objects' images of the same split, never from
+(``trainer.data.episodes``) -- and validation episodes from held-out images of the training objects (``split.val_mode``
+"images"), never an image of a test object, never from
 the ``test`` split that ``trainer eval`` queries. BOP data has no UV pass, so no texture blending.
 
 Validation metrics (``trainer.model.matching``): match precision and recall on a seeded sample of
@@ -325,16 +327,21 @@ def fit(opts: FitOptions) -> FitResult:
         save_config(cfg, run / "config.json")
         (run / "split.json").write_text(json.dumps(split.to_dict()) + "\n")
         n_params = count_parameters(raw_model)["total"]
-        print(f"fit: {cfg.name} config, {n_params / 1e6:.2f}M parameters, {len(train_ds)} training episodes "
-              f"(objects {list(split.train_obj_ids)}), {len(val_ds)} held-out (objects {list(split.test_obj_ids)}), "
-              f"device {d.device}{f' x{d.world}' if d.world > 1 else ''}, amp {dtype}, steps {step} -> {max_steps}",
+        print(f"fit: {cfg.name} config, {n_params / 1e6:.2f}M parameters, {len(train_ds)} training episodes, "
+              f"{len(val_ds)} validation episodes, device {d.device}{f' x{d.world}' if d.world > 1 else ''}, amp "
+              f"{dtype}, steps {step} -> {max_steps}", file=sys.stderr)
+        vi = split.val_images
+        print(f"fit: objects: train {list(split.train_obj_ids)}; validation "
+              f"{'= held-out images (' + format(vi.fraction, 'g') + ') of the training objects' if vi else ''}"
+              f"{'' if vi else list(split.val_obj_ids)}; test {list(split.test_obj_ids)} (never read by fit)",
               file=sys.stderr)
         if data_split is not None:
             from trainer.eval.paper import FINETUNE_EPOCHS
 
             print(f"fit: BOP folder {data_root}, split {data_split!r}: training on objects {list(split.train_obj_ids)}"
-                  f" only (held-out {list(split.test_obj_ids)}: validation on their {data_split!r} images, never "
-                  f"trained on); one epoch = {per_epoch} steps at batch size {cfg.train.batch_size}"
+                  f" only (test objects {list(split.test_obj_ids)} are never read; validation on held-out "
+                  f"{data_split!r} images of the training objects, never trained on); one epoch = {per_epoch} steps "
+                  f"at batch size {cfg.train.batch_size}"
                   f"{f' x{d.world}' if d.world > 1 else ''}, the paper fine-tunes for {FINETUNE_EPOCHS} epochs = "
                   f"{FINETUNE_EPOCHS * per_epoch} steps (--epochs {FINETUNE_EPOCHS})", file=sys.stderr)
     log = MetricsLog(run, d.main)
@@ -359,7 +366,7 @@ def fit(opts: FitOptions) -> FitResult:
                 save_checkpoint(checkpoint_state(), run / "best.pt")
             tqdm.write(f"step {step}: val loss {val['loss']:.4f} precision {val['precision']:.3f} recall "
                        f"{val['recall']:.3f} f1 {val['f1']:.3f} | mutual-NN precision {val['precision_mnn']:.3f} "
-                       f"recall {val['recall_mnn']:.3f} ({int(val['episodes'])} held-out episodes)"
+                       f"recall {val['recall_mnn']:.3f} ({int(val['episodes'])} validation episodes)"
                        f"{' *best*' if improved else ''}", file=sys.stderr)
         return val
 

@@ -60,9 +60,12 @@ def validation_indices(n: int, k: int, seed: int) -> list[int]:
 
 
 def check_training_objects(train: EpisodeDataset, split: Any) -> None:
-    """Raise ``FitError`` when a training episode could use a held-out object, as query or as support view: the
-    builder's objects, its query instances and its support candidates must all be training objects."""
+    """Raise ``FitError`` when a training episode could use a test or validation object, as query or as support
+    view: the builder's objects, its query instances and its support candidates must all be training objects (and,
+    with held-out validation images, never one of those images)."""
     test = set(int(i) for i in split.test_obj_ids)
+    if getattr(split, "val_images", None) is None:
+        test |= set(int(i) for i in getattr(split, "val_obj_ids", ()))
     b = train.builder
     bad = set(b.obj_ids) & test
     rows = np.concatenate([b.query_rows] + [r for r in b.support_rows.values()]) if len(b.index) else np.zeros(0, int)
@@ -72,6 +75,12 @@ def check_training_objects(train: EpisodeDataset, split: Any) -> None:
     if bad:
         raise FitError(f"the training episodes would use object(s) {sorted(bad)} outside the training side of the "
                        f"split ({split.to_dict()}): refusing to train")
+    vi = getattr(split, "val_images", None)
+    if vi is not None and len(rows):
+        from trainer.data.splits import val_image_mask
+
+        if val_image_mask(b.index.shard[rows], b.index.frame[rows], vi).any():
+            raise FitError("the training episodes would use held-out validation images: refusing to train")
 
 
 @dataclass
@@ -168,12 +177,18 @@ def open_datasets(root: Path, cfg: TrainerConfig,
                        f"objects: {e}. Render more objects, or change the split (e.g. --set split.num_groups=2, "
                        "split.mode=lists with split.groups)") from e
     if not split.train_obj_ids or not split.test_obj_ids:
-        raise FitError(f"the split of {root} leaves no {'training' if not split.train_obj_ids else 'held-out'} "
+        raise FitError(f"the split of {root} leaves no {'training' if not split.train_obj_ids else 'test'} "
                        f"objects ({split.to_dict()}); fit needs both (check split.mode / split.test_group)")
-    if cfg.train.eval_augment:  # fixed augmented draws (epoch 0 of the held-out side), see TrainConfig
-        val = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=True, textures=train.textures, seed=cfg.seed,
-                             split=data_split, neighbours=train.neighbours)
-    for name, d in (("training", train), ("held-out", val)):
+    if not split.val_obj_ids:
+        raise FitError(f"the split of {root} leaves no validation objects ({split.to_dict()}): fit validates and "
+                       "chooses best.pt on validation objects, never on the test objects; set split.val_fraction > 0 "
+                       "(e.g. --set split.val_fraction=0.25) with at least two objects on the training side")
+    if cfg.train.eval_augment:  # fixed augmented draws (epoch 0 of the validation side), see TrainConfig
+        vi = split.val_images
+        val = EpisodeDataset(root, cfg.data, split.val_obj_ids, augment=True, textures=train.textures, seed=cfg.seed,
+                             split=data_split, neighbours=train.neighbours,
+                             images=None if vi is None else ("val", vi))
+    for name, d in (("training", train), ("validation", val)):
         if len(d) == 0:
             raise FitError(f"no usable query instance of the {name} objects in {root} (visibility below "
                            f"data.query_visib_min={cfg.data.query_visib_min} or fewer than data.min_px_visib pixels)")

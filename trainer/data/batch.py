@@ -231,6 +231,8 @@ class EpisodeDataset(TorchDataset):
         neighbours: the backbone's neighbourhood rules (``NeighbourSpec.from_model_config(cfg.model)``): episodes
             then carry every view's neighbourhoods, computed here (in the loader's workers) instead of on every
             forward; None: episodes carry none.
+        images: held-out validation images (``EpisodeBuilder``'s ``images``): ``("train", ValImages)`` or
+            ``("val", ValImages)``; None: every image of the objects.
 
     The dataset folder is opened lazily in each worker process; nothing open is pickled.
     """
@@ -238,7 +240,7 @@ class EpisodeDataset(TorchDataset):
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, textures: TextureBank | FolderTextureBank | None = None, seed: int = 0,
                  max_retries: int = 8, cache_frames: int | None = None, split: str | None = None,
-                 neighbours: NeighbourSpec | None = None) -> None:
+                 neighbours: NeighbourSpec | None = None, images: tuple[str, Any] | None = None) -> None:
         self.cfg = cfg
         self.textures = textures
         self.seed = int(seed)
@@ -248,7 +250,7 @@ class EpisodeDataset(TorchDataset):
         self.neighbours = neighbours
         self.builder = EpisodeBuilder(root, cfg, obj_ids, augment=augment,
                                       num_textures=len(textures) if textures is not None else 0,
-                                      cache_frames=cache_frames, split=split)
+                                      cache_frames=cache_frames, split=split, images=images)
 
     def __len__(self) -> int:
         return len(self.builder)
@@ -342,7 +344,8 @@ def make_episode_datasets(
     cache_dir: str | Path | None = None,
     data_split: str | None = None,
 ) -> tuple[EpisodeDataset, EpisodeDataset, Split]:
-    """The training and novel-object (test) episode datasets of a dataset folder under ``cfg``'s split.
+    """The training and validation episode datasets of a dataset folder under ``cfg``'s split (three object sets,
+    ``trainer.data.splits``: the test objects are never read here).
 
     Args:
         textures: a ``TextureBank``, ``"pool"`` (the embedded texture pool of ``generator.assets.textures``, or
@@ -350,17 +353,17 @@ def make_episode_datasets(
             built only when ``cfg.data.texture_blend_prob > 0``) or None (no texture blending).
         cache_dir: where the pool may write its procedural textures (default ``<root>/.cache``).
         data_split: for a BOP dataset folder, the split both datasets read (e.g. ``train``: the training objects'
-            episodes for training, the held-out objects' for validation).
+            episodes for training, the validation images' for validation).
 
     Returns:
-        ``(train, test, split)``: ``train`` augments (seed ``cfg.seed``), ``test`` does not; both compute the
+        ``(train, val, split)``: ``train`` augments (seed ``cfg.seed``), ``val`` does not; both compute the
         backbone's neighbourhoods of ``cfg.model`` in the loader (``EpisodeDataset``'s ``neighbours``) unless
         ``data.loader_neighbours`` is false.
     """
-    from trainer.data.bop import open_any
+    from trainer.data.bop import is_bop_folder, open_any
 
     root = Path(root)
-    split = make_split(open_any(root, data_split).objects.keys(), cfg.split)
+    split = make_split(open_any(root, data_split).objects.keys(), cfg.split, bop=is_bop_folder(root))
     if isinstance(textures, str):
         if textures != "pool":
             raise ValueError(f"make_episode_datasets: textures must be a TextureBank, 'pool' or None, got {textures!r}")
@@ -372,8 +375,9 @@ def make_episode_datasets(
         else:
             textures = TextureBank.from_pool(cache_dir or root / ".cache", d.texture_size)
     nb = NeighbourSpec.from_model_config(cfg.model) if cfg.data.loader_neighbours else None
+    vi = split.val_images
     train = EpisodeDataset(root, cfg.data, split.train_obj_ids, augment=True, textures=textures, seed=cfg.seed,
-                           split=data_split, neighbours=nb)
-    test = EpisodeDataset(root, cfg.data, split.test_obj_ids, augment=False, seed=cfg.seed, split=data_split,
-                          neighbours=nb)
-    return train, test, split
+                           split=data_split, neighbours=nb, images=None if vi is None else ("train", vi))
+    val = EpisodeDataset(root, cfg.data, split.val_obj_ids, augment=False, seed=cfg.seed, split=data_split,
+                         neighbours=nb, images=None if vi is None else ("val", vi))
+    return train, val, split

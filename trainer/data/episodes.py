@@ -26,7 +26,7 @@ from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
 from generator.formats.shards import Dataset
 from trainer.config import DataConfig
 from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
-from trainer.data.support import CroppedView, SupportView, make_support_view, select_support_views
+from trainer.data.support import CroppedView, SupportView, make_support_view, select_support_views, support_size
 from trainer.data.views import CropBox, EpisodeError, ViewCrop, crop_view, relaxed_box, sample_points
 from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
@@ -139,11 +139,20 @@ class EpisodeBuilder:
             holds). The cache is an LRU keyed by (shard, frame), bounded by the bytes of its arrays
             (``data.frame_cache_mb``) and this count; frames are shared between episodes.
         split: for a BOP dataset folder, the split to read (``train``, ``test``, ...; needed when it has several).
+        images: with held-out validation images (``trainer.data.splits.ValImages``), which images this builder's
+            queries come from: ``("train", v)`` = the images that are not validation images (queries and support
+            views alike: a validation image is never trained on), ``("val", v)`` = the validation images (queries;
+            the support views come from the other images, as FS6D takes its support views from the training set).
+            None: every image.
+
+    The object's size (``EpisodeNp.diameter_m``: the network's input scale, the correspondence radius) is the
+    diameter of the merged support views' points (``support_size``), never the CAD model's: FS6D's setting gives
+    the method the support views only, and training is scaled as test is.
     """
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, num_textures: int = 0, cache_frames: int | None = None,
-                 split: str | None = None) -> None:
+                 split: str | None = None, images: tuple[str, Any] | None = None) -> None:
         self.root = Path(root)
         self.split = split
         self.cfg = cfg
@@ -154,7 +163,9 @@ class EpisodeBuilder:
         self.cache_bytes = int(cfg.frame_cache_mb * 2**20)
         ds = _open(self.root, split)
         self.split = getattr(ds, "split", None)  # the split actually read (a BOP folder's only one), None for shards
-        self.diameters = {int(k): float(o["diameter_m"]) for k, o in ds.objects.items() if o.get("diameter_m")}
+        if images is not None and images[0] not in ("train", "val"):
+            raise ValueError(f"EpisodeBuilder: images must be ('train' | 'val', ValImages), got {images!r}")
+        self.images = images
         self.index = InstanceIndex.from_dataset(ds)
         self._ds: Dataset | None = None  # opened lazily per process (see __getstate__)
         self._cache: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
@@ -174,6 +185,13 @@ class EpisodeBuilder:
         c, ix = self.cfg, self.index
         allowed = np.isin(ix.obj_id, np.asarray(self.obj_ids, dtype=np.int64))
         big = ix.px_count_visib >= c.min_px_visib
+        query_ok = allowed.copy()
+        if self.images is not None:
+            from trainer.data.splits import val_image_mask
+
+            held = val_image_mask(ix.shard, ix.frame, self.images[1])
+            allowed &= ~held  # support views never from a validation image
+            query_ok &= held if self.images[0] == "val" else ~held
         support_ok = allowed & big & (ix.visib_fract >= c.support_visib_min)
         self.support_rows: dict[int, np.ndarray] = {o: np.flatnonzero(support_ok & (ix.obj_id == o))
                                                     for o in self.obj_ids}
@@ -181,7 +199,7 @@ class EpisodeBuilder:
         self.quats = np.zeros((len(ix), 4))
         if support_ok.any():
             self.quats[support_ok] = matrix_to_quat(ix.T_cam_obj[support_ok, :3, :3])
-        q = np.flatnonzero(allowed & big & (ix.visib_fract >= c.query_visib_min))
+        q = np.flatnonzero(query_ok & big & (ix.visib_fract >= c.query_visib_min))
         # A query needs at least one support candidate besides its own frame (scene): count, vectorised, the
         # object's candidates minus those sharing the query's frame (scene).
         group = ix.scene if c.support_exclude_same_scene else (ix.shard << 32) | ix.frame
@@ -247,12 +265,6 @@ class EpisodeBuilder:
         self._cache.clear()
         self._cached_bytes = 0
 
-    def diameter(self, obj_id: int, fallback_points: np.ndarray) -> float:
-        d = self.diameters.get(int(obj_id))
-        if d:
-            return d
-        p = fallback_points.reshape(-1, 3)
-        return float(np.linalg.norm(p.max(0) - p.min(0))) if len(p) else 0.1  # bounding-box diagonal
 
     # -- one view
     def _crop(self, row: int, rng: np.random.Generator) -> ViewCrop:
@@ -308,7 +320,7 @@ class EpisodeBuilder:
         # Ground-truth correspondences in the object frame (before any deformation; see trainer.data.augment).
         T_obj_cam = invert_T(query.T_cam_obj)
         q_obj = query.points @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
-        diameter = self.diameter(obj_id, np.concatenate([s.points_obj[s.valid] for s in supports]))
+        diameter = support_size(supports)
         thr = correspondence_radius(c.corr_threshold, diameter)
         # Background query points never match: the ground truth of a background point is the dustbin.
         s2q, q2s = mutual_nearest_matches_views(np.stack([s.points_obj for s in supports]), q_obj, thr,

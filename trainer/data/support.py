@@ -9,6 +9,12 @@ is the rotation of its ``T_cam_obj`` (how the camera sees the object), as a wxyz
 A support view is processed like the query (``trainer.data.views``: relaxed-box crop, resize), but its points come from
 inside the instance mask only and are expressed in the object frame, ``p_obj = inv(T_cam_obj) p_cam``: a support
 set is a posed, partial point cloud of the object (FS6D's few-shot "prototypes" are built on it).
+
+The object's size, where the method needs one (its input scale, the correspondence radius, RANSAC, fitness and ICP
+thresholds, the consensus radius, the FPFH baseline's voxel), is ``support_size``: the diameter (largest distance
+between two points) of the support views' merged object-frame cloud. FS6D's setting gives the method only the k
+support views; the CAD model's diameter (``diameter_m`` in ``dataset.json``, BOP's ``models_info``) is for the
+metrics alone (ADD-0.1d).
 """
 
 from __future__ import annotations
@@ -20,7 +26,44 @@ import numpy as np
 from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
 from trainer.data.views import CropBox, ViewCrop, sample_points
 
-__all__ = ["SupportView", "farthest_rotation_sampling", "make_support_view", "select_support_views"]
+__all__ = ["SUPPORT_SIZE_FALLBACK_M", "SupportView", "farthest_rotation_sampling", "make_support_view",
+           "point_cloud_diameter", "select_support_views", "support_size"]
+
+#: The size used when the support views hold fewer than two valid points (no size can be measured).
+SUPPORT_SIZE_FALLBACK_M = 0.1
+
+
+def point_cloud_diameter(points: np.ndarray) -> float:
+    """The largest distance between two of ``points`` (n, 3), exactly: the farthest pair lies on the convex hull, so
+    only its vertices are compared (all points when the hull cannot be built: fewer than 5, or flat). 0 for n < 2."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(1)]
+    if len(p) < 2:
+        return 0.0
+    if len(p) > 4:
+        try:
+            from scipy.spatial import ConvexHull
+
+            p = p[ConvexHull(p).vertices]
+        except Exception:  # noqa: BLE001 - qhull refuses flat or degenerate sets: compare every point (below)
+            pass
+    best = 0.0
+    for i in range(0, len(p), 1024):  # blocks of rows keep the distance matrix small
+        d = ((p[i:i + 1024, None, :] - p[None, :, :]) ** 2).sum(-1)
+        best = max(best, float(d.max()))
+    return float(np.sqrt(best))
+
+
+def support_size(supports: list[SupportView] | np.ndarray) -> float:
+    """The object's size as its support views give it: ``point_cloud_diameter`` of their merged valid
+    object-frame points (or of an (n, 3) array of such points); ``SUPPORT_SIZE_FALLBACK_M`` when there are fewer than
+    two. The module docstring says where it is used."""
+    if isinstance(supports, np.ndarray):
+        pts = supports.reshape(-1, 3)
+    else:
+        pts = np.concatenate([s.points_obj[s.valid] for s in supports]) if supports else np.zeros((0, 3))
+    d = point_cloud_diameter(pts)
+    return d if d > 0 else SUPPORT_SIZE_FALLBACK_M
 
 
 def farthest_rotation_sampling(

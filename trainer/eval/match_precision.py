@@ -1,10 +1,12 @@
-"""Held-out match precision of a checkpoint, by object category and by the matches' own probability.
+"""Validation-object match precision of a checkpoint, by object category and by the matches' own probability.
 
     python -m trainer.eval.match_precision --data data/small --checkpoint runs/small/best.pt [--episodes 150]
         [--set model.sinkhorn_iters=50] [--set split.test_group=1]
 
-The model's mutual-argmax matches (``match_threshold`` 0) on a seeded, evenly spaced sample of the held-out
-episodes (the split the checkpoint was trained with); a match is correct when its two points lie within the
+The model's mutual-argmax matches (``match_threshold`` 0) on a seeded, evenly spaced sample of the validation
+objects' episodes (the split the checkpoint was trained with; never a test object), under eval's conditions by
+default: ``eval.k_support`` support views (16), none from the query's scene (``--training-views``: the episodes as
+``fit`` draws them); a match is correct when its two points lie within the
 episode's correspondence radius in the object frame (``trainer.model.matching``). Printed: precision per object
 category (``dataset.json``'s ``category``; procedural primitives, whose shapes are symmetric and only their texture
 tells their sides apart, summed as ``primitive``), then the precision of the most probable matches (top 1 %, 5 %
@@ -14,8 +16,7 @@ the query points within the correspondence radius of its partner, and how many s
 would be as correct a partner: a matcher that cannot tell them apart keeps every single probability low), and the
 same thresholds on each match's k-view consensus (``trainer.model.matching.view_consensus``: the mass all k support
 views of the episode put within the radius of its support point, in the object frame they share -- what
-``--set model.match_probability='"consensus"'`` thresholds; ``--set data.k_support=16`` for the eval's 16 views
-instead of the training episodes' k). ``--set``
+``--set model.match_probability='"consensus"'`` thresholds). ``--set``
 overrides the checkpoint's config as ``trainer eval``'s does (the model is rebuilt from it: e.g. more Sinkhorn
 iterations at test time, or the episodes of another split).
 ``--query-on-object``: the query's points off the object's mask are left out (padding) -- the query as FS6D's
@@ -144,7 +145,10 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="the dataset folder the checkpoint was trained on")
     ap.add_argument("--checkpoint", required=True, help="a trainer checkpoint (best.pt / last.pt)")
-    ap.add_argument("--episodes", type=int, default=150, help="held-out episodes, evenly spaced (default 150)")
+    ap.add_argument("--episodes", type=int, default=150, help="validation episodes, evenly spaced (default 150)")
+    ap.add_argument("--training-views", action="store_true",
+                    help="episodes as fit draws them (data.k_support views, possibly from the query's scene) instead "
+                    "of eval's conditions (the default: eval.k_support views, none from the query's scene)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override the checkpoint's config (repeatable), e.g. model.sinkhorn_iters=50")
     ap.add_argument("--query-on-object", action="store_true",
@@ -158,11 +162,18 @@ def main(argv: list[str] | None = None) -> int:
     if loaded is None:
         return 2
     model, cfg = loaded
+    if not args.training_views:  # eval's conditions: its k, support views never from the query's scene
+        from trainer.config import apply_overrides, config_from_dict
+
+        cfg = config_from_dict(apply_overrides(cfg.to_dict(), [f"data.k_support={cfg.eval.k_support}",
+                                                                "data.support_exclude_same_scene=true"]))
     _, held_out, _ = open_datasets(Path(args.data), cfg)
     info = json.loads((Path(args.data) / "dataset.json").read_text())
     cats = {int(o["obj_id"]): str(o.get("category", "?")) for o in info.get("objects", [])}
     r = match_precision(model, held_out, cats, args.episodes, query_on_object=args.query_on_object)
-    print(f"held-out mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes; query points: "
+    print(f"validation objects' mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes, "
+          f"{cfg.data.k_support} support views"
+          f"{' (training episodes)' if args.training_views else ' from other scenes (eval conditions)'}; query points: "
           + ("those on the object's mask only (ground-truth segmentation)" if args.query_on_object else
              f"the relaxed box's, {100 * r['query_on_object']:.0f} % of them on the object"))
     print("| objects | precision | matches |\n|---|---:|---:|")

@@ -223,15 +223,33 @@ def per_object_table(records: Iterable[PoseErrorRecord | Mapping[str, Any]], max
             "add_s_auc": auc_accuracy_threshold(e_sel, max_threshold),
             "add_01d": 100.0 * add_01d_recall(e_add, dia),
             "add_s_01d": 100.0 * add_01d_recall(e_sel, dia),
+            # the textbook area under the same curves (VOCap's above exceed it by 100 d_m / (n * max_threshold))
+            "adds_auc_exact": auc_exact(e_adds, max_threshold),
+            "add_auc_exact": auc_exact(e_add, max_threshold),
+            **_rotation_stats(rs),
         })
     if rows:
         rows.append({
             "obj_id": "mean",
             "n": int(sum(r["n"] for r in rows)),
             "symmetric": None,
-            **{k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS},
+            **{k: float(np.mean([r[k] for r in rows])) for k in (*METRIC_KEYS, *EXTRA_KEYS) if k in rows[0]},
         })
     return rows
+
+
+def _rotation_stats(rs: list[Any]) -> dict[str, float]:
+    """Median rotation error (degrees) and the share (%) of rotations off by more than 90 degrees, where the
+    records carry ``re_deg``."""
+    try:
+        re = np.array([float(_field(r, "re_deg")) for r in rs])
+    except (KeyError, AttributeError):
+        return {}
+    return {"rot_median_deg": float(np.median(re)), "rot_over_90": 100.0 * float(np.mean(re > 90.0))}
+
+
+#: Further keys of ``per_object_table`` rows: exact-area AUCs and rotation statistics (not in the paper's tables).
+EXTRA_KEYS = ("adds_auc_exact", "add_auc_exact", "rot_median_deg", "rot_over_90")
 
 
 #: The metric keys of ``per_object_table`` rows and their column labels (percent).

@@ -13,10 +13,10 @@ eval``): k support views by farthest rotation sampling, as ``trainer eval`` does
 (``T_cam_obj``, R row-major, t in metres and mm, the winning support view, inliers, the diameter used) and drawn over
 the query RGB (``overlay.png``: the object's axes and its support points placed with the predicted pose).
 
-The object diameter scales the RANSAC inlier threshold (``EvalSettings.ransac_threshold`` is a fraction of it): with
-support views from a dataset that has the object's model it is the model's (``models_info.json`` /
-``dataset.json``), as in ``trainer eval``; ``--diameter M`` gives it for view files; otherwise it is estimated as the
-bounding-box diagonal of the merged support points. ``pose.json`` says which (``diameter_m``, ``diameter_source``).
+The object's size scales the network's input and the RANSAC inlier threshold (``eval.ransac_threshold`` is a fraction
+of it). It is the size the support views give (``trainer.data.support.support_size``: the diameter of their merged
+points), as in ``trainer eval`` and ``fit``, never the CAD model's (FS6D's setting has none); ``--diameter M``
+replaces it by a size you know (not the paper's setting: ``pose.json``'s ``diameter_source`` says so).
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ import torch
 from generator.core.conventions import make_rng, project_points
 from trainer.data.batch import collate, episode_to_tensors
 from trainer.data.episodes import EpisodeNp, QueryView
-from trainer.data.support import make_support_view, select_support_views
+from trainer.data.support import make_support_view, select_support_views, support_size
 from trainer.data.views import crop_view, relaxed_box, sample_points
 from trainer.geometry.correspondence import correspondence_radius
 
-__all__ = ["dataset_diameter", "load_view", "predict_pose", "views_from_dataset", "write_overlay"]
+__all__ = ["load_view", "predict_pose", "views_from_dataset", "write_overlay"]
 
 
 def load_view(path: str | Path, *, support: bool) -> dict[str, np.ndarray]:
@@ -89,8 +89,8 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
                  diameter_source: str = "given") -> tuple[np.ndarray, dict[str, Any], EpisodeNp]:
     """Pose of the query's object from the matcher's dense matches (batched RANSAC over views, best view wins).
 
-    ``diameter`` (metres): the object's, e.g. its CAD model's (``dataset_diameter``); None = the merged support
-    points' bounding-box diagonal. ``info`` reports ``diameter_m`` and ``diameter_source``."""
+    ``diameter`` (metres): a size given by the caller; None (FS6D's setting) = the support views' own
+    (``support_size``). ``info`` reports ``diameter_m`` and ``diameter_source``."""
     from trainer.eval.settings import EvalSettings
     from trainer.eval.solve import _solve
 
@@ -111,10 +111,9 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
                    points=crop.points_at(pix), normals=crop.normals_at(pix), pix=pix, valid=valid,
                    on_obj=crop.mask.reshape(-1)[pix], box=crop.box)
     k = len(sv)
-    pts = np.concatenate([s.points_obj[s.valid] for s in sv])
-    estimate = float(np.linalg.norm(pts.max(0) - pts.min(0)))  # support cloud's box diagonal: the object's size
+    estimate = support_size(sv)  # the object's size as the support views give it
     if diameter is None or not diameter > 0:
-        diameter, diameter_source = estimate, "estimated: bounding-box diagonal of the merged support points"
+        diameter, diameter_source = estimate, "the support views: diameter of their merged points"
     diameter = float(diameter)
     none = -np.ones((k, N), dtype=np.int64)
     ep = EpisodeNp(obj_id=0, query=qv, supports=sv, match_s2q=none, match_q2s=none.copy(),
@@ -242,23 +241,6 @@ def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *
     return int(qix.obj_id[q]), ref, why
 
 
-def dataset_diameter(root: str | Path, obj_id: int, split: str | None = None) -> tuple[float | None, str]:
-    """The object's model diameter in a dataset (metres) and where it comes from: ``models_info.json`` of a BOP
-    folder, ``dataset.json`` of our shards; ``(None, why)`` when the dataset has none for it."""
-    from trainer.data.bop import BopDataset, open_any
-
-    ds = open_any(root, split)
-    o = ds.objects.get(int(obj_id))
-    if o is None:
-        return None, f"object {obj_id} is not in the dataset"
-    d = o.get("diameter_m")
-    if not d:
-        return None, "the dataset records no diameter"
-    where = f"{Path(root) / ds.models_name / 'models_info.json'}" if isinstance(ds, BopDataset) else \
-        f"{Path(root) / 'dataset.json'}"
-    return float(d), f"CAD model ({where})"
-
-
 def save_prediction(out: Path, T: np.ndarray, info: dict[str, Any], T_gt: np.ndarray | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {
@@ -282,13 +264,22 @@ def _run_predict(args: Any) -> int:
     import sys
 
     from generator.formats.shards import ShardFormatError
-    from trainer.eval.cli import checkpoint_and_config
-    from trainer.eval.settings import EvalSettings, ModelMatcher
+    from trainer.config import ConfigError, apply_overrides, config_from_dict
+    from trainer.eval.cli import checkpoint_and_config, flag_overrides
+    from trainer.eval.settings import ModelMatcher
 
     loaded = checkpoint_and_config(args.checkpoint, args.overrides)
     if loaded is None:
         return 2
     model, cfg = loaded
+    flags = flag_overrides(args, {"k": "k_support", "icp": "icp", "select": "select"})
+    if flags:
+        try:
+            cfg = config_from_dict(apply_overrides(cfg.to_dict(), args.overrides + flags))
+        except ConfigError as e:
+            print(f"error: config: {e}", file=sys.stderr)
+            return 2
+    args.k = cfg.eval.k_support
     T_gt = None
     try:
         if args.from_dataset:
@@ -309,25 +300,23 @@ def _run_predict(args: Any) -> int:
             supports, query, T_gt = views_from_dataset(args.from_dataset, args.object, (scene, im_id), args.k,
                                                        cfg.data, seed=args.seed, support_split=args.support_split,
                                                        query_split=args.query_split)
-            diameter, dsrc = dataset_diameter(args.from_dataset, args.object, _bop_query_split(args))
         else:
             if not args.support or not args.query:
                 print("error: give --support FILES... and --query FILE, or --from-dataset", file=sys.stderr)
                 return 2
             supports = [load_view(p, support=True) for p in args.support]
             query = load_view(args.query, support=False)
-            diameter, dsrc = None, "estimated"
+        diameter, dsrc = None, "support views"
         if args.diameter is not None:
             if not args.diameter > 0:
                 print(f"error: --diameter must be > 0 (metres), got {args.diameter}", file=sys.stderr)
                 return 2
-            diameter, dsrc = float(args.diameter), "--diameter"
+            diameter, dsrc = float(args.diameter), "--diameter (given, not from the support views)"
     except (ValueError, ShardFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     matcher = ModelMatcher(model, "cuda" if torch.cuda.is_available() else "cpu")
-    T, info, ep = predict_pose(supports, query, matcher, cfg.data,
-                               settings=EvalSettings(icp=args.icp, select=args.select), seed=args.seed,
+    T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=cfg.eval, seed=args.seed,
                                diameter=diameter, diameter_source=dsrc)
     print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")
     out = Path(args.out)
@@ -383,13 +372,15 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--support-split", default=None, help="with a BOP --from-dataset: the split of the support views")
     p.add_argument("--query-split", default=None, help="with a BOP --from-dataset: the split of the query")
     p.add_argument("--diameter", type=float, default=None, metavar="M",
-                   help="the object's diameter in metres (default: the dataset's model with --from-dataset, else "
-                   "estimated from the support points)")
-    p.add_argument("--k", type=int, default=16, help="with --from-dataset: support views (farthest rotation sampling)")
-    p.add_argument("--icp", action="store_true", help="refine with ICP")
-    p.add_argument("--select", choices=("loss", "fitness"), default="loss",
-                   help="how the support views' poses are ranked (as eval --select): loss = each pose's own matches' "
-                   "alignment loss (the paper, §3.3.5); fitness = the whole object moved onto the query's points")
+                   help="the object's size in metres, if you know it (default, FS6D's setting: the diameter of the "
+                   "support views' merged points; never the CAD model's)")
+    p.add_argument("--k", type=int, default=None,
+                   help="eval.k_support: with --from-dataset, support views by farthest rotation sampling (default 16)")
+    p.add_argument("--icp", action="store_const", const=True, default=None, help="eval.icp: refine with ICP")
+    p.add_argument("--select", choices=("loss", "fitness"), default=None,
+                   help="eval.select: how the support views' poses are ranked (as eval --select): loss (default) = "
+                   "each pose's own matches' alignment loss (the paper, §3.3.5); fitness = the whole object moved "
+                   "onto the query's points")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="predict_out", help="output folder (pose.json, overlay.png)")

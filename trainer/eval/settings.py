@@ -3,11 +3,11 @@ solver, the report and ``predict``."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import torch
 
+from trainer.config import EvalConfig
 from trainer.data.batch import Episode
 
 
@@ -16,34 +16,9 @@ class EvalError(ValueError):
     what exists and what to pass."""
 
 
-@dataclass
-class EvalSettings:
-    k_support: int = 16
-    ransac_iters: int = 1000
-    ransac_threshold: float = 0.04  # inlier distance as a fraction of the object diameter
-    icp: bool = False  # also report "<method>+icp" (the same poses refined by ICP) as a separate row
-    icp_max_dist: float = 0.02  # fraction of the diameter
-    baselines: tuple[str, ...] = ("tp_ub", "gt_matches", "fpfh")
-    max_queries_per_object: int | None = None  # a seeded sample of this many of the object's queries
-    max_model_points: int = 2000
-    seed: int = 0
-    batch_size: int = 4  # queries of one object per network / solver call (``--batch-size``)
-    # "best": one RANSAC pose per support view, the one of minimum alignment loss wins (FS6D §3.3.5, "Pose
-    # Parameters Estimation": "we can obtain K predicted pose parameters along with their losses. We select the one
-    # with minimum loss"); "pooled": one RANSAC over the matches of all K views together (every support point is in
-    # the object frame, so the K sets are one correspondence set), an alternative the paper does not use.
-    views: str = "best"
-    # How "best" ranks the K views' poses: "loss" = their own correspondences' alignment loss (FS6D §3.3.5);
-    # "fitness" = the whole object's points (all K views) moved by each pose onto the query's points, mean truncated
-    # distance at ransac_threshold (trainer.geometry.pose_result.select_by_fitness; a cloud check like Open3D's
-    # evaluate_registration).
-    select: str = "loss"
-    support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
-    query_split: str | None = None
-    targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"
-    symmetric_from: str = "auto"  # "auto" (the paper's set for LineMOD / YCB-V, else models_info), "paper",
-    # "models_info", "none"
-    protocol: str = "auto"  # "auto" (from the BOP folder's name: lm, ycbv), "linemod", "ycbv", "none"
+#: The evaluation settings are the trainer config's ``eval`` section (``trainer.config.EvalConfig``): one place for
+#: eval's k, its view rule, the baselines and their settings; ``EvalSettings(...)`` builds one directly.
+EvalSettings = EvalConfig
 
 
 class Matcher(Protocol):

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from trainer.data.batch import Episode
-from trainer.eval.metrics import add, adds
+from trainer.eval.metrics import add, adds, rotation_error_deg, translation_error
 from trainer.eval.settings import (
     EvalSettings,
 )
@@ -17,16 +17,40 @@ from trainer.geometry.pose_result import select_by_fitness
 
 
 # ------------------------------------------------------------------------------------------------------ solver
-def _model_points(ds: Any, obj_id: int, n: int, rng: np.random.Generator) -> np.ndarray:
+def _load_mesh(ds: Any, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
     if hasattr(ds, "load_object_mesh"):
-        V = ds.load_object_mesh(obj_id)[0]
+        V, F = ds.load_object_mesh(obj_id)[:2]
     else:
         from generator.core.meshio import load_obj
 
-        V = load_obj(ds.object_mesh_path(obj_id))[0]
-    if len(V) > n:
-        V = V[np.sort(rng.choice(len(V), n, replace=False))]
-    return np.asarray(V, dtype=np.float64)
+        V, F = load_obj(ds.object_mesh_path(obj_id))[:2]
+    return np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64).reshape(-1, 3)
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points uniformly distributed over the surface of the triangle mesh ``(V, F)``: a triangle drawn with
+    probability proportional to its area, a point in it from uniform barycentric coordinates (``sqrt`` rule). A
+    mesh with no area (no faces, or all degenerate) gives ``n`` of its vertices (with repeats when it has fewer)."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
+    area = (0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+            if len(F) else np.zeros(0))
+    if not len(F) or not np.isfinite(area).all() or area.sum() <= 0:
+        return V[rng.choice(len(V), size=n, replace=len(V) < n)]
+    f = rng.choice(len(F), size=n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    a, b, c = V[F[f, 0]], V[F[f, 1]], V[F[f, 2]]
+    return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+
+
+def model_surface_points(ds: Any, obj_id: int, n: int, seed: int) -> np.ndarray:
+    """The metric points of an object (ADD / ADD-S, every row of an eval alike): ``n`` seeded, area-weighted samples
+    of its CAD model's surface (``sample_surface``, RNG ``make_rng(seed, "model-points", obj_id)``), not its raw
+    vertices (8 corners for a box). ``trainer eval`` writes them to ``model_points.npz``."""
+    from generator.core.conventions import make_rng
+
+    V, F = _load_mesh(ds, obj_id)
+    return sample_surface(V, F, int(n), make_rng(int(seed), "model-points", int(obj_id)))
 
 
 def _ransac_batch(batch: Episode, matches: list[torch.Tensor], diameter: float, cfg: EvalSettings,
@@ -105,7 +129,8 @@ def _solve(batch: Episode, s2q: torch.Tensor, diameter: float, cfg: EvalSettings
 
 
 def _errors(T: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> dict[str, float]:
+    """ADD and ADD-S (metres) on ``pts``, and the rotation (degrees) and translation (metres) errors."""
     return {"add": add(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts),
-            "adds": adds(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts)}
-
-
+            "adds": adds(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], pts),
+            "re_deg": float(rotation_error_deg(T[:3, :3], T_gt[:3, :3])),
+            "te_m": float(translation_error(T[:3, 3], T_gt[:3, 3]))}
