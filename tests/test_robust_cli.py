@@ -327,3 +327,68 @@ def test_subprocess_prints_no_traceback(ds, tmp_path):
     assert r.stderr.strip().splitlines() == [f"error: {d}/shards/shard-000001: shard path is a file, not a shard "
                                              "folder (shard-NNNNNN/ with a manifest.json); move it out and render "
                                              "the shard again"]
+
+
+_SLOW_RENDERER = '''
+import time
+from generator.testing.fake_renderer import FakeRenderer
+
+
+class SlowRenderer(FakeRenderer):
+    def render(self, spec):
+        time.sleep(0.5)
+        return super().render(spec)
+
+
+def make_renderer(cfg):
+    return SlowRenderer()
+'''
+
+_PARENT = '''
+import sys
+sys.path.insert(0, sys.argv[3])
+from slowfake import make_renderer
+from generator.config import load_config
+from generator.run.executors import render_dataset
+
+if __name__ == "__main__":
+    cfg = load_config("fake", ["camera.width=32", "camera.height=24", "camera.fx=30", "camera.fy=30",
+                               "scene.scenes_per_shard=20", "scene.views_per_scene=1", "scene.objects_per_scene=[1, 2]",
+                               "assets.max_objects=3", 'assets.meshes="procedural:3"', f'assets.cache="{sys.argv[2]}"'])
+    render_dataset(sys.argv[1], cfg, 1, workers=1, progress=False, make_renderer=make_renderer)
+'''
+
+
+def test_a_worker_whose_parent_is_killed_stops_and_releases_its_claim(tmp_path):
+    """``render``'s parent killed with SIGKILL (it cannot stop its workers): the worker stops before its next scene
+    (0.5 s each here, 20 in the shard) and releases its claim, so no orphan keeps rendering."""
+    import os
+    import signal
+    import time
+
+    from generator.run.claims import ShardClaim, pid_alive
+
+    (tmp_path / "slowfake.py").write_text(_SLOW_RENDERER)
+    (tmp_path / "parent.py").write_text(_PARENT)
+    out = tmp_path / "ds"
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py"), str(out), str(tmp_path / "cache"),
+                               str(tmp_path)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while ShardClaim.current(out, 0) is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        cur = ShardClaim.current(out, 0)
+        assert cur is not None, "the worker never claimed the shard"
+        worker = int(cur[1]["pid"])
+        assert worker != parent.pid and pid_alive(worker)
+        time.sleep(0.3)
+    finally:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+    t0 = time.monotonic()
+    while pid_alive(worker) and time.monotonic() - t0 < 30:
+        time.sleep(0.1)
+    assert not pid_alive(worker), "the orphaned worker kept rendering"
+    assert time.monotonic() - t0 < 10  # one scene, not the remaining ~9 s of the shard
+    assert not ShardClaim.is_held(out, 0) and ShardClaim.current(out, 0)[1].get("released") is True
+    assert not (out / "shards" / "shard-000000").exists()  # nothing half-published
