@@ -238,7 +238,7 @@ def test_fit_init_on_bop_trains_only_on_the_training_groups(lm, pretrained, tmp_
     check_training_objects(train, split)
 
 
-def test_predict_uses_the_support_views_size_not_the_cad_model(lm, pretrained, tmp_path, capsys):
+def test_predict_uses_the_support_views_size_not_the_cad_model(lm, pretrained, tmp_path, capsys, pose_found):
     """FS6D's setting gives predict no CAD model: the object's size is the support views' (the diameter of their
     merged points), never models_info.json's, and pose.json says so."""
     from trainer.cli import main

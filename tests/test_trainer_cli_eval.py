@@ -57,7 +57,7 @@ def test_eval_all_objects(run):
     assert len(res["objects"]) > len(json.loads((d / "run" / "split.json").read_text())["test_obj_ids"])
 
 
-def test_predict_cli_from_dataset_and_from_files(run, capsys):
+def test_predict_cli_from_dataset_and_from_files(run, capsys, pose_found):
     from generator.formats.shards import open_dataset
     from trainer.cli import main
     from trainer.config import load_config
@@ -114,7 +114,7 @@ def test_eval_overrides_reach_the_model_that_applies_match_threshold(run):
         resolve_eval_config(ckpt, ["model.feat_dim=32", "model.num_heads=4"])
 
 
-def test_predict_chooses_a_query_when_none_is_given(run, capsys):
+def test_predict_chooses_a_query_when_none_is_given(run, capsys, pose_found):
     """``predict --from-dataset`` alone works on any dataset (the README's command cannot know which objects a
     render holds): it picks the best-visible query of a held-out object that has support views, says which, and
     the choice is one the explicit form accepts; a named object that has no usable query is a clear error."""

@@ -6,11 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from trainer.eval.protocol import evaluate
-from trainer.eval.settings import EvalError, GroundTruthMatcher, ModelMatcher
-from trainer.eval.sources import resolve_sources
+# torch and the protocol (which imports it) are imported where they are used, so that building the parser
+# (`python -m trainer --help`) does not import torch.
 
 __all__ = ["EVAL_FLAGS", "METHOD_GRID", "add_eval_parser", "apply_tuned", "checkpoint_and_config", "eval_objects",
            "flag_overrides", "resolve_eval_config"]
@@ -93,6 +90,8 @@ def apply_tuned(tuned_dir: Path, cfg: Any, split: Any, data: Path) -> list[str]:
     dataset's validation objects under the same split; raises ``EvalError`` otherwise."""
     import json
 
+    from trainer.eval.settings import EvalError
+
     f = Path(tuned_dir) / "tuned.json"
     try:
         t = json.loads(f.read_text())
@@ -114,6 +113,7 @@ def apply_tuned(tuned_dir: Path, cfg: Any, split: Any, data: Path) -> list[str]:
 def eval_objects(cfg: Any, ids: list[int], bop: bool) -> tuple[list[int], Any]:
     """The objects ``cfg.eval.objects`` names under the checkpoint's split, and the split."""
     from trainer.data.splits import make_split
+    from trainer.eval.settings import EvalError
 
     split = make_split(ids, cfg.split, bop=bop)
     which = cfg.eval.objects
@@ -139,6 +139,8 @@ def _sweep(data: Path, cfg: Any, model: Any, obj_ids: list[int], out: Path, devi
     import json
 
     from trainer.config import config_from_dict
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import ModelMatcher
 
     def score(row: dict[str, Any]) -> tuple[float, float]:
         return (round(float(row["adds_auc"]), 6), round(float(row["add_auc"]), 6))
@@ -211,8 +213,13 @@ def apply_overrides_safe(d: dict[str, Any], overrides: list[str]) -> dict[str, A
 def _run_eval(args: Any) -> int:
     import sys
 
+    import torch
+
     from trainer.config import ConfigError, config_from_dict
     from trainer.data.bop import BopFormatError, is_bop_folder, open_any
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalError, GroundTruthMatcher, ModelMatcher
+    from trainer.eval.sources import resolve_sources
 
     flags = flag_overrides(args)
     if args.oracle:

@@ -24,17 +24,16 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from generator.core.conventions import make_rng, project_points
-from trainer.data.batch import collate, episode_to_tensors
-from trainer.data.episodes import EpisodeNp, QueryView
 from trainer.data.support import make_support_view, select_support_views, support_size
 from trainer.data.views import crop_view, relaxed_box, sample_points
-from trainer.geometry.correspondence import correspondence_radius
+
+if TYPE_CHECKING:  # torch and the modules that import it: where they are used (`trainer --help` needs none)
+    from trainer.data.episodes import EpisodeNp
 
 __all__ = ["load_view", "predict_pose", "views_from_dataset", "write_overlay"]
 
@@ -91,8 +90,13 @@ def predict_pose(supports: list[dict[str, np.ndarray]], query: dict[str, np.ndar
 
     ``diameter`` (metres): a size given by the caller; None (FS6D's setting) = the support views' own
     (``support_size``). ``info`` reports ``diameter_m`` and ``diameter_source``."""
+    import torch
+
+    from trainer.data.batch import collate, episode_to_tensors
+    from trainer.data.episodes import EpisodeNp, QueryView
     from trainer.eval.settings import EvalSettings
     from trainer.eval.solve import _solve
+    from trainer.geometry.correspondence import correspondence_radius
 
     settings = settings or EvalSettings()
     rng = make_rng(seed, "predict")
@@ -263,6 +267,8 @@ def save_prediction(out: Path, T: np.ndarray, info: dict[str, Any], T_gt: np.nda
 def _run_predict(args: Any) -> int:
     import sys
 
+    import torch
+
     from generator.formats.shards import ShardFormatError
     from trainer.config import ConfigError, apply_overrides, config_from_dict
     from trainer.eval.cli import checkpoint_and_config, flag_overrides
@@ -319,6 +325,10 @@ def _run_predict(args: Any) -> int:
     T, info, ep = predict_pose(supports, query, matcher, cfg.data, settings=cfg.eval, seed=args.seed,
                                diameter=diameter, diameter_source=dsrc)
     print(f"diameter: {info['diameter_m']:.4f} m, {info['diameter_source']}")
+    if not info.get("valid", True):  # RANSAC found no pose: its identity fallback is not a prediction
+        print(f"error: no pose found: RANSAC gave no valid pose from the matches of {len(supports)} support view(s) "
+              f"(best view: {info.get('inliers', 0)} inlier(s)); nothing written to {args.out}", file=sys.stderr)
+        return 1
     out = Path(args.out)
     res = save_prediction(out, T, info, T_gt)
     pts = np.concatenate([s.points_obj[s.valid] for s in ep.supports])
