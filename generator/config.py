@@ -113,6 +113,14 @@ BOUNDS: dict[str, Bound] = {
     # restitution; damping: fractions of velocity lost per second
     **_keys("physics", _UNIT, "restitution", "linear_damping", "angular_damping"),
     "output.format_version": Bound(1, 2, what="a shard format version"),
+    # sensor (generator.core.sensor): noise coefficients, sensor constants, dropout rules; null = the model's value
+    **_keys("sensor", _NON_NEGATIVE, "axial_base_m", "axial_quad_m", "axial_ref_m", "axial_angle_m",
+            "lateral_base_px", "lateral_angle_px", "min_depth_m"),
+    **_keys("sensor", _POSITIVE, "baseline_m", "focal_px", "edge_step_m", "max_depth_m"),
+    "sensor.disparity_step_px": Bound(0, 8, what="a disparity step in pixels"),  # 0: no quantisation
+    "sensor.max_angle_deg": Bound(0, 90, lo_open=True),
+    "sensor.edge_band_px": Bound(0, 64, what="a width in pixels"),
+    "sensor.p_dark_dropout": _PROBABILITY, "sensor.dark_luminance": _UNIT,
 }
 _ELSEWHERE = frozenset({"camera.cx", "camera.cy", "assets.min_diameter_m", "assets.max_diameter_m"})
 
@@ -276,6 +284,39 @@ class OutputConfig:
     normals: bool = False
 
 
+@dataclass
+class SensorConfig:
+    """A simulated depth sensor (``generator.core.sensor``, ``docs/assets.md`` "Sensor depth"): with ``model``
+    kinect | xtion every frame also gets a ``depth_sensor`` image (the exact ``depth`` stays), drawn from the frame's
+    own seeded stream. ``none`` (the default) writes nothing more. The other keys override the model's published
+    parameters (``generator.core.sensor.SensorParams``); null keeps the model's value. While the whole section is at
+    its defaults it is left out of the config hash, so datasets rendered before it existed still resume."""
+
+    model: str = "none"  # none | kinect | xtion ("stereo" is refused: generator.core.sensor.STEREO_REFUSED)
+    axial_base_m: float | None = None
+    axial_quad_m: float | None = None
+    axial_ref_m: float | None = None
+    axial_angle_m: float | None = None
+    lateral_base_px: float | None = None
+    lateral_angle_px: float | None = None
+    baseline_m: float | None = None
+    focal_px: float | None = None
+    disparity_step_px: float | None = None
+    max_angle_deg: float | None = None
+    edge_band_px: float | None = None
+    edge_step_m: float | None = None
+    projector_shadow: bool | None = None
+    min_depth_m: float | None = None
+    max_depth_m: float | None = None
+    p_dark_dropout: float | None = None
+    dark_luminance: float | None = None
+
+    def overrides(self) -> dict[str, Any]:
+        """The parameters given (not null), for ``generator.core.sensor.resolve_params``."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name != "model" and getattr(self, f.name) is not None}
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """Settings of the physics stage (SI units): the config's ``physics`` section, used by ``generator.physics``.
@@ -389,6 +430,15 @@ class GeneratorConfig(typed_config.ConfigRoot):
     assets: AssetConfig = field(default_factory=AssetConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+
+    def hashed_dict(self) -> dict[str, Any]:
+        """What the hash covers: ``to_dict()`` without the ``sensor`` section while it is at its defaults (it came
+        after datasets existed; leaving it out keeps their hash, so they resume)."""
+        d = self.to_dict()
+        if self.sensor == SensorConfig():
+            d.pop("sensor")
+        return d
 
     def check_section(self, name: str, section: Any) -> None:
         _check_section(name, section)  # every section's numbers against BOUNDS
@@ -411,10 +461,24 @@ class GeneratorConfig(typed_config.ConfigRoot):
         if a.frame is not None:
             _choice("assets.frame", a.frame, ("canonical", "source"))
         _range("assets diameter", (a.min_diameter_m, a.max_diameter_m), lo=1e-3)
+        self._validate_sensor()
         for key, v in (("assets.meshes", a.meshes), ("assets.cache", a.cache)):
             if not v.strip():
                 raise ConfigError(f"{key} must not be empty")
         return self
+
+    def _validate_sensor(self) -> None:
+        from generator.core import sensor
+
+        m = self.sensor.model
+        if m == "stereo":
+            raise ConfigError(f"sensor.model: {sensor.STEREO_REFUSED}")
+        _choice("sensor.model", m, sensor.SENSOR_MODELS)
+        if m != "none":
+            p = sensor.resolve_params(m, self.sensor.overrides())
+            if p.min_depth_m >= p.max_depth_m:
+                raise ConfigError(f"sensor.min_depth_m must be < sensor.max_depth_m, got {p.min_depth_m} and "
+                                  f"{p.max_depth_m}")
 
 
 def load_config(name_or_file: str = "default", overrides: list[str] | None = None) -> GeneratorConfig:

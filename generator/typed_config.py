@@ -78,9 +78,14 @@ class ConfigRoot:
     def to_dict(self) -> dict[str, Any]:
         return plain(dataclasses.asdict(self))
 
+    def hashed_dict(self) -> dict[str, Any]:
+        """What ``hash()`` covers: ``to_dict()``; a config may leave out a section at its defaults (one added after
+        outputs with the old hash existed)."""
+        return self.to_dict()
+
     def hash(self) -> str:
-        """SHA-256 of the canonical JSON (sorted keys) of ``to_dict()``: everything the config determines."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        """SHA-256 of the canonical JSON (sorted keys) of ``hashed_dict()``: everything the config determines."""
+        return hashlib.sha256(json.dumps(self.hashed_dict(), sort_keys=True).encode()).hexdigest()
 
     def validate_sections(self) -> None:
         """``check_section`` of every section (a dataclass field), in field order."""

@@ -15,6 +15,9 @@ here is always lossless (VP8L), 8-bit RGB; integers wider than 8 bits are split 
                   32768`` (0 stays 0)
 ================  ===================================================================================================
 
+``depth_sensor.webp`` (optional, last; with a ``sensor.model``): the simulated sensor's depth
+(``generator.core.sensor``; 0 = no depth), encoded as ``depth.webp``.
+
 A 24-bit pixel ``w`` is ``R = w >> 16``, ``G = (w >> 8) & 255``, ``B = w & 255``. WebP's lossless coder (spatial
 predictors, colour transforms, a colour cache) compresses these smooth fields about a third better than PNG and
 decodes them two to three times faster (``make bench-io``).
@@ -45,7 +48,8 @@ __all__ = ["decode_frame_v2", "encode_frame_v2", "read_frame", "write_frame"]
 
 #: Which member carries which reader key.
 _KEY_MEMBERS = {"rgb": "rgb.webp", "depth": "depth.webp", "instance": "instance.png", "uv": "uv.webp",
-                "normal": "normal.png"}
+                "normal": "normal.png", "depth_sensor": "depth_sensor.webp"}
+_DEPTH_KEYS = ("depth", "depth_sensor")  # the same encoding
 _REQUIRED_MEMBERS = ("rgb.webp", "depth.webp", "instance.png", "uv.webp")
 MAX_WEBP_SIDE = 16383  # WebP's limit
 WEBP_METHOD = 2  # libwebp's effort, 0..6: 2 is within 3 % of 6's size at a tenth of its encoding time
@@ -81,7 +85,8 @@ def encode_frame_v2(images: dict[str, np.ndarray]) -> bytes:
             raise ValueError(f"write_frame: missing image {k!r}")
     depth = np.asarray(images["depth"])
     H, W = depth.shape
-    shapes = {"rgb": (H, W, 3), "depth": (H, W), "instance": (H, W), "uv": (H, W, 2), "normal": (H, W, 3)}
+    shapes = {"rgb": (H, W, 3), "depth": (H, W), "instance": (H, W), "uv": (H, W, 2), "normal": (H, W, 3),
+              "depth_sensor": (H, W)}
     for k, a in images.items():
         if k in shapes and np.asarray(a).shape != shapes[k]:
             raise ValueError(f"write_frame: {k} has shape {np.asarray(a).shape}, expected {shapes[k]}")
@@ -91,11 +96,13 @@ def encode_frame_v2(images: dict[str, np.ndarray]) -> bytes:
     if max(H, W) > MAX_WEBP_SIDE:
         raise ValueError(f"write_frame: version 2 stores images up to {MAX_WEBP_SIDE} px a side, got {H}x{W}")
     members: dict[str, bytes] = {"rgb.webp": _webp(rgb)}
-    d = depth.astype(np.float64)
-    if not np.all(np.isfinite(d)) or d.min(initial=0) < 0 or d.max(initial=0) > (2**24 - 1) * DEPTH_STEP_M:
-        raise ValueError(f"write_frame: depth must be finite and in [0, {(2**24 - 1) * DEPTH_STEP_M:.1f}] m")
-    q = np.rint(d / DEPTH_STEP_M).astype(np.int64)
-    members["depth.webp"] = _webp(_rgb24(q))
+    for key in _DEPTH_KEYS:
+        if key not in images:
+            continue
+        d = np.asarray(images[key]).astype(np.float64)
+        if not np.all(np.isfinite(d)) or d.min(initial=0) < 0 or d.max(initial=0) > (2**24 - 1) * DEPTH_STEP_M:
+            raise ValueError(f"write_frame: {key} must be finite and in [0, {(2**24 - 1) * DEPTH_STEP_M:.1f}] m")
+        members[_KEY_MEMBERS[key]] = _webp(_rgb24(np.rint(d / DEPTH_STEP_M).astype(np.int64)))
     inst = np.asarray(images["instance"])
     if inst.min(initial=0) < 0 or inst.max(initial=0) > 0xFFFF:
         raise ValueError("write_frame: instance ids must be in [0, 65535]")
@@ -214,10 +221,11 @@ def decode_frame_v2(data: bytes, path: Path, keys: tuple[str, ...] | None = None
     out: dict[str, np.ndarray] = {}
     if "rgb" in raw:
         out["rgb"] = raw["rgb"].astype(np.uint8, copy=False)
-    if "depth" in raw:
-        d = raw["depth"].astype(np.float32)
-        d *= np.float32(DEPTH_STEP_M)
-        out["depth"] = d
+    for key in _DEPTH_KEYS:
+        if key in raw:
+            d = raw[key].astype(np.float32)
+            d *= np.float32(DEPTH_STEP_M)
+            out[key] = d
     if "instance" in raw:
         out["instance"] = raw["instance"].astype(np.uint16, copy=False)
     if "uv" in raw:

@@ -41,11 +41,12 @@ IMAGE_CHANNELS: dict[str, tuple[list[str], str]] = {
     "instance": (["instance.id"], "uint16"),
     "uv": (["uv.U", "uv.V"], "float32"),
     "normal": (["normal.X", "normal.Y", "normal.Z"], "float32"),
+    "depth_sensor": (["depth_sensor.Z"], "float32"),  # optional: simulated sensor depth (config sensor.model)
 }
 REQUIRED_IMAGES = ("rgb", "depth", "instance", "uv")
 #: Version-2 frames (``docs/FORMAT.md``): members of the frame's zip archive, in this order; ``normal.png`` only
-#: when the config keeps normals.
-FRAME_MEMBERS_V2 = ("rgb.webp", "depth.webp", "instance.png", "uv.webp", "normal.png")
+#: when the config keeps normals, ``depth_sensor.webp`` only with a sensor model (``sensor.model``).
+FRAME_MEMBERS_V2 = ("rgb.webp", "depth.webp", "instance.png", "uv.webp", "normal.png", "depth_sensor.webp")
 
 FRAME_KEYS = ("scene_id", "view_id", "K", "T_world_cam")
 INSTANCE_KEYS = (

@@ -75,7 +75,8 @@ def _recover(sdir: Path, summary: MigrateSummary) -> None:
 
 def _check_same(old: dict[str, np.ndarray], new: dict[str, np.ndarray], where: str) -> None:
     """The version-2 arrays are the version-1 ones within the documented precision: exact RGB and instance ids,
-    depth within half a step (0.05 mm), UV within 1/8192 (wrapped), normals within 1/32767 of version 1's HALF."""
+    depth (and sensor depth) within half a step (0.05 mm), UV within 1/8192 (wrapped), normals within 1/32767 of
+    version 1's HALF."""
     for k in old:
         a, b = old[k], new.get(k)
         if b is None or a.shape != b.shape or a.dtype != b.dtype:
@@ -84,7 +85,7 @@ def _check_same(old: dict[str, np.ndarray], new: dict[str, np.ndarray], where: s
             ok = np.array_equal(a, b)
         elif k == "normal":
             ok = float(np.abs(a.astype(np.float64) - b).max(initial=0)) <= 0.5 / 32767 + 1e-6
-        elif k == "depth":
+        elif k in ("depth", "depth_sensor"):
             ok = float(np.abs(a.astype(np.float64) - b).max(initial=0)) <= DEPTH_STEP_M / 2 + 1e-6
         else:
             d = np.abs(a.astype(np.float64) - b)

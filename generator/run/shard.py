@@ -16,6 +16,7 @@ from generator.config import ConfigError, GeneratorConfig
 from generator.core.annotate import annotate_scene
 from generator.core.conventions import derive_seed, make_rng
 from generator.core.scene import SceneSamplingError, place_on_floor, sample_cameras, sample_scene
+from generator.core.sensor import sensor_depth
 from generator.core.spec import SceneSpec
 from generator.errors import UserError
 from generator.formats.assetrefs import portable_scene_dict
@@ -187,6 +188,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 stored = ("rgb", "depth", "instance", "uv", "normal") if cfg.output.normals else (
                     "rgb", "depth", "instance", "uv")
                 imgs = {key: images[key][v] for key in stored if key in images}
+                if cfg.sensor.model != "none":  # the simulated sensor's depth beside the exact one (core.sensor)
+                    imgs["depth_sensor"] = sensor_depth(cfg, imgs, fr.K, index, k, v)
                 w.add_frame(imgs, fr)
                 if progress:
                     progress(1)
