@@ -189,8 +189,9 @@ def test_exported_files_follow_bop_format_document(src, out):
     assert set(models_info) == {str(k) for k in ds.objects}
     for k, o in ds.objects.items():
         mi = models_info[str(k)]
-        # symmetry is null in our dataset.json: the symmetry keys are omitted
-        assert set(mi) == {"diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"}
+        # symmetry is null in our dataset.json: detected from the model (test_models_info_symmetries_detected)
+        assert set(mi) - {"symmetries_discrete", "symmetries_continuous"} == {
+            "diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"}
         assert mi["diameter"] == pytest.approx(1000.0 * o["diameter_m"], rel=1e-5)
         m = read_ply(out / "models" / f"obj_{k:06d}.ply")
         assert mesh_diameter(m.vertices) == pytest.approx(1000.0 * o["diameter_m"], rel=1e-5)
@@ -237,6 +238,61 @@ def test_symmetries_mm_out_metres_back():
     np.testing.assert_allclose(back["symmetries_discrete"][0], T)
     assert back["symmetries_continuous"][0]["offset"] == pytest.approx([0, 0, 0.01])
     assert "symmetries_discrete" not in gbop._models_info_entry(np.zeros((2, 3)), None)
+
+
+def test_models_info_symmetries_detected(src, out):
+    """dataset.json's symmetry is null for every object: export-bop detects them from the models (the fixture's
+    procedural boxes, cylinders, capsules, ellipsoids), writes them in mm, and the BOP reader gives them back in m."""
+    ds = open_dataset(src)
+    mi = json.loads((out / "models" / "models_info.json").read_text())
+    marker = json.loads((out / EXPORT_MARKER).read_text())
+    back = BopDataset(out).objects
+    kinds = set()
+    for k, o in ds.objects.items():
+        e = mi[str(k)]
+        assert marker["objects"][str(k)]["symmetry"] == "detected"
+        for T in e.get("symmetries_discrete", []):
+            assert len(T) == 16 and T[12:] == [0.0, 0.0, 0.0, 1.0]  # flattened row-major 4x4
+        if "cylinder" in o["name"]:  # trimesh's cylinder: about z, 24 sections (continuous at 1 % of the diameter)
+            kinds.add("cylinder")
+            (c,) = e["symmetries_continuous"]
+            assert c["axis"] == [0.0, 0.0, 1.0] and c["offset"] == pytest.approx([0, 0, 0], abs=1e-6)  # mm
+            (flip,) = e["symmetries_discrete"]  # end over end
+            assert np.reshape(flip, (4, 4))[2, 2] == pytest.approx(-1.0)
+            assert back[k]["symmetry"]["symmetries_continuous"][0]["axis"] == [0.0, 0.0, 1.0]
+        if "box" in o["name"]:  # three different sides: the three flips, no axis
+            kinds.add("box")
+            assert "symmetries_continuous" not in e and len(e["symmetries_discrete"]) == 3
+            for T in e["symmetries_discrete"]:
+                T = np.reshape(T, (4, 4))
+                assert np.allclose(np.abs(T[:3, :3]), np.eye(3)) and np.isclose(np.trace(T[:3, :3]), -1.0)
+                assert np.allclose(T[:3, 3], 0, atol=1e-6)
+            assert len(back[k]["symmetry"]["symmetries_discrete"]) == 3
+    assert kinds == {"cylinder", "box"}
+
+
+def test_dataset_symmetry_wins_and_detection_can_be_off(src, tmp_path):
+    t = tmp_path / "sym"
+    shutil.copytree(src, t, ignore=shutil.ignore_patterns(".procedural"))
+    info = json.loads((t / "dataset.json").read_text())
+    given = {"symmetries_continuous": [{"axis": [1.0, 0.0, 0.0], "offset": [0.0, 0.001, 0.0]}]}  # metres
+    info["objects"][0]["symmetry"] = given
+    (t / "dataset.json").write_text(json.dumps(info))
+    first = info["objects"][0]["obj_id"]
+    o = tmp_path / "sym-out"
+    export_bop(t, o, progress=False)
+    mi = json.loads((o / "models" / "models_info.json").read_text())
+    assert mi[str(first)]["symmetries_continuous"] == [{"axis": [1.0, 0.0, 0.0], "offset": [0.0, 1.0, 0.0]}]  # mm
+    assert "symmetries_discrete" not in mi[str(first)]  # dataset.json's, not the detected flips
+    assert json.loads((o / EXPORT_MARKER).read_text())["objects"][str(first)]["symmetry"] == "dataset.json"
+    o2 = tmp_path / "sym-off"
+    export_bop(t, o2, progress=False, symmetries="dataset")
+    mi2 = json.loads((o2 / "models" / "models_info.json").read_text())
+    assert mi2[str(first)] == mi[str(first)]
+    others = [v for k, v in mi2.items() if k != str(first)]
+    assert not any("symmetries_discrete" in v or "symmetries_continuous" in v for v in others)
+    with pytest.raises(UserError, match="symmetries"):
+        export_bop(t, tmp_path / "x", progress=False, symmetries="paper")
 
 
 def test_bbox_conversion_round_trip():

@@ -31,12 +31,14 @@ __all__ = [
     "BOP_FORMAT_DOC",
     "EXPORT_MARKER",
     "NICE_DEPTH_SCALES",
+    "SYMMETRY_SOURCES",
     "BopExportSummary",
     "bbox_to_bop",
     "bop_json_text",
     "choose_depth_scale",
     "export_bop",
     "mesh_diameter",
+    "object_symmetry",
     "vertex_normals",
     "write_ply",
 ]
@@ -116,8 +118,9 @@ def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY) -> Non
 # -------------------------------------------------------------------------------------------------------- meshes
 def _models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
     """models_info.json entry ([BOP-fmt] "3D object models"): diameter, min_x/y/z, size_x/y/z in mm. Symmetries
-    (``symmetries_discrete`` / ``symmetries_continuous``) only where known; our dataset.json's ``symmetry`` is null
-    for now, and then the keys are omitted (as BOP does for objects without symmetries). ``V_mm``: (N, 3) mm."""
+    (``symmetries_discrete`` / ``symmetries_continuous``) only where known (``symmetry``: dataset.json's form, in
+    metres, or what ``object_symmetry`` detected); without, the keys are omitted (as BOP does for objects without
+    symmetries). ``V_mm``: (N, 3) mm."""
     lo, hi = V_mm.min(0), V_mm.max(0)
     info: dict[str, Any] = {"diameter": mesh_diameter(V_mm)}
     for k, axis in enumerate("xyz"):
@@ -140,6 +143,26 @@ def _models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
                 for c in symmetry["symmetries_continuous"]
             ]
     return info
+
+
+#: Where ``export_bop`` takes an object's symmetries from: "detect" = dataset.json's ``symmetry`` where it is set,
+#: else detected from the model (``generator.core.symmetry``); "dataset" = dataset.json's only.
+SYMMETRY_SOURCES = ("detect", "dataset")
+_DETECTED: dict[str, dict[str, Any] | None] = {}  # mesh content hash -> detected symmetry (dataset.json form)
+
+
+def object_symmetry(V: np.ndarray, F: np.ndarray) -> dict[str, Any] | None:
+    """The symmetries of the model ``(V, F)`` (metres) detected at export time (``generator.core.symmetry`` at its
+    defaults: 1 % of the diameter, 20000 samples, seed 0), in dataset.json's form (``as_dataset_symmetry``), or
+    None. Cached in memory by the mesh's content (an export and its resumes detect each model once)."""
+    from generator.core.symmetry import as_dataset_symmetry, detect_symmetries
+
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = hashlib.sha256(V.tobytes() + b"|" + F.tobytes()).hexdigest()
+    if key not in _DETECTED:
+        _DETECTED[key] = as_dataset_symmetry(detect_symmetries(V, F))
+    return _DETECTED[key]
 
 
 # -------------------------------------------------------------------------------------------------------- export
@@ -243,6 +266,7 @@ def export_bop(
     depth_scale: float | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    symmetries: str = "detect",
 ) -> BopExportSummary:
     """Export every complete shard of the dataset ``src_dir`` into the BOP dataset folder ``out_dir``.
 
@@ -259,6 +283,10 @@ def export_bop(
             dataset's largest depth (found by a first pass over the depth maps). A given scale that would clip is
             refused.
         progress: tqdm progress bars.
+        symmetries: ``models_info.json``'s ``symmetries_discrete`` / ``symmetries_continuous`` (mm): ``"detect"``
+            (default) = the object's dataset.json ``symmetry`` where set, else detected from its model
+            (``object_symmetry``); ``"dataset"`` = dataset.json's only (objects without get no symmetry keys).
+            ``bop_export.json`` records per object where they came from.
 
     Returns:
         a ``BopExportSummary``. Raises ``UserError`` for unusable input/output folders, ``ShardFormatError`` for a
@@ -269,6 +297,8 @@ def export_bop(
     t0 = time.time()
     if image_format not in IMAGE_FORMATS:
         raise UserError(f"export_bop: image_format must be one of {sorted(IMAGE_FORMATS)}, got {image_format!r}")
+    if symmetries not in SYMMETRY_SOURCES:
+        raise UserError(f"export_bop: symmetries must be one of {list(SYMMETRY_SOURCES)}, got {symmetries!r}")
     if ply_format not in ("ascii", "binary"):
         raise UserError(f"export_bop: ply_format must be 'ascii' or 'binary', got {ply_format!r}")
     if not split or "/" in split or "\\" in split or split.startswith(".") or split in ("models", "models_eval"):
@@ -332,9 +362,16 @@ def export_bop(
         write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
                   texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
                   comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))
-        models_info[str(int(obj_id))] = _models_info_entry(V_mm.astype(np.float64), o.get("symmetry"))
-        if o.get("symmetry") is not None and not isinstance(o.get("symmetry"), dict):
-            summary.notes.append(f"obj {obj_id}: symmetry {o.get('symmetry')!r} not in BOP form, not exported")
+        sym, sym_from = o.get("symmetry"), "dataset.json"
+        if sym is not None and not isinstance(sym, dict):
+            summary.notes.append(f"obj {obj_id}: symmetry {sym!r} not in BOP form, not exported")
+        elif sym is None and symmetries == "detect":
+            sym = object_symmetry(V, F)
+            sym_from = "detected" if sym else "detected: none"
+        elif sym is None:
+            sym_from = "none"
+        models_info[str(int(obj_id))] = _models_info_entry(V_mm.astype(np.float64), sym)
+        marker["objects"][str(obj_id)]["symmetry"] = sym_from
     _write_bop_json(models_dir / "models_info.json", models_info)
     summary.objects = len(models_info)
 

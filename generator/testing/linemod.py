@@ -45,7 +45,7 @@ def make_linemod_like_bop(work: str | Path, *, shards: int = 2, scenes_per_shard
                             scenes_per_shard=scenes_per_shard, views_per_scene=views_per_scene,
                             objects_per_scene=(3, 5), seed=seed)
     exp = work / "export"
-    export_bop(src, exp, progress=False)
+    export_bop(src, exp, progress=False, symmetries="dataset")  # no detected symmetries: LineMOD's set is the paper's
     lm = work / "lm"
     if lm.exists():
         shutil.rmtree(lm)
