@@ -358,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave the normal images out (new version-2 renders have none by default)")
     mg.add_argument("--quiet", action="store_true", help="no progress bars")
     mg.set_defaults(func=cmd_migrate)
+    from generator.tools.config_show import add_config_parser  # config show / config presets (issue 33)
+
+    add_config_parser(sub)
 
     try:
         from generator.assets.cli import add_assets_parser

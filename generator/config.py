@@ -168,27 +168,27 @@ def _check_section(name: str, section: Any) -> None:
 
 @dataclass
 class CameraConfig:
-    width: int = 640
-    height: int = 480
+    width: int = 640  # image width, pixels
+    height: int = 480  # image height, pixels
     fx: float = 572.4  # LineMOD/YCB-like intrinsics for 640x480 (~58 degrees horizontal field of view)
-    fy: float = 573.6
+    fy: float = 573.6  # vertical focal length, pixels (fx: horizontal)
     cx: float | None = None  # None: centred, (W - 1) / 2 under generator.core.conventions' pixel convention
-    cy: float | None = None
+    cy: float | None = None  # None: centred, (H - 1) / 2 (as cx)
     distance_m: tuple[float, float] = (0.45, 0.9)  # camera to look-at target
-    elevation_deg: tuple[float, float] = (30.0, 85.0)
-    target_jitter_m: float = 0.05
+    elevation_deg: tuple[float, float] = (30.0, 85.0)  # above the floor plane, degrees (90: straight down)
+    target_jitter_m: float = 0.05  # look-at target: the objects' centroid shifted by up to this (z by 0.3 of it)
     min_objects_in_view: int = 2  # views are resampled until this many object centres are in the image, unoccluded
     # by the walls (or all of them, in scenes with fewer objects)
 
 
 @dataclass
 class SceneConfig:
-    scenes_per_shard: int = 5
-    views_per_scene: int = 5
+    scenes_per_shard: int = 5  # scenes (object piles) per shard
+    views_per_scene: int = 5  # camera views rendered per scene
     objects_per_scene: tuple[int, int] = (3, 8)  # inclusive range
     box_size_m: tuple[float, float] = (0.5, 0.8)  # floor side length range (square floor)
-    box_height_m: float = 0.25
-    walls_visible: bool = True
+    box_height_m: float = 0.25  # wall height of the box
+    walls_visible: bool = True  # false: only the floor is rendered (physics always has walls)
     placement: str = "physics"  # physics (PyBullet drop + settle) | floor (random non-overlapping rest poses)
 
 
@@ -196,47 +196,47 @@ class SceneConfig:
 class MaterialConfig:
     p_texture: float = 0.5  # object gets a random image texture from the pool
     p_mesh_texture: float = 0.3  # object keeps its own texture (if the mesh has one)
-    roughness: tuple[float, float] = (0.1, 0.9)
-    p_metallic: float = 0.15
-    specular: tuple[float, float] = (0.2, 0.8)
+    roughness: tuple[float, float] = (0.1, 0.9)  # object surfaces' BSDF roughness range
+    p_metallic: float = 0.15  # object gets a metallic surface
+    specular: tuple[float, float] = (0.2, 0.8)  # object surfaces' specular (IOR level) range
     p_wall_hdri: float = 0.3  # walls textured with an environment-map image instead of a pool texture
     # PBR texture sets (``generator.assets.pbr``: base colour + roughness + normal/height maps). The walls that did
     # not get an HDRI image get a PBR set with p_wall_pbr, the floor with p_floor_pbr, an object (not keeping its own
     # texture) with p_object_pbr. FS6D puts "physically-based rendering material from the HDRI Haven" on the box's
     # walls (the `paper` preset: 1.0 for walls and floor); the paper gives no shares, and says nothing of the floor
     # or of PBR sets on objects ("random material and texture"): these defaults are ours.
-    p_wall_pbr: float = 0.5
-    p_floor_pbr: float = 0.5
-    p_object_pbr: float = 0.0
+    p_wall_pbr: float = 0.5  # a wall without an HDRI image gets a PBR texture set
+    p_floor_pbr: float = 0.5  # the floor gets a PBR texture set
+    p_object_pbr: float = 0.0  # an object (not keeping its own texture) gets a PBR texture set
     pbr_tile_m: tuple[float, float] = (0.25, 1.0)  # side of one PBR texture tile on the walls and floor, metres
     normal_strength: tuple[float, float] = (0.5, 1.0)  # a PBR set's normal map (Blender's Normal Map strength)
     # A textured surface without a normal or height map gets a bump from its base colour's luminance with p_bump,
     # of bump_strength (Blender's Bump strength; the paper is silent on both).
     p_bump: float = 0.5
-    bump_strength: tuple[float, float] = (0.1, 0.5)
+    bump_strength: tuple[float, float] = (0.1, 0.5)  # that bump's strength range (Blender's Bump node)
 
 
 @dataclass
 class LightingConfig:
-    extra_lights: tuple[int, int] = (0, 3)
-    temperature_k: tuple[float, float] = (2500.0, 8000.0)
+    extra_lights: tuple[int, int] = (0, 3)  # point/area lights beside the environment light, inclusive range
+    temperature_k: tuple[float, float] = (2500.0, 8000.0)  # lights' colour temperature range, kelvin
     # Blender watts. Lights sit 0.9-1.8 m above the floor; above ~60 W the floor saturates under the sRGB curve
     # (measured on tiny renders), so the range stays below that while still casting visible shadows.
     strength_w: tuple[float, float] = (5.0, 50.0)
-    world_strength: tuple[float, float] = (0.25, 1.0)
-    area_light_fraction: float = 0.5
+    world_strength: tuple[float, float] = (0.25, 1.0)  # environment map (HDRI) strength range
+    area_light_fraction: float = 0.5  # probability that an extra light is an area light (else a point light)
 
 
 @dataclass
 class RenderConfig:
     renderer: str = "blender"  # blender | fake (numpy rasteriser, for tests)
-    samples: int = 16
-    adaptive_threshold: float = 0.05
-    denoise: bool = True
+    samples: int = 16  # Cycles samples per pixel (at most)
+    adaptive_threshold: float = 0.05  # Cycles adaptive sampling noise threshold (0: off)
+    denoise: bool = True  # denoise the RGB (Cycles' denoiser)
     # CPU | GPU (OptiX, then CUDA, HIP, Metal, oneAPI: blender_scenes.devices) | one backend; any case. A GPU
     # request without a GPU renders on the CPU and prints one line; the manifest's software names the device.
     device: str = "CPU"
-    max_bounces: int = 4
+    max_bounces: int = 4  # Cycles light path bounces
     # Cycles' Blackman-Harris pixel filter width for the RGB (px): 1.5 (Blender's default) gives anti-aliased,
     # camera-like edges; 0 point-samples (every RGB sample through the pixel centre). Depth, instance, UV and normal
     # are exact pixel-centre values either way (the renderer's aux layer, rendered in its own call when > 0.01).
@@ -256,10 +256,10 @@ class AssetConfig:
     # The mesh source a preset is meant for: "shapenet" (the paper preset: ShapeNet6D renders ShapeNetCore) makes
     # `render` with the embedded library say that it is not ShapeNet and how to point it at ShapeNetCore.
     meant_for: str | None = None
-    cache: str = "data/cache"
-    num_hdris: int = 16
-    min_diameter_m: float = 0.05
-    max_diameter_m: float = 0.30
+    cache: str = "data/cache"  # folder of prepared meshes and downloads
+    num_hdris: int = 16  # environment maps in the pool
+    min_diameter_m: float = 0.05  # object sizes (scale table) are drawn in [min_diameter_m, max_diameter_m]
+    max_diameter_m: float = 0.30  # (see min_diameter_m)
     # How raw units become metres: table (the category's diameter, CATEGORY_DIAMETER_M, else uniform in
     # [min_diameter_m, max_diameter_m]) | keep (raw units are metres) | auto (metres or millimetres, detected: BOP
     # models are mm) | null: the source's default (folder: auto; ShapeNet and the embedded library: table).
@@ -280,8 +280,8 @@ class OutputConfig:
     """How shards are stored (``docs/FORMAT.md``): the shard format version new shards are written in (2: the
     compact frame encoding; 1: the first one, still read) and whether frames keep the ``normal`` image."""
 
-    format_version: int = 2
-    normals: bool = False
+    format_version: int = 2  # shard format version of new shards: 2 (compact frames) | 1
+    normals: bool = False  # frames keep the normal image
 
 
 @dataclass
@@ -293,23 +293,23 @@ class SensorConfig:
     its defaults it is left out of the config hash, so datasets rendered before it existed still resume."""
 
     model: str = "none"  # none | kinect | xtion ("stereo" is refused: generator.core.sensor.STEREO_REFUSED)
-    axial_base_m: float | None = None
-    axial_quad_m: float | None = None
-    axial_ref_m: float | None = None
-    axial_angle_m: float | None = None
-    lateral_base_px: float | None = None
-    lateral_angle_px: float | None = None
-    baseline_m: float | None = None
-    focal_px: float | None = None
-    disparity_step_px: float | None = None
-    max_angle_deg: float | None = None
-    edge_band_px: float | None = None
-    edge_step_m: float | None = None
-    projector_shadow: bool | None = None
-    min_depth_m: float | None = None
-    max_depth_m: float | None = None
-    p_dark_dropout: float | None = None
-    dark_luminance: float | None = None
+    axial_base_m: float | None = None  # sigma_z = base + quad (z - ref)^2 (+ angle term), m; null: the model's
+    axial_quad_m: float | None = None  # its quadratic coefficient, per m^2; null: the model's
+    axial_ref_m: float | None = None  # its reference depth, m; null: the model's
+    axial_angle_m: float | None = None  # its grazing-angle term (above 60 deg); null: the model's
+    lateral_base_px: float | None = None  # sigma_L = base + angle * theta / (pi/2 - theta), px; null: the model's
+    lateral_angle_px: float | None = None  # its angle coefficient, px; null: the model's
+    baseline_m: float | None = None  # projector to IR camera baseline, m; null: the model's
+    focal_px: float | None = None  # the IR camera's focal length at 640x480, for disparity; null: the model's
+    disparity_step_px: float | None = None  # disparity quantisation step, px (0: none); null: the model's
+    max_angle_deg: float | None = None  # grazing angle beyond which no depth is returned; null: the model's
+    edge_band_px: float | None = None  # dropout band on the far side of depth steps, px; null: the model's
+    edge_step_m: float | None = None  # smallest depth step with such a band, m; null: the model's
+    projector_shadow: bool | None = None  # pixels the projector cannot see get no depth; null: the model's
+    min_depth_m: float | None = None  # operating range, near end, m; null: the model's
+    max_depth_m: float | None = None  # operating range, far end, m; null: the model's
+    p_dark_dropout: float | None = None  # probability that a dark pixel gets no depth; null: the model's
+    dark_luminance: float | None = None  # luminance below which a pixel is dark; null: the model's
 
     def overrides(self) -> dict[str, Any]:
         """The parameters given (not null), for ``generator.core.sensor.resolve_params``."""
@@ -384,36 +384,36 @@ class PhysicsConfig:
         placement would overlap, an object is lifted until its sphere clears the ones below (stacking).
     """
 
-    gravity_mps2: float = 9.81
-    timestep_s: float = 1.0 / 240.0
-    substeps: int = 4
-    solver_iterations: int = 50
-    max_sim_time_s: float = 4.0
-    rest_lin_vel_mps: float = 0.005
-    rest_ang_vel_radps: float = 0.05
-    rest_steps: int = 24
-    rest_drift_m: float = 0.0005
-    rest_drift_rad: float = 0.01
-    rest_drift_steps: int = 120
-    lateral_friction: float = 0.8
-    rolling_friction: float = 0.002
-    spinning_friction: float = 0.002
-    restitution: float = 0.1
-    linear_damping: float = 0.04
-    angular_damping: float = 0.1
-    collision_margin_m: float = 0.0002
+    gravity_mps2: float = 9.81  # gravity, m/s^2
+    timestep_s: float = 1.0 / 240.0  # simulation step (PyBullet's default 1/240 s; the rest counter's unit)
+    substeps: int = 4  # solver substeps per step (thin parts do not tunnel)
+    solver_iterations: int = 50  # constraint solver iterations (PyBullet's default)
+    max_sim_time_s: float = 4.0  # simulated time cap of one drop attempt
+    rest_lin_vel_mps: float = 0.005  # at rest: speed below this ...
+    rest_ang_vel_radps: float = 0.05  # ... and spin below this ...
+    rest_steps: int = 24  # ... for this many consecutive steps
+    rest_drift_m: float = 0.0005  # or at rest: centre within this of where it was rest_drift_steps ago ...
+    rest_drift_rad: float = 0.01  # ... and orientation within this
+    rest_drift_steps: int = 120  # the drift test's window, steps
+    lateral_friction: float = 0.8  # per body; the contact's is its square
+    rolling_friction: float = 0.002  # per body: stops spheres and cylinders rolling
+    spinning_friction: float = 0.002  # per body: stops objects spinning in place
+    restitution: float = 0.1  # per body (the contact's: the product): objects barely bounce
+    linear_damping: float = 0.04  # fraction of linear velocity lost per second
+    angular_damping: float = 0.1  # fraction of angular velocity lost per second
+    collision_margin_m: float = 0.0002  # Bullet's convex margin (its default 1 mm makes objects float)
     contact_processing_threshold_m: float | None = None  # None: Bullet's default (process all contacts)
-    wall_thickness_m: float = 0.1
-    max_drop_attempts: int = 3
-    max_object_failures: int = 2
-    drop_unsettled: bool = True
-    resettle_time_s: float = 1.0
-    drop_height_m: tuple[float, float] = (0.02, 0.25)
-    drop_gap_m: float = 0.01
-    explode_lin_vel_mps: float = 10.0
-    explode_ang_vel_radps: float = 300.0
-    leave_tolerance_m: float = 0.02
-    ceiling_margin_m: float = 1.0
+    wall_thickness_m: float = 0.1  # box walls' thickness (cannot be tunnelled)
+    max_drop_attempts: int = 3  # simulations of a scene before failing objects are removed
+    max_object_failures: int = 2  # attempts an object may fail before it is removed
+    drop_unsettled: bool = True  # remove objects still moving at the last attempt's time cap
+    resettle_time_s: float = 1.0  # more simulated time for the others after such a removal
+    drop_height_m: tuple[float, float] = (0.02, 0.25)  # start height: the bounding sphere's lowest point over the floor
+    drop_gap_m: float = 0.01  # start gap to the walls and between bounding spheres
+    explode_lin_vel_mps: float = 10.0  # an object faster than this exploded (solver blow-up)
+    explode_ang_vel_radps: float = 300.0  # an object spinning faster than this exploded
+    leave_tolerance_m: float = 0.02  # an object whose centre is this far outside the footprint left the box
+    ceiling_margin_m: float = 1.0  # ... or this far above the highest drop point
 
     def __post_init__(self) -> None:
         _check_section("physics", self)  # also when built in code (tests, tools), not only when loaded

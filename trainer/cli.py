@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from generator.errors import EXIT_DEADLINE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_USAGE
+from trainer.config_show import add_config_parser
 
 __all__ = ["SUBCOMMANDS", "add_fit_parser", "build_parser", "main"]
 
@@ -137,6 +138,7 @@ SUBCOMMANDS: list[tuple[str, Callable[[argparse._SubParsersAction], None]]] = [
     ("fit", add_fit_parser),
     ("eval", _add_eval),
     ("predict", _add_predict),
+    ("config", add_config_parser),
 ]
 
 
