@@ -304,8 +304,10 @@ def test_remote_errors_name_the_url_and_the_setting():
 
 
 def test_verify_s3_without_credentials_is_one_line(tmp_path, monkeypatch, capsys):
-    pytest.importorskip("s3fs")
-    for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_ENDPOINT_URL"):
+    s3fs = pytest.importorskip("s3fs")
+    s3fs.S3FileSystem.clear_instance_cache()  # fsspec reuses a file system built with other settings (test_remote)
+    for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_ENDPOINT_URL",
+              "AWS_ENDPOINT_URL_S3", "FSSPEC_S3_ENDPOINT_URL"):
         monkeypatch.delenv(k, raising=False)
     monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
     monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))

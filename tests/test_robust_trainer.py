@@ -53,6 +53,10 @@ def run(tmp_path_factory):
     torch.save({**ck, "model": {"w": 3}}, bad / "model.pt")
     torch.save({**ck, "version": 99}, bad / "version.pt")
     (bad / "crc.pt").write_bytes(_flip_in_member(good, "data/"))
+    with zipfile.ZipFile(io.BytesIO(good)) as src, zipfile.ZipFile(bad / "deflated.pt", "w", zipfile.ZIP_DEFLATED) \
+            as dst:  # a zip bomb's way in: torch.save never compresses
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info.filename))
     return root, d
 
 
@@ -111,6 +115,7 @@ CKPT_ROWS = [
     ("model.pt", "'model' must be a non-empty dict of tensors"),
     ("version.pt", "checkpoint version 99; this trainer reads version(s) [1]"),
     ("crc.pt", "fails its CRC check (the file is damaged)"),
+    ("deflated.pt", "compressed members ["),
 ]
 
 
@@ -223,11 +228,11 @@ def test_subprocess_prints_one_line(run, tmp_path):
         "is what `trainer fit` writes, RUN/best.pt or RUN/last.pt)"]
 
 
-#: Rows whose exit status the documented table fixes but whose code lies in files this change does not touch
-#: (``trainer/eval/cli.py``, ``trainer/fit_data.py``): strict xfail, so the fix there turns them into failures to
-#: remove the marker.
-_ELSEWHERE = pytest.mark.xfail(strict=True, reason="a missing path is exit 1; the status 2 is set in "
-                               "trainer/eval/cli.py or trainer/fit_data.py (FitError)")
+#: Rows whose exit status the documented table fixes but whose code lies in ``trainer/eval/cli.py`` and
+#: ``trainer/fit_data.py`` (``FitInputError``), being changed beside this file: xfail (not strict) until both are
+#: committed, then the marker goes.
+_ELSEWHERE = pytest.mark.xfail(strict=False, reason="a missing path is exit 1; until trainer/eval/cli.py and "
+                               "trainer/fit_data.py follow the table it is 2")
 
 # (id, argv given the dataset root, the run folder and tmp, expected status, text that must appear)
 TABLE = [
@@ -268,6 +273,7 @@ TABLE = [
     pytest.param("predict --checkpoint /no/such", lambda r, d, t: ["predict", "--checkpoint", t / "no.pt",
                                                                    "--from-dataset", r, "--out", t / "p"],
                  EXIT_INPUT, "no such file", marks=_ELSEWHERE),
+    ("config --set model.bogus=1", lambda r, d, t: ["config", "--set", "model.bogus=1"], EXIT_USAGE, "error:"),
     ("no subcommand", lambda r, d, t: [], EXIT_USAGE, "COMMAND"),
 ]
 

@@ -201,6 +201,10 @@ def _check_file(path: Path) -> None:
             if len(pkl) != 1 or not all(n.startswith(pkl[0][: -len("data.pkl")]) for n in names):
                 raise CheckpointError(f"checkpoint {path}: a zip archive, but not one written by torch.save (no "
                                       f"single top folder with data.pkl; members {names[:4]})")
+            packed = [i.filename for i in zf.infolist() if i.compress_type != zipfile.ZIP_STORED]
+            if packed:  # torch.save stores every record uncompressed (and torch.load reads no other kind)
+                raise CheckpointError(f"checkpoint {path}: compressed members {packed[:3]}: not written by "
+                                      "torch.save")
             bad = zf.testzip()
             if bad is not None:
                 raise CheckpointError(f"checkpoint {path}: member {bad} fails its CRC check (the file is damaged)")

@@ -69,7 +69,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         res = fit(opts)
     except (FitError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return exit_status(e) or EXIT_USAGE
     if res.interrupted:
         return 130
     if not res.is_main:
@@ -160,11 +160,14 @@ def exit_status(e: BaseException) -> int | None:
     its traceback is shown)."""
     from generator.errors import UserError
     from generator.formats.layout import ShardFormatError
+    from trainer import fit_data
     from trainer.checkpoint import CheckpointError, WeightsMismatchError
     from trainer.config import ConfigError
-    from trainer.fit_data import FitError
 
-    if isinstance(e, WeightsMismatchError | ConfigError | FitError):
+    fit_input = getattr(fit_data, "FitInputError", None)  # a missing or unreadable dataset (a FitError)
+    if fit_input is not None and isinstance(e, fit_input):
+        return EXIT_INPUT
+    if isinstance(e, WeightsMismatchError | ConfigError | fit_data.FitError):
         return EXIT_USAGE
     if isinstance(e, CheckpointError | ShardFormatError | UserError):
         return EXIT_INPUT
