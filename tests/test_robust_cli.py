@@ -158,6 +158,10 @@ ROWS = [
     ("assets fetch-hdris --manifest /no/such.json", lambda ds, dmg, t: ["assets", "fetch-hdris", "--manifest",
                                                                         "/no/such.json", "--dest", t / "h"],
      EXIT_INPUT, "error: "),
+    # config
+    ("config show --set camera.bogus=1", lambda ds, dmg, t: ["config", "show", "--set", "camera.bogus=1"],
+     EXIT_USAGE, "error: config: unknown config key(s) in camera: ['bogus']"),
+    ("config presets x", lambda ds, dmg, t: ["config", "presets", "x"], EXIT_USAGE, "unrecognized arguments: x"),
     ("no subcommand", lambda ds, dmg, t: [], EXIT_USAGE, "required"),
 ]
 

@@ -273,7 +273,10 @@ TABLE = [
     pytest.param("predict --checkpoint /no/such", lambda r, d, t: ["predict", "--checkpoint", t / "no.pt",
                                                                    "--from-dataset", r, "--out", t / "p"],
                  EXIT_INPUT, "no such file", marks=_ELSEWHERE),
-    ("config --set model.bogus=1", lambda r, d, t: ["config", "--set", "model.bogus=1"], EXIT_USAGE, "error:"),
+    ("config show --set model.bogus=1", lambda r, d, t: ["config", "show", "--set", "model.bogus=1"], EXIT_USAGE,
+     "error: config: unknown config key(s) in section 'model': ['bogus']"),
+    ("config show --config nope", lambda r, d, t: ["config", "show", "--config", "nope"], EXIT_USAGE,
+     "error: config: unknown trainer config preset 'nope'"),
     ("no subcommand", lambda r, d, t: [], EXIT_USAGE, "COMMAND"),
 ]
 
