@@ -299,3 +299,20 @@ def test_frame_member_is_optional_last_and_encoded_as_depth():
     assert "depth_sensor" not in decode_frame_v2(plain, Path("x.zip"))
     with pytest.raises(ValueError, match="depth_sensor must be finite"):
         encode_frame_v2({**im, "depth_sensor": np.full((6, 7), -1.0)})
+
+
+def test_preview_shows_exact_and_sensor_depth_side_by_side(tmp_path: Path):
+    from PIL import Image
+
+    from generator.testing import make_fake_dataset
+    from generator.tools.preview import colorize_depth, write_preview
+
+    plain = make_fake_dataset(tmp_path / "a", shards=1, seed=2, views_per_scene=1)
+    kin = make_fake_dataset(tmp_path / "b", shards=1, seed=2, views_per_scene=1, overrides=('sensor.model="kinect"',))
+    wa, ha = Image.open(write_preview(plain, max_frames=2, min_tile_width=64)).size
+    wb, hb = Image.open(write_preview(kin, max_frames=2, min_tile_width=64)).size
+    assert (wa, ha) == (4 * 64, 2 * 48) and (wb, hb) == (5 * 64, 2 * 48)
+    d = np.linspace(0.5, 1.5, 12, dtype=np.float32).reshape(3, 4)
+    a, b = colorize_depth(d, np.where(d > 1, 0, d))
+    assert np.array_equal(a[d <= 1], b[d <= 1]) and (b[d > 1] == 0).all()  # one colour scale; missing is black
+    assert np.array_equal(colorize_depth(d), a)

@@ -1,9 +1,10 @@
 """``python -m generator preview DIR``: a PNG contact sheet a person can look at to judge the data.
 
-One row per frame: RGB | depth (colour-mapped, near = warm) | instance mask over RGB | RGB with each instance's
-projected object axes (x red, y green, z blue, 0.5 x diameter long), its projected mesh box (``bbox_obj``, thin)
-and its visible box (``bbox_visib``, thick) and ``obj_id:visib_fract`` labels. If the axes do not sit on the
-objects, a pose or intrinsics convention is wrong.
+One row per frame: RGB | depth (colour-mapped, near = warm) | [the sensor depth, when the frames have a
+``depth_sensor`` image: on the exact depth's colour scale, missing depth black] | instance mask over RGB | RGB
+with each instance's projected object axes (x red, y green, z blue, 0.5 x diameter long), its projected mesh box
+(``bbox_obj``, thin) and its visible box (``bbox_visib``, thick) and ``obj_id:visib_fract`` labels. If the axes do
+not sit on the objects, a pose or intrinsics convention is wrong.
 """
 
 from __future__ import annotations
@@ -21,14 +22,21 @@ __all__ = ["MAX_PREVIEW_FRAMES", "colorize_depth", "write_preview"]
 MAX_PREVIEW_FRAMES = 256  # rows of the contact sheet (--frames): a few hundred MB of pixels at most
 
 
-def colorize_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) metres -> (H, W, 3) uint8; 0 (no surface) is black. A perceptual-ish blue->yellow->red ramp."""
+def colorize_depth(depth: np.ndarray, *more: np.ndarray) -> np.ndarray | list[np.ndarray]:
+    """(H, W) metres -> (H, W, 3) uint8; 0 (no surface) is black. A perceptual-ish blue->yellow->red ramp. With
+    ``more`` depth maps: a list of all of them coloured on the first one's scale (exact and sensor depth alike)."""
     d = np.asarray(depth, dtype=np.float64)
+    valid = d > 0
+    lo, hi = np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0)
+    out = [_ramp(np.asarray(x, dtype=np.float64), lo, hi) for x in (depth, *more)]
+    return out if more else out[0]
+
+
+def _ramp(d: np.ndarray, lo: float, hi: float) -> np.ndarray:
     valid = d > 0
     out = np.zeros(d.shape + (3,), np.uint8)
     if not valid.any():
         return out
-    lo, hi = np.percentile(d[valid], [1, 99])
     t = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
     t = 1.0 - t  # near = warm
     stops = np.array([[48, 18, 59], [70, 130, 250], [30, 220, 180], [180, 240, 50], [250, 180, 40], [200, 30, 10]],
@@ -68,7 +76,9 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
     H, W = ds.shard(pairs[0][0]).image_size
     scale = max(1, int(np.ceil(min_tile_width / W)))
     tw, th = W * scale, H * scale
-    sheet = Image.new("RGB", (4 * tw, len(pairs) * th), (0, 0, 0))
+    sensor = "depth_sensor" in ds.read_frame(*pairs[0]).images  # a sensor model: exact | sensor depth side by side
+    cols = 5 if sensor else 4
+    sheet = Image.new("RGB", (cols * tw, len(pairs) * th), (0, 0, 0))
     verts: dict[int, np.ndarray] = {}
     for row, (s, f) in enumerate(pairs):
         fr = ds.read_frame(s, f)
@@ -78,12 +88,14 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
         overlay = rgb.copy()
         m = inst > 0
         overlay[m] = (0.35 * rgb[m] + 0.65 * pal[inst[m]]).astype(np.uint8)
-        tiles = [rgb, colorize_depth(fr.images["depth"]), overlay, rgb]
+        depths = colorize_depth(fr.images["depth"], fr.images["depth_sensor"]) if sensor else \
+            [colorize_depth(fr.images["depth"])]
+        tiles = [rgb, *depths, overlay, rgb]
         for c, t in enumerate(tiles):
             im = Image.fromarray(t).resize((tw, th), Image.NEAREST)
             sheet.paste(im, (c * tw, row * th))
         draw = ImageDraw.Draw(sheet)
-        ox, oy = 3 * tw, row * th
+        ox, oy = (cols - 1) * tw, row * th
         K = fr.annotation.K
 
         def to_px(uv: np.ndarray, ox: int = ox, oy: int = oy) -> list[tuple[float, float]]:
