@@ -261,3 +261,49 @@ def test_bad_input():
         detect_symmetries(np.zeros((3, 3)), np.zeros((0, 3), int))
     with pytest.raises(ValueError, match="no surface area"):
         detect_symmetries(np.zeros((3, 3)), np.array([[0, 1, 2]]))
+
+
+# ------------------------------------------------------------------------------------- the eval's symmetric set
+def _mesh_ds(root, meshes, symmetry=None):
+    """A dataset-like object (ours: no ``split``) whose objects' CAD models are OBJ files under ``root``."""
+    from types import SimpleNamespace
+
+    from generator.core.meshio import write_obj
+
+    root.mkdir(parents=True, exist_ok=True)
+    objects, paths = {}, {}
+    for k, (V, F) in meshes.items():
+        paths[k] = root / f"obj_{k:06d}.obj"
+        write_obj(paths[k], V, F)
+        objects[k] = {"obj_id": k, "symmetry": (symmetry or {}).get(k)}
+    return SimpleNamespace(root=root, objects=objects, object_mesh_path=lambda k: paths[k])
+
+
+def test_eval_symmetric_set_detect_and_auto(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from generator.core import symmetry as gsym
+    from trainer.config import EvalConfig
+    from trainer.eval.sources import _symmetric_ids
+
+    declared = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    ds = _mesh_ds(tmp_path / "ds", {1: box(), 2: tetra(), 3: cylinder(n=32), 4: potato()}, symmetry={2: declared})
+    ids, why = _symmetric_ids(ds, [1, 2, 3, 4], "detect", None)
+    assert ids == {1, 3} and "detected" in why  # the box, the cylinder; never the declared tetrahedron
+    ids, why = _symmetric_ids(ds, [1, 2, 3, 4], "auto", None)  # ours: dataset.json's where set, else detected
+    assert ids == {1, 2, 3} and why.startswith("dataset.json symmetry, else detected")
+    assert _symmetric_ids(ds, [1, 2, 3, 4], "models_info", None)[0] == {2}
+    # cached: in memory and in <root>/.cache/symmetries.json (a fresh process reads it back)
+    cache = json.loads((tmp_path / "ds" / ".cache" / "symmetries.json").read_text())
+    assert len(cache) == 4 and all(set(v) == {"continuous", "discrete"} for v in cache.values())
+    monkeypatch.setattr(gsym, "detect_symmetries", lambda *a, **k: pytest.fail("detected again"))
+    assert _symmetric_ids(ds, [1, 3, 4], "detect", None)[0] == {1, 3}
+    gsym._CACHE.clear()
+    assert _symmetric_ids(ds, [1, 3, 4], "detect", None)[0] == {1, 3}  # from the file
+    # an unwritable cache place only costs the detection
+    monkeypatch.undo()
+    gsym._CACHE.clear()
+    (tmp_path / "ro").mkdir()
+    ro = _mesh_ds(tmp_path / "ro", {5: box((0.05, 0.05, 0.05))})
+    (tmp_path / "ro" / ".cache").write_text("a file, not a folder")
+    assert _symmetric_ids(ro, [5], "auto", None)[0] == {5}
+    EvalConfig(symmetric_from="detect").validate()  # a valid choice of eval.symmetric_from

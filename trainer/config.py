@@ -418,8 +418,8 @@ class EvalConfig:
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None
     targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"
-    symmetric_from: str = "auto"  # "auto" (the paper's set for LineMOD / YCB-V, else models_info), "paper",
-    # "models_info", "none"
+    symmetric_from: str = "auto"  # "auto" (the paper's set for LineMOD / YCB-V, else models_info; our shards:
+    # dataset.json's symmetry, else detected), "paper", "models_info", "detect" (from the CAD models), "none"
     protocol: str = "auto"  # "auto" (from the BOP folder's name: lm, ycbv), "linemod", "ycbv", "none"
 
     def validate(self) -> None:
@@ -451,7 +451,7 @@ class EvalConfig:
         _choice("eval.views", self.views, ("best", "pooled"))
         _choice("eval.select", self.select, ("loss", "fitness"))
         _choice("eval.targets", self.targets, ("auto", "bop19", "all"))
-        _choice("eval.symmetric_from", self.symmetric_from, ("auto", "paper", "models_info", "none"))
+        _choice("eval.symmetric_from", self.symmetric_from, ("auto", "paper", "models_info", "detect", "none"))
         _choice("eval.protocol", self.protocol, ("auto", "linemod", "ycbv", "none"))
 
 

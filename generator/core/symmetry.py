@@ -46,7 +46,12 @@ for a cube (its 24-element group's products are each tested).
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,7 +59,9 @@ import numpy as np
 __all__ = [
     "CONTINUOUS_ANGLES_DEG",
     "as_dataset_symmetry",
+    "detect_cached",
     "detect_symmetries",
+    "is_symmetric",
     "rotation_about",
     "surface_moments",
     "symmetry_error",
@@ -360,3 +367,48 @@ def as_dataset_symmetry(sym: dict[str, Any] | None) -> dict[str, Any] | None:
                                          "offset": [float(v) for v in s.get("offset", (0.0, 0.0, 0.0))]}
                                         for s in sym["continuous"]]
     return out or None
+
+
+_CACHE: dict[str, dict[str, Any]] = {}  # in memory: key (mesh content + settings) -> detect_symmetries' result
+CACHE_FILE = "symmetries.json"
+
+
+def detect_cached(mesh_path: str | os.PathLike[str], load: Callable[[], tuple[np.ndarray, np.ndarray]], *,
+                  cache_dir: str | os.PathLike[str] | None = None, **kw: Any) -> dict[str, Any]:
+    """``detect_symmetries(*load(), **kw)`` for the mesh file ``mesh_path``, cached by the file's content (SHA-256)
+    and the settings: in memory, and in ``cache_dir/symmetries.json`` when ``cache_dir`` is given (read when there,
+    written when the folder can be written; a read-only or missing dataset folder only costs the detection)."""
+    digest = hashlib.sha256(Path(mesh_path).read_bytes()).hexdigest()
+    key = f"{digest}:{json.dumps(kw, sort_keys=True)}"
+    if key in _CACHE:
+        return _CACHE[key]
+    disk: dict[str, Any] = {}
+    path = Path(cache_dir) / CACHE_FILE if cache_dir is not None else None
+    if path is not None:
+        try:
+            loaded = json.loads(path.read_text())
+            disk = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            disk = {}
+        hit = disk.get(key)
+        if isinstance(hit, dict) and isinstance(hit.get("continuous"), list) and isinstance(hit.get("discrete"), list):
+            _CACHE[key] = {"continuous": hit["continuous"], "discrete": hit["discrete"]}
+            return _CACHE[key]
+    V, F = load()
+    sym = detect_symmetries(V, F, **{k: v for k, v in kw.items() if k != "details"})
+    _CACHE[key] = sym
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{CACHE_FILE}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({**disk, key: sym}, sort_keys=True))
+            os.replace(tmp, path)
+        except OSError:
+            pass
+    return sym
+
+
+def is_symmetric(sym: dict[str, Any] | None) -> bool:
+    """A ``detect_symmetries`` result (or dataset.json's form) lists at least one symmetry."""
+    return bool(sym) and any(sym.get(k) for k in ("continuous", "discrete", "symmetries_continuous",
+                                                   "symmetries_discrete"))

@@ -368,10 +368,12 @@ def add_eval_parser(sub: Any) -> None:
     p.add_argument("--targets", choices=("auto", "bop19", "all"), default=None,
                    help="eval.targets: queries on a BOP split: bop19 = the instances of test_targets_bop19.json, all "
                    "= every annotated instance; auto (default) = bop19 on the test split when the file exists")
-    p.add_argument("--symmetric-from", choices=("auto", "paper", "models_info", "none"), default=None,
+    p.add_argument("--symmetric-from", choices=("auto", "paper", "models_info", "detect", "none"), default=None,
                    help="eval.symmetric_from: objects that use ADD-S in the ADD(S) columns: paper = LineMOD "
                    "eggbox+glue / YCB-V PoseCNN set (024, 036, 051, 052, 061); models_info = the dataset's "
-                   "symmetries; auto (default) = paper for LineMOD / YCB-V, models_info otherwise")
+                   "symmetries; detect = detected from the CAD models (1 %% of the diameter); auto (default) = "
+                   "paper for LineMOD / YCB-V, models_info for other BOP folders, our shards' dataset.json "
+                   "symmetry else detected")
     p.add_argument("--protocol", choices=("auto", "linemod", "ycbv", "none"), default=None,
                    help="eval.protocol: the paper layout and numbers to compare with (auto: from the BOP folder name)")
     p.add_argument("--k", type=int, default=None,

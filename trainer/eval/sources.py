@@ -175,11 +175,29 @@ def _query_candidates(qb: EpisodeBuilder, src: EvalSources, obj_ids: list[int], 
 
 
 def _symmetric_ids(ds: Any, obj_ids: list[int], how: str, protocol: str | None) -> tuple[set[int], str]:
-    """The objects whose ADD(S) metrics use ADD-S, and where that set comes from."""
+    """The objects whose ADD(S) metrics use ADD-S, and where that set comes from. ``detect``: detected from each
+    object's CAD model (``generator.core.symmetry``, cached by mesh content in memory and in
+    ``<root>/.cache/symmetries.json`` where writable); ``auto``: the paper's set for its datasets, else
+    ``models_info.json`` for BOP folders, else (our shards) dataset.json's ``symmetry`` where set and detection for
+    the objects where it is null."""
     from trainer.eval.paper import paper_symmetric
 
     if how == "auto":
-        how = "paper" if protocol is not None else "models_info"
+        how = "paper" if protocol is not None else "models_info" if hasattr(ds, "split") else "declared+detect"
+    if how in ("detect", "declared+detect"):
+        from pathlib import Path
+
+        from generator.core.symmetry import detect_cached, is_symmetric
+        from trainer.eval.solve import _load_mesh
+
+        declared = {o for o in obj_ids if how != "detect" and ds.objects.get(o, {}).get("symmetry") is not None}
+        ids = {o for o in declared if (is_symmetric(ds.objects[o]["symmetry"]) if isinstance(
+            ds.objects[o]["symmetry"], dict) else ds.objects[o]["symmetry"] not in ("", "none"))}
+        ids |= {o for o in sorted(set(obj_ids) - declared)
+                if is_symmetric(detect_cached(ds.object_mesh_path(o), lambda o=o: _load_mesh(ds, o),
+                                              cache_dir=Path(ds.root) / ".cache"))}
+        what = "detected from the CAD models (generator.core.symmetry: 1 % of the diameter)"
+        return ids, what if how == "detect" or not declared else f"dataset.json symmetry, else {what}"
     if how == "paper":
         if protocol is None:
             raise EvalError("--symmetric-from paper: only for the paper's datasets (LineMOD, YCB-V; --protocol)")
@@ -190,6 +208,6 @@ def _symmetric_ids(ds: Any, obj_ids: list[int], how: str, protocol: str | None) 
         return {o for o in obj_ids if ds.objects.get(o, {}).get("symmetry") not in (None, "", "none")}, src
     if how == "none":
         return set(), "none (--symmetric-from none)"
-    raise EvalError(f"--symmetric-from {how!r}: choose auto, paper, models_info or none")
+    raise EvalError(f"--symmetric-from {how!r}: choose auto, paper, models_info, detect or none")
 
 
