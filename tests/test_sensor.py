@@ -74,22 +74,23 @@ def _step(axis: int, near_first: bool, H: int = 480, W: int = 640, near: float =
     return z, n
 
 
-def test_dropout_at_a_step_is_the_projector_shadow_and_the_far_side_band():
+@pytest.mark.parametrize("model", ["kinect", "xtion"])
+def test_dropout_at_a_step_is_the_projector_shadow_and_the_far_side_band(model):
     """A vertical step, near surface on the right: the far surface left of it is in the projector's shadow (the
     projector is 7.5 cm to the right) for fx b (1/0.8 - 1/1.0) = 10.7 px, which contains the 2 px band. Near surface
     on the left: only the 2 px band on the far side. A horizontal step: the band only. Nothing else is missing.
     (``pixel_scale=1``: image pixels are native pixels, so the band is whole pixels.)"""
     w = K_LM[0, 0] * KINECT.baseline_m * (1 / 0.8 - 1 / 1.0)
     z, n = _step(1, near_first=False)
-    out = simulate_depth(z, K_LM, np.random.default_rng(0), pixel_scale=1.0)
+    out = simulate_depth(z, K_LM, np.random.default_rng(0), model, pixel_scale=1.0)
     cols = {int(c) for c in np.nonzero((out == 0).any(0))[0]}
     assert cols == {n - j for j in range(1, int(math.ceil(w)))} and len(cols) == 10
     assert ((out == 0).sum(0)[sorted(cols)] == 480).all()  # whole columns
     z, n = _step(1, near_first=True)
-    out = simulate_depth(z, K_LM, np.random.default_rng(0), pixel_scale=1.0)
+    out = simulate_depth(z, K_LM, np.random.default_rng(0), model, pixel_scale=1.0)
     assert np.array_equal(np.nonzero((out == 0).any(0))[0], [n, n + 1]) and (out[:, n:n + 2] == 0).all()
     z, n = _step(0, near_first=True)
-    out = simulate_depth(z, K_LM, np.random.default_rng(0), pixel_scale=1.0)
+    out = simulate_depth(z, K_LM, np.random.default_rng(0), model, pixel_scale=1.0)
     assert np.array_equal(np.nonzero((out == 0).any(1))[0], [n, n + 1]) and (out[n:n + 2] == 0).all()
 
 
@@ -135,17 +136,18 @@ def test_range_limits():
     assert (out[24:] > 0).all() and (out[:24] == 0).all()
 
 
-def test_same_seed_same_output_other_seed_other_output():
+@pytest.mark.parametrize("model", ["kinect", "xtion"])
+def test_same_seed_same_output_other_seed_other_output(model):
     z, _ = _tilted_plane(50)
     z[200:260, 300:380] = 0.7
-    a = simulate_depth(z, K_LM, np.random.default_rng(7), pixel_scale=1.0)
-    b = simulate_depth(z, K_LM, np.random.default_rng(7), pixel_scale=1.0)
-    c = simulate_depth(z, K_LM, np.random.default_rng(8), pixel_scale=1.0)
+    a = simulate_depth(z, K_LM, np.random.default_rng(7), model, pixel_scale=1.0)
+    b = simulate_depth(z, K_LM, np.random.default_rng(7), model, pixel_scale=1.0)
+    c = simulate_depth(z, K_LM, np.random.default_rng(8), model, pixel_scale=1.0)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
     assert np.array_equal(a == 0, c == 0)  # where depth is missing does not depend on the draws (whole px bands)
     z2 = z.copy()
-    assert np.array_equal(simulate_depth(z2, K_LM, np.random.default_rng(7), pixel_scale=1.0), a)
+    assert np.array_equal(simulate_depth(z2, K_LM, np.random.default_rng(7), model, pixel_scale=1.0), a)
     assert np.array_equal(z, z2)  # the input is not modified
 
 
