@@ -149,7 +149,7 @@ def test_eval_and_predict_checkpoint_errors(run, capsys, tmp_path):
     ckpt, missing = str(d / "run" / "best.pt"), str(tmp_path / "nope.pt")
     for cmd, extra in (("eval", ["--data", str(root)]), ("predict", ["--from-dataset", str(root)])):
         capsys.readouterr()
-        assert main([cmd, "--checkpoint", missing, "--out", str(tmp_path / cmd), *extra]) == 2
+        assert main([cmd, "--checkpoint", missing, "--out", str(tmp_path / cmd), *extra]) == 1
         err = capsys.readouterr().err
         assert f"error: --checkpoint {missing}: no such file" in err
         assert ("or pass --oracle" in err) == (cmd == "eval")

@@ -161,8 +161,13 @@ class DataConfig:
     # The backbone's neighbourhoods (kNN per stage, fusion) computed in the loader's workers with a k-d tree
     # (trainer.model.neighbours) instead of on every forward; false: the backbone computes them (torch cdist).
     loader_neighbours: bool = True
+    # The depth episodes see (generator.core.sensor): "none" = the exact rendered depth; "kinect" / "xtion" = that
+    # sensor simulated online from it (seeded by the episode); "stored" = the frames' depth_sensor image. Never on BOP
+    # folders (their depth already comes from a real sensor, or is kept exact there: trainer.data.episodes).
+    depth_sensor: str = "none"
 
     def validate(self) -> None:
+        _choice("data.depth_sensor", self.depth_sensor, ("none", "kinect", "xtion", "stored"))
         for name in ("crop_size", "num_points", "k_support", "texture_size", "depth_max_m", "texture_cache_mb"):
             _pos(f"data.{name}", getattr(self, name))
         for name in ("support_visib_min", "query_visib_min", "texture_blend_prob", "deform_prob"):
@@ -188,56 +193,52 @@ class ModelConfig:
     """FS6D-DPM network (``trainer.model.net``): FFB6D-style backbone, dense-prototype transformer, Sinkhorn matching.
 
     Backbone (``trainer.model.backbone``, FFB6D, He et al., CVPR 2021): a ResNet-style CNN encoder-decoder on the RGB
-    crop
-    (``cnn_widths`` / ``cnn_depths`` per stage; stage s works at stride ``2 ** (s + 1)``) and a RandLA-Net point
-    encoder-decoder (``point_widths`` per stage, ``point_ratio`` sub-sampling between stages, ``knn`` neighbours),
-    with bidirectional pixel<->point fusion after every encoder and decoder stage (``fusion_knn``: the nearest points
-    each pixel pools from; ``fusion``: ``"image"`` = nearest in the image, each point reads its own pixel's cell,
-    ``"3d"`` = FFB6D's neighbourhoods in 3D: a point max-pools the cells of its ``fusion_knn`` nearest points in 3D,
-    a cell the 3D neighbours of its nearest point, so silhouettes do not mix object and background). Both lists
-    need the same length. ``feat_dim``: the per-point descriptor width.
-    Geometry is frame-agnostic (``geom_scale``: ``"diameter"`` divides the centred cloud by the object diameter).
-    ``point_descriptors="fpfh"`` adds each point's FPFH (``trainer.model.fpfh``, rotation invariant; needs normals:
-    a normal pass or ``data.estimate_normals``) to the point net's inputs, one block of 33 per entry of ``fpfh_knn``:
-    0 = over the backbone's stage-0 neighbourhoods (``knn``), n > 0 = over the view's n nearest valid points in 3D
-    (a coarser scale of the surface).
+    crop (``cnn_widths`` / ``cnn_depths`` per stage; stage s works at stride ``2 ** (s + 1)``) and a RandLA-Net point
+    encoder-decoder (``point_widths`` per stage, ``point_ratio`` sub-sampling between stages, ``knn`` neighbours), with
+    bidirectional pixel<->point fusion after every encoder and decoder stage (``fusion_knn``: the nearest points each
+    pixel pools from; ``fusion``: ``"image"`` = nearest in the image, each point reads its own pixel's cell, ``"3d"`` =
+    FFB6D's neighbourhoods in 3D: a point max-pools the cells of its ``fusion_knn`` nearest points in 3D, a cell the 3D
+    neighbours of its nearest point, so silhouettes do not mix object and background). Both lists need the same length.
+    ``feat_dim``: the per-point descriptor width. Geometry is frame-agnostic (``geom_scale``: ``"diameter"`` divides the
+    centred cloud by the object's size, as its support views give it: never the CAD's). ``point_descriptors="fpfh"``
+    adds each point's FPFH (``trainer.model.fpfh``, rotation invariant; needs normals: a normal pass or
+    ``data.estimate_normals``) to the point net's inputs, one block of 33 per entry of ``fpfh_knn``: 0 = over the
+    backbone's stage-0 neighbourhoods (``knn``), n > 0 = over the view's n nearest valid points in 3D (a coarser scale
+    of the surface).
 
     Dense prototypes (FS6D §3.3, LoFTR's linear-attention encoder): ``attention_layers`` of ``"self"`` / ``"cross"``
     with ``num_heads`` heads. Matching (FS6D §3.3.4, SuperGlue): ``sinkhorn_iters`` Sinkhorn iterations with a learned
     dustbin score (``dustbin_init``); ``sinkhorn_impl``: ``"matvec"`` (the default: the iterations as matrix-vector
-    products with one exp and an analytic backward pass; a Sinkhorn's forward + backward 4x faster than ``"log"`` at
-    10 iterations and 256 points on one CPU thread, and the memory of two matrices instead of one per iteration) or
-    ``"log"`` (SuperGlue's log-sum-exps with autograd through every iteration; equal up to float32 rounding; the
-    default before; a checkpoint whose config names it keeps it); ``sinkhorn_checkpoint`` recomputes the
-    log-space iterations in backward (memory ~ one iteration instead of all; for large point counts; ``"log"`` only).
-    ``head``: ``"pairs"`` (FS6D's layout) = after the leading self layers, every (query, support view) pair runs the
-    remaining layers on its own, the query's copy once per pair; ``"union"`` = the query is one set updated once per
-    layer: a cross layer updates each view from the query (as in a pair) and then the query from the union of all k
-    updated views' points, a self layer the query once; the k views' updates, scores and Sinkhorns stay per view.
-    With k = 1 both are the same network; with k views the query side costs once instead of k times (eval, predict
-    at 16 views).
-    ``"oneway"`` = cross layers update the query only, from the union of all k views' points; the views see only
-    themselves (their self layers), so their whole side -- features and final descriptors -- depends on the object's
-    support views alone and eval / predict compute it once per object: per query only the query's own layers, the k
-    score matrices and Sinkhorns remain (``DensePrototypeTransformer.support_path`` / ``query_path``).
-    ``match_points``: how many of each view's points (the first M, a uniform random subset) go through attention
-    and matching (0 = all; the backbone always sees all).
-    ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
+    products with one exp and an analytic backward pass; a Sinkhorn's forward + backward 4x faster than ``"log"`` at 10
+    iterations and 256 points on one CPU thread, and the memory of two matrices instead of one per iteration) or
+    ``"log"`` (SuperGlue's log-sum-exps with autograd through every iteration; equal up to float32 rounding; the default
+    before; a checkpoint whose config names it keeps it); ``sinkhorn_checkpoint`` recomputes the log-space iterations in
+    backward (memory ~ one iteration instead of all; for large point counts; ``"log"`` only). ``head``: ``"pairs"``
+    (FS6D's layout) = after the leading self layers, every (query, support view) pair runs the remaining layers on its
+    own, the query's copy once per pair; ``"union"`` = the query is one set updated once per layer: a cross layer
+    updates each view from the query (as in a pair) and then the query from the union of all k updated views' points, a
+    self layer the query once; the k views' updates, scores and Sinkhorns stay per view. With k = 1 both are the same
+    network; with k views the query side costs once instead of k times (eval, predict at 16 views). ``"oneway"`` = cross
+    layers update the query only, from the union of all k views' points; the views see only themselves (their self
+    layers), so their whole side -- features and final descriptors -- depends on the object's support views alone and
+    eval / predict compute it once per object: per query only the query's own layers, the k score matrices and Sinkhorns
+    remain (``DensePrototypeTransformer.support_path`` / ``query_path``). ``match_points``: how many of each view's
+    points (the first M, a uniform random subset) go through attention and matching (0 = all; the backbone always sees
+    all). ``match_threshold``: probability threshold of ``trainer.model.matching.predict_matches``; ``match_top_k`` > 0
     keeps, per (query, support view) pair, only the k most probable of the matches that pass it (0 = all).
-    ``match_probability``: what a mutual match's probability is, for the threshold and ``match_top_k``:
-    ``"pair"`` = its entry of its (query, view) pair's assignment (SuperGlue, FS6D); ``"consensus"`` = the
-    probability that all k support views of the episode together give its place on the object (the mass of the
-    mixture of the k views' assignments of its query point within the correspondence radius of its support point,
-    in the object frame the views share: ``trainer.model.matching.view_consensus``; ours). Inference only: the loss
-    never reads it.
-    ``match_loss_balance``: 0 = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin
-    assignments); w in (0, 1) = ``w * mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the
-    (often few) matched pairs up (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a
-    ground-truth partner but within this many correspondence radii of the other view's points are left out of the
-    loss (SuperGlue's ignore band between its matched and unmatched thresholds; 1 = none left out).
-    ``match_positives``: ``"exact"`` = a matched point's loss term is its ground-truth partner's probability
-    (SuperGlue); ``"radius"`` = the probability mass on every on-object query point within the correspondence radius
-    of its true position (what the precision metric counts as correct; ``trainer.model.net.matching_loss``).
+    ``match_probability``: what a mutual match's probability is, for the threshold and ``match_top_k``: ``"pair"`` = its
+    entry of its (query, view) pair's assignment (SuperGlue, FS6D); ``"consensus"`` = the probability that all k support
+    views of the episode together give its place on the object (the mass of the mixture of the k views' assignments of
+    its query point within the correspondence radius of its support point, in the object frame the views share:
+    ``trainer.model.matching.view_consensus``; ours). Inference only: the loss never reads it. ``match_loss_balance``: 0
+    = SuperGlue's NLL, one mean over all ground-truth terms (matched pairs and dustbin assignments); w in (0, 1) = ``w *
+    mean(matched terms) + (1 - w) * mean(dustbin terms)``, which weights the (often few) matched pairs up
+    (``trainer.model.net.matching_loss``). ``unmatched_margin``: points without a ground-truth partner but within this
+    many correspondence radii of the other view's points are left out of the loss (SuperGlue's ignore band between its
+    matched and unmatched thresholds; 1 = none left out). ``match_positives``: ``"exact"`` = a matched point's loss term
+    is its ground-truth partner's probability (SuperGlue); ``"radius"`` = the probability mass on every on-object query
+    point within the correspondence radius of its true position (what the precision metric counts as correct;
+    ``trainer.model.net.matching_loss``).
     """
 
     cnn_widths: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
@@ -371,11 +372,6 @@ class TrainConfig:
         _choice("train.best_metric", self.best_metric, ("f1", "precision", "recall", "loss"))
 
 
-#: The FPFH baseline's voxel sizes a validation sweep tries, as divisors of the object's support-view size
-#: (``trainer.data.support.support_size``): voxel = size / divisor; normal radius 2 voxels, feature radius 5.
-FPFH_SWEEP_DIVISORS = (10.0, 15.0, 20.0, 25.0, 30.0, 40.0)
-
-
 @dataclass
 class EvalConfig:
     """``python -m trainer eval`` (and ``predict``): every setting in one place; each eval flag is an alias of one
@@ -401,10 +397,9 @@ class EvalConfig:
     model_points: int = 2000  # metric points per object: seeded, area-weighted samples of the CAD surface
     seed: int = 0
     batch_size: int = 4  # queries of one object per network / solver call
-    # "best": one RANSAC pose per support view, the one of minimum alignment loss wins (FS6D §3.3.5, "Pose
-    # Parameters Estimation": "we can obtain K predicted pose parameters along with their losses. We select the one
-    # with minimum loss"); "pooled": one RANSAC over the matches of all K views together (every support point is in
-    # the object frame, so the K sets are one correspondence set), an alternative the paper does not use.
+    # "best": one RANSAC pose per support view, the one of minimum alignment loss wins (FS6D §3.3.5: "we can obtain
+    # K predicted pose parameters along with their losses. We select the one with minimum loss"); "pooled": one
+    # RANSAC over the matches of all K views together (one correspondence set), not the paper's rule.
     views: str = "best"
     # How "best" ranks the K views' poses: "loss" = their own correspondences' alignment loss (FS6D §3.3.5);
     # "fitness" = the whole object's points (all K views) moved by each pose onto the query's crop points, mean
@@ -414,7 +409,12 @@ class EvalConfig:
     fpfh_voxel_div: float = 20.0
     fpfh_crop_voxel_div: float = 20.0  # the same for FPFH on the method's crop (every crop point)
     sweep: bool = False  # on validation objects: try every eval-side option and baseline setting, write tuned.json
-    fpfh_sweep: list[float] = field(default_factory=lambda: list(FPFH_SWEEP_DIVISORS))
+    # The depth of queries and supports alike: "exact", or "sensor" (the frames' depth_sensor image where they have
+    # one, else sensor_model simulated online, seeded; never on BOP folders' real images).
+    depth: str = "exact"
+    sensor_model: str = "kinect"
+    # The FPFH voxels a validation sweep tries: divisors of the object's support-view size (voxel = size / divisor)
+    fpfh_sweep: list[float] = field(default_factory=lambda: [10.0, 15.0, 20.0, 25.0, 30.0, 40.0])
     support_split: str | None = None  # BOP folders: None = the protocol's default (trainer.eval.paper.DEFAULT_SPLITS)
     query_split: str | None = None
     targets: str = "auto"  # "auto" (BOP19 targets where the query split has them), "bop19", "all"
@@ -424,24 +424,18 @@ class EvalConfig:
 
     def validate(self) -> None:
         _choice("eval.objects", self.objects, ("test", "val", "all"))
-        if not 1 <= int(self.k_support) <= 64:
-            raise ConfigError(f"eval.k_support (--k) must be in [1, 64], got {self.k_support}")
-        if not 1 <= int(self.ransac_iters) <= 1_000_000:
-            raise ConfigError(f"eval.ransac_iters must be in [1, 1000000], got {self.ransac_iters}")
-        if not 1 <= int(self.batch_size) <= 1024:
-            raise ConfigError(f"eval.batch_size must be in [1, 1024], got {self.batch_size}")
-        if self.max_queries_per_object is not None and not 1 <= int(self.max_queries_per_object) <= 10**7:
-            raise ConfigError(f"eval.max_queries_per_object (--max-queries) must be >= 1, got "
-                              f"{self.max_queries_per_object}")
-        if not 1 <= int(self.model_points) <= 10**6:
-            raise ConfigError(f"eval.model_points must be in [1, 1000000], got {self.model_points}")
-        for name in ("ransac_threshold", "icp_max_dist"):
-            if not 0 < float(getattr(self, name)) <= 10:
-                raise ConfigError(f"eval.{name} must be in (0, 10] (a fraction of the object size), got "
-                                  f"{getattr(self, name)}")
-        for name in ("fpfh_voxel_div", "fpfh_crop_voxel_div"):
-            if not 1 <= float(getattr(self, name)) <= 1000:
-                raise ConfigError(f"eval.{name} must be in [1, 1000], got {getattr(self, name)}")
+        _choice("eval.depth", self.depth, ("exact", "sensor"))
+        _choice("eval.sensor_model", self.sensor_model, ("kinect", "xtion"))
+        mq = 1 if self.max_queries_per_object is None else self.max_queries_per_object
+        for name, v, lo, hi in (("k_support (--k)", self.k_support, 1, 64), ("ransac_iters", self.ransac_iters, 1,
+                                10**6), ("batch_size", self.batch_size, 1, 1024), ("model_points", self.model_points,
+                                1, 10**6), ("max_queries_per_object (--max-queries)", mq, 1, 10**7),
+                                ("fpfh_voxel_div", self.fpfh_voxel_div, 1, 1000),
+                                ("fpfh_crop_voxel_div", self.fpfh_crop_voxel_div, 1, 1000),
+                                ("ransac_threshold", self.ransac_threshold, 1e-9, 10),
+                                ("icp_max_dist", self.icp_max_dist, 1e-9, 10)):
+            if not lo <= v <= hi:
+                raise ConfigError(f"eval.{name} must be in [{lo:g}, {hi:g}], got {v}")
         if not self.fpfh_sweep or not all(1 <= float(v) <= 1000 for v in self.fpfh_sweep):
             raise ConfigError(f"eval.fpfh_sweep must be a non-empty list of divisors in [1, 1000], got "
                               f"{self.fpfh_sweep}")

@@ -29,13 +29,17 @@ from trainer.data.batch import (
     worker_init_fn,
 )
 
-__all__ = ["Dist", "FitError", "all_reduce", "check_training_objects", "data_root_of", "epoch_batches",
+__all__ = ["Dist", "FitError", "FitInputError", "all_reduce", "check_training_objects", "data_root_of", "epoch_batches",
            "init_distributed", "open_datasets", "resolve_data_split", "train_batches", "validation_indices",
            "validation_loader"]
 
 
 class FitError(RuntimeError):
     """A problem with the inputs of a run (dataset, split, run folder), with a message saying what to do."""
+
+
+class FitInputError(FitError):
+    """A dataset that is missing or cannot be read (exit status 1, ``generator.errors``), not a usage error."""
 
 
 def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1) -> list[list[int]]:
@@ -158,15 +162,15 @@ def open_datasets(root: Path, cfg: TrainerConfig,
     from trainer.data.bop import open_any
 
     hint = (f"render one with `make render OUT={root}` or `python -m generator render --out {root} --shards 2`, "
-            "download a BOP dataset (README: LineMOD / YCB-V), or pass --data DIR")
+            "download a BOP dataset (docs/bop.md: LineMOD / YCB-V), or pass --data DIR")
     if not root.exists():
-        raise FitError(f"dataset folder {root} does not exist: {hint}")
+        raise FitInputError(f"dataset folder {root} does not exist: {hint}")
     try:
         ds = open_any(root, data_split)
         objects = sorted(ds.objects)
         shards = list(ds.shards())
     except ShardFormatError as e:
-        raise FitError(f"{root} is not a readable dataset folder ({e}): {hint}") from e
+        raise FitInputError(f"{root} is not a readable dataset folder ({e}): {hint}") from e
     if not shards:
         raise FitError(f"dataset folder {root} has no finished shard yet: {hint}")
     textures: Any = "pool" if data_split is None else None  # BOP data has no UV pass: no texture blending

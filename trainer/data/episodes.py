@@ -32,7 +32,7 @@ from trainer.geometry.correspondence import correspondence_radius, mutual_neares
 
 __all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView"]
 
-IMAGE_KEYS = ("rgb", "depth", "instance", "uv", "normal")
+IMAGE_KEYS = ("rgb", "depth", "instance", "uv", "normal", "depth_sensor")
 
 
 def _open(root: Path, split: str | None = None) -> Dataset:
@@ -144,6 +144,11 @@ class EpisodeBuilder:
             views alike: a validation image is never trained on), ``("val", v)`` = the validation images (queries;
             the support views come from the other images, as FS6D takes its support views from the training set).
             None: every image.
+        depth: the depth the views see (``data.depth_sensor``'s choices; None = ``cfg.depth_sensor``): ``"none"``
+            the exact depth, ``"kinect"`` / ``"xtion"`` that sensor simulated on the whole frame before cropping
+            (``generator.core.sensor.simulate_depth``, drawn from the view's own RNG: seeded like the rest of the
+            episode), ``"stored"`` the frame's ``depth_sensor`` image. BOP folders keep their depth as it is (their
+            images come from a real sensor): the setting does not apply to them.
 
     The object's size (``EpisodeNp.diameter_m``: the network's input scale, the correspondence radius) is the
     diameter of the merged support views' points (``support_size``), never the CAD model's: FS6D's setting gives
@@ -152,7 +157,7 @@ class EpisodeBuilder:
 
     def __init__(self, root: str | Path, cfg: DataConfig, obj_ids: tuple[int, ...] | list[int], *,
                  augment: bool = True, num_textures: int = 0, cache_frames: int | None = None,
-                 split: str | None = None, images: tuple[str, Any] | None = None) -> None:
+                 split: str | None = None, images: tuple[str, Any] | None = None, depth: str | None = None) -> None:
         self.root = Path(root)
         self.split = split
         self.cfg = cfg
@@ -166,6 +171,15 @@ class EpisodeBuilder:
         if images is not None and images[0] not in ("train", "val"):
             raise ValueError(f"EpisodeBuilder: images must be ('train' | 'val', ValImages), got {images!r}")
         self.images = images
+        self.depth = cfg.depth_sensor if depth is None else depth
+        if self.depth not in ("none", "kinect", "xtion", "stored"):
+            raise ValueError(f"EpisodeBuilder: depth must be none, kinect, xtion or stored, got {self.depth!r}")
+        if hasattr(ds, "split"):  # a BOP folder: its depth is a real sensor's (or BOP's own): never simulated
+            self.depth = "none"
+        elif self.depth == "stored" and ds.info.get("config", {}).get("sensor", {}).get("model", "none") == "none":
+            raise EpisodeError(f"{self.root}: depth 'stored' (data.depth_sensor / eval.depth): the dataset's frames "
+                               "have no depth_sensor image (rendered without sensor.model); simulate one online "
+                               "instead (data.depth_sensor=kinect)")
         self.index = InstanceIndex.from_dataset(ds)
         self._ds: Dataset | None = None  # opened lazily per process (see __getstate__)
         self._cache: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
@@ -267,9 +281,24 @@ class EpisodeBuilder:
 
 
     # -- one view
+    def _sensor_images(self, images: dict[str, np.ndarray], row: int,
+                       rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """The frame's images with the depth this builder's views see (``depth``; the cached frame is untouched)."""
+        if self.depth == "none":
+            return images
+        if self.depth == "stored":
+            if "depth_sensor" not in images:
+                raise EpisodeError(f"shard {int(self.index.shard[row])} frame {int(self.index.frame[row])}: no "
+                                   "depth_sensor image")
+            return {**images, "depth": images["depth_sensor"]}
+        from generator.core.sensor import simulate_depth
+
+        return {**images, "depth": simulate_depth(images["depth"], self.index.K[row], rng, self.depth,
+                                                  rgb=images.get("rgb"))}
+
     def _crop(self, row: int, rng: np.random.Generator) -> ViewCrop:
         ix, c = self.index, self.cfg
-        images = self.read_images(int(ix.shard[row]), int(ix.frame[row]))
+        images = self._sensor_images(self.read_images(int(ix.shard[row]), int(ix.frame[row])), row, rng)
         jitter = c.bbox_jitter if self.augment else 0.0
         box = relaxed_box(ix.bbox_visib[row], c.bbox_enlarge, jitter=jitter, rng=rng)
         crop = crop_view(images, ix.K[row], int(ix.inst_id[row]), box, c.crop_size, depth_max_m=c.depth_max_m,

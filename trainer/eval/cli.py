@@ -17,7 +17,7 @@ EVAL_FLAGS = {"k": "k_support", "objects": "objects", "views": "views", "select"
               "ransac_iters": "ransac_iters", "icp": "icp", "max_queries": "max_queries_per_object",
               "baselines": "baselines", "batch_size": "batch_size", "seed": "seed", "support_split": "support_split",
               "query_split": "query_split", "targets": "targets", "symmetric_from": "symmetric_from",
-              "protocol": "protocol", "sweep": "sweep"}
+              "protocol": "protocol", "sweep": "sweep", "depth": "depth"}
 
 #: The method's eval-side options a validation sweep tries (``--sweep``): view rule and ranking, and the match
 #: probability threshold (``model.match_threshold``; None = the checkpoint's own).
@@ -66,6 +66,14 @@ def checkpoint_and_config(checkpoint: Path | None, overrides: list[str], missing
     except ConfigError as e:
         print(f"error: config: {e}", file=sys.stderr)
         return None
+
+
+def checkpoint_status(checkpoint: Path | None) -> int:
+    """The exit status after ``checkpoint_and_config`` returned None: 1 when the checkpoint file is missing (an
+    input that cannot be read), 2 when no checkpoint was named or a ``--set`` was refused (usage)."""
+    from generator.errors import EXIT_INPUT, EXIT_USAGE
+
+    return EXIT_INPUT if checkpoint is not None and not Path(checkpoint).is_file() else EXIT_USAGE
 
 
 def flag_overrides(args: Any, flags: dict[str, str] = EVAL_FLAGS, section: str = "eval") -> list[str]:
@@ -215,6 +223,7 @@ def _run_eval(args: Any) -> int:
 
     import torch
 
+    from generator.errors import EXIT_INPUT, EXIT_USAGE
     from trainer.config import ConfigError, config_from_dict
     from trainer.data.bop import BopFormatError, is_bop_folder, open_any
     from trainer.eval.protocol import evaluate
@@ -233,7 +242,7 @@ def _run_eval(args: Any) -> int:
     else:
         loaded = checkpoint_and_config(args.checkpoint, args.overrides, missing_hint=" (or pass --oracle)")
         if loaded is None:
-            return 2
+            return checkpoint_status(args.checkpoint)
         model, cfg = loaded
     from generator.shards import ShardFormatError, is_url, open_dataset
 
@@ -241,7 +250,7 @@ def _run_eval(args: Any) -> int:
         data = open_dataset(args.data).root if is_url(args.data) else Path(args.data)
     except ShardFormatError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT
     def rebuilt(cfg: Any, model: Any, overrides: list[str]) -> tuple[Any, Any]:
         new = config_from_dict(apply_overrides_safe(cfg.to_dict(), overrides))
         if model is not None and new.model != model.cfg:
@@ -254,7 +263,7 @@ def _run_eval(args: Any) -> int:
 
     try:
         if not data.exists():
-            raise FileNotFoundError(f"{data}: no such folder")
+            raise FileNotFoundError(f"--data {data}: no such folder")
         if flags:
             cfg, model = rebuilt(cfg, model, args.overrides + flags)
         src = resolve_sources(data, cfg.eval)
@@ -272,15 +281,15 @@ def _run_eval(args: Any) -> int:
                             "evaluated once, with --tuned DIR)")
         if settings.sweep and model is None:
             raise EvalError("--sweep needs a checkpoint (the method's options are part of the sweep)")
-    except ConfigError as e:
-        print(f"error: config: {e}", file=sys.stderr)
-        return 2
-    except (EvalError, BopFormatError, FileNotFoundError) as e:
+    except (ConfigError, EvalError) as e:
+        print(f"error: {'config: ' if isinstance(e, ConfigError) else ''}{e}", file=sys.stderr)
+        return EXIT_USAGE
+    except (BopFormatError, ShardFormatError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:
+        return EXIT_INPUT
+    except Exception as e:  # noqa: BLE001 - a dataset that cannot be read, whatever its reader raised
         print(f"error: {data}: {e}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT
     if not obj_ids:
         print(f"error: no objects to evaluate in {data} (split {cfg.split})", file=sys.stderr)
         return 2
@@ -297,9 +306,12 @@ def _run_eval(args: Any) -> int:
                      progress=not args.quiet)
         if settings.sweep:
             _sweep(data, cfg, model, obj_ids, out, device, args.quiet, r, split)
-    except (EvalError, BopFormatError) as e:
+    except EvalError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except (BopFormatError, ShardFormatError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
     print((out / "results.md").read_text())
     if settings.sweep:
         print((out / "sweep.md").read_text())
@@ -400,5 +412,9 @@ def add_eval_parser(sub: Any) -> None:
                    help=f"eval.batch_size: queries of one object per network and solver call (default {d.batch_size})")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
     p.add_argument("--seed", type=int, default=None, help="eval.seed: support views, query sample, RANSAC (default 0)")
+    p.add_argument("--depth", choices=("exact", "sensor"), default=None,
+                   help="eval.depth: the depth of supports and queries alike: exact (default) or sensor (the frames' "
+                   "depth_sensor image where the dataset has one, else eval.sensor_model, kinect, simulated online, "
+                   "seeded); BOP folders keep their own depth")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_eval)

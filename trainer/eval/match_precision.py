@@ -160,7 +160,9 @@ def main(argv: list[str] | None = None) -> int:
 
     loaded = checkpoint_and_config(Path(args.checkpoint), args.overrides)
     if loaded is None:
-        return 2
+        from trainer.eval.cli import checkpoint_status
+
+        return checkpoint_status(Path(args.checkpoint))
     model, cfg = loaded
     if not args.training_views:  # eval's conditions: its k, support views never from the query's scene
         from trainer.config import apply_overrides, config_from_dict

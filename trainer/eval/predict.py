@@ -276,7 +276,9 @@ def _run_predict(args: Any) -> int:
 
     loaded = checkpoint_and_config(args.checkpoint, args.overrides)
     if loaded is None:
-        return 2
+        from trainer.eval.cli import checkpoint_status
+
+        return checkpoint_status(args.checkpoint)
     model, cfg = loaded
     flags = flag_overrides(args, {"k": "k_support", "icp": "icp", "select": "select"})
     if flags:

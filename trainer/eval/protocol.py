@@ -77,6 +77,7 @@ from generator.core.conventions import invert_T, make_rng
 from trainer.data.batch import collate, episode_to_tensors
 from trainer.data.episodes import EpisodeBuilder, EpisodeNp
 from trainer.data.support import point_cloud_diameter, select_support_views, support_size
+from trainer.data.views import EpisodeError
 from trainer.eval.baselines import tp_ub
 from trainer.eval.metrics import per_object_table
 from trainer.eval.report import (
@@ -106,7 +107,8 @@ from trainer.eval.sources import (
 from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
 __all__ = ["EvalError", "EvalPlan", "EvalSettings", "EvalSources", "GroundTruthMatcher", "Matcher", "ModelMatcher",
-           "evaluate", "fpfh_rows", "plan_eval", "report_eval", "resolve_sources", "run_eval", "write_bop_csv"]
+           "eval_depth", "evaluate", "fpfh_rows", "plan_eval", "report_eval", "resolve_sources", "run_eval",
+           "write_bop_csv"]
 
 
 def _sample_queries(q: np.ndarray, n: int | None, seed: int, oid: int) -> np.ndarray:
@@ -167,6 +169,22 @@ def _check_settings(cfg: EvalSettings) -> None:
         raise EvalError(f"--k must be >= 1, got {cfg.k_support}")
 
 
+def eval_depth(root: str | Path, cfg: EvalSettings) -> str:
+    """The depth supports and queries see (``EpisodeBuilder``'s ``depth``): ``"none"`` (exact) unless
+    ``cfg.depth == "sensor"``: then the frames' stored ``depth_sensor`` image where the dataset has one, else
+    ``cfg.sensor_model`` simulated online (BOP folders keep their own depth either way)."""
+    if cfg.depth == "exact":
+        return "none"
+    import json
+
+    try:
+        info = json.loads((Path(root) / "dataset.json").read_text())
+        stored = info.get("config", {}).get("sensor", {}).get("model", "none") != "none"
+    except (OSError, ValueError, AttributeError):
+        stored = False
+    return "stored" if stored else cfg.sensor_model
+
+
 def plan_eval(root: str | Path, data_cfg: Any, obj_ids: list[int], cfg: EvalSettings,
               method_name: str = "fs6d_dpm") -> EvalPlan:
     """Resolve the sources, open the builders and choose, per object, its k support views (farthest rotation
@@ -174,11 +192,12 @@ def plan_eval(root: str | Path, data_cfg: Any, obj_ids: list[int], cfg: EvalSett
     _check_settings(cfg)
     src = resolve_sources(root, cfg)
     data_cfg = dataclasses.replace(data_cfg, k_support=cfg.k_support)
+    depth = eval_depth(root, cfg)
     sb = EpisodeBuilder(root, data_cfg, obj_ids, augment=False, num_textures=0, cache_frames=cfg.k_support + 4,
-                        split=src.support_split)
+                        split=src.support_split, depth=depth)
     qb = sb if src.rule == "disjoint-scenes" else EpisodeBuilder(root, data_cfg, obj_ids, augment=False,
                                                                  num_textures=0, cache_frames=4,
-                                                                 split=src.query_split)
+                                                                 split=src.query_split, depth=depth)
     sym_ids, sym_source = _symmetric_ids(qb.dataset, obj_ids, cfg.symmetric_from, src.protocol)
     methods = [method_name] + ([f"{method_name}+icp"] if cfg.icp else [])
     methods += [b for b in cfg.baselines if b not in (method_name, "fpfh", "fpfh_crop")]
@@ -251,7 +270,16 @@ def _object_supports(plan: EvalPlan, oid: int, sup: np.ndarray, cfg: EvalSetting
 
     sb = plan.sb
     rng = make_rng(cfg.seed, "eval-views", oid)
-    supports = [sb.support_view(int(r), rng) for r in sup]
+    supports, kept = [], []
+    for r in sup:
+        try:
+            supports.append(sb.support_view(int(r), rng))
+            kept.append(int(r))
+        except EpisodeError:  # no depth on the object in this view's crop (a sensor's dropout): left out
+            continue
+    if not supports:
+        return {}
+    sup = np.asarray(kept, dtype=np.int64)
     merged = np.concatenate([s.points_obj[s.valid] for s in supports])
     return {
         "rng": rng,
@@ -292,11 +320,19 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
     support_s: list[float] = []  # per object: the matcher's support preparation (not in the per-query times)
     sizes: dict[int, dict[str, float]] = {}
     model_pts: dict[int, np.ndarray] = {}
+    no_depth: list[str] = []  # queries whose crop has no depth on the object
     bs = int(cfg.batch_size)
     gt_base = "gt_matches" in methods and method_name != "gt_matches"
     bar = tqdm(total=plan.total, unit="query", desc=f"eval {len(plan.items)} object(s)", disable=not progress)
     for oid, sup, queries in plan.items:
         o = _object_supports(plan, oid, sup, cfg)
+        if not o:
+            plan.skipped.append(f"object {oid}: none of its {len(sup)} support views has depth on the object")
+            bar.update(len(queries))
+            continue
+        if len(o["supports"]) < len(sup):
+            plan.skipped.append(f"object {oid}: {len(sup) - len(o['supports'])} of its {len(sup)} support views "
+                                "had no depth on the object and were left out")
         rng, supports, size = o["rng"], o["supports"], o["size"]
         support_views[oid] = o["views"]
         # The metrics' side: the CAD model (surface samples, diameter); never passed to the method.
@@ -307,7 +343,7 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
         symmetric = oid in plan.sym_ids
         # Ground-truth matches (the training loss's, the gt_matches oracle's) at the method's radius.
         thr = correspondence_radius(plan.data_cfg.corr_threshold, size)
-        prepared, t_sup = None, 0.0
+        prepared, t_sup, ready = None, 0.0, False
         for c0 in range(0, len(queries), bs):
             # One batch of this object's queries: the network and the solver run once for all of them.
             items, eps = [], []
@@ -316,7 +352,18 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
                 shard, frame = int(qix.shard[q_row]), int(qix.frame[q_row])
                 qb.read_images(shard, frame)  # decoded before the clock starts (BOP's time excludes image loading)
                 t0 = time.perf_counter()
-                query = qb.query_view(q_row, rng)
+                try:
+                    query = qb.query_view(q_row, rng)
+                except EpisodeError:  # no depth on the object in the crop (e.g. a sensor's dropout): no method can
+                    fail = {"add": np.inf, "adds": np.inf, "re_deg": 180.0, "te_m": np.inf}  # pose it: a failure
+                    scene_id, im_id = image_ids(ds, shard, frame)
+                    for m in records:
+                        records[m].append({"obj_id": oid, "scene_id": scene_id, "im_id": im_id, "shard": shard,
+                                           "frame": frame, "diameter": cad_d, "symmetric": oid in plan.sym_ids,
+                                           **fail})
+                    no_depth.append(f"{oid}:{shard}:{frame}")
+                    bar.update(1)
+                    continue
                 t_pre = time.perf_counter() - t0
                 T_gt = query.T_cam_obj
                 T_obj_cam = invert_T(T_gt)
@@ -330,14 +377,18 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
                                      corr_threshold_m=thr))
                 items.append((shard, frame, *image_ids(ds, shard, frame), query, T_gt, on, t_pre))
             nb = len(eps)
+            if nb == 0:
+                continue
             t1 = time.perf_counter()
             batch = collate([episode_to_tensors(ep) for ep in eps])
             t_col = (time.perf_counter() - t1) / nb  # preprocessing, shared by the batch
             t1 = time.perf_counter()
-            if c0 == 0:
+            first = not ready
+            if first:
                 ts = time.perf_counter()
                 prepared = matcher.prepare(batch)  # once per object: what depends only on its support views
                 t_sup = time.perf_counter() - ts
+                ready = True
             with torch.no_grad():
                 m = matcher(batch, prepared)
             t2 = time.perf_counter()
@@ -345,7 +396,7 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
             sets = [m] + ([batch.match_s2q] if gt_base else [])
             solved = _ransac_batch(batch, sets, size, cfg, gen)
             t3 = time.perf_counter()
-            t_net = (t2 - t1 - (t_sup if c0 == 0 else 0.0)) / nb
+            t_net = (t2 - t1 - (t_sup if first else 0.0)) / nb
             t_pose = (t3 - t2) / nb
             for b, (shard, frame, scene_id, im_id, query, T_gt, on, t_pre) in enumerate(items):
                 T, sinfo = solved[0][b]
@@ -389,6 +440,10 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
                 bar.update(1)
         support_s.append(t_sup)
     bar.close()
+    if no_depth:
+        plan.skipped.append(f"{len(no_depth)} queries had no depth on the object in their crop (object:shard:frame "
+                            f"{', '.join(no_depth[:10])}{' ...' if len(no_depth) > 10 else ''}): counted as failures "
+                            "of every method (infinite error)")
     for preds in (predictions, icp_predictions):
         _per_image_time(preds)
     return EvalRun(records, predictions, icp_predictions, timing, support_views, support_s, sizes, model_pts)
