@@ -233,7 +233,7 @@ def _check_command(words: list[str], check_sets: bool = True) -> list[str]:
         return []
     subs: tuple[str, ...] = ()
     if module in ("generator", "trainer") and rest and not rest[0].startswith("-"):
-        subs = (rest[0],) + ((rest[1],) if rest[0] == "assets" and len(rest) > 1 else ())
+        subs = (rest[0],) + ((rest[1],) if rest[0] in ("assets", "config") and len(rest) > 1 else ())
         rest = rest[len(subs):]
     rc, text = _help(module, subs)
     name = " ".join(["python -m", module, *subs])

@@ -292,7 +292,7 @@ def export_bop(
         a ``BopExportSummary``. Raises ``UserError`` for unusable input/output folders, ``ShardFormatError`` for a
         corrupt dataset.
     """
-    from tqdm import tqdm
+    from generator.progress import tqdm  # tqdm where installed, else no bar (core install)
 
     t0 = time.time()
     if image_format not in IMAGE_FORMATS:

@@ -144,9 +144,8 @@ def _migrate_shard(shard, sdir: Path, drop_normals: bool, summary: MigrateSummar
 def migrate_dataset(root: str | Path, *, drop_normals: bool = False, progress: bool = False) -> MigrateSummary:
     """Rewrite every complete version-1 shard of the dataset at ``root`` in version 2 (resumable; see module doc).
     ``drop_normals`` leaves the ``normal`` image out (version 2's default for new renders)."""
-    from tqdm import tqdm
-
     from generator.formats.shards import Dataset
+    from generator.progress import tqdm  # tqdm where installed, else no bar (core install)
 
     root = Path(root)
     summary = MigrateSummary()

@@ -288,7 +288,7 @@ def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = Fals
     ``cache_dir``); never raises for bad data, reports it. ``expect_shards`` (default: ``dataset.json``'s
     ``num_shards``, which ``render --shards N`` records): shards ``0 .. N-1`` of which no folder exists at all are
     listed in ``missing``."""
-    from tqdm import tqdm
+    from generator.progress import tqdm  # tqdm where installed, else no bar (core install)
 
     if is_url(root):
         rep = _verify_remote(str(root), deep, progress, cache_dir, expect_shards)
