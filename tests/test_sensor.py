@@ -63,6 +63,9 @@ def test_angle_term_and_lateral_curve_are_the_published_ones():
     assert float(axial_sigma(1.0, t, KINECT)) == pytest.approx(0.0012 + 0.0019 * 0.36
                                                               + 0.0001 * t**2 / (math.pi / 2 - t) ** 2)
     assert float(lateral_sigma_px(t, KINECT)) == pytest.approx(0.8 + 0.035 * t / (math.pi / 2 - t))
+    # [Khoshelham12] at the 5 m end of the range: resolution ~7 cm, random error ~4 cm
+    assert float(quantization_step(5.0, KINECT)) == pytest.approx(0.07, abs=0.005)
+    assert float(axial_sigma(5.0, 0.0, KINECT)) == pytest.approx(0.04, abs=0.005)
 
 
 def _step(axis: int, near_first: bool, H: int = 480, W: int = 640, near: float = 0.8, far: float = 1.0):

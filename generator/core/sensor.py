@@ -25,8 +25,9 @@ Models (``MODELS``):
     3. Disparity quantisation: the sensor measures disparity ``d = f b / z`` in steps of 1/8 px (``focal_px``
        580, ``baseline_m`` 0.075, ``disparity_step_px`` 1/8) -- [Konolige11] (the PS1080's disparity is an
        integer of 1/8 px; b = 7.5 cm, f = 580 px) and [Khoshelham12] (depth resolution ``q = z^2 dd / (f b)``,
-       growing with z^2: ~7 cm at the 5 m end of the range). ``z`` becomes ``f b / (round(d / dd) dd)``. These
-       are sensor constants: they do not scale with the rendered image.
+       growing with z^2: they report ~7 cm at the 5 m end of the range, what these constants give, and a random
+       error reaching ~4 cm there, what the curve of step 2 gives: 4.1 cm). ``z`` becomes
+       ``f b / (round(d / dd) dd)``. These are sensor constants: they do not scale with the rendered image.
     4. Dropout (0 = no depth), evaluated on the exact depth, so *where* depth is missing does not depend on the
        random draws (except the fractional band pixels below):
        * the projector's shadow: surface points the IR projector (``baseline_m`` to the camera's right, +x, as on
@@ -45,10 +46,11 @@ Models (``MODELS``):
        * dark surfaces (off by default, not grounded in a measurement we can cite): a pixel whose RGB luminance
          (sRGB, 0..1) is below ``dark_luminance`` is dropped with probability ``p_dark_dropout``.
 ``xtion`` (Asus Xtion PRO Live; YCB-Video's sensor)
-    The same PrimeSense PS1080 design (the same 7.5 cm baseline, 1/8 px disparity and VGA depth).
-    [GonzalezJorge13] compared it with the Kinect v1 and found their accuracy and precision alike; we do not know a
-    published per-distance fit of the Xtion's noise that we can cite with confidence, so it uses the Kinect curve
-    above. Give measured values with ``params`` (or ``sensor.*`` in the render config) when you have them.
+    Built on the same PrimeSense PS1080 chip (1/8 px disparity, VGA depth); its baseline and IR focal length are
+    taken to be the Kinect's (we have no citable Xtion-specific values). [GonzalezJorge13] compared it with the
+    Kinect v1 and found their accuracy and precision alike; we do not know a published per-distance fit of the
+    Xtion's noise that we can cite with confidence, so it uses the Kinect curve above. Give measured values with
+    ``params`` (or ``sensor.*`` in the render config) when you have them.
 ``stereo``
     Not implemented: active stereo would need two extra Cycles renders of the projected pattern per frame (about 2x
     a frame's path tracing) plus OpenCV SGM (~50-100 ms at 640x480), above the 2x budget; ``docs/assets.md``.
@@ -56,7 +58,7 @@ Models (``MODELS``):
 Pixel sizes. The ``*_px`` parameters (``lateral_*``, ``edge_band_px``) are in pixels of the sensor's native
 640x480 IR image, whose focal length is ``focal_px``. An image pixel covers ``pixel_scale = focal_px / fx`` native
 pixels (``fx`` from ``K``): 640 / W for the sensor's field of view rendered at width W (the 128x96 demo: ~5), and
-crops and resized crops follow through their own ``K`` (a crop keeps fx; a crop resized by a factor a has a fx).
+crops and resized crops follow through their own ``K`` (a crop keeps fx; a crop resized by a factor a has a * fx).
 ``K`` must be the intrinsics of the image given (a crop's own principal point); the projector shadow and the
 normals use it too. ``pixel_scale`` may be given to override the default.
 
