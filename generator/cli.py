@@ -373,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from generator.config import ConfigError
-    from generator.errors import UserError
+    from generator.errors import UsageError, UserError
     from generator.formats.shards import ShardFormatError
 
     parser = build_parser()
@@ -382,6 +382,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"error: config: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except UsageError as e:
+        print(error_line(e), file=sys.stderr)
         return EXIT_USAGE
     except (ShardFormatError, UserError) as e:
         print(error_line(e), file=sys.stderr)

@@ -45,6 +45,10 @@ class UserError(RuntimeError):
     """Base class: the message says what is wrong and what to do."""
 
 
+class UsageError(UserError):
+    """A flag value that is not allowed (out of range, options that exclude each other): exit status 2."""
+
+
 class InputError(UserError):
     """A mesh folder, HDRI folder, texture folder or config value cannot be used."""
 

@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
 def exit_status(e: BaseException) -> int | None:
     """The exit status of an error the project names (``generator.errors``' table), None for anything else (a bug:
     its traceback is shown)."""
-    from generator.errors import UserError
+    from generator.errors import UsageError, UserError
     from generator.formats.layout import ShardFormatError
     from trainer import fit_data
     from trainer.checkpoint import CheckpointError, WeightsMismatchError
@@ -167,7 +167,7 @@ def exit_status(e: BaseException) -> int | None:
     fit_input = getattr(fit_data, "FitInputError", None)  # a missing or unreadable dataset (a FitError)
     if fit_input is not None and isinstance(e, fit_input):
         return EXIT_INPUT
-    if isinstance(e, WeightsMismatchError | ConfigError | fit_data.FitError):
+    if isinstance(e, WeightsMismatchError | ConfigError | UsageError | fit_data.FitError):
         return EXIT_USAGE
     if isinstance(e, CheckpointError | ShardFormatError | UserError):
         return EXIT_INPUT

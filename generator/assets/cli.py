@@ -48,8 +48,8 @@ MAX_ASSET_WORKERS = 256
 
 
 def check_asset_args(args: argparse.Namespace) -> None:
-    """Raise ``ConfigError`` (exit 2) for an out-of-range count or size flag of ``assets list / prepare / stats``."""
-    from generator.config import ConfigError
+    """Raise ``UsageError`` (exit 2) for an out-of-range count or size flag of ``assets list / prepare / stats``."""
+    from generator.errors import UsageError
 
     checks = [
         ("--max-objects", getattr(args, "max_objects", None), lambda v: v >= 1, ">= 1"),
@@ -61,7 +61,7 @@ def check_asset_args(args: argparse.Namespace) -> None:
     ]
     for flag, v, ok, what in checks:
         if v is not None and not ok(v):
-            raise ConfigError(f"{flag} must be {what}, got {v}")
+            raise UsageError(f"{flag} must be {what}, got {v}")
 
 
 def cmd_list(args: argparse.Namespace) -> int:
