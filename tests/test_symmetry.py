@@ -256,11 +256,26 @@ def test_dataset_form_and_bop_mm():
     assert T[2, 3] == pytest.approx(40.0)  # the flip about z = 20 mm: t = c - R c
 
 
+def test_scale_diameter_exact_small_hulls_close_on_large_ones():
+    from generator.core.mesh import mesh_diameter
+    from generator.core.symmetry import scale_diameter
+
+    V, _ = box((0.1, 0.06, 0.03))
+    assert scale_diameter(V) == mesh_diameter(V)  # 8 hull vertices: exact
+    rng = np.random.default_rng(0)
+    E = rng.normal(size=(6000, 3))
+    E = E / np.linalg.norm(E, axis=1, keepdims=True) * [0.03, 0.02, 0.01]  # every point on the hull
+    exact = mesh_diameter(E)
+    assert exact * (1 - 1e-3) <= scale_diameter(E) <= exact
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="faces"):
         detect_symmetries(np.zeros((3, 3)), np.zeros((0, 3), int))
     with pytest.raises(ValueError, match="no surface area"):
         detect_symmetries(np.zeros((3, 3)), np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="diameter"):
+        detect_symmetries(*box(), diameter=0.0)
 
 
 # ------------------------------------------------------------------------------------- the eval's symmetric set

@@ -11,6 +11,7 @@ bop_toolkit's ``docs/bop_datasets_format.md`` and ``misc.get_symmetry_transforma
   it, and of two elements differing by such a rotation only one is listed), as bop_toolkit composes them:
   every discrete element (and the identity) times the rotations about the continuous axes.
 
+``detect_cached`` caches detections by mesh file content (in memory, optionally in a JSON file);
 ``as_dataset_symmetry`` turns that into the ``symmetry`` value of a ``dataset.json`` object row (BOP's key names,
 metres; ``docs/FORMAT.md``), which ``generator.formats.bop_export`` writes to ``models_info.json`` in mm.
 
@@ -27,7 +28,8 @@ Method (numpy + ``scipy.spatial.cKDTree``):
    identity. Even an exact symmetry has a nonzero mean distance between two finite sample sets (about half the
    sample spacing, ~0.6 % of the diameter for a sphere at 20000 samples: most of the tolerance); since ``T Q`` of an
    exact symmetry is distributed as ``Q``, its score equals the identity's up to noise, so the test measures only
-   the displacement ``T`` causes. ``diameter`` is ``generator.core.mesh.mesh_diameter`` (BOP's).
+   the displacement ``T`` causes. ``diameter`` is BOP's (``generator.core.mesh.mesh_diameter``, exact; for convex
+   hulls of more than 4000 vertices a lower bound within ~0.1 %, ``scale_diameter``: the exact one is all-pairs).
 4. Continuous: an axis passes when the rotations by ``CONTINUOUS_ANGLES_DEG`` (7 angles, none a multiple of another
    nor of 360° / n for small n) all pass. Two non-parallel continuous axes: every rotation (a sphere); then the
    stored frame's three axes are reported and no discrete elements.
@@ -63,6 +65,7 @@ __all__ = [
     "detect_symmetries",
     "is_symmetric",
     "rotation_about",
+    "scale_diameter",
     "surface_moments",
     "symmetry_error",
 ]
@@ -164,8 +167,6 @@ def symmetry_error(V: np.ndarray, F: np.ndarray, T: np.ndarray, *, n_samples: in
     (the accept test of ``detect_symmetries``; a symmetry gives about 0, below ``tol``)."""
     from scipy.spatial import cKDTree
 
-    from generator.core.mesh import mesh_diameter
-
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     T = np.asarray(T, dtype=np.float64).reshape(4, 4)
@@ -175,7 +176,7 @@ def symmetry_error(V: np.ndarray, F: np.ndarray, T: np.ndarray, *, n_samples: in
     R, Q = _sample(V, F, area, n_samples, rng), _sample(V, F, area, max(n_samples // 4, 1), rng)
     tree = cKDTree(R)
     moved = tree.query(Q @ T[:3, :3].T + T[:3, 3], k=1)[0].mean()
-    return float((moved - tree.query(Q, k=1)[0].mean()) / mesh_diameter(V))
+    return float((moved - tree.query(Q, k=1)[0].mean()) / scale_diameter(V))
 
 
 def _canonical_axis(a: np.ndarray) -> np.ndarray:
@@ -244,8 +245,32 @@ def _clean(x: np.ndarray) -> list[Any]:
     return y.tolist()
 
 
+def scale_diameter(V: np.ndarray, exact_up_to: int = 4000) -> float:
+    """The diameter the tolerance is relative to: ``generator.core.mesh``'s exact one (all pairs of convex-hull
+    vertices) when the hull has at most ``exact_up_to`` vertices, else a lower bound within about 0.1 % (a sphere of
+    40000 hull vertices): the farthest pair among the ``exact_up_to / 2`` hull vertices farthest from the centroid
+    and as many spread over the rest, and a few rounds of "the vertex farthest from the last one"."""
+    from generator.core.mesh import hull_vertices, max_pairwise_distance
+
+    H = hull_vertices(np.asarray(V, dtype=np.float64))
+    if len(H) <= exact_up_to:
+        return max_pairwise_distance(H)
+    r = np.linalg.norm(H - H.mean(0), axis=1)
+    order = np.argsort(-r, kind="stable")
+    half = exact_up_to // 2
+    rest = order[half:]
+    pick = np.concatenate([order[:half], rest[np.linspace(0, len(rest) - 1, half).astype(int)]])
+    best = max_pairwise_distance(H[pick])
+    i = int(order[0])
+    for _ in range(4):
+        d = np.linalg.norm(H - H[i], axis=1)
+        i = int(np.argmax(d))
+        best = max(best, float(d[i]))
+    return best
+
+
 def detect_symmetries(V: np.ndarray, F: np.ndarray, *, tol: float = 0.01, n_samples: int = 20000, seed: int = 0,
-                      details: bool = False) -> dict[str, Any]:
+                      diameter: float | None = None, details: bool = False) -> dict[str, Any]:
     """The rotational symmetries of the triangle mesh ``(V, F)`` (module docstring: method, conventions).
 
     Args:
@@ -253,21 +278,23 @@ def detect_symmetries(V: np.ndarray, F: np.ndarray, *, tol: float = 0.01, n_samp
         F: (M, 3) triangles.
         tol: accept a transform when the mean closest-point distance it adds is below ``tol * diameter``.
         n_samples: reference surface samples (the query set has a quarter of them).
-        seed: sampling seed; the result is a function of ``(V, F, tol, n_samples, seed)``.
+        seed: sampling seed; the result is a function of ``(V, F, tol, n_samples, seed, diameter)``.
+        diameter: the object's diameter when the caller has it (dataset.json's ``diameter_m``); default
+            ``scale_diameter(V)``.
         details: also return ``"details"``: centroid, diameter, baseline, candidate axes, tests run, seconds.
 
     Returns:
         ``{"continuous": [{"axis", "offset"}], "discrete": [4x4 nested lists]}`` (both empty: asymmetric).
     """
-    from generator.core.mesh import mesh_diameter
-
     t0 = time.perf_counter()
     V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     if not (len(V) and len(F)) or not np.isfinite(V).all():
         raise ValueError("detect_symmetries: needs a finite triangle mesh with faces")
     _, c, cov = surface_moments(V, F)
-    diameter = mesh_diameter(V)
+    diameter = float(diameter) if diameter is not None else scale_diameter(V)
+    if not (np.isfinite(diameter) and diameter > 0):
+        raise ValueError(f"detect_symmetries: invalid diameter {diameter!r}")
     limit = float(tol) * diameter
     test = _Tester(V, F, c, int(n_samples), int(seed))
     axes = _candidate_axes(cov, V, c)

@@ -151,17 +151,18 @@ SYMMETRY_SOURCES = ("detect", "dataset")
 _DETECTED: dict[str, dict[str, Any] | None] = {}  # mesh content hash -> detected symmetry (dataset.json form)
 
 
-def object_symmetry(V: np.ndarray, F: np.ndarray) -> dict[str, Any] | None:
-    """The symmetries of the model ``(V, F)`` (metres) detected at export time (``generator.core.symmetry`` at its
-    defaults: 1 % of the diameter, 20000 samples, seed 0), in dataset.json's form (``as_dataset_symmetry``), or
-    None. Cached in memory by the mesh's content (an export and its resumes detect each model once)."""
+def object_symmetry(V: np.ndarray, F: np.ndarray, diameter: float | None = None) -> dict[str, Any] | None:
+    """The symmetries of the model ``(V, F)`` (metres; ``diameter`` its diameter when known, e.g. dataset.json's
+    ``diameter_m``) detected at export time (``generator.core.symmetry`` at its defaults: 1 % of the diameter, 20000
+    samples, seed 0), in dataset.json's form (``as_dataset_symmetry``), or None. Cached in memory by the mesh's
+    content (an export and its resumes detect each model once)."""
     from generator.core.symmetry import as_dataset_symmetry, detect_symmetries
 
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
     key = hashlib.sha256(V.tobytes() + b"|" + F.tobytes()).hexdigest()
     if key not in _DETECTED:
-        _DETECTED[key] = as_dataset_symmetry(detect_symmetries(V, F))
+        _DETECTED[key] = as_dataset_symmetry(detect_symmetries(V, F, diameter=diameter))
     return _DETECTED[key]
 
 
@@ -366,7 +367,7 @@ def export_bop(
         if sym is not None and not isinstance(sym, dict):
             summary.notes.append(f"obj {obj_id}: symmetry {sym!r} not in BOP form, not exported")
         elif sym is None and symmetries == "detect":
-            sym = object_symmetry(V, F)
+            sym = object_symmetry(V, F, o.get("diameter_m"))
             sym_from = "detected" if sym else "detected: none"
         elif sym is None:
             sym_from = "none"
