@@ -18,9 +18,10 @@ metres; ``docs/FORMAT.md``), which ``generator.formats.bop_export`` writes to ``
 Method (numpy + ``scipy.spatial.cKDTree``):
 
 1. The surface's centroid and second moments, exact from the triangles (``A/12 (a aᵀ + b bᵀ + c cᵀ + s sᵀ)``,
-   ``s = a + b + c``); candidate axes through the centroid = the principal axes of the surface's inertia, plus the
-   stored frame's x / y / z axes when two eigenvalues tie (relative gap < ``TIE_REL``: the eigenvectors in the
-   degenerate plane are then arbitrary; canonical meshes have their symmetry axes on the frame's axes).
+   ``s = a + b + c``); candidate axes through the centroid = the principal axes of the surface's inertia; where
+   eigenvalues tie (relative gap < ``TIE_REL``) the eigenvectors of the tie are arbitrary, and the stored frame's
+   x / y / z axes (canonical meshes have their symmetry axes there) and directions from the shape (the farthest
+   vertex's, projected onto the tied plane, and its perpendicular) replace them. Axes within ``SAME_DEG``: one.
 2. Area-weighted surface samples, seeded: a reference set ``R`` (``n_samples``) and an independent query set ``Q``
    (``n_samples // 4``), drawn the same way.
 3. The accept test of a transform ``T``: ``mean_q min_r |T q - r| - baseline < tol * diameter`` (the issue's rule:
@@ -43,7 +44,7 @@ Method (numpy + ``scipy.spatial.cKDTree``):
 Values are rounded (``ROUND_DECIMALS``) and axes within ``SNAP`` of a frame axis snapped to it, so the output is
 stable across platforms. Deterministic by ``seed``. Time at 20000 samples (measured on a 2-core machine shared with
 a training run): 0.1-0.4 s per object (boxes, cylinders, capsules, ellipsoids, a sphere, asymmetric meshes), 0.3-0.9 s
-for a cube (its 24-element group's products are each tested).
+for a cube (its 24-element group's products are each tested), 0.7-1.5 s for 80000-face meshes.
 """
 
 from __future__ import annotations
