@@ -169,3 +169,27 @@ def test_model_surface_points_are_area_weighted_and_seeded():
     assert np.array_equal(p, sample_surface(V, F, 40000, np.random.default_rng(0)))
     v = sample_surface(V, np.zeros((0, 3), dtype=int), 5, np.random.default_rng(0))  # no faces: vertices
     assert all(any(np.array_equal(x, y) for y in V) for x in v)
+
+
+def test_support_size_ignores_points_no_other_view_confirms():
+    """A sensor's edge pixels put a few points of a view far off the surface: the size leaves them out (points no
+    other view confirms at 8+ views; statistical outliers with fewer), and stays the surface's diameter without them."""
+    from types import SimpleNamespace
+
+    from trainer.data.support import point_cloud_diameter, support_size
+
+    rng = np.random.default_rng(1)
+
+    def view(n=300, outliers=0):
+        d = rng.normal(size=(n, 3))
+        p = 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True)  # a sphere of diameter 0.1 m
+        if outliers:
+            p[:outliers] += np.array([0.0, 0.0, 0.12])  # background depth 12 cm behind
+        return SimpleNamespace(points_obj=p, valid=np.ones(n, bool))
+
+    for k in (16, 4):
+        clean = [view() for _ in range(k)]
+        noisy = [view(outliers=4 if i == 3 else 0) for i in range(k)]
+        assert support_size(clean) == pytest.approx(0.1, rel=0.02)
+        raw = point_cloud_diameter(np.concatenate([v.points_obj for v in noisy]))
+        assert raw > 0.15 and support_size(noisy) == pytest.approx(0.1, rel=0.03)

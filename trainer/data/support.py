@@ -54,15 +54,61 @@ def point_cloud_diameter(points: np.ndarray) -> float:
     return float(np.sqrt(best))
 
 
-def support_size(supports: list[SupportView] | np.ndarray) -> float:
-    """The object's size as its support views give it: ``point_cloud_diameter`` of their merged valid
-    object-frame points (or of an (n, 3) array of such points); ``SUPPORT_SIZE_FALLBACK_M`` when there are fewer than
-    two. The module docstring says where it is used."""
+def _consistent_across_views(clouds: list[np.ndarray], radius: float) -> np.ndarray:
+    """(sum n_i,) bool: which points of the views' clouds have a point of another view within ``radius``."""
+    from scipy.spatial import cKDTree
+
+    trees = [cKDTree(c) if len(c) else None for c in clouds]
+    keep = []
+    for i, c in enumerate(clouds):
+        best = np.full(len(c), np.inf)
+        for j, t in enumerate(trees):
+            if j != i and t is not None and len(c):
+                best = np.minimum(best, t.query(c, k=1, distance_upper_bound=radius)[0])
+        keep.append(best < radius)
+    return np.concatenate(keep) if keep else np.zeros(0, dtype=bool)
+
+
+def _statistical_inliers(p: np.ndarray, k: int = 8, n_mad: float = 3.0) -> np.ndarray:
+    """(n,) bool: points whose mean distance to their ``k`` nearest neighbours is within ``n_mad`` scaled MADs of
+    the median (statistical outlier removal)."""
+    from scipy.spatial import cKDTree
+
+    if len(p) <= k:
+        return np.ones(len(p), dtype=bool)
+    d = cKDTree(p).query(p, k=k + 1)[0][:, 1:].mean(1)
+    med = np.median(d)
+    return d <= med + n_mad * 1.4826 * np.median(np.abs(d - med)) + 1e-12
+
+
+def support_size(supports: list[SupportView] | np.ndarray, *, min_views_consistent: int = 8,
+                 radius_fraction: float = 0.03) -> float:
+    """The object's size as its support views give it: the diameter (``point_cloud_diameter``) of their merged
+    valid object-frame points, without the points that no other view confirms.
+
+    A sensor's depth (``data.depth_sensor``, ``eval --depth sensor``) puts a few points of a view far off the
+    surface (edge pixels that took the background's depth), and a diameter is as large as its farthest outlier: with
+    ``min_views_consistent`` views or more, a point counts only when a point of another view lies within
+    ``radius_fraction`` of the (first, raw) diameter, twice (the second pass with the first pass's diameter); with
+    fewer views, a statistical outlier removal (``_statistical_inliers``) instead. On exact depth both keep
+    essentially everything: the size stays within about 1 % of the raw diameter at 16 views (the demo's objects),
+    against up to 2.8x for the raw diameter of Kinect depth. An (n, 3) array is one cloud (outlier removal only).
+    ``SUPPORT_SIZE_FALLBACK_M`` when fewer than two points remain. The module docstring says where it is used."""
     if isinstance(supports, np.ndarray):
-        pts = supports.reshape(-1, 3)
+        clouds = [np.asarray(supports, dtype=np.float64).reshape(-1, 3)]
     else:
-        pts = np.concatenate([s.points_obj[s.valid] for s in supports]) if supports else np.zeros((0, 3))
+        clouds = [np.asarray(s.points_obj[s.valid], dtype=np.float64) for s in supports]
+    clouds = [c[np.isfinite(c).all(1)] for c in clouds]
+    pts = np.concatenate(clouds) if clouds else np.zeros((0, 3))
     d = point_cloud_diameter(pts)
+    if len(clouds) >= min_views_consistent and d > 0:
+        for _ in range(2):
+            keep = _consistent_across_views(clouds, radius_fraction * d)
+            if keep.sum() < 0.5 * len(pts):  # too few confirmed (views that barely overlap): keep the last size
+                break
+            d = point_cloud_diameter(pts[keep])
+    elif len(pts) > 1:
+        d = point_cloud_diameter(pts[_statistical_inliers(pts)])
     return d if d > 0 else SUPPORT_SIZE_FALLBACK_M
 
 
