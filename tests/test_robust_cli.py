@@ -317,7 +317,10 @@ def test_verify_s3_without_credentials_is_one_line(tmp_path, monkeypatch, capsys
     monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
     monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
     monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
-    rc, out, err = call(capsys, ["verify", "s3://bucket/ds", "--quiet"])
+    try:
+        rc, out, err = call(capsys, ["verify", "s3://bucket/ds", "--quiet"])
+    finally:  # nor may a later test get this one, built without credentials
+        s3fs.S3FileSystem.clear_instance_cache()
     assert rc == EXIT_INPUT and "Traceback" not in out + err
     problems = [ln for ln in out.splitlines() if ln.startswith("PROBLEM")]
     assert problems == ["PROBLEM  s3://bucket/ds/dataset.json: cannot download: no credentials for s3:// (Unable to "

@@ -278,7 +278,8 @@ class Dataset(DatasetAccess):
             self.url = self.store.url
         self.root = Path(root)
         if not self.root.is_dir():
-            raise ShardFormatError(f"{self.root}: not a dataset folder (does not exist)")
+            why = "a file" if self.root.is_file() else "not a folder" if self.root.exists() else "does not exist"
+            raise ShardFormatError(f"{self.root}: not a dataset folder ({why})")
         self.info = read_dataset_info(self.root)
         self.objects: dict[int, dict[str, Any]] = {}
         for o in self.info["objects"]:
