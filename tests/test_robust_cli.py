@@ -211,6 +211,9 @@ def test_verify_reports_the_recorded_shard_count(ds, tmp_path, capsys):
     assert rc == EXIT_OK and "MISSING  shard 2 (shards/shard-000002): no shard folder, dataset.json num_shards is 3" \
         in out
     assert call(capsys, ["verify", d, "--quiet", "--shallow", "--strict"])[0] == EXIT_PROBLEMS
+    from generator.shards import open_dataset
+
+    assert open_dataset(d).missing_shards() == [2] and open_dataset(ds).missing_shards() == []
     assert call(capsys, ["verify", d, "--quiet", "--shallow", "--expect-shards", 2])[0] == EXIT_OK
 
 

@@ -301,3 +301,21 @@ def test_every_trainer_subcommand_has_a_row():
 
     ids = [_id(r) for r in TABLE]
     assert {name for name, _ in SUBCOMMANDS} <= {i.split()[0] for i in ids}
+
+
+def test_fit_says_which_recorded_shards_are_missing(run, tmp_path, capsys):
+    """Training on fewer shards than ``render --shards N`` recorded is never silent."""
+    from generator.run.dataset import record_num_shards
+    from trainer.fit import note_missing_shards
+
+    root, _ = run
+    d = tmp_path / "ds"
+    shutil.copytree(root, d)
+    assert note_missing_shards(d) == [] and capsys.readouterr().err == ""  # no count recorded: nothing to say
+    record_num_shards(d, 2)
+    assert note_missing_shards(d) == [] and capsys.readouterr().err == ""
+    shutil.rmtree(d / "shards" / "shard-000001")
+    assert note_missing_shards(d) == [1]
+    assert (f"note: {d}: 1 of the 2 shards that `render --shards 2` recorded are not complete (deleted, or still "
+            "being rendered: 1); training on the 1 others.") in capsys.readouterr().err
+    assert note_missing_shards(tmp_path / "nope") == []  # the loaders report a missing folder themselves

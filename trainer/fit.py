@@ -176,6 +176,26 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
     return cfg, None
 
 
+def note_missing_shards(root: Path) -> list[int]:
+    """Say (stderr) which shards below the count ``render --shards N`` recorded in ``dataset.json`` are not
+    complete -- deleted, or still being rendered -- so that training on fewer shards is never silent; returns them.
+    Nothing for a BOP folder or a dataset without a recorded count (the loaders report a folder they cannot read)."""
+    from generator.formats.shards import Dataset, ShardFormatError
+
+    try:
+        ds = Dataset(root)
+        missing = ds.missing_shards()
+    except ShardFormatError:
+        return []
+    if missing:
+        n = ds.info["num_shards"]
+        shown = ", ".join(map(str, missing[:10])) + (", ..." if len(missing) > 10 else "")
+        print(f"note: {root}: {len(missing)} of the {n} shards that `render --shards {n}` recorded are not complete "
+              f"(deleted, or still being rendered: {shown}); training on the {n - len(missing)} others. "
+              f"`python -m generator verify {root}` lists them", file=sys.stderr)
+    return missing
+
+
 def amp_dtype(cfg: TrainerConfig, device: torch.device) -> torch.dtype | None:
     """Autocast dtype: None on the CPU or with ``train.amp = "off"``."""
     if device.type != "cuda" or cfg.train.amp == "off":
@@ -291,6 +311,8 @@ def fit(opts: FitOptions) -> FitResult:
     if opts.steps is not None and opts.steps < 0:
         raise FitError(f"--steps must be >= 0 (0: start up, validate and save, no training step), got {opts.steps}")
     data_root = data_root_of(opts.data if opts.data is not None else ckpt["data"] if ckpt else DEFAULT_DATA)
+    if d.main:
+        note_missing_shards(data_root)
     want_split = opts.split if opts.split is not None else (ckpt.get("data_split") if ckpt and opts.data is None
                                                             else None)
     data_split = resolve_data_split(data_root, want_split)

@@ -342,6 +342,15 @@ class Dataset(DatasetAccess):
     def _no_shard(self, index: int, known: list[int]) -> str:
         return f"{self.url or self.root}: no complete shard {index} (complete: {known})"
 
+    def missing_shards(self) -> list[int]:
+        """Indices below ``dataset.json``'s ``num_shards`` (what ``render --shards N`` recorded) without a complete
+        shard: deleted, never rendered, or still being rendered. [] when no count is recorded."""
+        n = self.info.get("num_shards")
+        if not isinstance(n, int):
+            return []
+        have = set(self.shard_indices)
+        return [i for i in range(n) if i not in have]
+
     def incomplete(self) -> list[Path | str]:
         """Folders that are not complete shards: unfinished ``.tmp-*`` writes and ``shard-*`` without manifest (for
         a URL: the URLs of shard prefixes without a manifest object, e.g. a cut-off upload)."""
