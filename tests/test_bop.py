@@ -231,13 +231,13 @@ def test_symmetries_mm_out_metres_back():
     T[:3, :3] = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]
     T[:3, 3] = [0.0, 0.0, 0.02]  # metres, project units
     sym = {"symmetries_discrete": [T.tolist()], "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0.01]}]}
-    info = gbop._models_info_entry(np.array([[0.0, 0, 0], [10, 20, 30]]), sym)
+    info = gbop.models_info_entry(np.array([[0.0, 0, 0], [10, 20, 30]]), sym)
     assert info["symmetries_discrete"][0][11] == pytest.approx(20.0) and len(info["symmetries_discrete"][0]) == 16
     assert info["symmetries_continuous"][0]["offset"] == pytest.approx([0, 0, 10.0])  # mm
     back = _symmetry_m(info)
     np.testing.assert_allclose(back["symmetries_discrete"][0], T)
     assert back["symmetries_continuous"][0]["offset"] == pytest.approx([0, 0, 0.01])
-    assert "symmetries_discrete" not in gbop._models_info_entry(np.zeros((2, 3)), None)
+    assert "symmetries_discrete" not in gbop.models_info_entry(np.zeros((2, 3)), None)
 
 
 def test_models_info_symmetries_detected(src, out):

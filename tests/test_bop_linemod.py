@@ -187,7 +187,7 @@ def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
     no_train = tmp_path / "lm"
     shutil.copytree(lm, no_train)
     shutil.rmtree(no_train / "train")
-    assert main([*base, "--data", str(no_train)]) == 2
+    assert main([*base, "--data", str(no_train)]) == 1  # a dataset without the split it needs: invalid input
     err = capsys.readouterr().err
     assert "no 'train' or 'train_real' split" in err and "['test']" in err
     assert main(["fit", "--data", str(no_train), "--out", str(tmp_path / "f"), "--config", "tiny", "--device", "cpu",

@@ -243,7 +243,7 @@ def test_surface_moments_exact():
 
 def test_dataset_form_and_bop_mm():
     """The dataset.json form (BOP's keys, metres) and models_info.json's (mm) from the export's writer."""
-    from generator.formats.bop_export import _models_info_entry
+    from generator.formats.bop_models import models_info_entry as _models_info_entry
 
     V, F = cylinder()
     V = V + [0.0, 0.0, 0.02]

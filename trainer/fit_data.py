@@ -144,7 +144,7 @@ def resolve_data_split(root: Path, requested: str | None) -> str | None:
     try:
         return default_split(root, "support", protocol_of(root.name))[0]
     except BopFormatError as e:
-        raise FitError(str(e)) from e
+        raise FitInputError(str(e)) from e
 
 
 def data_root_of(data: str | Path) -> Path:
