@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from generator.core.conventions import _check_K
+from generator.core.coverage import coverage_counts
 
 __all__ = ["Raster", "interpolate", "rasterize", "rasterize_many", "unoccluded_pixel_counts"]
 
@@ -153,9 +154,9 @@ def unoccluded_pixel_counts(
     meshes: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, height: int, width: int, near: float = 1e-3
 ) -> np.ndarray:
     """``px_count_all`` of one view: the pixels each mesh (V_cam (N,3), faces (F,3)) covers rasterised alone
-    (nothing occludes it) -> (len(meshes),) int32. What both renderers report (``generator.core.spec``)."""
-    counts = [int(rasterize(Vc, F, K, height, width, near=near).mask.sum()) for Vc, F in meshes]
-    return np.array(counts, dtype=np.int32).reshape(len(meshes))
+    (nothing occludes it) -> (len(meshes),) int32. What both renderers report (``generator.core.spec``). Counted
+    by ``generator.core.coverage`` (bit-identical to ``rasterize(...).mask``, without its depth and z-buffer)."""
+    return coverage_counts(meshes, K, height, width, near=near)
 
 
 def rasterize_many(
