@@ -18,11 +18,13 @@ from typing import Any
 import numpy as np
 
 from generator.core.conventions import invert_T, transform_points
+from generator.core.coverage import coverage_mask
 from generator.core.mesh import mesh_diameter, vertex_normals
 from generator.core.meshio import load_obj
 from generator.core.raster import rasterize
 from generator.errors import UserError
 from generator.formats.bop_models import SYMMETRY_SOURCES, models_info_entry, object_symmetry
+from generator.formats.bop_workers import map_shards
 from generator.formats.files import atomic_write_bytes
 from generator.formats.ply import write_ply
 from generator.formats.remote import is_url
@@ -54,6 +56,7 @@ EXPORT_SCHEMA_VERSION = 1
 IMAGE_FORMATS = {"png": ".png", "jpg": ".jpg"}
 JPG_QUALITY = 95  # bop_toolkit's save_im default
 DEFAULT_NEAR_M = 1e-3
+AMODAL = {"coverage": coverage_mask, "rasterize": lambda *a, **k: rasterize(*a, **k).mask}  # bit-identical masks
 
 
 # ------------------------------------------------------------------------------------------------ small helpers
@@ -105,7 +108,7 @@ def _write_bop_json(path: Path, content: Any, *, atomic: bool = True) -> None:
         path.write_bytes(data)
 
 
-def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY) -> None:
+def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY, level: int = 3) -> None:
     """PNG or JPG (from the suffix) with Pillow. uint16 (H, W) -> 16-bit greyscale PNG; uint8 (H, W[, 3])."""
     from PIL import Image
 
@@ -113,7 +116,7 @@ def _save_image(path: Path, a: np.ndarray, *, quality: int = JPG_QUALITY) -> Non
     if path.suffix.lower() in (".jpg", ".jpeg"):
         im.save(path, format="JPEG", quality=quality)
     else:
-        im.save(path, format="PNG", compress_level=3)  # bop_toolkit's save_im uses compression level 3
+        im.save(path, format="PNG", compress_level=level)  # bop_toolkit's save_im uses compression level 3
 
 
 # -------------------------------------------------------------------------------------------------------- export
@@ -218,6 +221,9 @@ def export_bop(
     overwrite: bool = False,
     progress: bool = True,
     symmetries: str = "detect",
+    workers: int = 1,
+    amodal: str = "coverage",
+    png_level: int = 3,
 ) -> BopExportSummary:
     """Export every complete shard of the dataset ``src_dir`` into the BOP dataset folder ``out_dir``.
 
@@ -238,6 +244,10 @@ def export_bop(
             (default) = the object's dataset.json ``symmetry`` where set, else detected from its model
             (``object_symmetry``); ``"dataset"`` = dataset.json's only (objects without get no symmetry keys).
             ``bop_export.json`` records per object where they came from.
+        workers: processes exporting shards in parallel (``generator.formats.bop_workers``); the files are the same.
+        amodal: ``mask/``'s rasteriser: ``"coverage"`` (``generator.core.coverage``) or ``"rasterize"`` (the z-buffer
+            one it equals bit for bit, slower: what ``bench/export.py`` compares with).
+        png_level: zlib level of every PNG (lossless at any level: the decoded pixels are the same).
 
     Returns:
         a ``BopExportSummary``. Raises ``UserError`` for unusable input/output folders, ``ShardFormatError`` for a
@@ -252,6 +262,9 @@ def export_bop(
         raise UserError(f"export_bop: symmetries must be one of {list(SYMMETRY_SOURCES)}, got {symmetries!r}")
     if ply_format not in ("ascii", "binary"):
         raise UserError(f"export_bop: ply_format must be 'ascii' or 'binary', got {ply_format!r}")
+    if amodal not in AMODAL or png_level not in range(10) or not int(workers) >= 1:
+        raise UserError(f"export_bop: need amodal in {sorted(AMODAL)}, png_level 0-9, workers >= 1; got {amodal!r}, "
+                        f"{png_level!r}, {workers!r}")
     if not split or "/" in split or "\\" in split or split.startswith(".") or split in ("models", "models_eval"):
         raise UserError(f"export_bop: invalid split name {split!r}")
     remote = is_url(src_dir)  # a dataset URL (s3://...): read through the local cache
@@ -362,6 +375,7 @@ def export_bop(
     _write_bop_json(out / EXPORT_MARKER, marker)
     K0 = None
     bar = tqdm(total=sum(s.num_frames for s in shards), desc=f"bop: {split}", unit="img", disable=not progress)
+    todo_scenes = []
     for s in shards:
         name = f"{s.index:06d}"
         ann = s.annotations
@@ -375,7 +389,10 @@ def export_bop(
             summary.instances += len(ann.inst_id)
             bar.update(s.num_frames)
             continue
-        n_inst = _export_scene(s, split_dir, name, meshes, scale, ext, bar)
+        todo_scenes.append(s)
+    jobs = map_shards(_scene_job, src, todo_scenes, workers, meshes, split_dir, scale, ext, amodal, png_level, bar=bar)
+    for s, n_inst in jobs:  # in shard order with one worker, else as they finish
+        name, ann = f"{s.index:06d}", s.annotations
         summary.scenes += 1
         summary.images += s.num_frames
         summary.instances += n_inst
@@ -412,8 +429,14 @@ def export_bop(
     return summary
 
 
+def _scene_job(s: Shard, meshes: dict[int, tuple[np.ndarray, np.ndarray]], split_dir: Path, scale: float, ext: str,
+               amodal: str, png_level: int, bar: Any) -> int:
+    """``_export_scene`` as ``map_shards`` calls it (in this process or a worker)."""
+    return _export_scene(s, split_dir, f"{s.index:06d}", meshes, scale, ext, bar, amodal=amodal, level=png_level)
+
+
 def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[np.ndarray, np.ndarray]],
-                  scale: float, ext: str, bar: Any) -> int:
+                  scale: float, ext: str, bar: Any, *, amodal: str = "coverage", level: int = 3) -> int:
     """Write one shard as BOP scene ``split_dir/name`` (built in a temporary folder, renamed into place)."""
     tmp = split_dir / f".tmp-{name}-{os.getpid()}-{secrets.token_hex(3)}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
@@ -429,7 +452,7 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
         for f in range(s.num_frames):
             fa = ann.frame(f)
             im = s.read_images(f, ("rgb", "depth", "instance"))
-            _save_image(tmp / "rgb" / f"{f:06d}{ext}", im["rgb"])
+            _save_image(tmp / "rgb" / f"{f:06d}{ext}", im["rgb"], level=level)
             depth_mm = im["depth"].astype(np.float64) * 1000.0
             stored = np.rint(depth_mm / scale)
             stored[(depth_mm > 0) & (stored < 1)] = 1  # a surface never becomes "no depth" (0) by rounding
@@ -437,7 +460,7 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
             if stored.max(initial=0) > UINT16_MAX:  # cannot happen with the scale from the depth pass
                 raise ValueError(f"shard {s.index} frame {f}: depth clips at depth_scale {scale}")
             depth_u16 = stored.astype(np.uint16)
-            _save_image(tmp / "depth" / f"{f:06d}.png", depth_u16)
+            _save_image(tmp / "depth" / f"{f:06d}.png", depth_u16, level=level)
             valid = depth_u16 > 0
             T_cam_world = invert_T(fa.T_world_cam)
             # Our K already uses BOP's (OpenCV's) pixel-centre convention: written as is, no half-pixel shift.
@@ -452,9 +475,9 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
             for gt_id, inst in enumerate(sorted(fa.instances, key=lambda i: i.inst_id)):
                 V, F = meshes[inst.obj_id]
                 visib = im["instance"] == inst.inst_id
-                full = rasterize(transform_points(inst.T_cam_obj, V), F, fa.K, H, W, near=z_near).mask | visib
-                _save_image(tmp / "mask" / f"{f:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
-                _save_image(tmp / "mask_visib" / f"{f:06d}_{gt_id:06d}.png", visib.astype(np.uint8) * 255)
+                full = AMODAL[amodal](transform_points(inst.T_cam_obj, V), F, fa.K, H, W, near=z_near) | visib
+                _save_image(tmp / "mask" / f"{f:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255, level=level)
+                _save_image(tmp / "mask_visib" / f"{f:06d}_{gt_id:06d}.png", visib.astype(np.uint8) * 255, level=level)
                 gts.append({
                     "cam_R_m2c": inst.T_cam_obj[:3, :3].reshape(-1).tolist(),  # row-major
                     "cam_t_m2c": (inst.T_cam_obj[:3, 3] * 1000.0).tolist(),  # mm
