@@ -242,7 +242,7 @@ def cmd_export_bop(args: argparse.Namespace) -> int:
 
     summary = export_bop(args.dir, args.out, split=args.split, image_format=args.image_format,
                          ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
-                         progress=not args.quiet)
+                         progress=not args.quiet, workers=args.workers)
     print(f"{args.out}: {summary.line()}")
     for note in summary.notes:
         print(f"  note: {note}")
@@ -348,6 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     eb.add_argument("--depth-scale", type=float, default=None,
                     help="mm per depth PNG step (default: smallest of 0.1, 0.25, 0.5, 1, ... that does not clip)")
     eb.add_argument("--overwrite", action="store_true", help="replace a BOP folder holding another dataset")
+    eb.add_argument("--workers", type=int, default=1, help="processes exporting shards in parallel (default 1)")
     eb.add_argument("--quiet", action="store_true", help="no progress bars")
     eb.set_defaults(func=cmd_export_bop)
 
