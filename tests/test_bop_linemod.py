@@ -191,7 +191,7 @@ def test_no_split_is_replaced_silently(lm, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no 'train' or 'train_real' split" in err and "['test']" in err
     assert main(["fit", "--data", str(no_train), "--out", str(tmp_path / "f"), "--config", "tiny", "--device", "cpu",
-                 "--quiet"]) == 2
+                 "--quiet"]) == 1
     assert "no 'train' or 'train_real' split" in capsys.readouterr().err
 
 

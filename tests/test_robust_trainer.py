@@ -228,12 +228,6 @@ def test_subprocess_prints_one_line(run, tmp_path):
         "is what `trainer fit` writes, RUN/best.pt or RUN/last.pt)"]
 
 
-#: Rows whose exit status the documented table fixes but whose code lies in ``trainer/eval/cli.py`` and
-#: ``trainer/fit_data.py`` (``FitInputError``), being changed beside this file: xfail (not strict) until both are
-#: committed, then the marker goes.
-_ELSEWHERE = pytest.mark.xfail(strict=False, reason="a missing path is exit 1; until trainer/eval/cli.py and "
-                               "trainer/fit_data.py follow the table it is 2")
-
 # (id, argv given the dataset root, the run folder and tmp, expected status, text that must appear)
 TABLE = [
     ("fit --steps -5", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--steps", -5], EXIT_USAGE,
@@ -250,7 +244,7 @@ TABLE = [
     ("fit --init text", lambda r, d, t: ["fit", "--data", r, "--out", t / "a", "--config", "tiny", "--init",
                                          d / "bad" / "text.pt"], EXIT_INPUT, "not a checkpoint"),
     pytest.param("fit --data /no/such", lambda r, d, t: ["fit", "--data", t / "nope", "--out", t / "a", "--config",
-                                                         "tiny"], EXIT_INPUT, "does not exist", marks=_ELSEWHERE),
+                                                         "tiny"], EXIT_INPUT, "does not exist"),
     ("eval --checkpoint text", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "bad" / "text.pt",
                                                 "--out", t / "e"], EXIT_INPUT, "not a checkpoint"),
     ("eval --k 0", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "run" / "best.pt", "--out", t / "e",
@@ -258,11 +252,10 @@ TABLE = [
     ("eval --baselines nope", lambda r, d, t: ["eval", "--data", r, "--checkpoint", d / "run" / "best.pt", "--out",
                                                t / "e", "--baselines", "nope"], EXIT_USAGE, "--baselines"),
     pytest.param("eval --checkpoint /no/such", lambda r, d, t: ["eval", "--data", r, "--checkpoint", t / "no.pt",
-                                                                "--out", t / "e"], EXIT_INPUT, "no such file",
-                 marks=_ELSEWHERE),
+                                                                "--out", t / "e"], EXIT_INPUT, "no such file"),
     pytest.param("eval --data /no/such", lambda r, d, t: ["eval", "--data", t / "nope", "--checkpoint",
                                                           d / "run" / "best.pt", "--out", t / "e"], EXIT_INPUT,
-                 "no such folder", marks=_ELSEWHERE),
+                 "no such folder"),
     ("predict --checkpoint text", lambda r, d, t: ["predict", "--checkpoint", d / "bad" / "text.pt",
                                                    "--from-dataset", r, "--out", t / "p"], EXIT_INPUT,
      "not a checkpoint"),
@@ -272,7 +265,7 @@ TABLE = [
      EXIT_USAGE, "give --support FILES... and --query FILE, or --from-dataset"),
     pytest.param("predict --checkpoint /no/such", lambda r, d, t: ["predict", "--checkpoint", t / "no.pt",
                                                                    "--from-dataset", r, "--out", t / "p"],
-                 EXIT_INPUT, "no such file", marks=_ELSEWHERE),
+                 EXIT_INPUT, "no such file"),
     ("config show --set model.bogus=1", lambda r, d, t: ["config", "show", "--set", "model.bogus=1"], EXIT_USAGE,
      "error: config: unknown config key(s) in section 'model': ['bogus']"),
     ("config show --config nope", lambda r, d, t: ["config", "show", "--config", "nope"], EXIT_USAGE,

@@ -217,11 +217,11 @@ def test_keyboard_interrupt_saves_last(root, tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------------------------------- errors
 def test_missing_and_empty_dataset_folders(tmp_path, capsys):
-    assert main(["fit", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r"), "--config", "tiny"]) == 2
+    assert main(["fit", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r"), "--config", "tiny"]) == 1
     err = capsys.readouterr().err
     assert "does not exist" in err and "python -m generator render" in err
     (tmp_path / "empty").mkdir()
-    assert main(["fit", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "r"), "--config", "tiny"]) == 2
+    assert main(["fit", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "r"), "--config", "tiny"]) == 1
     assert "not a readable dataset folder" in capsys.readouterr().err
 
 

@@ -176,7 +176,7 @@ def resolve_config(opts: FitOptions, run: Path | None) -> tuple[TrainerConfig, d
     return cfg, None
 
 
-def note_missing_shards(root: Path) -> list[int]:
+def note_missing_shards(root: Path, doing: str = "training on") -> list[int]:
     """Say (stderr) which shards below the count ``render --shards N`` recorded in ``dataset.json`` are not
     complete -- deleted, or still being rendered -- so that training on fewer shards is never silent; returns them.
     Nothing for a BOP folder or a dataset without a recorded count (the loaders report a folder they cannot read)."""
@@ -191,7 +191,7 @@ def note_missing_shards(root: Path) -> list[int]:
         n = ds.info["num_shards"]
         shown = ", ".join(map(str, missing[:10])) + (", ..." if len(missing) > 10 else "")
         print(f"note: {root}: {len(missing)} of the {n} shards that `render --shards {n}` recorded are not complete "
-              f"(deleted, or still being rendered: {shown}); training on the {n - len(missing)} others. "
+              f"(deleted, or still being rendered: {shown}); {doing} the {n - len(missing)} others. "
               f"`python -m generator verify {root}` lists them", file=sys.stderr)
     return missing
 

@@ -264,6 +264,9 @@ def _run_eval(args: Any) -> int:
     try:
         if not data.exists():
             raise FileNotFoundError(f"--data {data}: no such folder")
+        from trainer.fit import note_missing_shards
+
+        note_missing_shards(data, "evaluating")  # recorded shards that are not complete: never silent
         if flags:
             cfg, model = rebuilt(cfg, model, args.overrides + flags)
         src = resolve_sources(data, cfg.eval)
