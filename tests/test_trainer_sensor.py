@@ -108,3 +108,33 @@ def test_eval_depth_sensor_changes_supports_and_queries(datasets, tmp_path):
     c = evaluate(exact, cfg.data, [1, 2, 3], tmp_path / "c", matcher=ModelMatcher(model),
                  settings=EvalSettings(**common, depth="sensor"), progress=False)
     assert [p["t"].tolist() for p in b["predictions"]] == [p["t"].tolist() for p in c["predictions"]]  # seeded
+
+
+def test_a_query_without_object_points_fails_the_baselines_that_need_them(datasets, tmp_path, monkeypatch):
+    """The crop's sampled points can miss the few object pixels a sensor left with depth: TP-UB and FPFH (on the
+    ground-truth segmentation) then fail that query (infinite error), instead of stopping the evaluation."""
+    from trainer.data.episodes import EpisodeBuilder
+    from trainer.eval.protocol import evaluate
+    from trainer.eval.settings import EvalSettings
+
+    exact, _ = datasets
+    orig = EpisodeBuilder.query_view
+
+    def no_object(self, row, rng):
+        q = orig(self, row, rng)
+        q.on_obj = np.zeros_like(q.on_obj)
+        return q
+
+    monkeypatch.setattr(EpisodeBuilder, "query_view", no_object)
+    base = ["tp_ub", "gt_matches"]
+    try:
+        import open3d  # noqa: F401
+
+        base.append("fpfh")
+    except ImportError:
+        pass
+    r = evaluate(exact, _cfg().data, [1, 2, 3], tmp_path / "e", settings=EvalSettings(
+        k_support=3, max_queries_per_object=2, baselines=base), progress=False)
+    assert r["records"]["tp_ub"] and all(np.isinf(x["adds"]) for x in r["records"]["tp_ub"])
+    if "fpfh" in base:
+        assert all(np.isinf(x["adds"]) for x in r["records"]["fpfh"])

@@ -422,17 +422,26 @@ def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettin
                                             "method": icp_name})
                 if gt_base:
                     records["gt_matches"].append({**base, **_errors(solved[1][b][0], T_gt, pts)})
+                # A baseline without points to work on (the sampled crop points miss the object's few pixels that
+                # a sensor left with depth) fails that query, as the method would.
+                fail = {"add": np.inf, "adds": np.inf, "re_deg": 180.0, "te_m": np.inf}
                 if "tp_ub" in records:
-                    tm = tp_ub(o["sup_R"], o["centroids"], T_gt[:3, :3], query.points, on)
-                    Tt = np.eye(4)
-                    Tt[:3, :3], Tt[:3, 3] = tm.R, tm.t
-                    records["tp_ub"].append({**base, **_errors(Tt, T_gt, pts)})
+                    if on.sum() < 1:
+                        records["tp_ub"].append({**base, **fail})
+                    else:
+                        tm = tp_ub(o["sup_R"], o["centroids"], T_gt[:3, :3], query.points, on)
+                        Tt = np.eye(4)
+                        Tt[:3, :3], Tt[:3, 3] = tm.R, tm.t
+                        records["tp_ub"].append({**base, **_errors(Tt, T_gt, pts)})
                 for name, (inp, div) in plan.fpfh.items():
                     from trainer.eval.baselines import fpfh_ransac_registration
 
                     # No ICP: FS6D §4.3 compares every method without iterative refinement. The voxel is a fraction
                     # of the support views' size, as every threshold of the method is.
                     dst = query.points[on] if inp == "gt_seg" else query.points[query.valid]
+                    if len(dst) < 3:
+                        records[name].append({**base, **fail})
+                        continue
                     r = fpfh_ransac_registration(o["merged"], dst, voxel_size=size / div, icp=False, seed=cfg.seed)
                     Tf = np.eye(4)
                     Tf[:3, :3], Tf[:3, 3] = r.R, r.t

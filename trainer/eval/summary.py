@@ -2,12 +2,13 @@
 
     python -m trainer.eval.summary evals/small [--objects 3,6,9] [--fresh-of data/small 0]
 
-Reads ``EVAL/results.json`` (``trainer eval``) and prints, per method, the mean over objects of ADD-S AUC, ADD
-AUC (VOCap, as the paper reports them, and the exact area), ADD-0.1d, the median rotation error and the share of
-rotations off by more than 90 degrees. ``--objects`` restricts the means to those object ids (the per-object rows
-are ``trainer.eval.metrics.per_object_table``'s, so a subset's mean is the mean of its rows). ``--fresh-of DS SEED``
-keeps only the objects of dataset ``DS`` whose source mesh is not in the embedded library's draw of the same size
-with seed ``SEED`` (the draw on which earlier settings were tuned): see docs/results.md.
+Reads ``EVAL/results.json`` (``trainer eval``) and prints, per method, the mean over objects of ADD-S AUC, ADD AUC,
+ADD(S) AUC (ADD-S for the symmetric objects; VOCap, as the paper reports them; then the exact areas), ADD-0.1d, the
+median rotation error and the share of rotations off by more than 90 degrees. ``--objects`` restricts the means to
+those object ids (the per-object rows are ``trainer.eval.metrics.per_object_table``'s, so a subset's mean is the
+mean of its rows). ``--fresh-of DS SEED`` keeps only the objects of dataset ``DS`` whose source mesh is not in the
+embedded library's draw of the same size with seed ``SEED`` (the draw on which earlier settings were tuned): see
+docs/results.md.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-COLUMNS = (("adds_auc", "ADD-S AUC"), ("add_auc", "ADD AUC"), ("adds_auc_exact", "ADD-S AUC (exact area)"),
+COLUMNS = (("adds_auc", "ADD-S AUC"), ("add_auc", "ADD AUC"), ("add_s_auc", "ADD(S) AUC"),
+           ("adds_auc_exact", "ADD-S AUC (exact area)"),
            ("add_auc_exact", "ADD AUC (exact area)"), ("add_01d", "ADD-0.1d"),
            ("rot_median_deg", "median rotation error (°)"), ("rot_over_90", "rotations off by > 90° (%)"))
 
