@@ -133,3 +133,14 @@ def test_export_same_with_old_rasteriser_png_level_and_workers(tmp_path):
         assert _files(tmp_path / name) == a, name
     with pytest.raises(Exception, match="amodal"):
         export_bop(src, tmp_path / "bad", progress=False, amodal="embree")
+
+
+def test_rasterize_chunks_do_not_change_its_result():
+    """rasterize() sizes its chunks by the largest triangle of each run; any chunking gives the same z-buffer."""
+    rng = np.random.default_rng(7)
+    n = 400
+    c = rng.uniform([-0.4, -0.3, 0.3], [0.4, 0.3, 1.5], (n, 1, 3))
+    V = (c + rng.normal(size=(n, 3, 3)) * np.exp(rng.uniform(np.log(0.002), np.log(0.8), (n, 1, 1)))).reshape(-1, 3)
+    F = np.arange(3 * n).reshape(n, 3)
+    a, b = rasterize(V, F, K, H, W), rasterize(V, F, K, H, W, max_candidates=3000)
+    assert np.array_equal(a.depth, b.depth) and np.array_equal(a.tri, b.tri) and np.array_equal(a.bary, b.bary)

@@ -104,13 +104,14 @@ def rasterize(
 
     start = 0
     while start < len(idx):
-        s = int(side[min(len(idx) - 1, start)])
-        # Grow the chunk while all its triangles fit an s' x s' window and memory allows.
-        n = max(1, max_candidates // max(1, s * s))
-        stop = min(len(idx), start + n)
+        # The longest run of triangles whose s x s windows (s: the run's largest side; sides are sorted) fit in
+        # max_candidates. Chunks do not change the result: a z tie goes to the earlier triangle within and across
+        # them. (Windows of the side of a triangle up to max_candidates ahead made runs of small triangles before
+        # a large one cost s^2 each: minutes for a 640x480 scene with a floor.)
+        ahead = side[start:start + max_candidates]
+        cost = np.arange(1, len(ahead) + 1) * ahead * ahead  # non-decreasing
+        stop = start + max(1, int(np.searchsorted(cost, max_candidates, side="right")))
         s = int(side[stop - 1])
-        n = max(1, max_candidates // max(1, s * s))
-        stop = min(stop, start + n)
         t = idx[start:stop]
         start = stop
         oy, ox = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
