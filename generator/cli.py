@@ -228,7 +228,20 @@ def cmd_preview(args: argparse.Namespace) -> int:
         print(f"error: --shard must be >= 0, got {args.shard}", file=sys.stderr)
         return EXIT_USAGE
 
-    out = write_preview(args.dir, args.out, max_frames=args.frames, shard=args.shard)
+    image = args.image
+    if args.out is not None and str(args.out).lower().endswith(".png"):  # the old --out FILE.png: an alias
+        if image is not None:
+            print("error: --out FILE.png (the old name of --image) and --image exclude each other", file=sys.stderr)
+            return EXIT_USAGE
+        print(f"note: --out {args.out}: --out is a folder now; a .png path is taken as --image (deprecated)",
+              file=sys.stderr)
+        image = args.out
+    elif args.out is not None:
+        if image is not None:
+            print("error: --out (a folder: OUT/preview.png) and --image FILE exclude each other", file=sys.stderr)
+            return EXIT_USAGE
+        image = Path(args.out) / "preview.png"
+    out = write_preview(args.dir, image, max_frames=args.frames, shard=args.shard)
     print(f"wrote {out}")
     return 0
 
@@ -266,7 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  python -m generator render --out data/shapenet6d --shards 2\n"
         "  python -m generator render --config tiny --set render.samples=8 --shards 4 --workers 2\n"
         "  SLURM_ARRAY_TASK_ID=7 python -m generator render-shard --out /scratch/ds --config default\n"
-        "  python -m generator verify data/shapenet6d && python -m generator stats data/shapenet6d",
+        "  python -m generator verify --data data/shapenet6d && python -m generator stats --data data/shapenet6d\n"
+        "every command that reads a dataset takes it as --data DIR (the positional DIR is kept); --out is always a "
+        "folder; --quiet silences progress",
     )
     sub = p.add_subparsers(dest="cmd", required=True)
 
@@ -324,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--expect-shards", type=int, default=None, metavar="N",
                    help="the dataset should hold shards 0..N-1: list those missing (exit 3 with --strict; default: "
                    "the N of `render --shards N`, recorded in dataset.json)")
-    v.add_argument("--quiet", action="store_true")
+    v.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     v.set_defaults(func=cmd_verify)
 
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")
@@ -333,8 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_stats)
 
     pv = sub.add_parser("preview", help="PNG contact sheet: RGB, depth, mask overlay, projected axes and boxes")
-    pv.add_argument("dir")
-    pv.add_argument("--out", help="PNG path (default DIR/preview.png)")
+    pv.add_argument("dir", help="dataset folder")
+    pv.add_argument("--image", metavar="FILE", help="PNG file to write (default DIR/preview.png)")
+    pv.add_argument("--out", metavar="DIR", help="folder to write preview.png into (an --out ending in .png is "
+                    "taken as --image: the old, deprecated form)")
     pv.add_argument("--frames", type=int, default=8, help="frames to show")
     pv.add_argument("--shard", type=int, default=None, help="only this shard")
     pv.set_defaults(func=cmd_preview)
@@ -369,6 +386,10 @@ def build_parser() -> argparse.ArgumentParser:
         add_assets_parser = None
     if add_assets_parser is not None:
         add_assets_parser(sub)
+    from generator.cli_names import alias_positionals  # --data DIR / --out DIR beside the positional forms
+
+    for sp in sub.choices.values():
+        alias_positionals(sp)
     return p
 
 
@@ -380,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        from generator.cli_names import resolve_aliases
+
+        resolve_aliases(args)
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"error: config: {e}", file=sys.stderr)

@@ -262,7 +262,7 @@ TABLE = [
     ("predict --k 0", lambda r, d, t: ["predict", "--checkpoint", d / "run" / "best.pt", "--from-dataset", r,
                                        "--out", t / "p", "--k", 0], EXIT_USAGE, "--k"),
     ("predict without views", lambda r, d, t: ["predict", "--checkpoint", d / "run" / "best.pt", "--out", t / "p"],
-     EXIT_USAGE, "give --support FILES... and --query FILE, or --from-dataset"),
+     EXIT_USAGE, "give --support FILES... and --query FILE, or --data DIR"),
     pytest.param("predict --checkpoint /no/such", lambda r, d, t: ["predict", "--checkpoint", t / "no.pt",
                                                                    "--from-dataset", r, "--out", t / "p"],
                  EXIT_INPUT, "no such file"),

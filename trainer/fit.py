@@ -392,8 +392,10 @@ def fit(opts: FitOptions) -> FitResult:
                        f"{' *best*' if improved else ''}", file=sys.stderr)
         return val
 
-    bar = tqdm(total=max_steps, initial=step, disable=(not d.main) or (None if opts.progress is None
-               else not opts.progress), desc="fit", unit="step", dynamic_ncols=True)
+    from generator.progress import tqdm as progress_bar  # a bar on a terminal, else a line every 30 s
+
+    bar = (tqdm if opts.progress else progress_bar)(total=max_steps, initial=step, disable=(not d.main) or (
+        opts.progress is False), desc="fit", unit="step", dynamic_ncols=True)
     losses: list[float] = []
     pending: list[torch.Tensor] = []  # losses not yet copied to the host (one sync per log interval)
     val, last_val_step, interrupted = None, None, False
@@ -436,8 +438,8 @@ def fit(opts: FitOptions) -> FitResult:
                 log.log(step, "train", {"loss": sum(new) / len(new), "lr": lr, "precision": c.precision,
                                         "recall": c.recall, "episodes_per_s": eps})
                 bar.set_postfix(loss=f"{new[-1]:.4f}", ep_s=f"{eps:.1f}", lr=f"{lr:.2e}")
-                if bar.disable and d.main:
-                    print(f"step {step}: loss {new[-1]:.4f} lr {lr:.2e} {eps:.1f} episodes/s", file=sys.stderr)
+                if getattr(bar, "line_mode", False) and d.main:  # off a terminal: a line per log interval
+                    bar.write(f"step {step}: loss {new[-1]:.4f} lr {lr:.2e} {eps:.1f} episodes/s", file=sys.stderr)
                 t_log, step_log = time.perf_counter(), step
             if step % cfg.train.eval_every == 0:
                 val, last_val_step = validate(), step

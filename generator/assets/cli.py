@@ -101,8 +101,8 @@ def _prepare(args: argparse.Namespace):
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:
-    """Prepare (or load from the cache) the library; print the summary and every rejection. ``--out FILE``
-    writes the prepared object table as JSON. Exit code 1 when nothing could be prepared."""
+    """Prepare (or load from the cache) the library; print the summary and every rejection. ``--table FILE``
+    (``--out`` is its old name) writes the prepared object table as JSON. Exit code 1 when nothing could be prepared."""
     objects, report = _prepare(args)
     print(report.summary())
     for r in report.rejected:
@@ -192,7 +192,9 @@ def add_assets_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
 
     p = sub.add_parser("prepare", help="preprocess meshes into canonical objects (cached)")
     prep_opts(p)
-    p.add_argument("--out", default=None, help="write the prepared object table (JSON) here")
+    p.add_argument("--table", dest="out", metavar="FILE", default=None,
+                   help="write the prepared object table (JSON) to FILE")
+    p.add_argument("--out", dest="out", default=None, help=argparse.SUPPRESS)  # the old name of --table (a file)
     p.set_defaults(func=cmd_prepare)
 
     p = sub.add_parser("stats", help="statistics of the prepared library")

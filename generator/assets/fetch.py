@@ -247,7 +247,7 @@ def _progress_bar(desc: str, enabled: bool) -> tuple[Any, Callable[[int, int | N
     if not enabled:
         return None, None
     try:
-        from tqdm import tqdm
+        from generator.progress import tqdm  # a bar on a terminal, else periodic lines
     except ImportError:
         return None, None
     bar = tqdm(desc=desc, unit="B", unit_scale=True, leave=False)

@@ -87,7 +87,7 @@ def run_local(
     """Render ``indices`` with up to ``workers`` spawned processes, one per shard, with timeout and retries."""
     import multiprocessing as mp
 
-    from tqdm import tqdm
+    from generator.progress import tqdm  # a bar on a terminal, else periodic lines
 
 
     summary = RunSummary()
@@ -160,7 +160,7 @@ def run_local(
 def run_inprocess(root: Path, cfg, indices: list[int], *, progress: bool = True,
                   claim_ttl_s: float = DEFAULT_CLAIM_TTL_S, make_renderer: RendererFactory) -> RunSummary:
     """Render in this process (``--workers 0``): simplest to debug, no isolation, no timeout."""
-    from tqdm import tqdm
+    from generator.progress import tqdm  # a bar on a terminal, else periodic lines
 
 
     summary = RunSummary()
@@ -209,7 +209,7 @@ def run_ray(root: Path, cfg, indices: list[int], *, address: str | None = None, 
         import ray
     except ImportError as e:
         raise RuntimeError("--executor ray needs Ray: pip install 'ray[default]'") from e
-    from tqdm import tqdm
+    from generator.progress import tqdm  # a bar on a terminal, else periodic lines
 
 
     summary = RunSummary()

@@ -6,7 +6,7 @@ Inputs are plain ``.npz`` files (no pickles), one per view:
   ``K`` (3, 3), ``T_cam_obj`` (4, 4) — the object's pose in that view (OpenCV camera, metres).
 * query: ``rgb``, ``depth``, ``K``, and either ``mask`` (H, W) bool or ``box`` ``[x, y, w, h]`` pixels.
 
-Or take both from a dataset (``--from-dataset DIR [--object ID] [--query-ref SCENE:IM]``, by default the
+Or take both from a dataset (``--data DIR [--object ID] [--query-ref SCENE:IM]``, by default the
 best-visible query of a held-out object that has support views; our shards: shard index and frame index, BOP
 folders: ``scene_id`` and ``im_id``, with ``--support-split`` / ``--query-split`` as in ``trainer
 eval``): k support views by farthest rotation sampling, as ``trainer eval`` does. The pose is printed, saved as JSON
@@ -209,7 +209,7 @@ def views_from_dataset(
 
 def default_query(root: str | Path, data_cfg: Any, obj_id: int | None, k: int, *, support_split: str | None = None,
                   query_split: str | None = None, prefer: Sequence[int] = ()) -> tuple[int, tuple[int, int], str]:
-    """A query for ``predict --from-dataset`` when ``--object`` / ``--query-ref`` are not given: among the object's
+    """A query for ``predict --data`` when ``--object`` / ``--query-ref`` are not given: among the object's
     (or every object's) query candidates, the best-visible instance that has the most support candidates (up to
     ``k``) under the same rule ``views_from_dataset`` applies; objects in ``prefer`` (the checkpoint's novel ones)
     first. Returns ``(obj_id, (scene_id, im_id), why)``."""
@@ -310,7 +310,7 @@ def _run_predict(args: Any) -> int:
                                                        query_split=args.query_split)
         else:
             if not args.support or not args.query:
-                print("error: give --support FILES... and --query FILE, or --from-dataset", file=sys.stderr)
+                print("error: give --support FILES... and --query FILE, or --data DIR", file=sys.stderr)
                 return 2
             supports = [load_view(p, support=True) for p in args.support]
             query = load_view(args.query, support=False)
@@ -369,31 +369,34 @@ def add_predict_parser(sub: Any) -> None:
     p = sub.add_parser(
         "predict",
         help="one query RGB-D + support views (RGB-D, mask, pose) -> pose and an overlay image",
-        description=__doc__,
+        description=__doc__.replace("``", ""),  # --help is plain text, no reST markup
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint of `python -m trainer fit` (best.pt)")
     p.add_argument("--support", nargs="+", help="support view .npz files (rgb, depth, mask, K, T_cam_obj)")
     p.add_argument("--query", help="query .npz (rgb, depth, K, and mask or box)")
-    p.add_argument("--from-dataset", help="take support views and the query from this dataset instead")
+    p.add_argument("--data", dest="from_dataset", metavar="DIR",
+                   help="take support views and the query from this dataset (shards or a BOP folder) instead")
+    p.add_argument("--from-dataset", dest="from_dataset", help=argparse.SUPPRESS)  # the old name of --data
     p.add_argument("--object", type=int,
-                   help="with --from-dataset: the object id (default: the object of the chosen query)")
+                   help="with --data: the object id (default: the object of the chosen query)")
     p.add_argument("--query-ref", metavar="SCENE:IM",
-                   help="with --from-dataset: the query image, shard:frame for our shards, scene_id:im_id for BOP "
+                   help="with --data: the query image, shard:frame for our shards, scene_id:im_id for BOP "
                         "(default: the best-visible query of --object, or of any object, that has support views)")
-    p.add_argument("--support-split", default=None, help="with a BOP --from-dataset: the split of the support views")
-    p.add_argument("--query-split", default=None, help="with a BOP --from-dataset: the split of the query")
+    p.add_argument("--support-split", default=None, help="with a BOP --data: the split of the support views")
+    p.add_argument("--query-split", default=None, help="with a BOP --data: the split of the query")
     p.add_argument("--diameter", type=float, default=None, metavar="M",
                    help="the object's size in metres, if you know it (default, FS6D's setting: the diameter of the "
                    "support views' merged points; never the CAD model's)")
     p.add_argument("--k", type=int, default=None,
-                   help="eval.k_support: with --from-dataset, support views by farthest rotation sampling (default 16)")
+                   help="eval.k_support: with --data, support views by farthest rotation sampling (default 16)")
     p.add_argument("--icp", action="store_const", const=True, default=None, help="eval.icp: refine with ICP")
     p.add_argument("--select", choices=("loss", "fitness"), default=None,
                    help="eval.select: how the support views' poses are ranked (as eval --select): loss (default) = "
                    "each pose's own matches' alignment loss (the paper, §3.3.5); fitness = the whole object moved "
                    "onto the query's points")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value of the checkpoint's config (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="seed: support views, points, RANSAC (default 0)")
     p.add_argument("--out", default="predict_out", help="output folder (pose.json, overlay.png)")
     p.set_defaults(func=_run_predict)

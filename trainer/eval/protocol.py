@@ -300,8 +300,7 @@ def _object_supports(plan: EvalPlan, oid: int, sup: np.ndarray, cfg: EvalSetting
 def run_eval(plan: EvalPlan, matcher: Matcher, method_name: str, cfg: EvalSettings,
              progress: bool = True) -> EvalRun:
     """Pose every planned query with the method and every baseline; errors on the CAD model's surface points."""
-    from tqdm import tqdm
-
+    from generator.progress import tqdm  # a bar on a terminal, else periodic lines
     from trainer.data.bop import image_ids
 
     qb = plan.qb

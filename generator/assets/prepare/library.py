@@ -379,7 +379,7 @@ def _progress(total: int, enabled: bool, desc: str) -> Any:
     if not enabled:
         return _NoBar()
     try:
-        from tqdm import tqdm
+        from generator.progress import tqdm  # a bar on a terminal, else periodic lines
     except ImportError:
         return _NoBar()
     return tqdm(total=total, desc=desc, unit="mesh", file=sys.stderr)
