@@ -85,6 +85,7 @@ class _LineBar(_NoBar):
         for x in self.iterable if self.iterable is not None else ():
             yield x
             self.update(1)
+        self.close()
 
     def update(self, n: float = 1) -> None:
         self.n += n
