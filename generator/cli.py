@@ -347,6 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_stats)
 
+    from generator.tools.index import add_index_parser
+
+    add_index_parser(sub)
+
     pv = sub.add_parser("preview", help="PNG contact sheet: RGB, depth, mask overlay, projected axes and boxes")
     pv.add_argument("dir", help="dataset folder")
     pv.add_argument("--image", metavar="FILE", help="PNG file to write (default DIR/preview.png)")

@@ -329,4 +329,8 @@ def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_
                          progress=progress, make_renderer=make_renderer)
 
     summary = run(indices)
-    return wait_for_busy(root, summary, wait_s, run, progress=progress) if wait_s > 0 else summary
+    summary = wait_for_busy(root, summary, wait_s, run, progress=progress) if wait_s > 0 else summary
+    from generator.tools.index import update_index_after_render
+
+    update_index_after_render(root)  # index.npz: the shards as this run leaves them (readers rebuild a stale one)
+    return summary
