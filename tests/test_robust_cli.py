@@ -127,6 +127,10 @@ ROWS = [
     ("stats /no/such", lambda ds, dmg, t: ["stats", t / "nope"], EXIT_INPUT, "error: "),
     ("stats a shard replaced by a file", lambda ds, dmg, t: ["stats", dmg(_shard_is_a_file)], EXIT_INPUT,
      "shard path is a file"),
+    # index
+    ("index /no/such", lambda ds, dmg, t: ["index", t / "nope"], EXIT_INPUT, "not a dataset folder"),
+    ("index a shard replaced by a file", lambda ds, dmg, t: ["index", dmg(_shard_is_a_file)], EXIT_INPUT,
+     "shard path is a file"),
     # preview
     ("preview --frames -1", lambda ds, dmg, t: ["preview", ds, "--frames", -1, "--out", t / "p.png"], EXIT_USAGE,
      "error: --frames must be in [1, 256], got -1"),

@@ -3,10 +3,15 @@ dataset-level file list."""
 
 from __future__ import annotations
 
+import hashlib
+import os
 from pathlib import Path
 from typing import Any
 
 from generator.formats.files import (
+    _link_below,
+    check_relpath,
+    parse_json,
     read_json,
     safe_relpath,
     sha256_file,
@@ -18,6 +23,7 @@ from generator.formats.layout import (
     DATASET_SCHEMA_VERSIONS_READ,
     MANIFEST_FILE,
     MAX_IMAGE_SIDE,
+    MAX_JSON_BYTES,
     SCHEMA_VERSION,
     SHARD_SCHEMA,
     SHARD_SCHEMA_VERSIONS_READ,
@@ -60,7 +66,7 @@ def _is_vec3(x: Any) -> bool:
     return isinstance(x, list) and len(x) == 3 and all(_is_num(v) for v in x)
 
 
-def _check_file_list(files: Any, base: Path, path: Path, key: str = "files") -> None:
+def _check_file_list(files: Any, base: Path, path: Path, key: str = "files", *, links: bool = True) -> None:
     if not isinstance(files, list):
         raise ShardFormatError(f"{path}: {key!r} must be a list of {{path, size, sha256}}")
     seen = set()
@@ -72,7 +78,10 @@ def _check_file_list(files: Any, base: Path, path: Path, key: str = "files") -> 
         rel = _want(e, "path", lambda x: isinstance(x, str), "a string", path, where)
         _want(e, "size", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where)
         _want(e, "sha256", _is_sha, "64 lowercase hex digits", path, where)
-        safe_relpath(base, rel, path)
+        if links:
+            safe_relpath(base, rel, path)
+        else:
+            check_relpath(rel, path)
         if rel in seen:
             raise ShardFormatError(f"{path}: {rel!r} is listed twice in {key!r}")
         seen.add(rel)
@@ -138,8 +147,9 @@ def read_dataset_info(root: str | Path) -> dict[str, Any]:
     return check_dataset_info(read_json(path), path)
 
 
-def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
-    """Check a parsed ``manifest.json`` key by key (types, ranges, safe unique paths); returns it."""
+def check_manifest(m: Any, shard_dir: Path, *, links: bool = True) -> dict[str, Any]:
+    """Check a parsed ``manifest.json`` key by key (types, ranges, safe unique paths); returns it. ``links=False``
+    checks the listed paths' text only (``Shard.file`` checks each path again when it is used)."""
     mpath = shard_dir / MANIFEST_FILE
     _check_schema(m, mpath, SHARD_SCHEMA, SHARD_SCHEMA_VERSIONS_READ)
     nonneg = (lambda x: _is_int(x) and x >= 0), "an integer >= 0"
@@ -154,7 +164,7 @@ def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
           f"[H, W] with integers in [1, {MAX_IMAGE_SIDE}]", mpath)
     if "files" not in m:
         raise ShardFormatError(f"{mpath}: missing key 'files'")
-    _check_file_list(m["files"], shard_dir, mpath)
+    _check_file_list(m["files"], shard_dir, mpath, links=links)
     if m["num_frames"] > len(m["files"]):  # every frame is a listed file: keeps loops over frames bounded
         raise ShardFormatError(f"{mpath}: num_frames {m['num_frames']} but only {len(m['files'])} files listed")
     _want(m, "skipped", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x), "a list of objects",
@@ -165,8 +175,35 @@ def check_manifest(m: Any, shard_dir: Path) -> dict[str, Any]:
     return m
 
 
+_MANIFESTS: dict[tuple[str, bool, bytes], dict[str, Any]] = {}  # (folder, links, BLAKE2 of the bytes) -> manifest
+_MANIFESTS_MAX = 200_000
+
+
 def read_manifest(shard_dir: Path) -> dict[str, Any]:
-    return check_manifest(read_json(shard_dir / MANIFEST_FILE), shard_dir)
+    """Read and check ``shard_dir/manifest.json``. Each manifest is parsed and checked once per process: a
+    manifest whose bytes were seen before in that folder returns the same (checked) dict, which callers must not
+    modify (every reader of a dataset reads each manifest once instead of once per ``open_dataset``)."""
+    path = Path(shard_dir) / MANIFEST_FILE
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_JSON_BYTES + 1)
+    except OSError:
+        raw = None  # read_json says what is wrong
+    if raw is None or len(raw) > MAX_JSON_BYTES:
+        return check_manifest(read_json(path), shard_dir)
+    return manifest_from_bytes(shard_dir, raw)
+
+
+def manifest_from_bytes(shard_dir: Path, raw: bytes, *, links: bool = True) -> dict[str, Any]:
+    """``read_manifest`` of the bytes ``raw`` of ``shard_dir/manifest.json`` (once per process and content)."""
+    key = (os.fspath(shard_dir), links, hashlib.blake2b(raw, digest_size=16).digest())
+    m = _MANIFESTS.get(key)
+    if m is None:
+        m = check_manifest(parse_json(raw, Path(shard_dir) / MANIFEST_FILE), shard_dir, links=links)
+        if len(_MANIFESTS) >= _MANIFESTS_MAX:
+            _MANIFESTS.clear()
+        _MANIFESTS[key] = m
+    return m
 
 
 def check_scenes(d: Any, path: Path) -> list[dict[str, Any]]:
@@ -217,6 +254,12 @@ def check_shard_entry(p: Path) -> None:
 
 def check_inside(root: Path, p: Path, what: str = "shard folder") -> None:
     """Refuse ``p`` (e.g. a shard folder) if it resolves outside ``root`` (a symlink out of the dataset)."""
+    try:
+        parts = Path(p).relative_to(root).parts
+    except ValueError:
+        parts = ()
+    if parts and ".." not in parts and not _link_below(Path(root), parts):
+        return  # lexically below root with no symlink on the way: inside (no resolve per shard)
     r, q = Path(root).resolve(), Path(p).resolve()
     if r not in q.parents:
         raise ShardFormatError(f"{p}: {what} is a symlink out of the dataset (to {q}); copy it in instead")

@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import secrets
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -74,8 +75,21 @@ def _sha256_fsync(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def safe_relpath(base: Path, rel: str, what: Path) -> Path:
-    """Resolve ``rel`` under ``base``; raise ``ShardFormatError`` (naming ``what``) if it is absolute or escapes."""
+def safe_relpath(base: Path, rel: str, what: Path, *, links: bool = True) -> Path:
+    """Resolve ``rel`` under ``base``; raise ``ShardFormatError`` (naming ``what``) if it is absolute or escapes
+    (``links=False``: the path's text only, no symlink check: for a list whose files are checked on use)."""
+    parts = check_relpath(rel, what)
+    if not links or not _link_below(base, parts):  # no symlink under base: the path is where it reads, inside base
+        return base / rel
+    p = (base / rel).resolve()
+    b = base.resolve()
+    if p != b and b not in p.parents:
+        raise ShardFormatError(f"{what}: path {rel!r} escapes {base}")
+    return base / rel
+
+
+def check_relpath(rel: str, what: Path) -> list[str]:
+    """The components of a safe relative path's text (``safe_relpath`` without the file system)."""
     if not isinstance(rel, str) or not rel or rel.startswith(("/", "\\")) or "\\" in rel or "\x00" in rel:
         raise ShardFormatError(f"{what}: unsafe path {rel!r} (must be relative, '/'-separated)")
     parts = rel.split("/")
@@ -83,11 +97,27 @@ def safe_relpath(base: Path, rel: str, what: Path) -> Path:
         raise ShardFormatError(f"{what}: unsafe path {rel!r} (no '..', '.' or empty components)")
     if len(rel) > 1024 or any(len(p.encode("utf-8", "surrogateescape")) > 255 for p in parts):
         raise ShardFormatError(f"{what}: unsafe path {_short(rel)} (longer than a file system allows)")
-    p = (base / rel).resolve()
-    b = base.resolve()
-    if p != b and b not in p.parents:
-        raise ShardFormatError(f"{what}: path {rel!r} escapes {base}")
-    return base / rel
+    return parts
+
+
+def _link_below(base: Path, parts: list[str] | tuple[str, ...]) -> bool:
+    """Whether a component of ``base/parts[0]/parts[1]/...`` below ``base`` is a symlink (or cannot be checked).
+
+    Without one the path's real location is ``realpath(base)/parts``, inside ``base``: a ``lstat`` per component
+    instead of resolving both paths from ``/`` (two ``realpath`` calls per listed file made opening 30,000 shards
+    slow). A missing component ends the walk (nothing below it exists), as ``resolve`` treats it."""
+    cur = os.fspath(base)
+    for part in parts:
+        cur = os.path.join(cur, part)
+        try:
+            st = os.lstat(cur)
+        except (FileNotFoundError, NotADirectoryError):
+            return False
+        except OSError:
+            return True
+        if stat.S_ISLNK(st.st_mode):
+            return True
+    return False
 
 
 def read_json(path: Path, max_bytes: int | None = None) -> Any:
@@ -101,9 +131,17 @@ def read_json(path: Path, max_bytes: int | None = None) -> Any:
             raw = f.read(max_bytes + 1)
         if len(raw) > max_bytes:
             raise ShardFormatError(f"{path}: exceeds the {max_bytes} B limit on JSON files")
-        d = json.loads(raw.decode("utf-8"))
     except FileNotFoundError as e:
         raise ShardFormatError(f"{path}: missing") from e
+    except OSError as e:
+        raise ShardFormatError(f"{path}: not valid JSON: {e}") from e
+    return parse_json(raw, path)
+
+
+def parse_json(raw: bytes, path: Path) -> Any:
+    """``read_json``'s parsing of the bytes of ``path`` (at most ``MAX_JSON_DEPTH`` levels, UTF-8)."""
+    try:
+        d = json.loads(raw.decode("utf-8"))
     except RecursionError as e:
         raise ShardFormatError(f"{path}: not valid JSON: nested more than {MAX_JSON_DEPTH} levels") from e
     except (OSError, ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError

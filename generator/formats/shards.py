@@ -42,6 +42,7 @@ from generator.formats.checks import (  # noqa: F401
     check_scenes,
     check_shard_entry,
     dataset_files,
+    manifest_from_bytes,
     read_dataset_info,
     read_manifest,
 )
@@ -61,6 +62,7 @@ from generator.formats.files import (  # noqa: F401
     software_versions,
 )
 from generator.formats.frames_v2 import read_frame, write_frame  # noqa: F401
+from generator.formats.index import indexed_shards
 from generator.formats.layout import (  # noqa: F401
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -184,6 +186,36 @@ class Shard:
     def scenes(self) -> list[dict[str, Any]]:
         p = self.file(SCENES_FILE)
         return check_scenes(read_json(p), p)
+
+
+class IndexedShard(Shard):
+    """A shard listed by a fresh dataset index (``generator.formats.index``): its manifest, the bytes the index
+    holds, is parsed and checked on first use as ``Dataset._scan`` checks it, so opening a dataset of 30,000 shards
+    costs a ``stat`` per shard, not a parse."""
+
+    def __init__(self, path: Path, index: int, raw: bytes, known_obj_ids: set[int] | None, config_hash: str,
+                 dataset_json: Path) -> None:
+        self.path, self.index, self._raw, self._known_obj_ids = path, int(index), raw, known_obj_ids
+        self._m: dict[str, Any] | None = None
+        self._fl: dict[str, Any] | None = None
+        self._fetch, self._ann, self._config = None, None, (config_hash, dataset_json)
+
+    @property
+    def manifest(self) -> dict[str, Any]:  # type: ignore[override]
+        if self._m is None:
+            m = manifest_from_bytes(self.path, self._raw)
+            if m["shard_index"] != self.index:
+                raise ShardFormatError(f"{self.path / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
+                                       f"folder name {self.path.name}")
+            check_config_hash(m, self.path, *self._config)
+            self._m = m
+        return self._m
+
+    @property
+    def _files(self) -> dict[str, Any]:  # type: ignore[override]
+        if self._fl is None:
+            self._fl = {e["path"]: e for e in self.manifest["files"]}
+        return self._fl
 
 
 class DatasetAccess:
@@ -324,6 +356,8 @@ class Dataset(DatasetAccess):
         return [sdir / name for name in sorted(manifests)]
 
     def _scan(self) -> dict[int, Shard]:
+        if self._shards is None and self.store is None:  # a fresh index.npz lists them (generator.formats.index)
+            self._shards = indexed_shards(self, set(self.objects), IndexedShard)
         if self._shards is None:
             found: dict[int, Shard] = {}
             known = set(self.objects)

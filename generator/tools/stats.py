@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from generator.formats.index import INDEX_FILE
 from generator.formats.shards import open_dataset
 
 __all__ = ["dataset_stats", "format_stats"]
@@ -34,7 +35,8 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
                    if int(o) in ds.objects)
     if ds.url is None:
-        size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+        index = Path(root) / INDEX_FILE
+        size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file() and p != index)  # index: derived
     else:  # a URL: what the manifests and dataset.json list (nothing is downloaded for this)
         size = sum(e["size"] for s in shards for e in s.manifest["files"]) + sum(
             e["size"] for e in ds.info.get("files", []))

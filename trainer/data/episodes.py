@@ -42,6 +42,9 @@ def _open(root: Path, split: str | None = None) -> Dataset:
     return open_any(root, split)
 
 
+_INDEX_CACHE: dict[tuple[str, bytes], dict[str, np.ndarray]] = {}  # InstanceIndex.from_dataset's
+
+
 @dataclass
 class InstanceIndex:
     """Annotation columns of every instance of a dataset (no images read), one row per instance.
@@ -66,7 +69,29 @@ class InstanceIndex:
         return int(len(self.obj_id))
 
     @staticmethod
-    def from_dataset(ds: Dataset) -> InstanceIndex:
+    def from_dataset(ds: Dataset, *, use_index: bool = True) -> InstanceIndex:
+        """Our local dataset: from its index (``generator.formats.index``: loaded when fresh, else brought up to
+        date), once per process and dataset state (the arrays are shared, read-only); otherwise (a BOP folder, a
+        URL, ``use_index=False``) shard by shard, the same columns."""
+        if use_index and isinstance(ds, Dataset) and ds.url is None:
+            from generator.formats.index import ensure_index
+
+            c = ensure_index(ds)
+            key = (str(Path(ds.root).resolve()), b"".join(c[k].tobytes() for k in (
+                "shard_index", "manifest_sha256", "manifest_mtime_ns", "annotations_sha256", "annotations_mtime_ns")))
+            if key not in _INDEX_CACHE:
+                _INDEX_CACHE.clear()  # one dataset state at a time
+                fr = c["frame_row"]
+                out = {"shard": c["shard"], "frame": c["inst_frame"], "inst_id": c["inst_id"].astype(np.int64),
+                       "obj_id": c["obj_id"].astype(np.int64), "scene": (c["shard"] << 32) | c["scene_id"][fr],
+                       "K": c["K"][fr], "T_cam_obj": c["T_cam_obj"],
+                       "bbox_visib": c["bbox_visib"].astype(np.int64),
+                       "px_count_visib": c["px_count_visib"].astype(np.int64),
+                       "visib_fract": c["visib_fract"].astype(np.float64)}
+                for a in out.values():
+                    a.flags.writeable = False
+                _INDEX_CACHE[key] = out
+            return InstanceIndex(**_INDEX_CACHE[key])
         cols: dict[str, list[np.ndarray]] = {k: [] for k in InstanceIndex.__dataclass_fields__}
         for s in ds.shards():
             a = s.annotations

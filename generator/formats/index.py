@@ -1,0 +1,282 @@
+"""The dataset index ``DATASET/index.npz``: every instance of every complete shard as columns, and every shard's
+manifest digest, so that consumers build their views without opening a shard (docs/FORMAT.md, "Dataset index").
+
+``ensure_index(ds)`` is what readers call: it loads the index when it is fresh (the complete shard folders are
+exactly the ones it lists and each ``manifest.json`` has the size and modification time it recorded: one
+``listdir`` and one ``stat`` per shard, no file read), else brings it up to date (only the shards that changed or
+were added are read; it keeps the rows of the others) and writes it back atomically where the folder is writable.
+A missing, truncated, corrupt, outdated or foreign index is never used as it is. ``write_index(root)`` (``python -m
+generator index DS``, the end of ``render``) does the same unconditionally. Concurrent writers each write a complete
+file (temporary file + ``os.replace``): the last one wins, and an index that misses a shard a slower writer
+finished is stale, so the next reader brings it up to date.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from generator.formats.files import atomic_write_bytes
+from generator.formats.layout import ANNOTATIONS_FILE, MANIFEST_FILE, SHARDS_DIR, shard_name
+
+__all__ = ["INDEX_FILE", "INDEX_SCHEMA_VERSION", "build_index", "ensure_index", "indexed_shards", "load_index",
+           "write_index"]
+
+INDEX_FILE = "index.npz"
+INDEX_SCHEMA = "shapenet6d-index"
+INDEX_SCHEMA_VERSION = 1
+
+#: key -> (dtype, trailing shape); the leading axis is S (shards), F (frames) or I (instances)
+SHARD_KEYS = {"shard_index": ("int64", ()), "num_frames": ("int64", ()), "num_instances": ("int64", ()),
+              "manifest_size": ("int64", ()), "manifest_mtime_ns": ("int64", ()),
+              "annotations_size": ("int64", ()), "annotations_mtime_ns": ("int64", ()),
+              "manifest_sha256": ("uint8", (32,)), "annotations_sha256": ("uint8", (32,))}
+FRAME_KEYS = {"frame_shard": ("int64", ()), "frame": ("int64", ()), "scene_id": ("int64", ()),
+              "view_id": ("int32", ()), "K": ("float64", (3, 3))}
+INSTANCE_KEYS = {"shard": ("int64", ()), "inst_frame": ("int64", ()), "frame_row": ("int64", ()),
+                 "inst_id": ("int32", ()), "obj_id": ("int32", ()), "T_cam_obj": ("float64", (4, 4)),
+                 "bbox_obj": ("int32", (4,)), "bbox_visib": ("int32", (4,)), "px_count_all": ("int32", ()),
+                 "px_count_visib": ("int32", ()), "visib_fract": ("float32", ())}
+GROUPS = (SHARD_KEYS, FRAME_KEYS, INSTANCE_KEYS)
+
+
+def _complete_shards(root: Path) -> dict[int, Any]:
+    """Complete shard folders -> ``(stat of manifest.json, stat of annotations.npz or None)``: one ``scandir`` and
+    two ``stat`` per shard."""
+    out: dict[int, os.stat_result] = {}
+    try:
+        entries = list(os.scandir(root / SHARDS_DIR))
+    except FileNotFoundError:
+        return out
+    for e in entries:
+        n = e.name
+        if not n.startswith("shard-"):
+            continue
+        odd = not (n[6:].isdigit() and shard_name(int(n[6:])) == n and e.is_dir(follow_symlinks=False))
+        try:
+            st = os.stat(os.path.join(e.path, MANIFEST_FILE))
+            try:
+                st = (st, os.stat(os.path.join(e.path, ANNOTATIONS_FILE)))
+            except OSError:
+                st = (st, None)
+        except FileNotFoundError:
+            if not odd:
+                continue  # being written (or left by a crash): not a complete shard
+            st = None
+        except OSError:
+            odd, st = True, None
+        # an entry the reader refuses or must resolve (a file, a symlink, another name) is no index row: the index
+        # is stale and the reader's own scan says what is wrong
+        out[-1 - len(out) if odd else int(n[6:])] = st
+    return out
+
+
+def _meta(ds: Any) -> dict[str, Any]:
+    return {"schema": INDEX_SCHEMA, "schema_version": INDEX_SCHEMA_VERSION, "config_hash": ds.info["config_hash"]}
+
+
+def _hexbytes(h: str) -> np.ndarray:
+    return np.frombuffer(bytes.fromhex(h), dtype=np.uint8)
+
+
+def _shard_rows(s: Any, st: tuple[Any, Any]) -> dict[str, np.ndarray]:
+    """One shard's rows of every column (its annotations read once)."""
+    a = s.annotations
+    n_f, n_i = len(a.scene_id), len(a.inst_id)
+    files = {e["path"]: e for e in s.manifest["files"]}
+    with open(s.path / MANIFEST_FILE, "rb") as f:
+        raw = f.read()
+    msha = hashlib.sha256(raw).hexdigest()
+    ms, an = st
+    r = {"shard_index": [s.index], "num_frames": [n_f], "num_instances": [n_i], "manifest_size": [ms.st_size],
+         "manifest_mtime_ns": [ms.st_mtime_ns], "annotations_size": [-1 if an is None else an.st_size],
+         "annotations_mtime_ns": [-1 if an is None else an.st_mtime_ns], "manifest_sha256": _hexbytes(msha)[None],
+         "annotations_sha256": _hexbytes(files[ANNOTATIONS_FILE]["sha256"])[None],
+         "frame_shard": np.full(n_f, s.index), "frame": np.arange(n_f), "scene_id": a.scene_id,
+         "view_id": a.view_id, "K": a.K, "shard": np.full(n_i, s.index), "inst_frame": a.inst_frame,
+         "frame_row": a.inst_frame}  # frame_row is made global when the shards are joined
+    for k in ("inst_id", "obj_id", "T_cam_obj", "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib",
+              "visib_fract"):
+        r[k] = getattr(a, k)
+    out = {k: np.asarray(v, dtype=g[k][0]).reshape(-1, *g[k][1]) for g in GROUPS for k, v in r.items() if k in g}
+    out["manifest_size"][0] = len(raw)  # the bytes kept (the manifest is never rewritten in place)
+    out["manifest_bytes"] = np.frombuffer(raw, dtype=np.uint8)
+    return out
+
+
+def _join(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Concatenate per-shard rows (sorted by shard), making ``frame_row`` global."""
+    parts = sorted(parts, key=lambda p: int(p["shard_index"][0]))
+    out: dict[str, np.ndarray] = {}
+    for g in GROUPS:
+        for k, (dt, shape) in g.items():
+            out[k] = np.concatenate([p[k] for p in parts]) if parts else np.zeros((0, *shape), dtype=dt)
+    nf = np.array([len(p["frame"]) for p in parts], dtype=np.int64)
+    ni = np.array([len(p["shard"]) for p in parts], dtype=np.int64)
+    offs = np.repeat(np.concatenate([[0], np.cumsum(nf)[:-1]]) if parts else np.zeros(0, np.int64), ni)
+    out["frame_row"] = out["frame_row"] + offs
+    out["manifest_bytes"] = np.concatenate([p["manifest_bytes"] for p in parts]) if parts else np.zeros(0, np.uint8)
+    return out
+
+
+def _split(cols: dict[str, np.ndarray]) -> dict[int, dict[str, np.ndarray]]:
+    """The inverse of ``_join``: shard index -> its rows (``frame_row`` local again)."""
+    out: dict[int, dict[str, np.ndarray]] = {}
+    f0 = i0 = b0 = 0
+    for j, s in enumerate(cols["shard_index"].tolist()):
+        nf, ni, nb = int(cols["num_frames"][j]), int(cols["num_instances"][j]), int(cols["manifest_size"][j])
+        p = {k: cols[k][j:j + 1] for k in SHARD_KEYS}
+        p["manifest_bytes"] = cols["manifest_bytes"][b0:b0 + nb]
+        b0 += nb
+        p.update({k: cols[k][f0:f0 + nf] for k in FRAME_KEYS})
+        p.update({k: cols[k][i0:i0 + ni] for k in INSTANCE_KEYS})
+        p["frame_row"] = p["frame_row"] - f0
+        out[int(s)] = p
+        f0, i0 = f0 + nf, i0 + ni
+    return out
+
+
+def _read(root: Path, ds: Any, groups: tuple[dict[str, Any], ...] = GROUPS) -> dict[str, np.ndarray] | None:
+    """The index file's columns (of ``groups``, and the manifests' bytes) when the file is a complete index of
+    this dataset's config (else None)."""
+    try:
+        f = Path(root) / INDEX_FILE
+        with zipfile.ZipFile(f) as zf:  # np.savez stores members: none may claim more bytes than the file holds
+            infos = zf.infolist()
+            if len(infos) > 64 or any(i.compress_type != zipfile.ZIP_STORED for i in infos) or \
+                    sum(i.file_size for i in infos) > f.stat().st_size:
+                return None
+        with np.load(f, allow_pickle=False) as z:
+            if set(z.files) != {"meta", "manifest_bytes", *SHARD_KEYS, *FRAME_KEYS, *INSTANCE_KEYS}:
+                return None
+            meta = json.loads(z["meta"].tobytes().decode())
+            if meta != _meta(ds):
+                return None
+            cols = {k: z[k] for g in (SHARD_KEYS, *groups) for k in g}
+            cols["manifest_bytes"] = z["manifest_bytes"]
+    except (OSError, ValueError, KeyError, EOFError, MemoryError, zipfile.BadZipFile, UnicodeDecodeError):
+        return None  # missing, truncated, corrupt
+    mb = cols["manifest_bytes"]
+    if mb.dtype != np.uint8 or mb.ndim != 1 or len(mb) != cols["manifest_size"].sum():
+        return None
+    for g, n in ((SHARD_KEYS, "shard_index"), (FRAME_KEYS, "frame"), (INSTANCE_KEYS, "shard")):
+        if g is not SHARD_KEYS and g not in groups:
+            continue
+        for k, (dt, shape) in g.items():
+            a = cols[k]
+            if a.dtype != np.dtype(dt) or a.shape[1:] != shape or len(a) != len(cols[n]):
+                return None
+    s = cols
+    if np.any(s["num_frames"] < 0) or np.any(s["num_instances"] < 0) or np.any(s["manifest_size"] < 0):
+        return None
+    if groups == GROUPS and (s["num_frames"].sum() != len(s["frame"]) or s["num_instances"].sum() != len(s["shard"])
+                             or len(s["frame_row"]) and (s["frame_row"].min() < 0
+                                                         or s["frame_row"].max() >= len(s["frame"]))):
+        return None
+    return cols
+
+
+def _fresh(cols: dict[str, np.ndarray], shards: dict[int, Any]) -> set[int]:
+    """The shards whose index rows still hold: listed, their manifest's and annotations' size and mtime unchanged."""
+    ok = set()
+    ms, mt = cols["manifest_size"].tolist(), cols["manifest_mtime_ns"].tolist()
+    an, at = cols["annotations_size"].tolist(), cols["annotations_mtime_ns"].tolist()
+    for j, s in enumerate(cols["shard_index"].tolist()):
+        st = shards.get(s) if s >= 0 else None
+        if st is None or st[0] is None or st[1] is None:
+            continue
+        if (st[0].st_size, st[0].st_mtime_ns, st[1].st_size, st[1].st_mtime_ns) == (ms[j], mt[j], an[j], at[j]):
+            ok.add(s)
+    return ok
+
+
+def load_index(root: str | Path, ds: Any, groups: tuple[dict[str, Any], ...] = GROUPS) -> dict[str, np.ndarray] | None:
+    """The index of ``ds`` (an open local ``Dataset`` of ``root``) when it is fresh, else None (missing, truncated,
+    corrupt, another config's, or a shard added, removed or rewritten since it was written)."""
+    cols = _read(Path(root), ds, groups)
+    if cols is None:
+        return None
+    shards = _complete_shards(Path(root))
+    if len(shards) != len(cols["shard_index"]) or _fresh(cols, shards) != set(shards):
+        return None
+    return cols
+
+
+def build_index(ds: Any, old: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The index columns of ``ds`` (a local ``Dataset``), reusing the rows of ``old`` for unchanged shards."""
+    root = Path(ds.root)
+    shards = _complete_shards(root)
+    keep = _split(old) if old is not None else {}
+    fresh = _fresh(old, shards) if old is not None else set()
+    parts = []
+    for s in ds.shards():
+        st = shards.get(s.index) or (os.stat(s.path / MANIFEST_FILE), None)
+        parts.append(keep[s.index] if s.index in fresh else _shard_rows(s, st))
+    return _join(parts)
+
+
+def _to_bytes(cols: dict[str, np.ndarray], ds: Any) -> bytes:
+    buf = io.BytesIO()
+    meta = np.frombuffer(json.dumps(_meta(ds)).encode(), dtype=np.uint8)
+    np.savez(buf, meta=meta, **cols)
+    return buf.getvalue()
+
+
+def write_index(ds: Any, cols: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Bring ``ds.root/index.npz`` up to date (only changed and new shards are read) and write it atomically."""
+    if cols is None:
+        cols = build_index(ds, _read(Path(ds.root), ds))
+    atomic_write_bytes(Path(ds.root) / INDEX_FILE, _to_bytes(cols, ds), fsync=False)
+    return cols
+
+
+def ensure_index(ds: Any) -> dict[str, np.ndarray]:
+    """The index columns of ``ds``: loaded when fresh, else brought up to date and written back (kept in memory
+    only where the folder is not writable)."""
+    root = Path(ds.root)
+    cols = load_index(root, ds)
+    if cols is None:
+        ds.refresh()  # the shards as they are now
+        cols = build_index(ds, _read(root, ds))
+        try:
+            write_index(ds, cols)
+        except OSError:
+            pass  # a read-only dataset: the index lives in this process only
+    unknown = ~np.isin(cols["obj_id"], np.array(sorted(ds.objects), dtype=np.int64))
+    if unknown.any():  # what Shard.annotations refuses (dataset.json replaced by one with fewer objects)
+        from generator.formats.layout import ShardFormatError, _short
+
+        s = int(cols["shard"][np.flatnonzero(unknown)[0]])
+        bad = sorted(set(cols["obj_id"][unknown & (cols["shard"] == s)].tolist()))
+        raise ShardFormatError(f"{root / SHARDS_DIR / shard_name(s) / ANNOTATIONS_FILE}: obj_id {_short(bad)} not in "
+                               "dataset.json")
+    return cols
+
+
+def indexed_shards(ds: Any, known: set[int] | None, make: Any) -> dict[int, Any] | None:
+    """``Dataset._scan``'s result from a fresh index (None when there is none): the shards it lists, each with the
+    manifest bytes the index holds (its size and mtime unchanged since), parsed and checked as ``read_manifest`` and
+    the scan check them when the shard is first used (``make``: ``generator.formats.shards.IndexedShard``)."""
+    from generator.formats.layout import DATASET_FILE
+
+    root = Path(ds.root)
+    sdir = root / SHARDS_DIR
+    cols = load_index(root, ds, groups=())
+    if cols is None or os.path.islink(sdir):
+        return None
+    found: dict[int, Any] = {}
+    mb, b0 = cols["manifest_bytes"].tobytes(), 0
+    h, dj = ds.info["config_hash"], root / DATASET_FILE
+    sd = os.fspath(sdir)
+    for i, n in zip(cols["shard_index"].tolist(), cols["manifest_size"].tolist(), strict=True):
+        found[i] = make(Path(sd, shard_name(i)), i, mb[b0:b0 + n], known, h, dj)
+        b0 += n
+    return found
+
