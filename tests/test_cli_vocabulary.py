@@ -82,7 +82,8 @@ def test_a_dataset_input_is_data(cmd):
         assert next(a for a in parser._actions if a.dest == "dir").nargs == "?"
     if cmd in READS_DATASET:
         assert "--data" in parser._option_string_actions, f"{cmd}: the dataset is not --data"
-    assert "--from-dataset" not in {s for a in _shown(parser) for s in a.option_strings}
+    old = parser._option_string_actions.get("--from-dataset")  # predict's old name: listed as deprecated
+    assert old is None or "deprecated" in old.help
 
 
 @pytest.mark.parametrize("cmd", sorted(COMMANDS))

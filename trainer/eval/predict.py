@@ -377,7 +377,7 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--query", help="query .npz (rgb, depth, K, and mask or box)")
     p.add_argument("--data", dest="from_dataset", metavar="DIR",
                    help="take support views and the query from this dataset (shards or a BOP folder) instead")
-    p.add_argument("--from-dataset", dest="from_dataset", help=argparse.SUPPRESS)  # the old name of --data
+    p.add_argument("--from-dataset", dest="from_dataset", metavar="DIR", help="the old name of --data (deprecated)")
     p.add_argument("--object", type=int,
                    help="with --data: the object id (default: the object of the chosen query)")
     p.add_argument("--query-ref", metavar="SCENE:IM",
