@@ -206,3 +206,27 @@ def test_episodes_are_the_same_with_and_without_the_index(root, monkeypatch):
     without = episodes()
     assert not (root / INDEX_FILE).exists()
     assert with_index == without
+
+
+def test_stats_report_is_the_same_with_and_without_the_index(root):
+    from generator.tools.stats import dataset_stats, format_stats
+
+    ds = open_dataset(root)
+    per_frame, visible, scenes = [], [], set()
+    for s in ds.shards():  # the report's per-frame counts, read shard by shard
+        a = s.annotations
+        per_frame += np.bincount(a.inst_frame, minlength=s.num_frames).tolist()
+        visible += np.bincount(a.inst_frame[a.px_count_visib > 0], minlength=s.num_frames).tolist()
+        scenes.update((s.index, int(x)) for x in a.scene_id)
+    t = ds.instance_table()
+    without = dataset_stats(root)  # no index yet: stats writes it
+    assert (root / INDEX_FILE).is_file()
+    with_index = dataset_stats(root)
+    assert with_index == without and format_stats(with_index) == format_stats(without)
+    assert with_index["scenes"] == len(scenes) and with_index["frames"] == len(per_frame)
+    assert with_index["instances_per_frame"] == {"mean": float(np.mean(per_frame)), "min": min(per_frame),
+                                                 "max": max(per_frame), "visible_mean": float(np.mean(visible))}
+    hist = np.histogram(np.asarray(t["visib_fract"], float), bins=10, range=(0.0, 1.0))[0].tolist()
+    assert with_index["visib_fract_hist"]["counts"] == hist
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and p.name != INDEX_FILE)
+    assert with_index["bytes_on_disk"] == size

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from generator.formats.index import INDEX_FILE
+from generator.formats.index import INDEX_FILE, ensure_index
 from generator.formats.shards import open_dataset
 
 __all__ = ["dataset_stats", "format_stats"]
@@ -17,15 +17,23 @@ __all__ = ["dataset_stats", "format_stats"]
 def dataset_stats(root: str | Path) -> dict[str, Any]:
     ds = open_dataset(root)  # a folder or a URL
     shards = ds.shards()
-    t = ds.instance_table()
-    n_frames = sum(s.num_frames for s in shards)
-    scenes = set()
-    for s in shards:
-        scenes.update((s.index, int(x)) for x in np.unique(s.annotations.scene_id))
-    per_frame = np.zeros(n_frames, dtype=int)
-    visible_per_frame = np.zeros(n_frames, dtype=int)
+    if ds.url is None:  # from the dataset index (generator.formats.index): no annotations.npz opened
+        c = ensure_index(ds)
+        t = {"obj_id": c["obj_id"], "visib_fract": c["visib_fract"]}
+        n_frames = len(c["frame"])
+        scenes = set(zip(c["frame_shard"].tolist(), c["scene_id"].tolist(), strict=True))
+        per_frame = np.bincount(c["frame_row"], minlength=n_frames)
+        visible_per_frame = np.bincount(c["frame_row"][c["px_count_visib"] > 0], minlength=n_frames)
+    else:
+        t = ds.instance_table()
+        n_frames = sum(s.num_frames for s in shards)
+        scenes = set()
+        for s in shards:
+            scenes.update((s.index, int(x)) for x in np.unique(s.annotations.scene_id))
+        per_frame = np.zeros(n_frames, dtype=int)
+        visible_per_frame = np.zeros(n_frames, dtype=int)
     off = 0
-    for s in shards:
+    for s in shards if ds.url is not None else ():
         a = s.annotations
         np.add.at(per_frame, off + a.inst_frame, 1)
         np.add.at(visible_per_frame, off + a.inst_frame[a.px_count_visib > 0], 1)
