@@ -194,7 +194,11 @@ def cmd_verify(args: argparse.Namespace) -> int:
     if args.expect_shards is not None and not 0 <= args.expect_shards <= MAX_SHARDS:
         print(f"error: --expect-shards must be in [0, {MAX_SHARDS}], got {args.expect_shards}", file=sys.stderr)
         return EXIT_USAGE
-    rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet, expect_shards=args.expect_shards)
+    if not 1 <= args.workers <= 256:
+        print(f"error: --workers must be in [1, 256], got {args.workers}", file=sys.stderr)
+        return EXIT_USAGE
+    rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet, expect_shards=args.expect_shards,
+                         workers=args.workers)
     for p in rep.problems:
         print(f"PROBLEM  {p}")
     for p in rep.incomplete:
@@ -340,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the dataset should hold shards 0..N-1: list those missing (exit 3 with --strict; default: "
                    "the N of `render --shards N`, recorded in dataset.json)")
     v.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
+    v.add_argument("--workers", type=int, default=1, metavar="K",
+                   help="check the shards in K processes (the same report as one; default 1)")
     v.set_defaults(func=cmd_verify)
 
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")

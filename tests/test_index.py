@@ -230,3 +230,15 @@ def test_stats_report_is_the_same_with_and_without_the_index(root):
     assert with_index["visib_fract_hist"]["counts"] == hist
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and p.name != INDEX_FILE)
     assert with_index["bytes_on_disk"] == size
+
+
+def test_verify_with_workers_reports_the_same(root):
+    from generator.tools.verify import verify_dataset
+
+    (root / "shards" / "shard-000001" / "scenes.json").write_text("{}")  # a problem in the middle
+    ensure_index(open_dataset(root))
+    one = verify_dataset(root, deep=True)
+    two = verify_dataset(root, deep=True, workers=2)
+    assert one.problems and one.shards_ok == [0, 2]
+    assert (one.shards_ok, one.problems, one.frames_checked, one.incomplete, one.missing) == \
+        (two.shards_ok, two.problems, two.frames_checked, two.incomplete, two.missing)

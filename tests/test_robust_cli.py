@@ -118,6 +118,8 @@ ROWS = [
     ("verify --strict --expect-shards 5", lambda ds, dmg, t: ["verify", ds, "--quiet", "--shallow", "--strict",
                                                               "--expect-shards", 5], EXIT_PROBLEMS,
      "MISSING  shard 4 (shards/shard-000004): no shard folder, --expect-shards is 5"),
+    ("verify --workers 0", lambda ds, dmg, t: ["verify", ds, "--quiet", "--workers", 0], EXIT_USAGE,
+     "error: --workers must be in [1, 256], got 0"),
     ("verify --expect-shards -1", lambda ds, dmg, t: ["verify", ds, "--quiet", "--expect-shards", -1], EXIT_USAGE,
      "--expect-shards must be in [0, "),
     ("verify truncated annotations", lambda ds, dmg, t: ["verify", dmg(_truncated_annotations), "--quiet",

@@ -282,12 +282,44 @@ def _index_of(name: str) -> int | None:
     return int(head) if head.isdigit() else None
 
 
+def _verify_chunk(root: Path, paths: list[Path], deep: bool) -> list[tuple[list[int], list[str], int]]:
+    """A worker's share of ``verify --workers K``: each shard's (shards_ok, problems, frames) in order."""
+    ds = Dataset(root)
+    out = []
+    for p in paths:
+        r = VerifyReport()
+        if (p / MANIFEST_FILE).exists():
+            _verify_shard(p, deep, r, ds)
+        out.append((r.shards_ok, r.problems, r.frames_checked))
+    return out
+
+
+def _verify_parallel(root: Path, dirs: list[Path], deep: bool, report: VerifyReport, workers: int, bar) -> None:
+    """The shards in ``workers`` processes, in contiguous chunks; merged in shard order, so the report is the one
+    a single process gives."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    size = max(1, min(64, len(dirs) // (workers * 4)))
+    chunks = [dirs[i:i + size] for i in range(0, len(dirs), size)]
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        for chunk, res in zip(chunks, pool.map(_verify_chunk, [root] * len(chunks), chunks, [deep] * len(chunks)),
+                              strict=True):
+            for ok, problems, frames in res:
+                report.shards_ok += ok
+                report.problems += problems
+                report.frames_checked += frames
+            bar.update(len(chunk))
+    bar.close()
+
+
 def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = False,
-                   cache_dir: str | Path | None = None, expect_shards: int | None = None) -> VerifyReport:
+                   cache_dir: str | Path | None = None, expect_shards: int | None = None,
+                   workers: int = 1) -> VerifyReport:
     """Verify every complete shard of the dataset at ``root`` (a folder, or a URL read through the local cache in
     ``cache_dir``); never raises for bad data, reports it. ``expect_shards`` (default: ``dataset.json``'s
     ``num_shards``, which ``render --shards N`` records): shards ``0 .. N-1`` of which no folder exists at all are
-    listed in ``missing``."""
+    listed in ``missing``. ``workers`` > 1 checks the shards of a folder in that many processes (the same report)."""
     from generator.progress import tqdm  # tqdm where installed, else no bar (core install)
 
     if is_url(root):
@@ -322,7 +354,10 @@ def verify_dataset(root: str | Path, *, deep: bool = True, progress: bool = Fals
         except ShardFormatError as e:
             report.problems.append(str(e))
     report.incomplete = [str(p) for p in ds.incomplete()]
-    for p in tqdm(dirs, desc="verify", unit="shard", disable=not progress):
+    if workers > 1 and len(dirs) > 1:
+        _verify_parallel(Path(root), dirs, deep, report, workers, tqdm(total=len(dirs), desc="verify", unit="shard",
+                                                                       disable=not progress))
+    for p in tqdm(dirs, desc="verify", unit="shard", disable=not progress) if workers <= 1 or len(dirs) <= 1 else ():
         if not (p / MANIFEST_FILE).exists():
             continue
         _verify_shard(p, deep, report, ds)
