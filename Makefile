@@ -83,5 +83,14 @@ bench-train: $(STAMP)
 bench-eval: $(STAMP)
 	$(BIN)/python -m bench.eval
 
+# Start-up cost of many shards (issue 38, docs/scaling.md "Many shards"): N hard-linked copies of one small shard,
+# for each N the time and peak RSS of fit --steps 0 (start-up and whole), stats, verify --workers 2 and
+# open_dataset + the episode index, and the ratio of the largest N to the smallest. SCALE_SHARDS=300,3000,30000
+# adds the 30,000-shard dataset (minutes: 180k hard links, verify decodes 120k frames).
+SCALE_SHARDS ?= 300,3000
+.PHONY: bench-scale
+bench-scale: $(STAMP)
+	$(BIN)/python -m bench.scale --shards $(SCALE_SHARDS)
+
 clean:
 	rm -rf $(VENV) .pytest_cache
