@@ -55,7 +55,7 @@ def _shown(parser: argparse.ArgumentParser):
 
 
 def test_the_lists_name_commands_that_exist():
-    missing = (READS_DATASET | PRINTS_PROGRESS) - set(COMMANDS) - {"generator index"}  # index: another's work
+    missing = (READS_DATASET | PRINTS_PROGRESS) - set(COMMANDS)
     assert not missing
 
 
