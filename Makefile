@@ -8,7 +8,7 @@ OUT     ?= data/shapenet6d
 CONFIG  ?= default
 WORKERS ?= 1
 
-.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-io bench-pose bench-train bench-eval setup-bench clean
+.PHONY: setup test test-fast lint render demo bench bench-render bench-data bench-io bench-pose bench-train bench-eval bench-export setup-bench clean
 
 setup: $(STAMP)
 
@@ -94,3 +94,9 @@ bench-scale: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
+
+# Frames per second of export-bop: the previous exporter (z-buffer amodal masks) vs the new one in one process
+# and with --workers 2, side by side in one run, outputs compared. DATA=dir reuses a dataset; without it a 640x480
+# default-preset-like one is rendered with the fake renderer into (or reused from) data/bench-export.
+bench-export: $(STAMP)
+	$(BIN)/python -m bench.export $(if $(DATA),--data $(DATA))

@@ -135,6 +135,7 @@ class BopExportSummary:
     max_depth_m: float = 0.0
     image_format: str = "png"
     seconds: float = 0.0
+    scenes_seconds: float = 0.0  # step 3 (the scenes) alone
     notes: list[str] = field(default_factory=list)
 
     def line(self) -> str:
@@ -245,8 +246,7 @@ def export_bop(
             (``object_symmetry``); ``"dataset"`` = dataset.json's only (objects without get no symmetry keys).
             ``bop_export.json`` records per object where they came from.
         workers: processes exporting shards in parallel (``generator.formats.bop_workers``); the files are the same.
-        amodal: ``mask/``'s rasteriser: ``"coverage"`` (``generator.core.coverage``) or ``"rasterize"`` (the z-buffer
-            one it equals bit for bit, slower: what ``bench/export.py`` compares with).
+        amodal: ``mask/`` by ``"coverage"`` (``generator.core.coverage``) or ``"rasterize"`` (slower, bit-identical).
         png_level: zlib level of every PNG (lossless at any level: the decoded pixels are the same).
 
     Returns:
@@ -263,8 +263,7 @@ def export_bop(
     if ply_format not in ("ascii", "binary"):
         raise UserError(f"export_bop: ply_format must be 'ascii' or 'binary', got {ply_format!r}")
     if amodal not in AMODAL or png_level not in range(10) or not int(workers) >= 1:
-        raise UserError(f"export_bop: need amodal in {sorted(AMODAL)}, png_level 0-9, workers >= 1; got {amodal!r}, "
-                        f"{png_level!r}, {workers!r}")
+        raise UserError(f"export_bop: amodal {amodal!r} ({sorted(AMODAL)}), png_level {png_level!r}, workers {workers}")
     if not split or "/" in split or "\\" in split or split.startswith(".") or split in ("models", "models_eval"):
         raise UserError(f"export_bop: invalid split name {split!r}")
     remote = is_url(src_dir)  # a dataset URL (s3://...): read through the local cache
@@ -375,7 +374,7 @@ def export_bop(
     _write_bop_json(out / EXPORT_MARKER, marker)
     K0 = None
     bar = tqdm(total=sum(s.num_frames for s in shards), desc=f"bop: {split}", unit="img", disable=not progress)
-    todo_scenes = []
+    todo_scenes, t_scenes = [], time.time()
     for s in shards:
         name = f"{s.index:06d}"
         ann = s.annotations
@@ -404,6 +403,7 @@ def export_bop(
         }
         _write_bop_json(out / EXPORT_MARKER, marker)  # progress record: a crash resumes after this scene
     bar.close()
+    summary.scenes_seconds = time.time() - t_scenes
     # Scenes of the split that no longer exist in the source (cannot happen for complete shards, but be exact).
     for name in list(split_rec["scenes"]):
         if int(name) not in tokens:
