@@ -50,32 +50,39 @@ GROUPS = (SHARD_KEYS, FRAME_KEYS, INSTANCE_KEYS)
 def _complete_shards(root: Path) -> dict[int, Any]:
     """Complete shard folders -> ``(stat of manifest.json, stat of annotations.npz or None)``: one ``scandir`` and
     two ``stat`` per shard."""
-    out: dict[int, os.stat_result] = {}
+    out: dict[int, Any] = {}
     try:
         entries = list(os.scandir(root / SHARDS_DIR))
-    except FileNotFoundError:
+        fd = os.open(root / SHARDS_DIR, os.O_RDONLY)
+    except (FileNotFoundError, NotADirectoryError):
         return out
-    for e in entries:
-        n = e.name
-        if not n.startswith("shard-"):
-            continue
+    try:
+        for e in entries:
+            _stat_entry(e, fd, out)
+    finally:
+        os.close(fd)
+    return out
+
+
+def _stat_entry(e: os.DirEntry, fd: int, out: dict[int, Any]) -> None:
+    n = e.name
+    if n.startswith("shard-"):
         odd = not (n[6:].isdigit() and shard_name(int(n[6:])) == n and e.is_dir(follow_symlinks=False))
-        try:
-            st = os.stat(os.path.join(e.path, MANIFEST_FILE))
+        try:  # relative to the open shards/ folder: no path walk from / per file
+            st = os.stat(f"{n}/{MANIFEST_FILE}", dir_fd=fd)
             try:
-                st = (st, os.stat(os.path.join(e.path, ANNOTATIONS_FILE)))
+                st = (st, os.stat(f"{n}/{ANNOTATIONS_FILE}", dir_fd=fd))
             except OSError:
                 st = (st, None)
         except FileNotFoundError:
             if not odd:
-                continue  # being written (or left by a crash): not a complete shard
+                return  # being written (or left by a crash): not a complete shard
             st = None
         except OSError:
             odd, st = True, None
         # an entry the reader refuses or must resolve (a file, a symlink, another name) is no index row: the index
         # is stale and the reader's own scan says what is wrong
         out[-1 - len(out) if odd else int(n[6:])] = st
-    return out
 
 
 def _meta(ds: Any) -> dict[str, Any]:
