@@ -42,9 +42,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 #: Pages whose content others own: links checked, nothing else.
-OTHERS = {ROOT / "docs" / "FORMAT.md", ROOT / "docs" / "results.md"}
-#: Pages the README links to before they exist (the lead writes docs/results.md from ``make demo``).
-PENDING = {ROOT / "docs" / "results.md"}
+OTHERS = {ROOT / "docs" / "FORMAT.md"}
+#: Pages the README links to before they exist.
+PENDING: set = set()  # pages linked before they exist (none now)
 PAGES = [README] + sorted(p for p in (ROOT / "docs").glob("*.md") if p not in OTHERS)
 ALL_PAGES = PAGES + sorted(p for p in OTHERS if p.exists())
 MAX_README_LINES = 250
