@@ -5,6 +5,7 @@ it used before), with another PNG level and with ``workers=2`` writes the same B
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -144,3 +145,30 @@ def test_rasterize_chunks_do_not_change_its_result():
     F = np.arange(3 * n).reshape(n, 3)
     a, b = rasterize(V, F, K, H, W), rasterize(V, F, K, H, W, max_candidates=3000)
     assert np.array_equal(a.depth, b.depth) and np.array_equal(a.tri, b.tri) and np.array_equal(a.bary, b.bary)
+
+
+def test_a_failing_worker_fails_the_export_and_leaves_complete_scenes_only(tmp_path):
+    import zipfile
+
+    src = make_fake_dataset(tmp_path / "ds", shards=2, width=64, height=48, scenes_per_shard=1, views_per_scene=2,
+                            objects_per_scene=(2, 3), seed=6)
+    frame = next((src / "shards" / "shard-000001" / "frames").glob("000001.*"))
+    with zipfile.ZipFile(frame) as z:  # shard 1's second RGB is garbage (its depth still reads)
+        members = {n: b"not an image" if n.startswith("rgb") else z.read(n) for n in z.namelist()}
+    with zipfile.ZipFile(frame, "w") as z:
+        for n, b in members.items():
+            z.writestr(n, b)
+    mpath = src / "shards" / "shard-000001" / "manifest.json"
+    manifest = json.loads(mpath.read_text())
+    for e in manifest["files"]:
+        if e["path"] == f"frames/{frame.name}":
+            e["size"], e["sha256"] = frame.stat().st_size, hashlib.sha256(frame.read_bytes()).hexdigest()
+    mpath.write_text(json.dumps(manifest))
+    with pytest.raises(Exception, match="rgb"):
+        export_bop(src, tmp_path / "bop", progress=False, workers=2)
+    split = tmp_path / "bop" / "train_pbr"
+    assert (split / "000000" / "scene_gt.json").exists() and not (split / "000001").exists()
+    assert not list(split.glob(".tmp-*"))
+    marker = json.loads((tmp_path / "bop" / EXPORT_MARKER).read_text())
+    # Recorded when it finished before the failure was seen; else the next export writes it again.
+    assert set(marker["splits"]["train_pbr"]["scenes"]) <= {"000000"}
