@@ -60,7 +60,7 @@ def test_index_equals_the_shards_column_by_column(root):
     again = open_dataset(root)
     assert again.shard_indices == ds.shard_indices
     for s in again.shards():
-        assert type(s).__name__ == "IndexedShard"
+        assert type(s).__name__ == "_IndexedShard"
         assert s.manifest == json.loads((s.path / "manifest.json").read_text())
         assert s.num_frames == ds.shard(s.index).num_frames
 
@@ -201,7 +201,7 @@ def test_episodes_are_the_same_with_and_without_the_index(root, monkeypatch):
     assert (root / INDEX_FILE).is_file()
     orig = InstanceIndex.from_dataset
     monkeypatch.setattr(InstanceIndex, "from_dataset", staticmethod(lambda ds: orig(ds, use_index=False)))
-    monkeypatch.setattr("generator.formats.shards.indexed_shards", lambda ds, known, make: None)
+    monkeypatch.setattr("generator.formats.shards._indexed_shards", lambda ds, known, make: None)
     (root / INDEX_FILE).unlink()
     without = episodes()
     assert not (root / INDEX_FILE).exists()

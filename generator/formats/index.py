@@ -270,7 +270,7 @@ def ensure_index(ds: Any) -> dict[str, np.ndarray]:
 def indexed_shards(ds: Any, known: set[int] | None, make: Any) -> dict[int, Any] | None:
     """``Dataset._scan``'s result from a fresh index (None when there is none): the shards it lists, each with the
     manifest bytes the index holds (its size and mtime unchanged since), parsed and checked as ``read_manifest`` and
-    the scan check them when the shard is first used (``make``: ``generator.formats.shards.IndexedShard``)."""
+    the scan check them when the shard is first used (``make``: ``generator.formats.shards._IndexedShard``)."""
     from generator.formats.layout import DATASET_FILE
 
     root = Path(ds.root)

@@ -42,9 +42,11 @@ from generator.formats.checks import (  # noqa: F401
     check_scenes,
     check_shard_entry,
     dataset_files,
-    manifest_from_bytes,
     read_dataset_info,
     read_manifest,
+)
+from generator.formats.checks import (
+    manifest_from_bytes as _manifest_from_bytes,
 )
 from generator.formats.exr_frames import (  # noqa: F401
     exr_image_size,
@@ -62,7 +64,7 @@ from generator.formats.files import (  # noqa: F401
     software_versions,
 )
 from generator.formats.frames_v2 import read_frame, write_frame  # noqa: F401
-from generator.formats.index import indexed_shards
+from generator.formats.index import indexed_shards as _indexed_shards
 from generator.formats.layout import (  # noqa: F401
     ANNOTATIONS_FILE,
     DATASET_FILE,
@@ -188,7 +190,7 @@ class Shard:
         return check_scenes(read_json(p), p)
 
 
-class IndexedShard(Shard):
+class _IndexedShard(Shard):
     """A shard listed by a fresh dataset index (``generator.formats.index``): its manifest, the bytes the index
     holds, is parsed and checked on first use as ``Dataset._scan`` checks it, so opening a dataset of 30,000 shards
     costs a ``stat`` per shard, not a parse."""
@@ -203,7 +205,7 @@ class IndexedShard(Shard):
     @property
     def manifest(self) -> dict[str, Any]:  # type: ignore[override]
         if self._m is None:
-            m = manifest_from_bytes(self.path, self._raw)
+            m = _manifest_from_bytes(self.path, self._raw)
             if m["shard_index"] != self.index:
                 raise ShardFormatError(f"{self.path / MANIFEST_FILE}: shard_index {m['shard_index']} does not match "
                                        f"folder name {self.path.name}")
@@ -357,7 +359,7 @@ class Dataset(DatasetAccess):
 
     def _scan(self) -> dict[int, Shard]:
         if self._shards is None and self.store is None:  # a fresh index.npz lists them (generator.formats.index)
-            self._shards = indexed_shards(self, set(self.objects), IndexedShard)
+            self._shards = _indexed_shards(self, set(self.objects), _IndexedShard)
         if self._shards is None:
             found: dict[int, Shard] = {}
             known = set(self.objects)
