@@ -22,7 +22,7 @@ from generator.formats.layout import ShardFormatError
 
 pytestmark = pytest.mark.torch
 
-BUDGET_S = 10.0  # each loop stops early past this on a slow machine
+BUDGET_S = 10.0  # each loop stops early past this on a slow machine, once it has run its minimum (no timed assertion)
 N_DATASET, N_CHECKPOINT = 120, 250
 _POOL = [None, True, 0, -1, 7, 2**63, 1.5, float("nan"), float("inf"), "", "x", [], {}, [1, 2], {"a": 1}]
 
@@ -67,7 +67,7 @@ def test_mutated_datasets_give_only_project_errors(small):
     names = sorted(targets)
     t0, done, refused = time.monotonic(), 0, 0
     for it in range(N_DATASET):
-        if time.monotonic() - t0 > BUDGET_S:
+        if it >= 30 and time.monotonic() - t0 > BUDGET_S:
             break
         name = names[rng.integers(0, len(names))]
         p = targets[name]
@@ -96,7 +96,7 @@ def test_mutated_datasets_give_only_project_errors(small):
             for n, q in targets.items():
                 q.write_bytes(originals[n])
         done += 1
-    assert done >= 30, f"only {done} mutations in {BUDGET_S} s"
+    assert done >= 30, f"only {done} mutations"
     assert refused >= done // 4, (refused, done)
 
 
@@ -202,7 +202,7 @@ def test_mutated_checkpoints_give_only_checkpoint_errors(checkpoint, tmp_path):
     t0, done, refused = time.monotonic(), 0, 0
     model = build_model(cfg)
     for it in range(N_CHECKPOINT):
-        if time.monotonic() - t0 > BUDGET_S:
+        if it >= 50 and time.monotonic() - t0 > BUDGET_S:
             break
         kind = ["bytes", "dict", "pickle"][it % 3]
         if kind == "bytes":
@@ -227,7 +227,7 @@ def test_mutated_checkpoints_give_only_checkpoint_errors(checkpoint, tmp_path):
         except Exception as e:
             raise AssertionError(f"mutation {it} ({kind}) raised {type(e).__name__}: {e}") from e
         done += 1
-    assert done >= 50, f"only {done} mutations in {BUDGET_S} s"
+    assert done >= 50, f"only {done} mutations"
     assert refused >= done // 3, (refused, done)
 
 
