@@ -10,7 +10,7 @@ from typing import Any
 # (`python -m trainer --help`) does not import torch.
 
 __all__ = ["EVAL_FLAGS", "METHOD_GRID", "add_eval_parser", "apply_tuned", "checkpoint_and_config", "eval_objects",
-           "flag_overrides", "resolve_eval_config"]
+           "flag_overrides", "resolve_eval_config", "with_overrides"]
 
 #: The eval flags and the ``eval`` config key each one sets (``--k 8`` = ``--set eval.k_support=8``).
 EVAL_FLAGS = {"k": "k_support", "objects": "objects", "views": "views", "select": "select",
@@ -29,25 +29,32 @@ METHOD_GRID = [
 THRESHOLD_GRID = (0.0, None)
 
 
-def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, Any]:
-    """The checkpoint's own resolved config (the model's crop size, point count...) with ``--set`` overrides
-    (e.g. another split, or ``model.match_threshold``), and the model rebuilt from it: the overridden ``model``
-    section is the model's own config (it applies ``match_threshold`` itself)."""
-    from trainer.checkpoint import load_model
+def with_overrides(cfg: Any, model: Any, overrides: list[str], where: Any = "the checkpoint") -> tuple[Any, Any]:
+    """``cfg`` with ``overrides`` applied, and the model rebuilt from it when its ``model`` section changed (the
+    model applies ``match_threshold`` itself), carrying the same weights; ``model`` may be None (``--oracle``). An
+    override that changes the network's shape is a ``ConfigError``."""
     from trainer.config import ConfigError, apply_overrides, config_from_dict
     from trainer.model.net import build_model
 
-    model, cfg, ckpt = load_model(checkpoint)
-    if overrides:
-        cfg = config_from_dict(apply_overrides(cfg.to_dict(), overrides))
-        if cfg.model != model.cfg:
-            rebuilt = build_model(cfg).eval()
-            try:
-                rebuilt.load_state_dict(ckpt["model"])
-            except RuntimeError as e:
-                raise ConfigError(f"{checkpoint}: the --set model.* overrides change the network's shape; its "
-                                  f"weights do not fit ({str(e).splitlines()[0]})") from e
-            model = rebuilt
+    new = config_from_dict(apply_overrides(cfg.to_dict(), overrides)) if overrides else cfg
+    if model is not None and new.model != model.cfg:
+        rebuilt = build_model(new).eval()
+        try:
+            rebuilt.load_state_dict(model.state_dict())
+        except RuntimeError as e:
+            raise ConfigError(f"{where}: the --set model.* overrides change the network's shape; its "
+                              f"weights do not fit ({str(e).splitlines()[0]})") from e
+        model = rebuilt
+    return new, model
+
+
+def resolve_eval_config(checkpoint: Path, overrides: list[str]) -> tuple[Any, Any]:
+    """The checkpoint's own resolved config (the model's crop size, point count...) with ``--set`` overrides
+    (e.g. another split, or ``model.match_threshold``), and the model rebuilt from it (``with_overrides``)."""
+    from trainer.checkpoint import load_model
+
+    model, cfg, _ = load_model(checkpoint)
+    cfg, model = with_overrides(cfg, model, overrides, checkpoint)
     return model, cfg
 
 
@@ -146,7 +153,6 @@ def _sweep(data: Path, cfg: Any, model: Any, obj_ids: list[int], out: Path, devi
     import dataclasses
     import json
 
-    from trainer.config import config_from_dict
     from trainer.eval.protocol import evaluate
     from trainer.eval.settings import ModelMatcher
 
@@ -184,13 +190,7 @@ def _sweep(data: Path, cfg: Any, model: Any, obj_ids: list[int], out: Path, devi
     for i, g in enumerate(grid):
         ov = [f"eval.views={json.dumps(g['views'])}", f"eval.select={json.dumps(g['select'])}",
               f"model.match_threshold={g['match_threshold']}"]
-        c = config_from_dict(apply_overrides_safe(cfg.to_dict(), ov + ["eval.sweep=false", "eval.baselines=[]"]))
-        m = model
-        if c.model != model.cfg:
-            from trainer.model.net import build_model
-
-            m = build_model(c).eval()
-            m.load_state_dict(model.state_dict())
+        c, m = with_overrides(cfg, model, ov + ["eval.sweep=false", "eval.baselines=[]"])
         if not quiet:
             print(f"sweep {i + 1}/{len(grid)}: {g}", flush=True)
         r = evaluate(data, c.data, obj_ids, out / "sweep" / f"method-{i}", matcher=ModelMatcher(m, device),
@@ -212,19 +212,13 @@ def _sweep(data: Path, cfg: Any, model: Any, obj_ids: list[int], out: Path, devi
     return tuned
 
 
-def apply_overrides_safe(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    from trainer.config import apply_overrides
-
-    return apply_overrides(d, overrides)
-
-
 def _run_eval(args: Any) -> int:
     import sys
 
     import torch
 
     from generator.errors import EXIT_INPUT, EXIT_USAGE
-    from trainer.config import ConfigError, config_from_dict
+    from trainer.config import ConfigError
     from trainer.data.bop import BopFormatError, is_bop_folder, open_any
     from trainer.eval.protocol import evaluate
     from trainer.eval.settings import EvalError, GroundTruthMatcher, ModelMatcher
@@ -251,16 +245,6 @@ def _run_eval(args: Any) -> int:
     except ShardFormatError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
-    def rebuilt(cfg: Any, model: Any, overrides: list[str]) -> tuple[Any, Any]:
-        new = config_from_dict(apply_overrides_safe(cfg.to_dict(), overrides))
-        if model is not None and new.model != model.cfg:
-            from trainer.model.net import build_model
-
-            m = build_model(new).eval()
-            m.load_state_dict(model.state_dict())
-            model = m
-        return new, model
-
     try:
         if not data.exists():
             raise FileNotFoundError(f"--data {data}: no such folder")
@@ -268,7 +252,7 @@ def _run_eval(args: Any) -> int:
 
         note_missing_shards(data, "evaluating")  # recorded shards that are not complete: never silent
         if flags:
-            cfg, model = rebuilt(cfg, model, args.overrides + flags)
+            cfg, model = with_overrides(cfg, model, args.overrides + flags)
         src = resolve_sources(data, cfg.eval)
         ds = open_any(data, src.query_split)
         ids = sorted(int(i) for i in ds.objects)
@@ -277,7 +261,7 @@ def _run_eval(args: Any) -> int:
             tuned = apply_tuned(args.tuned, cfg, split, data)
             print(f"eval: settings tuned on the validation objects ({args.tuned}/tuned.json): {' '.join(tuned)}",
                   flush=True)
-            cfg, model = rebuilt(cfg, model, tuned + args.overrides + flags)
+            cfg, model = with_overrides(cfg, model, tuned + args.overrides + flags)
         settings = cfg.eval
         if settings.sweep and settings.objects != "val":
             raise EvalError("--sweep tunes on the validation objects only: pass --objects val (the test objects are "
