@@ -11,7 +11,7 @@ pose time includes its views in the same solver call):
 * the cached runs again with ``model.sinkhorn_impl="log"`` (SuperGlue's log-space Sinkhorn iterations, the default
   before the matrix-vector products of ``trainer.model.matching``), their poses compared with the default's;
 * the cached runs again with ``model.head="union"`` (the query updated once from all k views instead of once per
-  pair: the same parameters, another network, so other poses; its accuracy is the README's ablation row);
+  pair: the same parameters, another network, so other poses; its accuracy is not measured here);
 * and with ``model.head="oneway"`` (cross layers update the query only, the views see themselves: the whole support
   side -- features, attention, final descriptors -- is cached per object; per query the query's own layers, the k
   score matrices and Sinkhorns remain).
