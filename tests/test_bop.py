@@ -225,7 +225,7 @@ def test_depth_scale_rule():
 
 
 def test_symmetries_mm_out_metres_back():
-    from trainer.data.bop import _symmetry_m
+    from generator.formats.bop_read import _symmetry_m
 
     T = np.eye(4)
     T[:3, :3] = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]

@@ -119,3 +119,13 @@ def test_no_module_is_too_long(pkg: str):
     long = {str(p.relative_to(ROOT)): n for p in _modules(pkg).values()
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, long
+
+
+def test_the_trainer_reads_datasets_through_the_public_reader_only():
+    """One public reader API: the trainer imports ``generator.shards`` (and the conventions, the error table, the
+    config machinery), never the format's internals under ``generator.formats``."""
+    graph = _graph(("generator", "trainer"))
+    bad = {m: sorted(n for n in deps if n == "generator.formats" or n.startswith("generator.formats."))
+           for m, deps in graph.items() if m.split(".")[0] == "trainer"}
+    assert not {m: d for m, d in bad.items() if d}
+    assert any("generator.shards" in deps for m, deps in graph.items() if m.startswith("trainer."))

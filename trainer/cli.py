@@ -159,7 +159,7 @@ def exit_status(e: BaseException) -> int | None:
     """The exit status of an error the project names (``generator.errors``' table), None for anything else (a bug:
     its traceback is shown)."""
     from generator.errors import UsageError, UserError
-    from generator.formats.layout import ShardFormatError
+    from generator.shards import ShardFormatError
     from trainer import fit_data
     from trainer.checkpoint import CheckpointError, WeightsMismatchError
     from trainer.config import ConfigError

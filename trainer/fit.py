@@ -180,7 +180,7 @@ def note_missing_shards(root: Path, doing: str = "training on") -> list[int]:
     """Say (stderr) which shards below the count ``render --shards N`` recorded in ``dataset.json`` are not
     complete -- deleted, or still being rendered -- so that training on fewer shards is never silent; returns them.
     Nothing for a BOP folder or a dataset without a recorded count (the loaders report a folder they cannot read)."""
-    from generator.formats.shards import Dataset, ShardFormatError
+    from generator.shards import Dataset, ShardFormatError
 
     try:
         ds = Dataset(root)

@@ -158,7 +158,7 @@ def open_datasets(root: Path, cfg: TrainerConfig,
                   data_split: str | None = None) -> tuple[EpisodeDataset, EpisodeDataset, Any]:
     """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
     ``data_split``: for a BOP folder, the split both read (``resolve_data_split``)."""
-    from generator.formats.shards import ShardFormatError
+    from generator.shards import ShardFormatError
     from trainer.data.bop import open_any
 
     hint = (f"render one with `make render OUT={root}` or `python -m generator render --out {root} --shards 2`, "

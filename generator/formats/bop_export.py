@@ -398,7 +398,7 @@ def export_bop(
         split_rec["scenes"][name] = {
             "shard_index": s.index, "shard_manifest_sha256": tokens[s.index], "num_images": s.num_frames,
             "depth_scale": scale, "image_format": image_format, "max_depth_m": max_depth[s.index],
-            # Our scene_id / view_id per im_id (BOP has no place for them): trainer.data.bop restores them.
+            # Our scene_id / view_id per im_id (BOP has no place for them): generator.formats.bop_read restores them.
             "scene_id": ann.scene_id.astype(int).tolist(), "view_id": ann.view_id.astype(int).tolist(),
         }
         _write_bop_json(out / EXPORT_MARKER, marker)  # progress record: a crash resumes after this scene

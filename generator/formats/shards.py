@@ -221,7 +221,7 @@ class _IndexedShard(Shard):
 
 
 class DatasetAccess:
-    """Shard- and frame-level access shared by every dataset reader (our shards, ``trainer.data.bop.BopDataset``):
+    """Shard- and frame-level access shared by every dataset reader (our shards, ``bop_read.BopDataset``):
     subclasses provide ``_scan()`` (index -> shard, objects with ``index``, ``num_frames``, ``annotations``,
     ``read_frame``, ``frame_annotation``; cached in ``self._shards`` until ``refresh()``) and ``_no_shard(index,
     known)`` (the ``KeyError`` message of a missing shard)."""

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from generator.core.conventions import invert_T, matrix_to_quat, quat_distance
-from generator.formats.shards import Dataset
+from generator.shards import Dataset
 from trainer.config import DataConfig
 from trainer.data.augment import deform_camera_points, deform_normals, deform_object_points, sample_axis_scales
 from trainer.data.support import CroppedView, SupportView, make_support_view, select_support_views, support_size
@@ -74,7 +74,7 @@ class InstanceIndex:
         date), once per process and dataset state (the arrays are shared, read-only); otherwise (a BOP folder, a
         URL, ``use_index=False``) shard by shard, the same columns."""
         if use_index and isinstance(ds, Dataset) and ds.url is None:
-            from generator.formats.index import ensure_index
+            from generator.shards import ensure_index
 
             c = ensure_index(ds)
             key = (str(Path(ds.root).resolve()), b"".join(c[k].tobytes() for k in (

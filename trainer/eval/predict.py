@@ -269,7 +269,7 @@ def _run_predict(args: Any) -> int:
 
     import torch
 
-    from generator.formats.shards import ShardFormatError
+    from generator.shards import ShardFormatError
     from trainer.config import ConfigError, apply_overrides, config_from_dict
     from trainer.eval.cli import checkpoint_and_config, flag_overrides
     from trainer.eval.settings import ModelMatcher

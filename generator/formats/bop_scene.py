@@ -1,7 +1,7 @@
 """One BOP scene folder (``SPLIT/NNNNNN``) as a pseudo-shard: its JSON files (cameras, ground truth, per-instance
 info) converted to our annotations, and its images (rgb / gray, depth in metres, the instance mask composed from
-``mask_visib/``). The conversions are listed in ``trainer.data.bop``'s docstring; ``BopDataset`` there opens the
-folder that holds the scenes.
+``mask_visib/``). The conversions are listed in ``generator.formats.bop_read``'s docstring; ``BopDataset`` there
+opens the folder that holds the scenes.
 """
 
 from __future__ import annotations
@@ -67,8 +67,8 @@ def _load_array(path: Path) -> np.ndarray:
 
 
 class BopScene:
-    """One BOP scene folder (``SPLIT/NNNNNN``) of ``dataset`` (a ``trainer.data.bop.BopDataset``) as a pseudo-shard
-    with the interface of ``generator.formats.shards.Shard``.
+    """One BOP scene folder (``SPLIT/NNNNNN``) of ``dataset`` (a ``bop_read.BopDataset``) as a pseudo-shard with
+    the interface of ``generator.formats.shards.Shard``.
 
     ``index`` is the BOP scene_id; frame ``f`` is ``im_ids[f]`` (im_ids in sorted order). Annotations are read
     from the scene's JSON files on first use; images are read per frame.
