@@ -20,15 +20,19 @@ import numpy as np
 from generator.core.conventions import invert_T, transform_points
 from generator.core.coverage import coverage_mask
 from generator.core.mesh import mesh_diameter, vertex_normals
-from generator.core.meshio import load_obj
 from generator.core.raster import rasterize
 from generator.errors import UserError
-from generator.formats.bop_models import SYMMETRY_SOURCES, models_info_entry, object_symmetry
+from generator.formats.bop_models import (  # noqa: F401 (models_info_entry: re-exported)
+    SYMMETRY_SOURCES,
+    models_info_entry,
+    object_symmetry,
+    write_models,
+)
 from generator.formats.bop_workers import map_shards
 from generator.formats.files import atomic_write_bytes
 from generator.formats.ply import write_ply
 from generator.formats.remote import is_url
-from generator.formats.shards import Dataset, Shard, open_dataset, safe_relpath
+from generator.formats.shards import Dataset, Shard, open_dataset
 
 __all__ = [
     "BOP_FORMAT_DOC",
@@ -309,32 +313,10 @@ def export_bop(
 
     # 1. Models (mm), models_info.json.
     models_dir = out / "models"
-    models_dir.mkdir(exist_ok=True)
-    meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    models_info: dict[str, Any] = {}
-    for obj_id, o in sorted(ds.objects.items()):
-        V, F, uv = load_obj(ds.object_mesh_path(obj_id))
-        meshes[int(obj_id)] = (V, F)
-        V_mm = (V * 1000.0).astype(np.float32)
-        tex_name = None
-        if o.get("texture"):
-            tex_src = safe_relpath(ds.root, o["texture"], ds.root / "dataset.json")
-            if tex_src.exists():
-                tex_name = f"obj_{int(obj_id):06d}{tex_src.suffix.lower()}"
-                atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
-        write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
-                  texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
-                  comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))
-        sym, sym_from = o.get("symmetry"), "dataset.json"
-        if sym is not None and not isinstance(sym, dict):
-            summary.notes.append(f"obj {obj_id}: symmetry {sym!r} not in BOP form, not exported")
-        elif sym is None and symmetries == "detect":
-            sym = object_symmetry(V, F, o.get("diameter_m"))
-            sym_from = "detected" if sym else "detected: none"
-        elif sym is None:
-            sym_from = "none"
-        models_info[str(int(obj_id))] = models_info_entry(V_mm.astype(np.float64), sym)
-        marker["objects"][str(obj_id)]["symmetry"] = sym_from
+    meshes, models_info, sym_from = write_models(ds, models_dir, ply_format=ply_format, symmetries=symmetries,
+                                                 notes=summary.notes)
+    for k, v in sym_from.items():
+        marker["objects"][k]["symmetry"] = v
     _write_bop_json(models_dir / "models_info.json", models_info)
     summary.objects = len(models_info)
 

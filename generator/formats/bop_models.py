@@ -1,16 +1,18 @@
-"""BOP's ``models_info.json`` entries of the exported models ([BOP-fmt] "3D object models"; ``bop_export``): size,
-diameter and the symmetries (dataset.json's, or detected from the model by ``generator.core.symmetry``)."""
+"""BOP's ``models/`` folder of an export (``bop_export``, ``bop_webdataset``): the PLYs in mm (``write_models``) and
+the ``models_info.json`` entries ([BOP-fmt] "3D object models"): size, diameter and the symmetries (dataset.json's,
+or detected from the model by ``generator.core.symmetry``)."""
 
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from generator.core.mesh import mesh_diameter
 
-__all__ = ["SYMMETRY_SOURCES", "models_info_entry", "object_symmetry"]
+__all__ = ["SYMMETRY_SOURCES", "models_info_entry", "object_symmetry", "write_models"]
 
 
 def models_info_entry(V_mm: np.ndarray, symmetry: Any) -> dict[str, Any]:
@@ -61,3 +63,46 @@ def object_symmetry(V: np.ndarray, F: np.ndarray, diameter: float | None = None)
     if key not in _DETECTED:
         _DETECTED[key] = as_dataset_symmetry(detect_symmetries(V, F, diameter=diameter))
     return _DETECTED[key]
+
+
+def write_models(ds: Any, models_dir: Path, *, ply_format: str, symmetries: str,
+                 notes: list[str]) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[str, Any], dict[str, str]]:
+    """Write every object of the dataset ``ds`` as ``models_dir/obj_NNNNNN.ply`` (mm, vertex normals, uv and the
+    copied texture where the object has them; ``ply_format`` ``"ascii"`` or ``"binary"``). Returns ``(meshes``
+    obj_id -> (V metres, F)``, models_info`` (str obj_id -> entry; the caller writes ``models_info.json``)``,
+    symmetry source`` per str obj_id: ``"dataset.json"``, ``"detected"``, ``"detected: none"``, ``"none"``)``;
+    ``symmetries`` is one of ``SYMMETRY_SOURCES``; a dataset.json symmetry not in BOP form is skipped with a note."""
+    from generator.core.mesh import vertex_normals
+    from generator.core.meshio import load_obj
+    from generator.formats.files import atomic_write_bytes
+    from generator.formats.ply import write_ply
+    from generator.formats.shards import safe_relpath
+
+    models_dir.mkdir(exist_ok=True)
+    meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    models_info: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    for obj_id, o in sorted(ds.objects.items()):
+        V, F, uv = load_obj(ds.object_mesh_path(obj_id))
+        meshes[int(obj_id)] = (V, F)
+        V_mm = (V * 1000.0).astype(np.float32)
+        tex_name = None
+        if o.get("texture"):
+            tex_src = safe_relpath(ds.root, o["texture"], ds.root / "dataset.json")
+            if tex_src.exists():
+                tex_name = f"obj_{int(obj_id):06d}{tex_src.suffix.lower()}"
+                atomic_write_bytes(models_dir / tex_name, tex_src.read_bytes(), fsync=False)
+        write_ply(models_dir / f"obj_{int(obj_id):06d}.ply", V_mm, F, normals=vertex_normals(V_mm, F), uv=uv,
+                  texture_file=tex_name if uv is not None else None, binary=ply_format == "binary",
+                  comments=(f"shapenet6d obj_id {int(obj_id)} {o.get('name', '')}".strip(), "units: mm"))
+        sym, sym_from = o.get("symmetry"), "dataset.json"
+        if sym is not None and not isinstance(sym, dict):
+            notes.append(f"obj {obj_id}: symmetry {sym!r} not in BOP form, not exported")
+        elif sym is None and symmetries == "detect":
+            sym = object_symmetry(V, F, o.get("diameter_m"))
+            sym_from = "detected" if sym else "detected: none"
+        elif sym is None:
+            sym_from = "none"
+        models_info[str(int(obj_id))] = models_info_entry(V_mm.astype(np.float64), sym)
+        sources[str(obj_id)] = sym_from
+    return meshes, models_info, sources
