@@ -17,11 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from generator.core.conventions import invert_T, transform_points
-from generator.core.coverage import coverage_mask
 from generator.core.mesh import mesh_diameter, vertex_normals
-from generator.core.raster import rasterize
 from generator.errors import UserError
+from generator.formats.bop_frames import AMODAL, UINT16_MAX, bbox_to_bop, bop_frame, clip_near
 from generator.formats.bop_models import (  # noqa: F401 (models_info_entry: re-exported)
     SYMMETRY_SOURCES,
     models_info_entry,
@@ -53,14 +51,11 @@ __all__ = [
 BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
 #: Candidate depth scales in mm per uint16 step, smallest first; 0.1 is the scale of BOP's PBR training images.
 NICE_DEPTH_SCALES = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0)
-UINT16_MAX = 65535
 EXPORT_MARKER = "bop_export.json"
 EXPORT_SCHEMA = "shapenet6d-bop-export"
 EXPORT_SCHEMA_VERSION = 1
 IMAGE_FORMATS = {"png": ".png", "jpg": ".jpg"}
 JPG_QUALITY = 95  # bop_toolkit's save_im default
-DEFAULT_NEAR_M = 1e-3
-AMODAL = {"coverage": coverage_mask, "rasterize": lambda *a, **k: rasterize(*a, **k).mask}  # bit-identical masks
 
 
 # ------------------------------------------------------------------------------------------------ small helpers
@@ -76,15 +71,6 @@ def choose_depth_scale(max_depth_m: float) -> float:
         if np.rint(d_mm / s) <= UINT16_MAX:
             return float(s)
     raise ValueError(f"choose_depth_scale: {max_depth_m} m does not fit uint16 even at {NICE_DEPTH_SCALES[-1]} mm")
-
-
-def bbox_to_bop(b: np.ndarray) -> list[int]:
-    """Our box ``[x, y, w, h]`` (w = pixel count) -> BOP's ``[x, y, w - 1, h - 1]`` (bop_toolkit ``calc_2d_bbox``:
-    ``w = x_max - x_min``). Our empty box ``[-1, -1, 0, 0]`` maps to BOP's ``[-1, -1, -1, -1]``."""
-    x, y, w, h = (int(v) for v in np.asarray(b).reshape(4))
-    if w <= 0 or h <= 0:
-        return [-1, -1, -1, -1]
-    return [x, y, w - 1, h - 1]
 
 
 def bop_json_text(content: Any) -> str:
@@ -205,14 +191,6 @@ def _prepare_out(out: Path, ident: dict[str, Any], overwrite: bool) -> dict[str,
 
 def _shard_token(s: Shard) -> str:
     return hashlib.sha256((s.path / "manifest.json").read_bytes()).hexdigest()
-
-
-def _clip_near(s: Shard) -> dict[int, float]:
-    """scene_id -> the camera's near clip of that scene (what the renderer rasterised with), from scenes.json."""
-    try:
-        return {int(sc["scene_id"]): float(sc["camera"]["clip_near"]) for sc in s.scenes()}
-    except Exception:
-        return {}
 
 
 def export_bop(
@@ -424,58 +402,22 @@ def _export_scene(s: Shard, split_dir: Path, name: str, meshes: dict[int, tuple[
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (tmp / sub).mkdir(parents=True)
     try:
-        ann = s.annotations
-        H, W = s.image_size
-        near = _clip_near(s)
+        near = clip_near(s)
         scene_camera: dict[str, Any] = {}
         scene_gt: dict[str, Any] = {}
         scene_gt_info: dict[str, Any] = {}
         n_inst = 0
         for f in range(s.num_frames):
-            fa = ann.frame(f)
-            im = s.read_images(f, ("rgb", "depth", "instance"))
-            _save_image(tmp / "rgb" / f"{f:06d}{ext}", im["rgb"], level=level)
-            depth_mm = im["depth"].astype(np.float64) * 1000.0
-            stored = np.rint(depth_mm / scale)
-            stored[(depth_mm > 0) & (stored < 1)] = 1  # a surface never becomes "no depth" (0) by rounding
-            stored[~(depth_mm > 0)] = 0
-            if stored.max(initial=0) > UINT16_MAX:  # cannot happen with the scale from the depth pass
-                raise ValueError(f"shard {s.index} frame {f}: depth clips at depth_scale {scale}")
-            depth_u16 = stored.astype(np.uint16)
-            _save_image(tmp / "depth" / f"{f:06d}.png", depth_u16, level=level)
-            valid = depth_u16 > 0
-            T_cam_world = invert_T(fa.T_world_cam)
-            # Our K already uses BOP's (OpenCV's) pixel-centre convention: written as is, no half-pixel shift.
-            scene_camera[str(f)] = {
-                "cam_K": fa.K.reshape(-1).tolist(),  # row-major ("saved row-wise")
-                "cam_R_w2c": T_cam_world[:3, :3].reshape(-1).tolist(),
-                "cam_t_w2c": (T_cam_world[:3, 3] * 1000.0).tolist(),  # mm
-                "depth_scale": scale,
-            }
-            gts, infos = [], []
-            z_near = near.get(fa.scene_id, DEFAULT_NEAR_M)
-            for gt_id, inst in enumerate(sorted(fa.instances, key=lambda i: i.inst_id)):
-                V, F = meshes[inst.obj_id]
-                visib = im["instance"] == inst.inst_id
-                full = AMODAL[amodal](transform_points(inst.T_cam_obj, V), F, fa.K, H, W, near=z_near) | visib
+            fr = bop_frame(s, f, meshes, scale, amodal=amodal, near=near)
+            _save_image(tmp / "rgb" / f"{f:06d}{ext}", fr.rgb, level=level)
+            _save_image(tmp / "depth" / f"{f:06d}.png", fr.depth, level=level)
+            for gt_id, (full, visib) in enumerate(zip(fr.mask, fr.mask_visib, strict=True)):
                 _save_image(tmp / "mask" / f"{f:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255, level=level)
                 _save_image(tmp / "mask_visib" / f"{f:06d}_{gt_id:06d}.png", visib.astype(np.uint8) * 255, level=level)
-                gts.append({
-                    "cam_R_m2c": inst.T_cam_obj[:3, :3].reshape(-1).tolist(),  # row-major
-                    "cam_t_m2c": (inst.T_cam_obj[:3, 3] * 1000.0).tolist(),  # mm
-                    "obj_id": int(inst.obj_id),
-                })
-                infos.append({
-                    "bbox_obj": bbox_to_bop(inst.bbox_obj),
-                    "bbox_visib": bbox_to_bop(inst.bbox_visib),
-                    "px_count_all": int(inst.px_count_all),
-                    "px_count_valid": int((full & valid).sum()),
-                    "px_count_visib": int(inst.px_count_visib),
-                    "visib_fract": float(inst.visib_fract),
-                })
-            scene_gt[str(f)] = gts
-            scene_gt_info[str(f)] = infos
-            n_inst += len(gts)
+            scene_camera[str(f)] = fr.camera
+            scene_gt[str(f)] = fr.gt
+            scene_gt_info[str(f)] = fr.gt_info
+            n_inst += len(fr.gt)
             bar.update(1)
         _write_bop_json(tmp / "scene_camera.json", scene_camera, atomic=False)
         _write_bop_json(tmp / "scene_gt.json", scene_gt, atomic=False)
