@@ -19,7 +19,15 @@ import numpy as np
 
 from generator.core.mesh import mesh_diameter, vertex_normals
 from generator.errors import UserError
-from generator.formats.bop_frames import AMODAL, UINT16_MAX, bbox_to_bop, bop_frame, clip_near
+from generator.formats.bop_frames import (  # noqa: F401 (NICE_DEPTH_SCALES, choose_depth_scale: re-exported)
+    AMODAL,
+    NICE_DEPTH_SCALES,
+    bbox_to_bop,
+    bop_frame,
+    choose_depth_scale,
+    clip_near,
+    depth_scale_pass,
+)
 from generator.formats.bop_models import (  # noqa: F401 (models_info_entry: re-exported)
     SYMMETRY_SOURCES,
     models_info_entry,
@@ -49,8 +57,6 @@ __all__ = [
 ]
 
 BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
-#: Candidate depth scales in mm per uint16 step, smallest first; 0.1 is the scale of BOP's PBR training images.
-NICE_DEPTH_SCALES = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0)
 EXPORT_MARKER = "bop_export.json"
 EXPORT_SCHEMA = "shapenet6d-bop-export"
 EXPORT_SCHEMA_VERSION = 1
@@ -59,20 +65,6 @@ JPG_QUALITY = 95  # bop_toolkit's save_im default
 
 
 # ------------------------------------------------------------------------------------------------ small helpers
-def choose_depth_scale(max_depth_m: float) -> float:
-    """Smallest scale of ``NICE_DEPTH_SCALES`` (mm per step) at which ``max_depth_m`` fits a uint16 after rounding.
-
-    ``round(max_depth_mm / scale) <= 65535``; raises ``ValueError`` when even the largest scale clips.
-    """
-    d_mm = float(max_depth_m) * 1000.0
-    if not np.isfinite(d_mm) or d_mm < 0:
-        raise ValueError(f"choose_depth_scale: invalid maximum depth {max_depth_m!r} m")
-    for s in NICE_DEPTH_SCALES:
-        if np.rint(d_mm / s) <= UINT16_MAX:
-            return float(s)
-    raise ValueError(f"choose_depth_scale: {max_depth_m} m does not fit uint16 even at {NICE_DEPTH_SCALES[-1]} mm")
-
-
 def bop_json_text(content: Any) -> str:
     """JSON text laid out like bop_toolkit's ``inout.save_json``: a dict has one top-level entry per line with keys
     in order (numeric keys numerically: im_ids, obj_ids), each value compact with sorted keys."""
@@ -300,33 +292,8 @@ def export_bop(
 
     # 2. Depth scale: the dataset's largest depth (first pass over depth maps; cached per shard for re-exports).
     tokens = {s.index: _shard_token(s) for s in shards}
-    max_depth: dict[int, float] = {}
-    todo = []
-    for s in shards:
-        pe = prev_scenes.get(f"{s.index:06d}") or {}
-        if pe.get("shard_manifest_sha256") == tokens[s.index] and "max_depth_m" in pe:
-            max_depth[s.index] = float(pe["max_depth_m"])
-        else:
-            todo.append(s)
-    if todo:
-        bar = tqdm(total=sum(s.num_frames for s in todo), desc="bop: depth range", unit="img",
-                   disable=not progress, leave=False)
-        for s in todo:
-            m = 0.0
-            for f in range(s.num_frames):
-                d = s.read_images(f, ("depth",))["depth"]
-                m = max(m, float(np.max(d, initial=0.0)))
-                bar.update(1)
-            max_depth[s.index] = m
-        bar.close()
-    summary.max_depth_m = max(max_depth.values(), default=0.0)
-    if depth_scale is None:
-        scale = choose_depth_scale(summary.max_depth_m)
-    else:
-        scale = float(depth_scale)
-        if not scale > 0 or np.rint(summary.max_depth_m * 1000.0 / scale) > UINT16_MAX:
-            raise UserError(f"export_bop: depth_scale {depth_scale} mm clips the largest depth "
-                            f"{summary.max_depth_m:.3f} m (needs >= {summary.max_depth_m * 1000.0 / UINT16_MAX:.4g})")
+    max_depth, summary.max_depth_m, scale = depth_scale_pass(shards, tokens, prev_scenes, depth_scale,
+                                                             progress=progress, who="export_bop")
     summary.depth_scale = scale
 
     # 3. Scenes.

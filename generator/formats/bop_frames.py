@@ -16,10 +16,12 @@ from generator.core.conventions import invert_T, transform_points
 from generator.core.coverage import coverage_mask
 from generator.core.raster import rasterize
 
-__all__ = ["AMODAL", "DEFAULT_NEAR_M", "UINT16_MAX", "BopFrame", "bbox_to_bop", "bop_frame", "clip_near",
-           "depth_to_bop", "encode_image"]
+__all__ = ["AMODAL", "DEFAULT_NEAR_M", "NICE_DEPTH_SCALES", "UINT16_MAX", "BopFrame", "bbox_to_bop", "bop_frame",
+           "choose_depth_scale", "clip_near", "depth_scale_pass", "depth_to_bop", "encode_image"]
 
 UINT16_MAX = 65535
+#: Candidate depth scales in mm per uint16 step, smallest first; 0.1 is the scale of BOP's PBR training images.
+NICE_DEPTH_SCALES = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0)
 DEFAULT_NEAR_M = 1e-3
 AMODAL = {"coverage": coverage_mask, "rasterize": lambda *a, **k: rasterize(*a, **k).mask}  # bit-identical masks
 JPG_QUALITY = 95  # bop_toolkit's save_im default
@@ -32,6 +34,60 @@ def bbox_to_bop(b: np.ndarray) -> list[int]:
     if w <= 0 or h <= 0:
         return [-1, -1, -1, -1]
     return [x, y, w - 1, h - 1]
+
+
+def choose_depth_scale(max_depth_m: float) -> float:
+    """Smallest scale of ``NICE_DEPTH_SCALES`` (mm per step) at which ``max_depth_m`` fits a uint16 after rounding.
+
+    ``round(max_depth_mm / scale) <= 65535``; raises ``ValueError`` when even the largest scale clips.
+    """
+    d_mm = float(max_depth_m) * 1000.0
+    if not np.isfinite(d_mm) or d_mm < 0:
+        raise ValueError(f"choose_depth_scale: invalid maximum depth {max_depth_m!r} m")
+    for s in NICE_DEPTH_SCALES:
+        if np.rint(d_mm / s) <= UINT16_MAX:
+            return float(s)
+    raise ValueError(f"choose_depth_scale: {max_depth_m} m does not fit uint16 even at {NICE_DEPTH_SCALES[-1]} mm")
+
+
+def depth_scale_pass(shards: list[Any], tokens: dict[int, str], previous: dict[str, Any], depth_scale: float | None,
+                     *, progress: bool, who: str) -> tuple[dict[int, float], float, float]:
+    """The export's depth scale: ``(max depth per shard index (m), the largest, scale (mm per step))``.
+
+    A shard's largest depth comes from ``previous`` (name ``NNNNNN`` -> a record with ``shard_manifest_sha256`` and
+    ``max_depth_m``, from an earlier export) where the shard is unchanged (``tokens``: index -> manifest hash), else
+    from a pass over its depth maps. ``depth_scale`` None: ``choose_depth_scale``; a given scale that clips is a
+    ``UserError`` (``who`` names the caller)."""
+    from generator.errors import UserError
+    from generator.progress import tqdm
+
+    max_depth: dict[int, float] = {}
+    todo = []
+    for s in shards:
+        pe = previous.get(f"{s.index:06d}") or {}
+        if pe.get("shard_manifest_sha256") == tokens[s.index] and "max_depth_m" in pe:
+            max_depth[s.index] = float(pe["max_depth_m"])
+        else:
+            todo.append(s)
+    if todo:
+        bar = tqdm(total=sum(s.num_frames for s in todo), desc="bop: depth range", unit="img",
+                   disable=not progress, leave=False)
+        for s in todo:
+            m = 0.0
+            for f in range(s.num_frames):
+                d = s.read_images(f, ("depth",))["depth"]
+                m = max(m, float(np.max(d, initial=0.0)))
+                bar.update(1)
+            max_depth[s.index] = m
+        bar.close()
+    max_m = max(max_depth.values(), default=0.0)
+    if depth_scale is None:
+        return max_depth, max_m, choose_depth_scale(max_m)
+    scale = float(depth_scale)
+    if not scale > 0 or np.rint(max_m * 1000.0 / scale) > UINT16_MAX:
+        raise UserError(f"{who}: depth_scale {depth_scale} mm clips the largest depth "
+                        f"{max_m:.3f} m (needs >= {max_m * 1000.0 / UINT16_MAX:.4g})")
+    return max_depth, max_m, scale
 
 
 def clip_near(s: Any) -> dict[int, float]:

@@ -23,7 +23,7 @@ from generator.formats.shards import (
     ShardFormatError,
 )
 
-__all__ = ["IMAGE_KEYS", "BopScene", "bbox_from_bop"]
+__all__ = ["IMAGE_KEYS", "BopScene", "bbox_from_bop", "bop_annotations", "compose_instance"]
 
 IMAGE_KEYS = ("rgb", "depth", "instance")  # what BOP frames provide; "uv" / "normal" are absent
 
@@ -64,6 +64,62 @@ def _load_array(path: Path) -> np.ndarray:
             return np.asarray(im)
     except Exception as e:
         raise BopFormatError(f"{path}: cannot decode image: {type(e).__name__}: {e}") from e
+
+
+def bop_annotations(cams: list[dict[str, Any]], gts: list[list[dict[str, Any]]], infos: list[list[dict[str, Any]]],
+                    scene_id: np.ndarray, view_id: np.ndarray, where_cam: list[str],
+                    where_gt: list[str]) -> ShardAnnotations:
+    """Our annotations of BOP frames (conversions: ``generator.formats.bop_read``'s docstring): per frame its camera
+    entry (``cam_K``, optional ``cam_R_w2c`` / ``cam_t_w2c`` mm), GT list (``cam_R_m2c``, ``cam_t_m2c`` mm,
+    ``obj_id``) and GT-info list (boxes, pixel counts; shorter or empty -> zeros and empty boxes); inst_id = GT index
+    + 1. ``where_cam`` / ``where_gt``: per frame, where its camera / GT came from (for ``BopFormatError``)."""
+    F = len(cams)
+    K = np.zeros((F, 3, 3))
+    T_wc = np.tile(np.eye(4), (F, 1, 1))
+    rows: dict[str, list[Any]] = {k: [] for k in INSTANCE_KEYS}
+    for f, cam in enumerate(cams):
+        try:
+            K[f] = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+            if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
+                T_cw = np.eye(4)
+                T_cw[:3, :3] = np.asarray(cam["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
+                T_cw[:3, 3] = np.asarray(cam["cam_t_w2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
+                T_wc[f] = invert_T(T_cw)
+        except (KeyError, ValueError, TypeError) as e:
+            raise BopFormatError(f"{where_cam[f]}: {e!r}") from e
+        for gt_id, gt in enumerate(gts[f]):
+            try:
+                T = np.eye(4)
+                T[:3, :3] = np.asarray(gt["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
+                T[:3, 3] = np.asarray(gt["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
+                obj_id = int(gt["obj_id"])
+            except (KeyError, ValueError, TypeError) as e:
+                raise BopFormatError(f"{where_gt[f]} gt {gt_id}: {e!r}") from e
+            info = infos[f][gt_id] if gt_id < len(infos[f]) else {}
+            rows["inst_frame"].append(f)
+            rows["inst_id"].append(gt_id + 1)
+            rows["obj_id"].append(obj_id)
+            rows["T_cam_obj"].append(T)
+            rows["bbox_obj"].append(bbox_from_bop(info.get("bbox_obj", [-1, -1, -1, -1])))
+            rows["bbox_visib"].append(bbox_from_bop(info.get("bbox_visib", [-1, -1, -1, -1])))
+            rows["px_count_all"].append(int(info.get("px_count_all", 0)))
+            rows["px_count_visib"].append(int(info.get("px_count_visib", 0)))
+            rows["visib_fract"].append(float(info.get("visib_fract", 0.0)))
+    dt = {"inst_frame": np.int32, "inst_id": np.int32, "obj_id": np.int32, "T_cam_obj": np.float64,
+          "bbox_obj": np.int32, "bbox_visib": np.int32, "px_count_all": np.int32, "px_count_visib": np.int32,
+          "visib_fract": np.float32}
+    shapes = {"T_cam_obj": (-1, 4, 4), "bbox_obj": (-1, 4), "bbox_visib": (-1, 4)}
+    cols = {k: np.array(v, dtype=dt[k]).reshape(shapes.get(k, (-1,))) for k, v in rows.items()}
+    return ShardAnnotations(scene_id=scene_id, view_id=view_id, K=K, T_world_cam=T_wc, **cols)
+
+
+def compose_instance(masks: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+    """The instance mask (H, W) uint16 of the visible masks of a frame's GTs in GT order: ``GTID + 1`` where a mask
+    is set, 0 elsewhere; where masks overlap (real data) the pixel goes to the lower GT index."""
+    inst = np.zeros(shape, dtype=np.uint16)
+    for gt_id, m in enumerate(masks):
+        inst[m & (inst == 0)] = gt_id + 1
+    return inst
 
 
 class BopScene:
@@ -156,48 +212,12 @@ class BopScene:
         gt_path, info_path = self.path / "scene_gt.json", self.path / "scene_gt_info.json"
         gt_all = {int(k): v for k, v in _read_json(gt_path).items()} if gt_path.exists() else {}
         info_all = {int(k): v for k, v in _read_json(info_path).items()} if info_path.exists() else {}
-        F = self.num_frames
-        K = np.zeros((F, 3, 3))
-        T_wc = np.tile(np.eye(4), (F, 1, 1))
-        rows: dict[str, list[Any]] = {k: [] for k in INSTANCE_KEYS}
-        for f, im_id in enumerate(self.im_ids.tolist()):
-            cam = self.scene_camera[im_id]
-            try:
-                K[f] = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-                if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-                    T_cw = np.eye(4)
-                    T_cw[:3, :3] = np.asarray(cam["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
-                    T_cw[:3, 3] = np.asarray(cam["cam_t_w2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
-                    T_wc[f] = invert_T(T_cw)
-            except (KeyError, ValueError, TypeError) as e:
-                raise BopFormatError(f"{self.path / 'scene_camera.json'}: im_id {im_id}: {e!r}") from e
-            gts = gt_all.get(im_id, [])
-            infos = info_all.get(im_id, [])
-            for gt_id, gt in enumerate(gts):
-                try:
-                    T = np.eye(4)
-                    T[:3, :3] = np.asarray(gt["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
-                    T[:3, 3] = np.asarray(gt["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0  # mm -> m
-                    obj_id = int(gt["obj_id"])
-                except (KeyError, ValueError, TypeError) as e:
-                    raise BopFormatError(f"{gt_path}: im_id {im_id} gt {gt_id}: {e!r}") from e
-                info = infos[gt_id] if gt_id < len(infos) else {}
-                rows["inst_frame"].append(f)
-                rows["inst_id"].append(gt_id + 1)
-                rows["obj_id"].append(obj_id)
-                rows["T_cam_obj"].append(T)
-                rows["bbox_obj"].append(bbox_from_bop(info.get("bbox_obj", [-1, -1, -1, -1])))
-                rows["bbox_visib"].append(bbox_from_bop(info.get("bbox_visib", [-1, -1, -1, -1])))
-                rows["px_count_all"].append(int(info.get("px_count_all", 0)))
-                rows["px_count_visib"].append(int(info.get("px_count_visib", 0)))
-                rows["visib_fract"].append(float(info.get("visib_fract", 0.0)))
+        ids = self.im_ids.tolist()
         scene_id, view_id = self._our_ids()
-        dt = {"inst_frame": np.int32, "inst_id": np.int32, "obj_id": np.int32, "T_cam_obj": np.float64,
-              "bbox_obj": np.int32, "bbox_visib": np.int32, "px_count_all": np.int32, "px_count_visib": np.int32,
-              "visib_fract": np.float32}
-        shapes = {"T_cam_obj": (-1, 4, 4), "bbox_obj": (-1, 4), "bbox_visib": (-1, 4)}
-        cols = {k: np.array(v, dtype=dt[k]).reshape(shapes.get(k, (-1,))) for k, v in rows.items()}
-        return ShardAnnotations(scene_id=scene_id, view_id=view_id, K=K, T_world_cam=T_wc, **cols)
+        return bop_annotations([self.scene_camera[i] for i in ids], [gt_all.get(i, []) for i in ids],
+                               [info_all.get(i, []) for i in ids], scene_id, view_id,
+                               [f"{self.path / 'scene_camera.json'}: im_id {i}" for i in ids],
+                               [f"{gt_path}: im_id {i}" for i in ids])
 
     def _our_ids(self) -> tuple[np.ndarray, np.ndarray]:
         """(scene_id (F,) int64, view_id (F,) int32): our own ids for our exports, else (BOP scene_id, frame)."""
@@ -248,7 +268,7 @@ class BopScene:
         a = self.annotations
         n_gt = int(np.count_nonzero(a.inst_frame == f))
         H, W = self.image_size
-        inst = np.zeros((H, W), dtype=np.uint16)
+        masks = []
         for gt_id in range(n_gt):
             p = self.path / "mask_visib" / f"{stem}_{gt_id:06d}.png"
             if not p.exists():
@@ -257,8 +277,8 @@ class BopScene:
             m = (m[..., 0] if m.ndim == 3 else m) > 127
             if m.shape != (H, W):
                 raise BopFormatError(f"{p}: shape {m.shape} differs from the image's {(H, W)}")
-            inst[m & (inst == 0)] = gt_id + 1  # overlaps (real data) go to the lower GT index
-        return inst
+            masks.append(m)
+        return compose_instance(masks, (H, W))
 
     def read_frame(self, f: int, keys: tuple[str, ...] | None = None, *, verify: bool = False) -> Frame:
         return Frame(self.index, f, self.frame_annotation(f), self.read_images(f, keys, verify=verify))
