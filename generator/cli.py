@@ -197,6 +197,12 @@ def cmd_verify(args: argparse.Namespace) -> int:
     if not 1 <= args.workers <= 256:
         print(f"error: --workers must be in [1, 256], got {args.workers}", file=sys.stderr)
         return EXIT_USAGE
+    from generator.tools.verify_bop import bop_target, print_report, verify_bop
+
+    bop = bop_target(args.dir, args.split)  # a BOP dataset folder (or one of its split folders): its own checks
+    if bop is not None:
+        return print_report(verify_bop(bop[0], split=bop[1], deep=not args.shallow, workers=args.workers,
+                                       expect_shards=args.expect_shards, progress=not args.quiet), args.strict)
     rep = verify_dataset(args.dir, deep=not args.shallow, progress=not args.quiet, expect_shards=args.expect_shards,
                          workers=args.workers)
     for p in rep.problems:
@@ -217,7 +223,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     from generator.tools.stats import dataset_stats, format_stats
 
-    st = dataset_stats(args.dir)
+    st = dataset_stats(args.dir, split=args.split)
     print(json.dumps(st, indent=1) if args.json else format_stats(st))
     return 0
 
@@ -346,11 +352,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     v.add_argument("--workers", type=int, default=1, metavar="K",
                    help="check the shards in K processes (the same report as one; default 1)")
+    v.add_argument("--split", default=None, metavar="NAME", help="BOP dataset folders: check only this split "
+                   "(default: every split folder)")
     v.set_defaults(func=cmd_verify)
 
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")
     s.add_argument("dir", help="dataset folder or URL")
     s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--split", default=None, metavar="NAME", help="BOP dataset folders: the split to count "
+                   "(needed when the folder has several, e.g. LineMOD's train and test)")
     s.set_defaults(func=cmd_stats)
 
     from generator.tools.index import add_index_parser

@@ -1,4 +1,5 @@
-"""``python -m generator stats DIR``: dataset counts in the spirit of the FS6D paper's dataset table."""
+"""``python -m generator stats DIR``: dataset counts in the spirit of the FS6D paper's dataset table, for our datasets
+and for one split of a BOP dataset folder (``--split``)."""
 
 from __future__ import annotations
 
@@ -8,13 +9,22 @@ from typing import Any
 
 import numpy as np
 
+from generator.errors import UsageError
+from generator.formats.bop_read import BopFormatError, bop_splits, open_any
 from generator.formats.index import INDEX_FILE, ensure_index
 from generator.formats.shards import open_dataset
 
-__all__ = ["dataset_stats", "format_stats"]
+__all__ = ["bop_stats", "dataset_stats", "format_stats"]
 
 
-def dataset_stats(root: str | Path) -> dict[str, Any]:
+def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
+    """The counts of our dataset (a folder or a URL) or of one split of a BOP dataset folder (``split``: needed when
+    it has several; ``bop_stats``)."""
+    from generator.tools.verify_bop import bop_target
+
+    bop = bop_target(root, split)  # --split for anything else than a BOP folder: a UsageError
+    if bop is not None:
+        return bop_stats(*bop)
     ds = open_dataset(root)  # a folder or a URL
     shards = ds.shards()
     if ds.url is None:  # from the dataset index (generator.formats.index): no annotations.npz opened
@@ -38,8 +48,6 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
         np.add.at(per_frame, off + a.inst_frame, 1)
         np.add.at(visible_per_frame, off + a.inst_frame[a.px_count_visib > 0], 1)
         off += s.num_frames
-    vf = np.asarray(t["visib_fract"], dtype=float)
-    hist, edges = np.histogram(vf, bins=10, range=(0.0, 1.0))
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
                    if int(o) in ds.objects)
     if ds.url is None:
@@ -54,7 +62,21 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
         "shards_complete": len(shards),
         "shards_incomplete": len(ds.incomplete()),
         "shard_format_versions": {str(k): v for k, v in sorted(Counter(s.format_version for s in shards).items())},
-        "scenes": len(scenes),
+        **_counts(ds, shards, t, len(scenes), per_frame, visible_per_frame),
+        "categories": dict(cats.most_common()),
+        "bytes_on_disk": int(size),
+        "render_s_per_frame": float(sum(render_s) / n_frames) if n_frames and render_s else None,
+    }
+
+
+def _counts(ds: Any, shards: list[Any], t: dict[str, Any], n_scenes: int, per_frame: np.ndarray,
+            visible_per_frame: np.ndarray) -> dict[str, Any]:
+    """The keys our datasets and BOP folders share: scenes, frames, image size, objects, instances."""
+    n_frames = len(per_frame)
+    vf = np.asarray(t["visib_fract"], dtype=float)
+    hist, edges = np.histogram(vf, bins=10, range=(0.0, 1.0))
+    return {
+        "scenes": n_scenes,
         "frames": n_frames,
         "image_size": list(shards[0].image_size) if shards else None,
         "objects_in_table": len(ds.objects),
@@ -67,16 +89,54 @@ def dataset_stats(root: str | Path) -> dict[str, Any]:
             "visible_mean": float(visible_per_frame.mean()) if n_frames else 0.0,
         },
         "visib_fract_hist": {"edges": edges.tolist(), "counts": hist.tolist()},
-        "categories": dict(cats.most_common()),
+    }
+
+
+def bop_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
+    """The counts of one split of a BOP dataset folder (read by ``open_any``; ``split`` may be left out when the
+    folder has only one). ``scenes`` are our scenes for our own exports (``bop_export.json`` keeps their ids), the
+    scene folders otherwise; ``bytes_on_disk`` counts the split, the model folder and the files at the top."""
+    root = Path(root)
+    splits = bop_splits(root)
+    if split is None and len(splits) > 1:
+        raise UsageError(f"{root}: a BOP folder with the splits {', '.join(splits)}: say which with --split NAME")
+    if split is not None and split not in splits:
+        raise BopFormatError(f"{root / split}: no such split folder with scenes (splits here: "
+                             f"{', '.join(splits) or 'none'})")
+    ds = open_any(root, split)
+    shards = ds.shards()
+    t = ds.instance_table()
+    per_frame = np.zeros(ds.num_frames, dtype=int)
+    visible_per_frame = np.zeros(ds.num_frames, dtype=int)
+    scenes, off = set(), 0
+    for s in shards:
+        a = s.annotations
+        np.add.at(per_frame, off + a.inst_frame, 1)
+        np.add.at(visible_per_frame, off + a.inst_frame[a.px_count_visib > 0], 1)
+        scenes.update((s.index, int(x)) for x in np.unique(a.scene_id))
+        off += s.num_frames
+    cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
+                   if int(o) in ds.objects)
+    paths = [p for p in root.iterdir() if p.is_file()] + [ds.split_dir, ds.models_dir]
+    size = sum(q.stat().st_size for p in paths for q in ([p] if p.is_file() else p.rglob("*")) if q.is_file())
+    return {
+        "format": "bop", "split": ds.split, "splits": splits, "models": ds.models_name, "scene_folders": len(shards),
+        **_counts(ds, shards, t, len(scenes), per_frame, visible_per_frame),
+        "categories": dict(cats.most_common()) if ds.export_record else {},
         "bytes_on_disk": int(size),
-        "render_s_per_frame": float(sum(render_s) / n_frames) if n_frames and render_s else None,
+        "render_s_per_frame": None,
     }
 
 
 def format_stats(st: dict[str, Any]) -> str:
+    if st.get("format") == "bop":
+        head = (f"bop         split {st['split']} (splits here: {', '.join(st['splits'])}), {st['scene_folders']} "
+                f"scene folder(s), models {st['models']}/")
+    else:
+        head = (f"shards      {st['shards_complete']} complete, {st['shards_incomplete']} incomplete; format "
+                + ", ".join(f"{k}: {v}" for k, v in st["shard_format_versions"].items()))
     lines = [
-        f"shards      {st['shards_complete']} complete, {st['shards_incomplete']} incomplete; format "
-        + ", ".join(f"{k}: {v}" for k, v in st["shard_format_versions"].items()),
+        head,
         f"scenes      {st['scenes']}",
         f"frames      {st['frames']}  ({st['image_size'][1]}x{st['image_size'][0]})" if st["image_size"]
         else f"frames      {st['frames']}",
