@@ -263,9 +263,21 @@ def cmd_export_bop(args: argparse.Namespace) -> int:
         print(f"error: --depth-scale must be in (0, 1000] mm per step, got {args.depth_scale}", file=sys.stderr)
         return EXIT_USAGE
 
-    summary = export_bop(args.dir, args.out, split=args.split, image_format=args.image_format,
-                         ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
-                         progress=not args.quiet, workers=args.workers)
+    if args.layout == "webdataset":
+        from generator.formats.bop_webdataset import WEBDATASET_SPLIT, export_webdataset
+
+        if args.images_per_shard < 1:
+            print(f"error: --images-per-shard must be >= 1, got {args.images_per_shard}", file=sys.stderr)
+            return EXIT_USAGE
+        summary = export_webdataset(args.dir, args.out, split=args.split or WEBDATASET_SPLIT,
+                                    images_per_shard=args.images_per_shard, seed=args.seed,
+                                    image_format=args.image_format, ply_format=args.ply_format,
+                                    depth_scale=args.depth_scale, overwrite=args.overwrite, progress=not args.quiet,
+                                    workers=args.workers)
+    else:
+        summary = export_bop(args.dir, args.out, split=args.split or "train_pbr", image_format=args.image_format,
+                             ply_format=args.ply_format, depth_scale=args.depth_scale, overwrite=args.overwrite,
+                             progress=not args.quiet, workers=args.workers)
     print(f"{args.out}: {summary.line()}")
     for note in summary.notes:
         print(f"  note: {note}")
@@ -379,7 +391,14 @@ def build_parser() -> argparse.ArgumentParser:
     eb = sub.add_parser("export-bop", help="write the dataset in BOP format (models in mm, train_pbr/ scenes, masks)")
     eb.add_argument("dir", help="dataset folder or URL")
     eb.add_argument("out", help="BOP dataset folder to write (an export of the same dataset is updated/resumed)")
-    eb.add_argument("--split", default="train_pbr", help="split folder name (default train_pbr)")
+    eb.add_argument("--layout", default="scenewise", choices=["scenewise", "webdataset"],
+                    help="BOP-scenewise scene folders (default) or BOP-webdataset tar shards (docs/bop.md)")
+    eb.add_argument("--split", default=None,
+                    help="split folder name (default train_pbr; with --layout webdataset train_pbr_web)")
+    eb.add_argument("--images-per-shard", type=int, default=1000,
+                    help="--layout webdataset: images per tar shard (default 1000, as BOP's)")
+    eb.add_argument("--seed", type=int, default=0,
+                    help="--layout webdataset: seed of the shuffle of the images over the shards (default 0)")
     eb.add_argument("--image-format", default="png", choices=["png", "jpg"], help="rgb images (default png)")
     eb.add_argument("--ply-format", default="ascii", choices=["ascii", "binary"], help="models (default ascii)")
     eb.add_argument("--depth-scale", type=float, default=None,

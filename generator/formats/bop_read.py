@@ -67,6 +67,7 @@ __all__ = [
     "bop_splits",
     "image_ids",
     "is_bop_folder",
+    "is_webdataset_folder",
     "open_any",
     "read_bop19_targets",
     "read_ply",
@@ -75,6 +76,7 @@ __all__ = [
 BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
 EXPORT_MARKER = "bop_export.json"  # written by generator.formats.bop_export (ours, not BOP's)
 _SCENE_DIR = re.compile(r"^\d+$")
+_TAR_SHARD = re.compile(r"^shard-(\d+)\.tar$")
 
 #: Object names of the BOP versions of LineMOD (LM, LM-O share ids) and YCB-Video, by BOP obj_id.
 _LM_NAMES = ("ape", "benchvise", "bowl", "camera", "can", "cat", "cup", "driller", "duck", "eggbox", "glue",
@@ -102,11 +104,19 @@ def _find_camera_file(root: Path) -> Path | None:
     return others[0] if others else None
 
 
+def is_webdataset_folder(path: str | os.PathLike) -> bool:
+    """``path`` holds BOP-webdataset shards (``shard-NNNNNN.tar``; ``generator.formats.bop_tar`` reads them)."""
+    p = Path(path)
+    return p.is_dir() and any(_TAR_SHARD.match(q.name) for q in p.glob("shard-*.tar"))
+
+
 def _list_splits(root: Path) -> list[str]:
     out = []
     for p in sorted(root.iterdir()) if root.is_dir() else []:
         if p.is_dir() and not p.name.startswith(".") and not p.name.startswith("models"):
             if any(q.is_dir() and _SCENE_DIR.match(q.name) and (q / "scene_camera.json").exists() for q in p.iterdir()):
+                out.append(p.name)
+            elif is_webdataset_folder(p):  # SPLIT/shard-*.tar (bop_toolkit's train_pbr_web)
                 out.append(p.name)
     return out
 
@@ -162,28 +172,8 @@ class BopDataset(DatasetAccess):
 
     # -- objects
     def _objects(self, info: Any, path: Path) -> dict[int, dict[str, Any]]:
-        if not isinstance(info, dict):
-            raise BopFormatError(f"{path}: expected a JSON object keyed by obj_id")
-        names = KNOWN_OBJECT_NAMES.get(self.root.name.lower(), {})
         ours = (self.export_record or {}).get("objects") or {}
-        out: dict[int, dict[str, Any]] = {}
-        for k, v in sorted(info.items(), key=lambda kv: int(kv[0])):
-            obj_id = int(k)
-            try:
-                lo = np.array([v["min_x"], v["min_y"], v["min_z"]], dtype=np.float64) / 1000.0
-                size = np.array([v["size_x"], v["size_y"], v["size_z"]], dtype=np.float64) / 1000.0
-                diameter_m = float(v["diameter"]) / 1000.0  # mm -> m
-            except (KeyError, TypeError, ValueError) as e:
-                raise BopFormatError(f"{path}: obj {k}: {e!r}") from e
-            mine = ours.get(str(obj_id)) or {}  # our export records names and categories
-            name = mine.get("name") or names.get(obj_id) or f"obj_{obj_id:06d}"
-            out[obj_id] = {
-                "obj_id": obj_id, "name": name, "category": mine.get("category") or "bop",
-                "source": f"bop:{self.root.name}",
-                "mesh": f"{self.models_name}/obj_{obj_id:06d}.ply", "diameter_m": diameter_m,
-                "bbox_min": lo.tolist(), "bbox_max": (lo + size).tolist(), "symmetry": _symmetry_m(v),
-            }
-        return out
+        return bop_objects(info, path, dataset=self.root.name, mesh_dir=self.models_name, ours=ours)
 
     def object_mesh_path(self, obj_id: int) -> Path:
         """The model PLY of ``obj_id`` (BOP units: mm; ``load_object_mesh`` gives metres)."""
@@ -223,6 +213,34 @@ class BopDataset(DatasetAccess):
         return []
 
 
+def bop_objects(info: Any, path: Path, *, dataset: str, mesh_dir: str,
+                ours: dict[str, Any] | None = None) -> dict[int, dict[str, Any]]:
+    """``objects`` of a BOP dataset from its ``models_info.json`` content ``info`` (read from ``path``): metres,
+    names from our export's record ``ours`` (its ``objects``) or ``KNOWN_OBJECT_NAMES[dataset]``, ``mesh`` =
+    ``MESH_DIR/obj_NNNNNN.ply`` (relative to the dataset's root)."""
+    if not isinstance(info, dict):
+        raise BopFormatError(f"{path}: expected a JSON object keyed by obj_id")
+    names = KNOWN_OBJECT_NAMES.get(dataset.lower(), {})
+    out: dict[int, dict[str, Any]] = {}
+    for k, v in sorted(info.items(), key=lambda kv: int(kv[0])):
+        obj_id = int(k)
+        try:
+            lo = np.array([v["min_x"], v["min_y"], v["min_z"]], dtype=np.float64) / 1000.0
+            size = np.array([v["size_x"], v["size_y"], v["size_z"]], dtype=np.float64) / 1000.0
+            diameter_m = float(v["diameter"]) / 1000.0  # mm -> m
+        except (KeyError, TypeError, ValueError) as e:
+            raise BopFormatError(f"{path}: obj {k}: {e!r}") from e
+        mine = (ours or {}).get(str(obj_id)) or {}  # our export records names and categories
+        name = mine.get("name") or names.get(obj_id) or f"obj_{obj_id:06d}"
+        out[obj_id] = {
+            "obj_id": obj_id, "name": name, "category": mine.get("category") or "bop",
+            "source": f"bop:{dataset}",
+            "mesh": f"{mesh_dir}/obj_{obj_id:06d}.ply", "diameter_m": diameter_m,
+            "bbox_min": lo.tolist(), "bbox_max": (lo + size).tolist(), "symmetry": _symmetry_m(v),
+        }
+    return out
+
+
 def _symmetry_m(v: dict[str, Any]) -> dict[str, Any] | None:
     """models_info symmetries ([BOP-fmt]; 4x4 row-major with mm translations, continuous ``{axis, offset mm}``)
     converted to metres, or None when the object has none."""
@@ -243,15 +261,19 @@ def _symmetry_m(v: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def is_bop_folder(path: str | os.PathLike) -> bool:
-    """``path`` is a BOP dataset folder (``camera*.json`` or ``models*/models_info.json``), not our dataset."""
+    """``path`` is a BOP dataset folder (``camera*.json`` or ``models*/models_info.json``, or BOP-webdataset shards),
+    not our dataset."""
     p = Path(path)
     if (p / "dataset.json").is_file() or not p.is_dir():
         return False
-    return _find_camera_file(p) is not None or any(p.glob("models*/models_info.json"))
+    return _find_camera_file(p) is not None or any(p.glob("models*/models_info.json")) or is_webdataset_folder(p)
 
 
 def bop_splits(root: str | os.PathLike) -> list[str]:
-    """The split folders of a BOP dataset folder (those holding at least one scene with ``scene_camera.json``)."""
+    """The split folders of a BOP dataset folder (those holding at least one scene with ``scene_camera.json``, or
+    BOP-webdataset shards). A folder of BOP-webdataset shards is itself one split, named as the folder."""
+    if is_webdataset_folder(root):
+        return [Path(root).name]
     return _list_splits(Path(root))
 
 
@@ -280,20 +302,31 @@ def image_ids(ds: Any, shard: int, frame: int) -> tuple[int, int]:
     ``generator.formats.bop_export``'s export, docs/FORMAT.md)."""
     if isinstance(ds, BopDataset):
         return int(shard), ds.shard(int(shard)).im_id(int(frame))
+    if hasattr(ds, "bop_image_ids"):  # bop_tar.BopWebDataset: the ids in the image key
+        return ds.bop_image_ids(int(shard), int(frame))
     return int(shard), int(frame)
 
 
-def open_any(path: str | os.PathLike, split: str | None = None, *, models: str = "models") -> Dataset | BopDataset:
+def open_any(path: str | os.PathLike, split: str | None = None, *,
+             models: str = "models") -> Dataset | BopDataset | Any:
     """Open our dataset (``dataset.json`` present: ``generator.formats.shards.open_dataset``) or a BOP folder
     (``camera*.json`` or ``models*/models_info.json`` present: ``BopDataset``). A BOP split folder itself (e.g.
     ``lm/test``) is accepted too. ``split`` defaults to the folder's only split; a folder with several splits needs
-    ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones).
+    ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones). A split
+    of BOP-webdataset shards (``SPLIT/shard-*.tar``), or such a folder itself, opens as ``bop_tar.BopWebDataset``.
     """
+    from generator.formats.bop_tar import BopWebDataset
+
     p = Path(path)
     if (p / "dataset.json").is_file():
         return open_dataset(p)
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such folder")
+    if is_webdataset_folder(p):
+        if split not in (None, p.name):
+            raise BopFormatError(f"{p}: a folder of BOP-webdataset shards, one split named {p.name!r}: no split "
+                                 f"{split!r}")
+        return BopWebDataset(p, models=models)
     root = p
     is_bop = lambda d: _find_camera_file(d) is not None or any(d.glob("models*/models_info.json"))  # noqa: E731
     if not is_bop(p) and is_bop(p.parent) and p.name in _list_splits(p.parent):
@@ -310,4 +343,6 @@ def open_any(path: str | os.PathLike, split: str | None = None, *, models: str =
         else:
             raise BopFormatError(f"{root}: several splits {splits}: say which one (split=; trainer eval: "
                                  "--support-split / --query-split, trainer fit: --split)")
+    if is_webdataset_folder(root / split):
+        return BopWebDataset(root / split, models=models)
     return BopDataset(root, split, models=models)
