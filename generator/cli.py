@@ -251,7 +251,7 @@ def cmd_preview(args: argparse.Namespace) -> int:
             print("error: --out (a folder: OUT/preview.png) and --image FILE exclude each other", file=sys.stderr)
             return EXIT_USAGE
         image = Path(args.out) / "preview.png"
-    out = write_preview(args.dir, image, max_frames=args.frames, shard=args.shard)
+    out = write_preview(args.dir, image, max_frames=args.frames, shard=args.shard, poses=args.poses, split=args.split)
     print(f"wrote {out}")
     return 0
 
@@ -380,12 +380,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_index_parser(sub)
 
     pv = sub.add_parser("preview", help="PNG contact sheet: RGB, depth, mask overlay, projected axes and boxes")
-    pv.add_argument("dir", help="dataset folder")
+    pv.add_argument("dir", help="dataset folder: our shards or a BOP dataset")
     pv.add_argument("--image", metavar="FILE", help="PNG file to write (default DIR/preview.png)")
     pv.add_argument("--out", metavar="DIR", help="folder to write preview.png into (an --out ending in .png is "
                     "taken as --image: the old, deprecated form)")
     pv.add_argument("--frames", type=int, default=8, help="frames to show")
-    pv.add_argument("--shard", type=int, default=None, help="only this shard")
+    pv.add_argument("--shard", type=int, default=None, help="only this shard (BOP folders: this scene)")
+    pv.add_argument("--poses", action="store_true", help="two more tiles per row: each instance's mesh under its "
+                    "ground-truth pose, its silhouette contour over the RGB and rendered minus measured depth")
+    pv.add_argument("--split", default=None, metavar="NAME", help="BOP dataset folders: the split to preview "
+                    "(needed when the folder has several, e.g. LineMOD's train and test)")
     pv.set_defaults(func=cmd_preview)
 
     eb = sub.add_parser("export-bop", help="write the dataset in BOP format (models in mm, train_pbr/ scenes, masks)")

@@ -5,6 +5,13 @@ One row per frame: RGB | depth (colour-mapped, near = warm) | [the sensor depth,
 with each instance's projected object axes (x red, y green, z blue, 0.5 x diameter long), its projected mesh box
 (``bbox_obj``, thin) and its visible box (``bbox_visib``, thick) and ``obj_id:visib_fract`` labels. If the axes do
 not sit on the objects, a pose or intrinsics convention is wrong.
+
+With ``poses`` (``--poses``), two more tiles per row, as bop_toolkit's ``vis_gt_poses`` draws them
+(``generator.tools.overlay``): every instance's canonical mesh rendered under its ground-truth pose, its silhouette
+contour over the RGB in the instance's colour (the mask tile's), and the depth difference, rendered minus measured
+(the frames' ``depth``), on a fixed +-``DIFF_RANGE_MM`` diverging map (legend under the column; mid grey: only the
+model has depth there, dark grey: only the measurement). Both read the same way on our shards and on a BOP folder
+(``open_any``; ``split`` picks one of its splits).
 """
 
 from __future__ import annotations
@@ -14,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from generator.core.conventions import project_points, transform_points
-from generator.errors import InputError, OutputError
+from generator.errors import InputError, OutputError, UsageError
+from generator.formats.bop_read import BopDataset, bop_splits, image_ids, is_bop_folder, open_any
 from generator.formats.shards import Dataset
 
 __all__ = ["MAX_PREVIEW_FRAMES", "colorize_depth", "write_preview"]
@@ -56,15 +64,46 @@ def _palette(n: int) -> np.ndarray:
     return p.astype(np.uint8)
 
 
+def _open(root: str | Path, split: str | None):
+    """Our dataset (a folder or URL: ``Dataset``, its own errors) or a BOP folder or one of its split folders
+    (``open_any``; ``split``: one of its splits, needed when it has several)."""
+    bop_split_folder = not is_bop_folder(root) and is_bop_folder(Path(root).parent)
+    if not is_bop_folder(root) and not bop_split_folder:
+        if split is not None:
+            raise UsageError(f"--split {split}: {root} is not a BOP dataset folder (our shards have no splits)")
+        return Dataset(root)
+    if is_bop_folder(root):
+        splits = bop_splits(root)
+        if split is None and len(splits) > 1:
+            raise UsageError(f"{root}: several splits {splits}: say which one (--split NAME)")
+        if split is not None and split not in splits:
+            raise UsageError(f"--split {split}: {root} has no such split (splits: {splits})")
+    return open_any(root, split)
+
+
+def _mesh(ds, obj_id: int, cache: dict[int, tuple[np.ndarray, np.ndarray] | None]):
+    """``(V metres, F)`` of an object's canonical mesh (the one its poses refer to), None if it cannot be read."""
+    if obj_id not in cache:
+        from generator.core.meshio import load_obj
+
+        try:
+            V, F = (ds.load_object_mesh(obj_id) if hasattr(ds, "load_object_mesh")
+                    else load_obj(ds.object_mesh_path(obj_id)))[:2]
+            cache[obj_id] = (np.asarray(V, np.float64), np.asarray(F, np.int64).reshape(-1, 3))
+        except Exception:  # noqa: BLE001 - a missing or unreadable mesh: that instance is not drawn
+            cache[obj_id] = None
+    return cache[obj_id]
+
+
 def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames: int = 8, shard: int | None = None,
-                  min_tile_width: int = 256) -> Path:
+                  min_tile_width: int = 256, poses: bool = False, split: str | None = None) -> Path:
     from PIL import Image, ImageDraw
 
-    from generator.core.meshio import load_obj
+    from generator.tools.overlay import DIFF_RANGE_MM, ModelPose, add_legend, pose_overlay
 
     if not 1 <= int(max_frames) <= MAX_PREVIEW_FRAMES:
         raise InputError(f"preview: max_frames must be in [1, {MAX_PREVIEW_FRAMES}], got {max_frames}")
-    ds = Dataset(root)
+    ds = _open(root, split)
     out = Path(out) if out else Path(root) / "preview.png"
     pairs = [(s, f) for s, f in ds.frames() if shard is None or s == shard]
     if not pairs:
@@ -77,9 +116,11 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
     scale = max(1, int(np.ceil(min_tile_width / W)))
     tw, th = W * scale, H * scale
     sensor = "depth_sensor" in ds.read_frame(*pairs[0]).images  # a sensor model: exact | sensor depth side by side
-    cols = 5 if sensor else 4
-    sheet = Image.new("RGB", (cols * tw, len(pairs) * th), (0, 0, 0))
-    verts: dict[int, np.ndarray] = {}
+    axes_col = 4 if sensor else 3
+    cols = axes_col + 1 + (2 if poses else 0)
+    legend = add_legend(np.zeros((0, tw, 3), np.uint8), DIFF_RANGE_MM) if poses else None
+    sheet = Image.new("RGB", (cols * tw, len(pairs) * th + (len(legend) if poses else 0)), (0, 0, 0))
+    meshes: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
     for row, (s, f) in enumerate(pairs):
         fr = ds.read_frame(s, f)
         rgb = fr.images["rgb"]
@@ -91,11 +132,16 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
         depths = colorize_depth(fr.images["depth"], fr.images["depth_sensor"]) if sensor else \
             [colorize_depth(fr.images["depth"])]
         tiles = [rgb, *depths, overlay, rgb]
+        if poses:  # contours drawn at the tile's resolution (1 px), the depth difference upscaled
+            models = [ModelPose(*mesh, ia.T_cam_obj, tuple(int(c) for c in pal[ia.inst_id % len(pal)]))
+                      for ia in fr.annotation.instances if (mesh := _mesh(ds, ia.obj_id, meshes)) is not None]
+            tiles += list(pose_overlay(rgb, fr.images["depth"], fr.annotation.K, models, scale=scale, width=2,
+                                            legend=False))
         for c, t in enumerate(tiles):
-            im = Image.fromarray(t).resize((tw, th), Image.NEAREST)
-            sheet.paste(im, (c * tw, row * th))
+            im = Image.fromarray(t)
+            sheet.paste(im if im.size == (tw, th) else im.resize((tw, th), Image.NEAREST), (c * tw, row * th))
         draw = ImageDraw.Draw(sheet)
-        ox, oy = (cols - 1) * tw, row * th
+        ox, oy = axes_col * tw, row * th
         K = fr.annotation.K
 
         def to_px(uv: np.ndarray, ox: int = ox, oy: int = oy) -> list[tuple[float, float]]:
@@ -114,11 +160,6 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
             uv = to_px(project_points(K, p))
             for k, col in zip((1, 2, 3), ((255, 40, 40), (40, 255, 40), (60, 120, 255)), strict=True):
                 draw.line([uv[0], uv[k]], fill=col, width=max(1, scale // 2))
-            if ia.obj_id not in verts and ia.obj_id in ds.objects:
-                try:
-                    verts[ia.obj_id] = load_obj(ds.object_mesh_path(ia.obj_id))[0]
-                except Exception:
-                    verts[ia.obj_id] = np.zeros((0, 3))
             x, y, w, h = (int(v) for v in ia.bbox_obj)
             draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
                            outline=tuple(int(c) for c in pal[ia.inst_id % len(pal)]), width=1)
@@ -126,7 +167,11 @@ def write_preview(root: str | Path, out: str | Path | None = None, *, max_frames
             draw.rectangle([ox + x * scale, oy + y * scale, ox + (x + w) * scale - 1, oy + (y + h) * scale - 1],
                            outline=(255, 255, 255), width=2)
             draw.text((ox + x * scale + 2, oy + y * scale + 2), f"{ia.obj_id}:{ia.visib_fract:.2f}", fill=(255, 255, 0))
-        draw.text((4, row * th + 4), f"shard {s} frame {f}", fill=(255, 255, 255))
+        bop = isinstance(ds, BopDataset)
+        where = "scene {} image {}".format(*image_ids(ds, s, f)) if bop else f"shard {s} frame {f}"
+        draw.text((4, row * th + 4), where, fill=(255, 255, 255))
+    if legend is not None:
+        sheet.paste(Image.fromarray(legend), ((cols - 1) * tw, len(pairs) * th))
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         sheet.save(out)

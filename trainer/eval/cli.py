@@ -225,6 +225,9 @@ def _run_eval(args: Any) -> int:
     from trainer.eval.sources import resolve_sources
 
     flags = flag_overrides(args)
+    if args.vis < 0:
+        print(f"error: --vis must be >= 0 (pictures to write), got {args.vis}", file=sys.stderr)
+        return EXIT_USAGE
     if args.oracle:
         from trainer.config import load_config
 
@@ -288,11 +291,16 @@ def _run_eval(args: Any) -> int:
     matcher = GroundTruthMatcher() if model is None else ModelMatcher(model, device)
     name = "gt_matches" if model is None else "fs6d_dpm"
     out = Path(args.out)
+    vis: list[Path] = []
     try:
         r = evaluate(data, cfg.data, obj_ids, out, matcher=matcher, method_name=name, settings=settings,
                      progress=not args.quiet)
         if settings.sweep:
             _sweep(data, cfg, model, obj_ids, out, device, args.quiet, r, split)
+        if args.vis:
+            from trainer.eval.vis import write_eval_vis
+
+            vis = write_eval_vis(data, r, out / "vis", args.vis, name)
     except EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -304,8 +312,9 @@ def _run_eval(args: Any) -> int:
         print((out / "sweep.md").read_text())
     extra = ", predictions_bop_icp.csv" if settings.icp else ""
     sweep = ", sweep.md, tuned.json" if settings.sweep else ""
+    vis_note = f", vis/ ({len(vis)} PNG)" if args.vis else ""
     print(f"wrote {out}/results.md, results.csv, results.json, summary.json, accuracy_threshold.png, "
-          f"predictions_bop.csv{extra}, model_points.npz{sweep}")
+          f"predictions_bop.csv{extra}, model_points.npz{sweep}{vis_note}")
     return 0 if r["tables"] else 1
 
 
@@ -341,7 +350,8 @@ def add_eval_parser(sub: Any) -> None:
         "FS6D-DPM's own numbers in a \"paper\" column), results.csv (every metric per object and method), "
         "results.json, summary.json (splits, symmetric set, means, each object's support-view size and CAD "
         "diameter), accuracy_threshold.png, predictions_bop.csv (scene_id,im_id,obj_id,score,R,t,time; the "
-        "source's scene_id / im_id, R row-major, t mm, time per image) and model_points.npz (the metric points).",
+        "source's scene_id / im_id, R row-major, t mm, time per image), model_points.npz (the metric points) and, with "
+        "--vis N, vis/ (N pose pictures).",
     )
     p.add_argument("--data", default="data/shapenet6d", help="dataset folder: shards or a BOP dataset")
     p.add_argument("--checkpoint", type=Path, help="a checkpoint of `python -m trainer fit` (best.pt / last.pt)")
@@ -403,5 +413,9 @@ def add_eval_parser(sub: Any) -> None:
                    help="eval.depth: the depth of supports and queries alike: exact (default) or sensor (the frames' "
                    "depth_sensor image where the dataset has one, else eval.sensor_model, kinect, simulated online, "
                    "seeded); BOP folders keep their own depth")
+    p.add_argument("--vis", type=int, default=0, metavar="N",
+                   help="also write N pictures of evaluated queries to OUT/vis/ (not a config key): the predicted "
+                   "(magenta) and ground-truth (green) poses' CAD contours over the RGB, the predicted pose's "
+                   "rendered minus measured depth, the rotation and translation errors")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_eval)

@@ -11,7 +11,9 @@ best-visible query of a held-out object that has support views; our shards: shar
 folders: ``scene_id`` and ``im_id``, with ``--support-split`` / ``--query-split`` as in ``trainer
 eval``): k support views by farthest rotation sampling, as ``trainer eval`` does. The pose is printed, saved as JSON
 (``T_cam_obj``, R row-major, t in metres and mm, the winning support view, inliers, the diameter used) and drawn over
-the query RGB (``overlay.png``: the object's axes and its support points placed with the predicted pose).
+the query RGB (``overlay.png``: the object's axes and its support points placed with the predicted pose); with
+``--data``, also ``vis.png`` (``trainer.eval.vis``): the dataset's CAD model under the predicted (magenta) and the
+ground-truth (green) pose, contours over the RGB, the predicted pose's depth difference, the errors.
 
 The object's size scales the network's input and the RANSAC inlier threshold (``eval.ransac_threshold`` is a fraction
 of it). It is the size the support views give (``trainer.data.support.support_size``: the diameter of their merged
@@ -336,8 +338,26 @@ def _run_predict(args: Any) -> int:
     pts = np.concatenate([s.points_obj[s.valid] for s in ep.supports])
     write_overlay(out / "overlay.png", query, T, pts, 0.5 * info["diameter_m"])
     print(json.dumps({k: v for k, v in res.items() if k not in ("T_cam_obj", "T_cam_obj_gt")}, indent=1))
-    print(f"wrote {out / 'pose.json'} and {out / 'overlay.png'}")
+    vis = _write_vis(args, out / "vis.png", query, T, T_gt) if args.from_dataset else None
+    print(f"wrote {out / 'pose.json'}, {out / 'overlay.png'}{f' and {vis}' if vis else ''}")
     return 0
+
+
+def _write_vis(args: Any, path: Path, query: dict[str, np.ndarray], T: np.ndarray, T_gt: np.ndarray | None):
+    """``OUT/vis.png`` of a query taken from a dataset: the predicted and ground-truth poses' CAD contours and the
+    depth difference (``trainer.eval.vis``); None, with a note, when the dataset's model cannot be read."""
+    import sys
+
+    from trainer.data.bop import open_any
+    from trainer.eval.solve import _load_mesh
+    from trainer.eval.vis import draw_pose_vis
+
+    try:
+        V, F = _load_mesh(open_any(args.from_dataset, _bop_query_split(args)), int(args.object))
+    except Exception as e:  # noqa: BLE001 - the picture is extra: the pose is written already
+        print(f"note: no vis.png: object {args.object}'s model cannot be read ({e})", file=sys.stderr)
+        return None
+    return draw_pose_vis(path, query["rgb"], query["depth"], query["K"], V, F, T, T_gt, int(args.object))
 
 
 def _novel_objects(root: str | Path, cfg: Any) -> list[int]:
@@ -398,5 +418,6 @@ def add_predict_parser(sub: Any) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value of the checkpoint's config (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed: support views, points, RANSAC (default 0)")
-    p.add_argument("--out", default="predict_out", help="output folder (pose.json, overlay.png)")
+    p.add_argument("--out", default="predict_out", help="output folder (pose.json, overlay.png; with --data also "
+                   "vis.png: the predicted and ground-truth poses' CAD contours and depth difference, the errors)")
     p.set_defaults(func=_run_predict)
