@@ -47,7 +47,9 @@ def clone_shards(template: Path, out: Path, n: int) -> Path:
     template, out = Path(template), Path(out)
     info = read_dataset_info(template)
     out.mkdir(parents=True)
-    shutil.copy2(template / "dataset.json", out / "dataset.json")
+    for name in ("dataset.json", "objects.json"):  # objects.json: dataset.json version 3
+        if (template / name).exists():
+            shutil.copy2(template / name, out / name)
     shutil.copytree(template / "models", out / "models", copy_function=os.link)
     src = template / "shards" / "shard-000000"
     manifest = json.loads((src / "manifest.json").read_text())

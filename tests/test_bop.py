@@ -28,7 +28,7 @@ from generator.formats.bop_export import (
     write_ply,
 )
 from generator.formats.shards import Dataset, open_dataset
-from generator.testing import make_fake_dataset
+from generator.testing import edit_dataset_info, make_fake_dataset
 from trainer.data.bop import BopDataset, BopFormatError, bbox_from_bop, load_ply, open_any, read_ply
 
 ANN_COLUMNS = ("scene_id", "view_id", "K", "T_world_cam", "inst_frame", "inst_id", "obj_id", "T_cam_obj",
@@ -274,10 +274,8 @@ def test_models_info_symmetries_detected(src, out):
 def test_dataset_symmetry_wins_and_detection_can_be_off(src, tmp_path):
     t = tmp_path / "sym"
     shutil.copytree(src, t, ignore=shutil.ignore_patterns(".procedural"))
-    info = json.loads((t / "dataset.json").read_text())
     given = {"symmetries_continuous": [{"axis": [1.0, 0.0, 0.0], "offset": [0.0, 0.001, 0.0]}]}  # metres
-    info["objects"][0]["symmetry"] = given
-    (t / "dataset.json").write_text(json.dumps(info))
+    info = edit_dataset_info(t, lambda d: d["objects"][0].update(symmetry=given))
     first = info["objects"][0]["obj_id"]
     o = tmp_path / "sym-out"
     export_bop(t, o, progress=False)
@@ -596,9 +594,7 @@ def test_texture_is_copied_and_named(src, tmp_path):
     t = tmp_path / "tex"
     shutil.copytree(src, t, ignore=shutil.ignore_patterns(".procedural"))
     Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(t / "models" / "obj_000001.png")
-    info = json.loads((t / "dataset.json").read_text())
-    info["objects"][0]["texture"] = "models/obj_000001.png"
-    (t / "dataset.json").write_text(json.dumps(info))
+    edit_dataset_info(t, lambda d: d["objects"][0].update(texture="models/obj_000001.png"))
     o = tmp_path / "tex-out"
     export_bop(t, o, progress=False)
     assert (o / "models" / "obj_000001.png").exists()

@@ -11,7 +11,7 @@ import pytest
 
 from generator.formats import index as gindex
 from generator.formats.index import INDEX_FILE, ensure_index, load_index, write_index
-from generator.formats.shards import ShardFormatError, atomic_write_json, open_dataset
+from generator.formats.shards import ShardFormatError, atomic_write_json, open_dataset, read_dataset_info
 from generator.testing import make_fake_dataset
 
 
@@ -151,11 +151,10 @@ def test_dataset_json_with_fewer_objects_is_refused_as_without_index(root):
     ds = open_dataset(root)
     cols = ensure_index(ds)
     used = int(cols["obj_id"][0])
-    info = json.loads((root / "dataset.json").read_text())
+    info = read_dataset_info(root)  # written as version 1 (no checksums): the object table is all that changed
+    info = {k: v for k, v in info.items() if k not in ("self_sha256", "files", "objects_file")}
     info["objects"] = [o for o in info["objects"] if o["obj_id"] != used]
-    info.pop("self_sha256", None)
     info["schema_version"] = 1
-    info.pop("files", None)
     atomic_write_json(root / "dataset.json", info)
     with pytest.raises(ShardFormatError, match="not in dataset.json"):
         ensure_index(open_dataset(root))

@@ -8,7 +8,7 @@ import pytest
 from generator.core.conventions import invert_T, is_rotation
 from generator.core.meshio import load_obj
 from generator.core.raster import rasterize
-from generator.formats.shards import open_dataset
+from generator.formats.shards import ShardFormatError, open_dataset, read_dataset_info
 from generator.run.dataset import DatasetConfigMismatchError, open_or_create_dataset
 from generator.run.shard import render_shard
 from generator.testing import fake_config, make_fake_dataset, procedural_objects
@@ -309,6 +309,9 @@ def test_dataset_json_of_another_object_table_is_refused(tmp_path):
     other_objects = procedural_objects(tmp_path / ".other", n=6, seed=5)
     open_or_create_dataset(tmp_path / "b", cfg, progress=False, prepared=other_objects, pools=([], []))
     shutil.copyfile(tmp_path / "b" / "dataset.json", a / "dataset.json")
+    with pytest.raises(ShardFormatError, match=r"objects.json: .*B, not the \d+ B with the SHA-256 .*dataset.json"):
+        _small(a, 0, 2)  # dataset.json names another objects.json than the one beside it
+    shutil.copyfile(tmp_path / "b" / "objects.json", a / "objects.json")
     with pytest.raises(DatasetConfigMismatchError, match=r"dataset.json does not describe .*models/obj_0000\d\d.obj"):
         _small(a, 0, 2)
     assert open_dataset(a).shard_indices == [0] and not verify_dataset(a).ok
@@ -326,26 +329,60 @@ def test_deleted_dataset_json_next_to_shards_is_refused(tmp_path):
     assert _tree_digest(root / "models") == models  # models/ never rewritten under existing shards
 
 
-def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
-    from generator.formats.shards import canonical_json_sha256, sha256_file
+def test_dataset_json_v3_keeps_objects_apart_and_v2_v1_still_resume(tmp_path):
+    from generator.formats.migrate import migrate_dataset
+    from generator.formats.shards import (
+        OBJECTS_FILE,
+        canonical_json_sha256,
+        dataset_info_sha256,
+        read_dataset_info,
+        sha256_file,
+    )
 
     root = _small(tmp_path / "ds", 0, 1)
-    info = json.loads((root / "dataset.json").read_text())
-    assert info["schema_version"] == 2
+    stored = json.loads((root / "dataset.json").read_text())
+    assert stored["schema_version"] == 3 and not {"objects", "files", "library"} & set(stored)
+    rec = stored["objects_file"]
+    assert rec["path"] == OBJECTS_FILE and rec["size"] == (root / OBJECTS_FILE).stat().st_size
+    assert rec["sha256"] == sha256_file(root / OBJECTS_FILE) and rec["num_objects"] == 6
+    assert stored["self_sha256"] == canonical_json_sha256({k: v for k, v in stored.items() if k != "self_sha256"})
+    info = read_dataset_info(root)  # merged: objects, files at the top as version 2 stores them
+    assert info["self_sha256"] == dataset_info_sha256(info) and len(info["objects"]) == 6
     listed = {e["path"]: e for e in info["files"]}
     on_disk = {p.relative_to(root).as_posix() for p in (root / "models").rglob("*") if p.is_file()}
     assert set(listed) == on_disk and "models/obj_000001.obj" in listed
     for rel, e in listed.items():
         assert e["size"] == (root / rel).stat().st_size and e["sha256"] == sha256_file(root / rel)
-    assert info["self_sha256"] == canonical_json_sha256({k: v for k, v in info.items() if k != "self_sha256"})
-    # A version-1 dataset.json (no checksums) is still read, verified and resumed, and left as it is.
-    v1 = {k: v for k, v in info.items() if k not in ("files", "self_sha256")} | {"schema_version": 1}
-    (root / "dataset.json").write_text(json.dumps(v1))
+    # Version 2 (everything in dataset.json) is still read, verified and resumed, and left as it is.
+    v2 = {k: v for k, v in info.items() if k not in ("objects_file", "self_sha256")} | {"schema_version": 2}
+    v2["self_sha256"] = canonical_json_sha256(v2)
+    (root / "dataset.json").write_text(json.dumps(v2))
+    (root / OBJECTS_FILE).unlink()
     text = (root / "dataset.json").read_text()
-    assert open_dataset(root).shard_indices == [0]
+    assert open_dataset(root).shard_indices == [0] and verify_dataset(root).ok
+    _small(root, 0, 2)  # render --shards 2: num_shards is recorded in the version-2 file, which stays version 2
+    assert verify_dataset(root).shards_ok == [0, 1]
+    assert json.loads((root / "dataset.json").read_text())["schema_version"] == 2
+    assert not (root / OBJECTS_FILE).exists()
+    # `migrate` upgrades version 2 to 3: the same record, the table in objects.json.
+    before = read_dataset_info(root)
+    summary = migrate_dataset(root)
+    assert "dataset.json version 2 -> 3" in summary.line()
+    after = read_dataset_info(root)
+    assert after["schema_version"] == 3 and (root / OBJECTS_FILE).is_file()
+    drop = ("schema_version", "self_sha256", "objects_file")
+    assert {k: v for k, v in after.items() if k not in drop} == {k: v for k, v in before.items() if k not in drop}
+    assert verify_dataset(root).ok and "version 3 kept" in migrate_dataset(root).line()
+    # A version-1 dataset.json (no checksums) is still read, verified and resumed, and left as it is.
+    v1 = {k: v for k, v in before.items() if k not in ("files", "self_sha256")} | {"schema_version": 1}
+    (root / "dataset.json").write_text(json.dumps(v1))
+    (root / OBJECTS_FILE).unlink()
+    text = (root / "dataset.json").read_text()
+    assert open_dataset(root).shard_indices == [0, 1]
     assert verify_dataset(root).ok
-    _small(root, 0, 2)
-    assert verify_dataset(root).shards_ok == [0, 1] and (root / "dataset.json").read_text() == text
+    _small(root, 0, 3)
+    assert verify_dataset(root).shards_ok == [0, 1, 2] and (root / "dataset.json").read_text() == text
+    assert "version 1 kept" in migrate_dataset(root).line()
     # The upgrade in docs/FORMAT.md ("Versioning"), step by step: the result verifies as version 2.
     from generator.formats.shards import atomic_write_json, dataset_files
 
@@ -355,7 +392,7 @@ def test_dataset_json_v2_records_checksums_and_v1_still_resumes(tmp_path):
     info["self_sha256"] = canonical_json_sha256(info)
     atomic_write_json(root / "dataset.json", info)
     rep = verify_dataset(root)
-    assert rep.ok and rep.shards_ok == [0, 1] and open_dataset(root).info["schema_version"] == 2
+    assert rep.ok and rep.shards_ok == [0, 1, 2] and open_dataset(root).info["schema_version"] == 2
 
 
 def test_torn_shard_is_rendered_again(tmp_path):
@@ -438,7 +475,7 @@ def test_max_objects_draws_every_category_and_dataset_json_records_it(tmp_path):
     cfg = load_config("fake", [f'assets.meshes="shapenet:{root}"', "assets.max_objects=4",
                                f'assets.cache="{tmp_path / "cache"}"', 'assets.collision="hull"'])
     open_or_create_dataset(tmp_path / "ds", cfg, progress=False, pools=([], []))
-    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    info = read_dataset_info(tmp_path / "ds")
     cats = sorted(o["category"] for o in info["objects"])
     assert len(cats) == 4 and set(cats) == {"airplane", "bottle", "mug"}
     assert max(cats.count(c) for c in set(cats)) == 2  # one repeat, after every category had one

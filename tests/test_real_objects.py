@@ -4,7 +4,6 @@ library to ``table`` + ``canonical``; ``assets.size_jitter`` varies table sizes 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 
 from generator.core.meshio import load_obj, write_obj
 from generator.core.raster import rasterize
+from generator.formats.shards import read_dataset_info
 
 
 def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -60,7 +60,7 @@ def test_a_metric_mesh_folder_renders_with_its_own_size_and_frame(tmp_path: Path
     ctx = open_or_create_dataset(tmp_path / "ds", cfg, progress=False, pools=([], []))
     render_shard(ctx, 0, FakeRenderer())
 
-    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    info = read_dataset_info(tmp_path / "ds")
     assert info["library"]["scale"] == "auto" and info["library"]["frame"] == "source"
     ds = open_dataset(tmp_path / "ds")
     by_name = {o["name"]: o for o in info["objects"]}

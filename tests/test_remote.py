@@ -90,6 +90,45 @@ def test_open_verify_stats_export_from_s3(s3, local_ds, tmp_path, capsys, monkey
     assert len(list((tmp_path / "bop" / "train_pbr" / "000001" / "rgb").glob("*.png"))) == 2
 
 
+def test_a_second_open_fetches_only_what_changed(s3, local_ds, tmp_path, monkeypatch):
+    """dataset.json (a few KB) on every open; objects.json, models/ and manifests only when they changed."""
+    from generator.testing import edit_dataset_info
+
+    url = _upload(s3, local_ds, "reopen")
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))
+    from generator.formats.remote import RemoteStore
+
+    got: list[str] = []
+    real = RemoteStore.fetch
+
+    def spy(self, rel, *a, **k):  # a download replaces the cached file (a new inode): count those
+        local = self.cache / rel
+        before = local.stat().st_ino if local.exists() else None
+        out = real(self, rel, *a, **k)
+        if out.stat().st_ino != before:
+            got.append(rel)
+        return out
+
+    monkeypatch.setattr(RemoteStore, "fetch", spy)
+    first = open_dataset(url)
+    assert first.shard_indices == [0, 1]
+    assert {"dataset.json", "objects.json", "shards/shard-000000/manifest.json"} <= set(got)
+    assert any(g.startswith("models/") for g in got)
+    got.clear()
+    assert open_dataset(url).shard_indices == [0, 1] and got == ["dataset.json"]
+    # The object table changes (a symmetry set by hand): the next open fetches dataset.json and objects.json.
+    edited = tmp_path / "edited"
+    shutil.copytree(local_ds, edited)
+    edit_dataset_info(edited, lambda d: d["objects"][0].update(symmetry={}))
+    s3.put_file(str(edited / "objects.json"), f"{BUCKET}/reopen/objects.json")
+    s3.put_file(str(edited / "dataset.json"), f"{BUCKET}/reopen/dataset.json")
+    got.clear()
+    ds = open_dataset(url)
+    assert ds.shard_indices == [0, 1] and sorted(got) == ["dataset.json", "objects.json"]
+    assert ds.objects[1]["symmetry"] == {}
+    assert len((ds.root / "dataset.json").read_bytes()) < 8192  # small at any object count
+
+
 def test_verify_names_corrupt_and_unlisted_objects_by_url(s3, local_ds, tmp_path, capsys, monkeypatch):
     url = _upload(s3, local_ds, "bad")
     monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))

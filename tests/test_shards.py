@@ -20,7 +20,7 @@ from generator.formats.shards import (
     read_frame_exr,
     write_frame_exr,
 )
-from generator.testing import make_fake_dataset
+from generator.testing import edit_dataset_info, make_fake_dataset
 from generator.tools.verify import verify_dataset
 
 
@@ -435,12 +435,17 @@ def test_deeply_nested_json_is_a_clean_error(copy_of, text):
 ])
 def test_wrong_types_are_clean_errors(copy_of, file, mutate, message):
     sdir = copy_of / "shards" / "shard-000000"
-    path = copy_of / file if file == DATASET_FILE else sdir / file
-    d = json.loads(path.read_text())
-    mutate(d)
+    if file == DATASET_FILE:  # re-signed, so that the reader's type checks (not the checksums) speak
+        d = edit_dataset_info(copy_of, mutate)
+        moved = message.startswith(("'objects", "obj_id", "'files"))  # version 3 keeps them in objects.json
+        path = copy_of / ("objects.json" if moved else DATASET_FILE)
+    else:
+        path = sdir / file
+        d = json.loads(path.read_text())
+        mutate(d)
+        path.write_text(json.dumps(d))
     if "%d" in message:
         message = message % (len(d["files"]) - 1)
-    path.write_text(json.dumps(d))
     if file == "scenes.json":
         _resign(sdir, file)
     with pytest.raises(ShardFormatError, match=f"{path}: .*" + __import__("re").escape(message)):
@@ -554,13 +559,16 @@ def test_verify_checks_dataset_json_and_models(rendered, tmp_path):
         "flip": lambda d: (d / "models" / "obj_000001.obj").write_bytes(
             (d / "models" / "obj_000001.obj").read_bytes().replace(b"v ", b"v  ", 1)),
         "edit": lambda d: (d / "dataset.json").write_text(
-            (d / "dataset.json").read_text().replace('"diameter_m": ', '"diameter_m": 1', 1)),
+            (d / "dataset.json").read_text().replace('"units": "', '"units": "milli', 1)),
+        "table": lambda d: (d / "objects.json").write_text(
+            (d / "objects.json").read_text().replace('"diameter_m": ', '"diameter_m": 1', 1)),
         "extra": lambda d: (d / "models" / "stray.obj").write_text("v 0 0 0\n"),
         "gone": lambda d: (d / "models" / "obj_000002.obj").unlink(),
     }
     expect = {
         "flip": "models/obj_000001.obj: size",
         "edit": "dataset.json: checksum mismatch (self_sha256)",
+        "table": "objects.json: more than",  # one byte more than dataset.json names
         "extra": "models/stray.obj: not listed in",
         "gone": "models/obj_000002.obj: missing (listed in",
     }

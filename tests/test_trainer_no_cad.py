@@ -7,7 +7,6 @@
   ground-truth matches changes no prediction either.
 """
 
-import json
 import shutil
 
 import numpy as np
@@ -28,11 +27,17 @@ def dataset(tmp_path_factory):
 def _other_cad(src, dst):
     """A copy of ``src`` whose every object has another CAD model: the mesh scaled 1.7x about its centre, its
     ``diameter_m`` and box scaled alike, dataset.json's file list and self checksum updated (a consistent dataset)."""
-    from generator.core.meshio import load_obj
-    from generator.formats.files import canonical_json_sha256, sha256_file
+    from generator.testing import edit_dataset_info
 
     shutil.copytree(src, dst)
-    info = json.loads((dst / "dataset.json").read_text())
+    edit_dataset_info(dst, lambda info: _scale_cad(dst, info))
+    return dst
+
+
+def _scale_cad(dst, info):
+    from generator.core.meshio import load_obj
+    from generator.formats.files import sha256_file
+
     for o in info["objects"]:
         V, F, _ = load_obj(dst / o["mesh"])
         V = V * 1.7
@@ -46,10 +51,7 @@ def _other_cad(src, dst):
         if p.exists():
             f["size"] = p.stat().st_size
             f["sha256"] = sha256_file(p)
-    body = {k: v for k, v in info.items() if k != "self_sha256"}
-    info["self_sha256"] = canonical_json_sha256(body)
-    (dst / "dataset.json").write_text(json.dumps(info, indent=1))
-    return dst
+
 
 
 def _model(cfg):

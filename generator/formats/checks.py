@@ -18,7 +18,6 @@ from generator.formats.files import (
 )
 from generator.formats.layout import (
     _SHA256,
-    DATASET_FILE,
     DATASET_SCHEMA,
     DATASET_SCHEMA_VERSIONS_READ,
     MANIFEST_FILE,
@@ -88,7 +87,8 @@ def _check_file_list(files: Any, base: Path, path: Path, key: str = "files", *, 
 
 
 def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
-    """Check a parsed ``dataset.json`` (version 1 or 2) key by key; returns it. Raises ``ShardFormatError``."""
+    """Check a parsed ``dataset.json`` (version 1, 2 or 3, merged with its ``objects.json``:
+    ``generator.formats.dataset_info``) key by key; returns it. Raises ``ShardFormatError``."""
     path = Path(path)
     root = path.parent
     _check_schema(d, path, DATASET_SCHEMA, DATASET_SCHEMA_VERSIONS_READ)
@@ -97,54 +97,49 @@ def check_dataset_info(d: Any, path: Path) -> dict[str, Any]:
     for k in ("name", "units", "camera_convention", "pose_convention"):
         _want(d, k, lambda x: isinstance(x, str), "a string", path, required=False)
     _want(d, "created_unix", _is_num, "a number", path, required=False)
-    objs = _want(d, "objects", lambda x: isinstance(x, list), "a list", path)
+    tpath = root / "objects.json" if d["schema_version"] >= 3 else path  # where version 3 keeps the table
+    objs = _want(d, "objects", lambda x: isinstance(x, list), "a list", tpath)
     seen: set[int] = set()
     for i, o in enumerate(objs):
         where = f"objects[{i}]."
         if not isinstance(o, dict):
-            raise ShardFormatError(f"{path}: objects[{i}] must be an object, got {_short(o)}")
-        oid = _want(o, "obj_id", lambda x: _is_int(x) and 1 <= x < 2**31, "an integer >= 1", path, where)
+            raise ShardFormatError(f"{tpath}: objects[{i}] must be an object, got {_short(o)}")
+        oid = _want(o, "obj_id", lambda x: _is_int(x) and 1 <= x < 2**31, "an integer >= 1", tpath, where)
         if oid in seen:
-            raise ShardFormatError(f"{path}: obj_id {oid} appears twice")
+            raise ShardFormatError(f"{tpath}: obj_id {oid} appears twice")
         seen.add(oid)
-        _want(o, "name", lambda x: isinstance(x, str), "a string", path, where)
+        _want(o, "name", lambda x: isinstance(x, str), "a string", tpath, where)
         for k in ("category", "source", "content_hash"):
-            _want(o, k, lambda x: isinstance(x, str), "a string", path, where, required=False)
-        safe_relpath(root, _want(o, "mesh", lambda x: isinstance(x, str), "a string", path, where), path)
+            _want(o, k, lambda x: isinstance(x, str), "a string", tpath, where, required=False)
+        safe_relpath(root, _want(o, "mesh", lambda x: isinstance(x, str), "a string", tpath, where), tpath)
         for k in ("collision", "texture"):
-            rel = _want(o, k, lambda x: x is None or isinstance(x, str), "a string or null", path, where,
+            rel = _want(o, k, lambda x: x is None or isinstance(x, str), "a string or null", tpath, where,
                         required=False)
             if rel is not None:
-                safe_relpath(root, rel, path)
-        _want(o, "diameter_m", lambda x: _is_num(x) and x > 0, "a number > 0", path, where)
-        _want(o, "scale", lambda x: _is_num(x) and x > 0, "a number > 0", path, where, required=False)
-        _want(o, "frame", lambda x: x in ("canonical", "source"), '"canonical" or "source"', path, where,
+                safe_relpath(root, rel, tpath)
+        _want(o, "diameter_m", lambda x: _is_num(x) and x > 0, "a number > 0", tpath, where)
+        _want(o, "scale", lambda x: _is_num(x) and x > 0, "a number > 0", tpath, where, required=False)
+        _want(o, "frame", lambda x: x in ("canonical", "source"), '"canonical" or "source"', tpath, where,
               required=False)
         for k in ("bbox_min", "bbox_max"):
-            _want(o, k, _is_vec3, "a list of 3 numbers", path, where, required=False)
-        _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", path, where, required=False)
-        _want(o, "symmetry", lambda x: x is None or isinstance(x, dict), "an object or null", path, where,
+            _want(o, k, _is_vec3, "a list of 3 numbers", tpath, where, required=False)
+        _want(o, "n_faces", lambda x: _is_int(x) and x >= 0, "an integer >= 0", tpath, where, required=False)
+        _want(o, "symmetry", lambda x: x is None or isinstance(x, dict), "an object or null", tpath, where,
               required=False)
     _want(d, "num_shards", lambda x: _is_int(x) and 0 <= x < 10**7, "an integer >= 0", path, required=False)
-    lib = _want(d, "library", lambda x: isinstance(x, dict), "an object", path, required=False)
+    lib = _want(d, "library", lambda x: isinstance(x, dict), "an object", tpath, required=False)
     if lib is not None:
         chosen = _want(lib, "chosen", lambda x: isinstance(x, list) and all(isinstance(e, dict) for e in x),
-                       "a list of objects", path, "library.", required=False)
+                       "a list of objects", tpath, "library.", required=False)
         for i, e in enumerate(chosen or []):
             for k in ("name", "category"):
-                _want(e, k, lambda x: isinstance(x, str), "a string", path, f"library.chosen[{i}].")
+                _want(e, k, lambda x: isinstance(x, str), "a string", tpath, f"library.chosen[{i}].")
     if d["schema_version"] >= 2:
         if "files" not in d:
-            raise ShardFormatError(f"{path}: missing key 'files'")
-        _check_file_list(d["files"], root, path)
+            raise ShardFormatError(f"{tpath}: missing key 'files'")
+        _check_file_list(d["files"], root, tpath)
         _want(d, "self_sha256", _is_sha, "64 lowercase hex digits", path)
     return d
-
-
-def read_dataset_info(root: str | Path) -> dict[str, Any]:
-    """Read and check ``root/dataset.json``."""
-    path = Path(root) / DATASET_FILE
-    return check_dataset_info(read_json(path), path)
 
 
 def check_manifest(m: Any, shard_dir: Path, *, links: bool = True) -> dict[str, Any]:

@@ -48,13 +48,35 @@ class MigrateSummary:
     migrated: list[int] = field(default_factory=list)
     already: list[int] = field(default_factory=list)  # already format 2
     restored: list[int] = field(default_factory=list)  # shards a killed run had set aside, renamed back
+    dataset_json: str = ""  # what happened to dataset.json (version 2 -> 3: the object table to objects.json)
 
     def line(self) -> str:
         ratio = f", frames+files {self.bytes_before / 2**20:.1f} -> {self.bytes_after / 2**20:.1f} MiB" \
             if self.migrated else ""
         back = f", {len(self.restored)} interrupted migration(s) recovered" if self.restored else ""
         return (f"{len(self.migrated)} shard(s) migrated to version {SHARD_SCHEMA_VERSION}, {len(self.already)} "
-                f"already version {SHARD_SCHEMA_VERSION}{back}{ratio}")
+                f"already version {SHARD_SCHEMA_VERSION}{back}{ratio}; {self.dataset_json}")
+
+
+def migrate_dataset_info(root: Path) -> str:
+    """``dataset.json`` version 2 -> 3 (the object table, model checksums and library record move to
+    ``objects.json``; ``objects.json`` is written first, then ``dataset.json`` naming it, each atomically, under the
+    dataset's lock): what a reader at 12K objects fetches on every open shrinks to a few KB. Nothing else changes,
+    the config hash included. A version-1 file (no checksums) is left as it is: docs/FORMAT.md says how to upgrade
+    it to version 2 first."""
+    from generator.formats.dataset_info import read_dataset_info, write_dataset_info
+    from generator.formats.layout import DATASET_SCHEMA_VERSION
+    from generator.run.dataset import _locked
+
+    with _locked(root / ".dataset.lock"):
+        info = read_dataset_info(root)
+        v = info["schema_version"]
+        if v != 2:
+            return f"dataset.json version {v} kept" + (" (upgrade it to version 2 first: docs/FORMAT.md)" if v < 2
+                                                       else "")
+        write_dataset_info(root, {**info, "schema_version": DATASET_SCHEMA_VERSION})
+    read_dataset_info(root)  # what was written reads back
+    return f"dataset.json version 2 -> {DATASET_SCHEMA_VERSION} (objects in objects.json)"
 
 
 def _recover(sdir: Path, summary: MigrateSummary) -> None:
@@ -142,7 +164,8 @@ def _migrate_shard(shard, sdir: Path, drop_normals: bool, summary: MigrateSummar
 
 
 def migrate_dataset(root: str | Path, *, drop_normals: bool = False, progress: bool = False) -> MigrateSummary:
-    """Rewrite every complete version-1 shard of the dataset at ``root`` in version 2 (resumable; see module doc).
+    """Rewrite every complete version-1 shard of the dataset at ``root`` in version 2 (resumable; see module doc),
+    then ``dataset.json`` version 2 in version 3 (``migrate_dataset_info``).
     ``drop_normals`` leaves the ``normal`` image out (version 2's default for new renders)."""
     from generator.formats.shards import Dataset
     from generator.progress import tqdm  # tqdm where installed, else no bar (core install)
@@ -159,4 +182,5 @@ def migrate_dataset(root: str | Path, *, drop_normals: bool = False, progress: b
             summary.already.append(s.index)
             continue
         _migrate_shard(s, sdir, drop_normals, summary)
+    summary.dataset_json = migrate_dataset_info(root)
     return summary

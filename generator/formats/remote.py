@@ -1,8 +1,9 @@
 """Datasets in object storage (``s3://``, ``gs://``, ``http(s)://``, any fsspec URL): a read cache and shard upload.
 
-Reading (``open_dataset(url)`` -> ``RemoteDataset``): ``dataset.json`` is fetched on every open, the files under
-``models/`` once, and a shard's ``manifest.json`` when the shard is listed; frames, ``annotations.npz`` and
-``scenes.json`` are fetched on first use. Fetched files live in a local cache folder that mirrors the dataset's
+Reading (``open_dataset(url)`` -> ``RemoteDataset``): ``dataset.json`` (a few KB) is fetched on every open, the
+``objects.json`` it names when the cached one is not that file (version 3), the files under ``models/`` once,
+and a shard's ``manifest.json`` when the shard is listed; frames, ``annotations.npz`` and ``scenes.json`` are
+fetched on first use. Fetched files live in a local cache folder that mirrors the dataset's
 layout (``$SHAPENET6D_CACHE/<hash of the URL>/``, default ``~/.cache/shapenet6d/``), so everything else -- the
 checks, the decoders, ``verify``, ``export-bop``, the trainer -- reads local files as for a local dataset. A cached
 file whose size differs from what the manifest lists (the shard was migrated, a download was cut) is fetched again;
@@ -27,8 +28,8 @@ from typing import Any
 
 from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, ShardFormatError
 
-__all__ = ["RemoteAccessError", "RemoteStore", "cached_url", "default_cache_dir", "is_url", "model_files",
-           "remote_error", "upload_dataset_files", "upload_shard"]
+__all__ = ["RemoteAccessError", "RemoteStore", "cached_url", "default_cache_dir", "fetch_dataset_info", "is_url",
+           "model_files", "remote_error", "upload_dataset_files", "upload_shard"]
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _MANIFEST = re.compile(rf"^{SHARDS_DIR}/(shard-\d{{6}})/{re.escape(MANIFEST_FILE)}$")
@@ -223,6 +224,24 @@ class RemoteStore:
             raise remote_error(f"{self.url}/{rel}", "upload", e) from e
 
 
+def fetch_dataset_info(store: RemoteStore) -> dict[str, Any]:
+    """``dataset.json`` fetched (always: it is small and says what changed) and, for version 3, the
+    ``objects.json`` it names fetched only when the cached copy is not the named one (its size, then its SHA-256);
+    returns the checked, merged record (``generator.formats.dataset_info.read_dataset_info``)."""
+    import hashlib
+
+    from generator.formats.dataset_info import OBJECTS_FILE, read_dataset_info, read_dataset_record
+
+    store.fetch(DATASET_FILE, refresh=True)
+    rec = read_dataset_record(store.cache)
+    if isinstance(rec, dict) and isinstance(rec.get("objects_file"), dict):
+        want = rec["objects_file"]
+        local = store.fetch(OBJECTS_FILE, want["size"])
+        if hashlib.sha256(local.read_bytes()).hexdigest() != want["sha256"]:  # same size, other bytes
+            store.fetch(OBJECTS_FILE, want["size"], refresh=True)
+    return read_dataset_info(store.cache)
+
+
 def model_files(info: dict[str, Any]) -> list[tuple[str, int | None]]:
     """Files under ``models/`` a dataset needs: all listed ones (``dataset.json`` version 2), else each object's
     mesh, collision shape and texture (sizes unknown)."""
@@ -242,7 +261,12 @@ def upload_shard(store: RemoteStore, shard_dir: Path) -> None:
 
 
 def upload_dataset_files(store: RemoteStore, root: Path, info: dict[str, Any]) -> None:
-    """Upload ``models/`` and then ``dataset.json`` (last: a dataset is there once its ``dataset.json`` is)."""
+    """Upload ``models/``, ``objects.json`` (version 3) and then ``dataset.json`` (last: a dataset is there once its
+    ``dataset.json`` is)."""
+    from generator.formats.dataset_info import OBJECTS_FILE
+
     for rel, _ in model_files(info):
         store.put_file(root / rel, rel)
+    if "objects_file" in info:
+        store.put_file(root / OBJECTS_FILE, OBJECTS_FILE)
     store.put_file(root / DATASET_FILE, DATASET_FILE)

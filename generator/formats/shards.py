@@ -42,11 +42,18 @@ from generator.formats.checks import (  # noqa: F401
     check_scenes,
     check_shard_entry,
     dataset_files,
-    read_dataset_info,
     read_manifest,
 )
 from generator.formats.checks import (
     manifest_from_bytes as _manifest_from_bytes,
+)
+from generator.formats.dataset_info import (  # noqa: F401
+    OBJECTS_FILE,
+    dataset_core,
+    dataset_info_sha256,
+    read_dataset_info,
+    read_dataset_record,
+    write_dataset_info,
 )
 from generator.formats.exr_frames import (  # noqa: F401
     exr_image_size,
@@ -326,12 +333,11 @@ class Dataset(DatasetAccess):
         return safe_relpath(self.root, o["mesh"], self.root / DATASET_FILE)
 
     def _open_remote(self, url: str, cache_dir: str | Path | None) -> Path:
-        from generator.formats.remote import RemoteStore, model_files
+        from generator.formats.remote import RemoteStore, fetch_dataset_info, model_files
 
         self.store = store = RemoteStore(url, cache_dir)
         self.url = store.url
-        store.fetch(DATASET_FILE, refresh=True)
-        info = read_dataset_info(store.cache)
+        info = fetch_dataset_info(store)
         for rel, size in model_files(info):
             safe_relpath(store.cache, rel, store.cache / DATASET_FILE)
             store.fetch(rel, size)

@@ -16,7 +16,7 @@ import numpy as np
 
 from generator.formats.annotations import FrameAnnotation, ShardAnnotations
 from generator.formats.background import BackgroundWrites
-from generator.formats.checks import read_dataset_info
+from generator.formats.dataset_info import read_dataset_info
 from generator.formats.files import _sha256_fsync, atomic_write_json, fsync_dir, software_versions
 from generator.formats.frames_v2 import write_frame
 from generator.formats.layout import (
@@ -118,6 +118,11 @@ class ShardWriter:
     def pending_writes(self) -> int:
         """Frames handed to the background writer and not yet known to be on disk."""
         return 0 if self._bg is None else len(self._bg)
+
+    @property
+    def background_busy_s(self) -> float:
+        """Seconds the background writer's thread has spent encoding and writing frames so far (0 in the foreground)."""
+        return 0.0 if self._bg is None else self._bg.busy_s
 
     def flush(self) -> None:
         """Wait until every frame added so far is on disk (raises a background write's failure)."""

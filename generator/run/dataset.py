@@ -26,11 +26,10 @@ from generator.formats.shards import (
     SHARDS_DIR,
     TMP_PREFIX,
     ShardFormatError,
-    atomic_write_json,
-    canonical_json_sha256,
     dataset_files,
     fsync_dir,
     read_dataset_info,
+    write_dataset_info,
 )
 
 
@@ -303,7 +302,7 @@ def open_or_create_dataset(
     dpath = root / DATASET_FILE
     with output_errors(f"preparing dataset folder {root}", root), _locked(root / ".dataset.lock"):
         if dpath.exists():
-            info = read_dataset_info(root)  # version 1 (no checksums) or 2, checked key by key; never rewritten
+            info = read_dataset_info(root)  # any version read, checked key by key; never rewritten (nor upgraded)
             if info["config_hash"] != cfg.hash():
                 raise DatasetConfigMismatchError(
                     f"{root} was rendered with a different config (hash {info['config_hash'][:12]} vs "
@@ -338,11 +337,9 @@ def open_or_create_dataset(
             }
             if library is not None:
                 info["library"] = library
-            info["self_sha256"] = canonical_json_sha256(info)
             _fsync_tree(root / "models")  # the files dataset.json vouches for are on disk before it is
             (root / SHARDS_DIR).mkdir(exist_ok=True)
-            atomic_write_json(dpath, info)
-            fsync_dir(root)
+            info = write_dataset_info(root, info)  # objects.json, then dataset.json naming it
     textures, hdris, *pbr = pools if pools is not None else _pools(cfg)
     return DatasetContext(root=root, config=cfg, objects=_objects_from_table(root, info["objects"]),
                           textures=textures, hdris=hdris, pbr_sets=list(pbr[0]) if pbr else [])
@@ -351,7 +348,7 @@ def open_or_create_dataset(
 def record_num_shards(root: str | Path, n: int) -> int | None:
     """Record in ``dataset.json`` that the dataset should hold shards ``0 .. n-1`` (``num_shards``, an optional key:
     the largest ``n`` any ``render --shards`` asked for; ``verify`` reports shards below it that are missing).
-    Version-2 files only (``self_sha256`` is recomputed; a version-1 file is never rewritten). Returns the value
+    Version-2 and -3 files only (``self_sha256`` is recomputed; a version-1 file is never rewritten). Returns the value
     recorded, None when nothing was (version 1)."""
     root = Path(root)
     dpath = root / DATASET_FILE
@@ -362,11 +359,8 @@ def record_num_shards(root: str | Path, n: int) -> int | None:
         old = info.get("num_shards")
         if isinstance(old, int) and old >= n:
             return old
-        info.pop("self_sha256", None)
         info["num_shards"] = int(n)
-        info["self_sha256"] = canonical_json_sha256(info)
-        atomic_write_json(dpath, info)
-        fsync_dir(root)
+        write_dataset_info(root, info)  # version 3: objects.json is unchanged and not rewritten
         return int(n)
 
 

@@ -25,6 +25,7 @@ from generator.formats.layout import DATASET_FILE, MANIFEST_FILE, SHARDS_DIR, sh
 from generator.formats.remote import (
     RemoteStore,
     default_cache_dir,
+    fetch_dataset_info,
     model_files,
     upload_dataset_files,
     upload_shard,
@@ -59,8 +60,7 @@ def render_shard_to_url(url: str, index: int, config: Callable[[Path | None], An
     local = store.cache
     existed = store.exists(DATASET_FILE)
     if existed:
-        store.fetch(DATASET_FILE, refresh=True)
-        for rel, size in model_files(read_dataset_info(local)):
+        for rel, size in model_files(fetch_dataset_info(store)):
             store.fetch(rel, size)
     cfg = config(local if existed else None)
     ctx = open_or_create_dataset(local, cfg, progress=progress)

@@ -20,7 +20,7 @@ import numpy as np
 from generator.config import GeneratorConfig, load_config
 from generator.core.meshio import write_obj
 
-__all__ = ["MisbehavingPreparer", "make_fake_dataset", "procedural_objects"]
+__all__ = ["MisbehavingPreparer", "edit_dataset_info", "make_fake_dataset", "procedural_objects"]
 
 
 def _spherical_uv(V: np.ndarray) -> np.ndarray:
@@ -136,3 +136,20 @@ class MisbehavingPreparer:
         from generator.assets.prepare.library import _prepare_safe
 
         return _prepare_safe(record, cache_dir, seed, params)
+
+
+def edit_dataset_info(root: Path, edit) -> dict:
+    """Apply ``edit`` (a function of the merged ``dataset.json`` dict, as ``read_dataset_info`` returns it, but read
+    unchecked) and write it back re-signed, in its own version's files (``write_dataset_info``): how a test or a
+    user changes ``dataset.json`` / ``objects.json`` on purpose (e.g. to add symmetries). Returns what was written."""
+    import json
+
+    from generator.formats.dataset_info import MOVED_KEYS, OBJECTS_FILE, write_dataset_info
+
+    root = Path(root)
+    info = json.loads((root / "dataset.json").read_text())
+    if (root / OBJECTS_FILE).is_file() and "objects_file" in info:
+        table = json.loads((root / OBJECTS_FILE).read_text())
+        info.update({k: table[k] for k in MOVED_KEYS if k in table})
+    edit(info)
+    return write_dataset_info(root, info)

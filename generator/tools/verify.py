@@ -30,11 +30,11 @@ from generator.formats.shards import (
     TMP_PREFIX,
     Dataset,
     ShardFormatError,
-    canonical_json_sha256,
     check_config_hash,
     check_inside,
     check_scenes,
     check_shard_entry,
+    dataset_info_sha256,
     frame_file,
     load_annotations,
     read_frame,
@@ -67,9 +67,8 @@ def _verify_dataset_files(ds: Dataset, report: VerifyReport) -> None:
     dpath = root / DATASET_FILE
     if info["schema_version"] < 2:
         return  # version 1 recorded no dataset-level checksums: only the meshes' presence is checked
-    body = {k: v for k, v in info.items() if k != "self_sha256"}
     try:
-        ok = canonical_json_sha256(body) == info["self_sha256"]
+        ok = dataset_info_sha256(info) == info["self_sha256"]  # version 3: objects.json was checked on open
     except ValueError:  # NaN or infinity: never written by the generator
         ok = False
     if not ok:

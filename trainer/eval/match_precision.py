@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -170,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_dict(apply_overrides(cfg.to_dict(), [f"data.k_support={cfg.eval.k_support}",
                                                                 "data.support_exclude_same_scene=true"]))
     _, held_out, _ = open_datasets(Path(args.data), cfg)
-    info = json.loads((Path(args.data) / "dataset.json").read_text())
+    from generator.shards import read_dataset_info
+
+    info = read_dataset_info(args.data)  # any version (3 keeps the objects in objects.json)
     cats = {int(o["obj_id"]): str(o.get("category", "?")) for o in info.get("objects", [])}
     r = match_precision(model, held_out, cats, args.episodes, query_on_object=args.query_on_object)
     print(f"validation objects' mutual-argmax match precision, {min(args.episodes, len(held_out))} episodes, "

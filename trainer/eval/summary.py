@@ -47,8 +47,9 @@ def fresh_objects(dataset: Path, seed: int) -> set[int]:
     """The object ids of ``dataset`` whose source mesh the embedded library's draw with ``seed`` (of the same
     number of objects, ``generator.assets.meshes.balanced_subset``) does not hold."""
     from generator.assets.meshes import balanced_subset, open_source
+    from generator.shards import read_dataset_info
 
-    info = json.loads((Path(dataset) / "dataset.json").read_text())
+    info = read_dataset_info(dataset)  # any version (3 keeps the objects in objects.json)
     objs = info["objects"]
     src = open_source("default", Path(info["config"]["assets"]["cache"]), seed=seed)
     old = {r.object_id for r in balanced_subset(src.records(), len(objs), seed)}
