@@ -276,3 +276,14 @@ def test_incomplete_and_missing_scenes_of_an_export(work, tmp_path):
     assert rc == EXIT_OK and "MISSING  scene train_pbr/000001: no scene folder, expected by bop_export.json" in out
     assert "INCOMPLETE  " in out and ".tmp-000001" in out
     assert cli(["verify", "--data", root, "--quiet", "--shallow", "--strict"])[0] == EXIT_PROBLEMS
+
+
+def test_webdataset_splits(work, tmp_path):
+    """A BOP-webdataset export (``export-bop --layout webdataset``): stats counts it, verify says it is not checked."""
+    web = tmp_path / "web"
+    assert cli(["export-bop", "--data", work / "ds", "--out", web, "--layout", "webdataset", "--quiet"])[0] == EXIT_OK
+    rc, out, err = cli(["stats", "--data", web, "--json"])
+    assert rc == EXIT_OK, err
+    assert json.loads(out)["frames"] == json.loads(cli(["stats", "--data", work / "ds", "--json"])[1])["frames"]
+    rc, out, _ = cli(["verify", "--data", web, "--quiet"])
+    assert rc == EXIT_OK and "SKIPPED  " in out and "BOP-webdataset" in out and not problems(out)

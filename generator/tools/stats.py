@@ -104,6 +104,7 @@ def bop_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
         raise BopFormatError(f"{root / split}: no such split folder with scenes (splits here: "
                              f"{', '.join(splits) or 'none'})")
     ds = open_any(root, split)
+    split = split or splits[0]  # the folder's only split (open_any refused none)
     shards = ds.shards()
     t = ds.instance_table()
     per_frame = np.zeros(ds.num_frames, dtype=int)
@@ -117,10 +118,10 @@ def bop_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
         off += s.num_frames
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
                    if int(o) in ds.objects)
-    paths = [p for p in root.iterdir() if p.is_file()] + [ds.split_dir, ds.models_dir]
+    paths = [p for p in root.iterdir() if p.is_file()] + [root / split, Path(ds.models_dir)]
     size = sum(q.stat().st_size for p in paths for q in ([p] if p.is_file() else p.rglob("*")) if q.is_file())
     return {
-        "format": "bop", "split": ds.split, "splits": splits, "models": ds.models_name, "scene_folders": len(shards),
+        "format": "bop", "split": split, "splits": splits, "models": ds.models_name, "scene_folders": len(shards),
         **_counts(ds, shards, t, len(scenes), per_frame, visible_per_frame),
         "categories": dict(cats.most_common()) if ds.export_record else {},
         "bytes_on_disk": int(size),

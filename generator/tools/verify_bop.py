@@ -33,6 +33,8 @@ count)`` (10 px, 2 %), a box coordinate by ``BBOX_TOL`` (2 px). ``px_count_all``
 counts the silhouette outside the image too, ours counts the rasterised model, which ``mask`` unites with the
 visible mask.
 
+Folders of BOP-webdataset shards (``SPLIT/shard-*.tar``) are listed in ``skipped``, not checked.
+
 Never raises on bad data: every problem is one line naming the file. ``workers`` > 1 checks the scenes in that many
 processes, in contiguous chunks merged in order: the report one process gives.
 """
@@ -47,7 +49,14 @@ from typing import Any
 import numpy as np
 
 from generator.errors import UsageError
-from generator.formats.bop_read import EXPORT_MARKER, TARGETS_BOP19, _find_camera_file, bop_splits, is_bop_folder
+from generator.formats.bop_read import (
+    EXPORT_MARKER,
+    TARGETS_BOP19,
+    _find_camera_file,
+    bop_splits,
+    is_bop_folder,
+    is_webdataset_folder,
+)
 from generator.formats.files import read_json
 from generator.formats.ply import read_ply
 from generator.formats.shards import ShardFormatError
@@ -80,6 +89,7 @@ class BopVerifyReport:
     missing: list[str] = field(default_factory=list)  # "SPLIT/NNNNNN" expected but absent
     expected_from: str | None = None  # "--expect-shards N" or "bop_export.json"
     frames_checked: int = 0
+    skipped: list[str] = field(default_factory=list)  # BOP-webdataset split folders (shard-*.tar): not checked
 
     @property
     def ok(self) -> bool:
@@ -241,6 +251,14 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
     if not root.is_dir():
         rep.problems.append(f"{root}: not a BOP dataset folder (does not exist)")
         return rep
+    if is_webdataset_folder(root):  # a folder of BOP-webdataset shards is one split itself
+        rep.skipped = [str(root)]
+        return rep
+    found = _split_dirs(root)
+    web = [w for w in bop_splits(root) if w not in found and (split is None or w == split)]
+    rep.skipped = [str(root / w) for w in web]
+    if web and not found:  # BOP-webdataset only: its samples carry their own cameras
+        return rep
     size, scale = _check_camera(root, rep.problems)
     if not (root / "models" / "models_info.json").is_file():
         dirs = sorted(p.name for p in root.glob("models*") if p.is_dir())
@@ -252,8 +270,7 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
             obj_ids = ids
     rec = _export_record(root, rep.problems)
     _check_targets(root, rep.problems)
-    found = _split_dirs(root)
-    if split is not None and split not in found:
+    if split is not None and split not in found and split not in web:
         rep.problems.append(f"{root / split}: no such split folder with scenes (splits here: {found})")
     rep.splits = [split] if split is not None and split in found else ([] if split is not None else found)
     if split is None and not found:
@@ -319,6 +336,8 @@ def print_report(rep: BopVerifyReport, strict: bool) -> int:
         print(f"PROBLEM  {p}")
     for p in rep.incomplete:
         print(f"INCOMPLETE  {p}")
+    for s in rep.skipped:
+        print(f"SKIPPED  {s}: BOP-webdataset shards (shard-*.tar), which verify does not check")
     for s in rep.missing:
         print(f"MISSING  scene {s}: no scene folder, expected by {rep.expected_from}")
     missing = f", {len(rep.missing)} missing" if rep.missing else ""
