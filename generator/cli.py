@@ -36,7 +36,7 @@ def make_renderer(cfg):
         return FakeRenderer()
     from blender_scenes import BlenderRenderer
 
-    return BlenderRenderer(device=cfg.render.device, filter_width=cfg.render.filter_width)
+    return BlenderRenderer()  # every Cycles setting comes with each scene (spec.render, from cfg.render)
 
 
 def _resolve_config(args: argparse.Namespace):
