@@ -29,17 +29,18 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     from blender_scenes.renderer import BlenderRenderer  # bpy import + Blender start are part of the startup time
 
-    renderer = BlenderRenderer(device=args.device, threads=args.threads, filter_width=args.filter_width)
+    renderer = BlenderRenderer(threads=args.threads)
     startup = time.perf_counter() - t0
     K = default_K(args.width, args.height)
-    keys = ("build", "render", "cycles_sync", "cycles_path_trace", "extract", "raster", "cleanup", "total")
+    keys = ("build", "render", "cycles_sync", "cycles_path_trace", "extract", "raster", "extract_wait", "cleanup",
+            "total")
     sums = dict.fromkeys(keys, 0.0)
     frames = 0
     with tempfile.TemporaryDirectory() as tmp:
         for s in range(args.scenes + 1):
             spec = demo_spec(f"{tmp}/scene{s}", n_objects=args.objects, n_views=args.views, width=args.width,
                              height=args.height, samples=args.samples, denoise=not args.no_denoise, K=K, seed=s,
-                             scene_id=s)
+                             scene_id=s, filter_width=args.filter_width, device=args.device)
             renderer.render(spec)
             t = renderer.last_timings
             label = "warm-up" if s == 0 else f"scene {s}"
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     renderer.close()
 
     total = sums["total"]
-    outside_render = sums["build"] + sums["extract"] + sums["raster"] + sums["cleanup"]
+    outside_render = sums["build"] + sums["extract_wait"] + sums["cleanup"]  # extract + raster: on a thread
     outside_trace = total - sums["cycles_path_trace"]
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"\n{args.width}x{args.height}, {args.samples} samples, denoise={not args.no_denoise}, "
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"seconds per frame: {total / frames:.3f}")
     for k in keys[:-1]:
         print(f"  {k:<18} {sums[k] / frames:8.3f} s/frame  {100 * sums[k] / total:5.1f} %")
-    print(f"outside the render calls (build + extract + raster + cleanup): {100 * outside_render / total:.1f} %")
+    print(f"outside the render calls (build + waiting for the extraction thread + cleanup): "
+          f"{100 * outside_render / total:.1f} %")
     print(f"outside Cycles' path tracing (everything but cycles_path_trace): {100 * outside_trace / total:.1f} %")
     print(f"peak RSS: {peak_mib:.0f} MiB")
 

@@ -122,6 +122,8 @@ def demo_spec(
     textured: bool = True,
     seed: int = 0,
     scene_id: int = 0,
+    filter_width: float = 0.01,
+    device: str = "CPU",
 ) -> SceneSpec:
     """A complete ``SceneSpec`` (see module docstring); objects sit on a ring of radius ~12 cm, not touching."""
     folder = Path(folder)
@@ -149,6 +151,6 @@ def demo_spec(
                         size_m=0.2)]
     camera = CameraSpec(K=default_K(width, height) if K is None else np.asarray(K, dtype=np.float64), width=width,
                         height=height, T_world_cam=view_poses(n_views))
-    render = RenderSettings(samples=samples, denoise=denoise, seed=seed)
+    render = RenderSettings(samples=samples, denoise=denoise, seed=seed, filter_width=filter_width, device=device)
     return SceneSpec(scene_id=scene_id, seed=seed, objects=objects, box=box, world=world, lights=lights, camera=camera,
                      render=render)

@@ -1,6 +1,6 @@
 """Which Cycles device renders: the choice among what Blender's Cycles preferences report (no bpy import here).
 
-``render.device`` (``generator.config``) or ``BlenderRenderer(device=...)``:
+``render.device`` (``generator.config``, reaching the renderer as ``spec.render.device``):
 
 * ``"CPU"``: the CPU.
 * ``"GPU"``: the first GPU backend with a device, in the order of ``GPU_PREFERENCE`` -- OptiX (NVIDIA RTX, fastest

@@ -4,8 +4,11 @@ imports ``bpy``.
 One renderer per process (bpy is one global Blender state). It starts from an empty factory scene once, keeps
 the render settings, the two view layers and the camera, and per scene builds the box, world, lights and
 objects from the ``SceneSpec``, renders every view by moving only the camera (``use_persistent_data`` keeps the
-synced Cycles scene, BVH and textures between the views), reads the passes back from one multilayer EXR per view,
-and deletes everything it created.
+synced Cycles scene, BVH and textures between the views), reads the passes back from one multilayer EXR per view
+(on an extraction thread, while the next view renders: bpy releases the GIL in the render call), and deletes
+everything it created. The EXR round trip stays because bpy 5.0.1 without a UI hands no pixels over otherwise
+(checked: the ``Render Result`` image has no pixels, a compositor Viewer node makes no image in background mode);
+writing a 640x480 aux EXR costs ~20 ms of the render call, reading it ~15 ms on the thread.
 
 Pass layout (one render call per view, both view layers written to one multilayer EXR)
     ``rgb``  full samples (``scene.cycles.samples``), adaptive sampling, OpenImageDenoise: Combined only
@@ -21,15 +24,15 @@ Pass layout (one render call per view, both view layers written to one multilaye
     whenever the pixel aspect is not 1 (fx != fy).
 
 Anti-aliasing (``filter_width``)
-    Cycles' pixel filter width is a scene setting shared by all view layers. ``filter_width = 0.01`` (this class's
-    default; the generator's config default is ``render.filter_width = 1.5``)
-    point-samples the RGB too: every RGB sample goes through the pixel centre, so silhouettes and textures are
-    aliased (no sub-pixel coverage blending, visible as stair-steps on edges), but RGB, mask, depth and UV agree
-    pixel for pixel, which keeps per-pixel re-texturing through the UV pass exact. A larger width (e.g. 1.5,
-    Blender's Blackman-Harris default) gives anti-aliased, camera-like RGB; then each view takes two render calls
-    (``rgb`` with the wide filter, then ``aux`` with 1 sample and the 0.01 px filter, re-using the synced scene),
-    which measured no slower (the second call's overhead is a few ms at 640x480): the aux passes are identical
-    in both modes, only silhouette / texture pixels of the RGB change.
+    Cycles' pixel filter width is a scene setting shared by all view layers (``spec.render.filter_width``; the
+    config's default ``render.filter_width = 1.5``). ``filter_width = 0.01`` point-samples the RGB too: every RGB
+    sample goes through the pixel centre, so silhouettes and textures are aliased (no sub-pixel coverage blending,
+    visible as stair-steps on edges), but RGB, mask, depth and UV agree pixel for pixel, which keeps per-pixel
+    re-texturing through the UV pass exact. A larger width (e.g. 1.5, Blender's Blackman-Harris default) gives
+    anti-aliased, camera-like RGB; then each view takes two render calls (``rgb`` with the wide filter, then ``aux``
+    with 1 sample and the 0.01 px filter, re-using the synced scene), which measured no slower (the second call's
+    overhead is a few ms at 640x480): the aux passes are identical in both modes, only silhouette / texture pixels
+    of the RGB change.
 
 Memory
     Everything a scene creates is deleted after it (plus ``orphans_purge``), and Cycles' persistent session is
@@ -41,7 +44,7 @@ Colour
     tone curve; values above 1 clip.
 
 ``px_count_all`` is not rendered: each object's canonical mesh is rasterised alone with ``generator.core.raster``
-(milliseconds) using ``T_cam_obj = inv(T_world_cam) @ T_world_obj``.
+(its exact coverage masks, milliseconds; on the extraction thread) using ``T_cam_obj = inv(T_world_cam) @ T_world_obj``.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ import tempfile
 import time
 import weakref
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
 import bpy
 import numpy as np
@@ -79,35 +83,38 @@ _ACTIVE: weakref.ref | None = None  # the one open renderer of this process
 class BlenderRenderer(SceneBuilder):
     """Cycles renderer implementing the renderer contract of ``generator.core.spec``.
 
-    Args:
-        device: ``"CPU"``, ``"GPU"`` (OptiX, then CUDA, HIP, Metal, oneAPI: the first with a device) or one GPU
-            backend (``"CUDA"``, ``"OPTIX"``, ...), any case (``blender_scenes.devices``). A GPU requested here or by
-            ``spec.render.device`` is used when Cycles finds one, otherwise the CPU renders and one line says so
-            (stderr); ``last_device`` says what rendered the last scene.
+    Every Cycles setting of a scene comes with the scene, in ``spec.render`` (``RenderSettings``: samples, adaptive
+    threshold, denoising, bounces, seed, ``filter_width``, ``device``), which ``generator.core.scene`` fills from the
+    config's ``render`` section: a new setting is a field of the config, of ``RenderSettings`` and a line here.
+    ``device``: ``"CPU"``, ``"GPU"`` (OptiX, then CUDA, HIP, Metal, oneAPI: the first with a device) or one GPU
+    backend (``"CUDA"``, ``"OPTIX"``, ...), any case (``blender_scenes.devices``); a GPU is used when Cycles finds one,
+    otherwise the CPU renders and one line says so (stderr). ``filter_width``: the RGB's pixel filter width in pixels
+    (module docstring): ``EXACT_FILTER_WIDTH`` (0 means the same) point-samples the RGB, one render call per view;
+    larger gives anti-aliased RGB, two calls per view.
+
+    Args (the process's resources, not the scene's: no pixel depends on them):
         threads: CPU render threads, 0 = all cores.
-        filter_width: pixel filter width in pixels for the RGB (see module docstring). ``EXACT_FILTER_WIDTH``
-            (default; 0 means the same): point-sampled RGB, one render call per view. Larger: anti-aliased RGB, two
-            calls per view. The generator passes its config's ``render.filter_width`` (default 1.5).
         tmp_dir: parent folder for the per-view EXR files (a private subfolder is made and removed on close).
         quiet: silence Blender's per-render stdout lines.
 
     Attributes:
         last_timings: seconds spent in the last ``render``: ``build`` (scene construction in bpy), ``render``
             (the ``bpy.ops.render.render`` calls: Cycles sync + path tracing + denoising + writing the EXR),
-            ``extract`` (reading the EXRs, converting passes), ``raster`` (``px_count_all``), ``cleanup``
-            (deleting the scene's data blocks) and ``total`` (wall time of ``render``); plus Cycles' own
+            ``extract`` (reading the EXRs, converting passes) and ``raster`` (``px_count_all``), both on the
+            renderer's extraction thread while the next view renders, ``extract_wait`` (waiting for that thread
+            after the last view), ``cleanup`` (deleting the scene's data blocks) and ``total`` (wall time of
+            ``render``); plus Cycles' own
             statistics from the EXR headers (10 ms resolution, part of ``render``): ``cycles_sync`` and
             ``cycles_path_trace`` (sample rendering, summed over view layers).
         last_device: ``"CPU"`` or the GPU backend the last scene rendered on; ``last_device_names`` its devices'
-            names (recorded with ``versions()`` in a shard manifest's ``software``).
+            names (recorded with ``versions()`` in a shard manifest's ``software``); ``filter_width`` the last
+            scene's.
     """
 
     def __init__(
         self,
         *,
-        device: str = "CPU",
         threads: int = 0,
-        filter_width: float = EXACT_FILTER_WIDTH,
         tmp_dir: str | os.PathLike | None = None,
         quiet: bool = True,
     ) -> None:
@@ -115,11 +122,9 @@ class BlenderRenderer(SceneBuilder):
         other = _ACTIVE() if _ACTIVE is not None else None
         if other is not None and not other._closed:
             raise RuntimeError("another BlenderRenderer is open in this process (bpy is one global state): close it")
-        if not filter_width >= 0:
-            raise ValueError(f"filter_width must be >= 0 (0: point-sampled RGB), got {filter_width}")
-        self.device = _check_device(device)
         self.threads = int(threads)
-        self.filter_width = max(EXACT_FILTER_WIDTH, float(filter_width))  # Blender's minimum; 0 means that
+        self.filter_width = EXACT_FILTER_WIDTH  # the last scene's (spec.render.filter_width)
+        self._pool: ThreadPoolExecutor | None = None  # the extraction thread (started by the first render)
         self.quiet = bool(quiet)
         self._tmp = tempfile.mkdtemp(prefix="blender_render_", dir=None if tmp_dir is None else str(tmp_dir))
         # Removes the folder on close(), on garbage collection or at interpreter exit, whichever comes first.
@@ -133,7 +138,6 @@ class BlenderRenderer(SceneBuilder):
         self._mesh_cache: OrderedDict[str, tuple] = OrderedDict()
         self._mesh_cache_bytes = 0
         self._device_choices: dict[str, DeviceChoice] = {}  # per request: what it found (probed once)
-        self._cycles_stats = {"sync": 0.0, "path_trace": 0.0}
         self.last_timings: dict[str, float] = {}
         self.last_device = "CPU"
         self.last_device_names: tuple[str, ...] = (cpu_name(),)
@@ -220,6 +224,9 @@ class BlenderRenderer(SceneBuilder):
             return
         with contextlib.suppress(Exception):
             self._cleanup()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         self._rm_tmp()
         self._mesh_cache.clear()
         self._mesh_cache_bytes = 0
@@ -260,9 +267,12 @@ class BlenderRenderer(SceneBuilder):
         if len(set(inst_ids)) != n_obj or any(not 0 < i < 65536 for i in inst_ids):
             raise ValueError(f"inst_ids must be unique in 1..65535, got {inst_ids}")
         intr = blender_intrinsics(K, W, H, SENSOR_WIDTH_MM)
-        timings = dict.fromkeys(("build", "render", "extract", "raster", "cleanup"), 0.0)
-        self._cycles_stats = {"sync": 0.0, "path_trace": 0.0}
+        timings = dict.fromkeys(("build", "render", "extract", "raster", "extract_wait", "cleanup", "cycles_sync",
+                                 "cycles_path_trace"), 0.0)
         out = empty_render_output(V, H, W, n_obj)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="blender-extract")
+        jobs: list[Future] = []
         try:
             t0 = time.perf_counter()
             self._cleanup()  # in case a previous render raised half-way
@@ -274,24 +284,22 @@ class BlenderRenderer(SceneBuilder):
                 self._scene.cycles.seed = int((int(spec.render.seed) + v) % 2**31)
                 self._cam_obj.matrix_world = _matrix(blender_matrix_world(T_world_cam[v]))
                 t0 = time.perf_counter()
-                passes = self._render_view(v)
+                paths = self._render_view(v)
                 timings["render"] += time.perf_counter() - t0
-                t0 = time.perf_counter()
-                self._extract(passes, T_world_cam[v], out, v)
-                timings["extract"] += time.perf_counter() - t0
-                t0 = time.perf_counter()
-                T_cam_world = invert_T(T_world_cam[v])
-                alone = [(transform_points(T_cam_world @ np.asarray(o.T_world_obj, dtype=np.float64), Vo), Fo)
-                         for o, (Vo, Fo) in zip(spec.objects, meshes, strict=True)]
-                out["px_count_all"][v] = unoccluded_pixel_counts(alone, K, H, W, near=float(cam.clip_near))
-                timings["raster"] += time.perf_counter() - t0
+                # The EXRs are read, converted and px_count_all counted on the extraction thread while the next
+                # view renders (bpy releases the GIL during the render call); the same arithmetic, so the same bits.
+                jobs.append(self._pool.submit(self._finish_view, paths, spec, meshes, T_world_cam[v], out, v))
+            t0 = time.perf_counter()
+            for job in jobs:  # in view order
+                for key, t in job.result().items():
+                    timings[key] += t
+            timings["extract_wait"] = time.perf_counter() - t0
         finally:
+            wait(jobs)  # nothing reads the scene's files any more
             t0 = time.perf_counter()
             self._cleanup()
             timings["cleanup"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        timings["cycles_sync"] = self._cycles_stats["sync"]
-        timings["cycles_path_trace"] = self._cycles_stats["path_trace"]
         self.last_timings = timings
         unknown = set(np.unique(out["instance"]).tolist()) - {0, *inst_ids}
         if unknown:
@@ -302,6 +310,9 @@ class BlenderRenderer(SceneBuilder):
     def _apply_settings(self, spec: SceneSpec, intr) -> None:
         scene, cyc, rs = self._scene, self._scene.cycles, spec.render
         self.last_device = self._select_device(rs.device)
+        if not rs.filter_width >= 0:
+            raise ValueError(f"filter_width must be >= 0 (0: point-sampled RGB), got {rs.filter_width}")
+        self.filter_width = max(EXACT_FILTER_WIDTH, float(rs.filter_width))  # Blender's minimum; 0 means that
         cyc.samples = max(1, int(rs.samples))
         cyc.use_adaptive_sampling = rs.adaptive_threshold > 0
         if rs.adaptive_threshold > 0:
@@ -324,9 +335,7 @@ class BlenderRenderer(SceneBuilder):
     def _select_device(self, requested: str) -> str:
         """Set Cycles' device for a scene that asks for ``requested`` (``blender_scenes.devices``); the first time a
         GPU request finds none, print one line and render on the CPU."""
-        req = _check_device(requested)
-        if req == "CPU" and self.device != "CPU":
-            req = self.device
+        req = check_device(requested)
         cyc = self._scene.cycles
         if req not in self._device_choices:
             choice = choose_device(bpy.context.preferences.addons["cycles"].preferences, req)
@@ -348,14 +357,14 @@ class BlenderRenderer(SceneBuilder):
         return choice.backend
 
     # ---------------------------------------------------------------------------------------------------- build
-    def _render_view(self, v: int) -> dict[str, np.ndarray]:
-        """Render the current camera; returns the passes of both view layers (``read_multilayer_exr`` keys)."""
+    def _render_view(self, v: int) -> list[str]:
+        """Render the current camera; returns the EXR files holding the passes of both view layers."""
         cyc = self._scene.cycles
         if self.filter_width <= EXACT_FILTER_WIDTH:
             calls = [((self._rgb_layer, self._aux_layer), EXACT_FILTER_WIDTH)]
         else:  # anti-aliased RGB: the aux layer needs its own call with the pixel-centre filter
             calls = [((self._rgb_layer,), self.filter_width), ((self._aux_layer,), EXACT_FILTER_WIDTH)]
-        passes: dict[str, np.ndarray] = {}
+        paths = []
         for c, (layers, width) in enumerate(calls):
             for vl in (self._rgb_layer, self._aux_layer):
                 vl.use = vl in layers
@@ -366,14 +375,33 @@ class BlenderRenderer(SceneBuilder):
                 result = bpy.ops.render.render(write_still=True)
             if "FINISHED" not in result or not os.path.exists(path):
                 raise RuntimeError(f"Cycles render failed ({result}); no file at {path}")
+            paths.append(path)
+        return paths
+
+    def _finish_view(self, paths: list[str], spec: SceneSpec, meshes: list, T_world_cam: np.ndarray, out: dict,
+                     v: int) -> dict[str, float]:
+        """On the extraction thread: view ``v``'s EXRs into ``out`` (removed after), its ``px_count_all``; returns
+        the seconds it took and Cycles' statistics from the EXR headers."""
+        t0 = time.perf_counter()
+        stats = {"cycles_sync": 0.0, "cycles_path_trace": 0.0}
+        passes: dict[str, np.ndarray] = {}
+        for path in paths:
             header: dict = {}
             try:
                 passes.update(read_multilayer_exr(path, header))
             finally:
                 os.remove(path)
             for k, t in cycles_times(header).items():
-                self._cycles_stats[k] += t
-        return passes
+                stats[f"cycles_{k}"] += t
+        self._extract(passes, T_world_cam, out, v)
+        t1 = time.perf_counter()
+        cam = spec.camera
+        T_cam_world = invert_T(T_world_cam)
+        alone = [(transform_points(T_cam_world @ np.asarray(o.T_world_obj, dtype=np.float64), Vo), Fo)
+                 for o, (Vo, Fo) in zip(spec.objects, meshes, strict=True)]
+        out["px_count_all"][v] = unoccluded_pixel_counts(alone, np.asarray(cam.K, dtype=np.float64), int(cam.height),
+                                                         int(cam.width), near=float(cam.clip_near))
+        return {**stats, "extract": t1 - t0, "raster": time.perf_counter() - t1}
 
     def _extract(self, passes: dict[str, np.ndarray], T_world_cam: np.ndarray, out: dict, v: int) -> None:
         try:
@@ -436,22 +464,12 @@ def _aux_override_material() -> bpy.types.Material:
     return mat
 
 
-def _check_device(device: str) -> str:
-    return check_device(device)
-
-
 def _alive(idb: bpy.types.ID) -> bool:
     try:
         idb.name  # noqa: B018 - raises ReferenceError once the data block is gone
         return True
     except ReferenceError:
         return False
-
-
-
-
-
-
 
 
 @contextlib.contextmanager

@@ -234,12 +234,9 @@ def test_normals_unit_in_camera_frame(rendered):
 def test_antialiased_rgb_keeps_exact_aux_passes(renderer, rendered):
     """filter_width > 0.01: RGB gets a wide pixel filter, the aux passes a second 1-sample, pixel-centre call."""
     spec, out, _ = rendered
-    old = renderer.filter_width
-    renderer.filter_width = 1.5
-    try:
-        aa = renderer.render(spec)
-    finally:
-        renderer.filter_width = old
+    assert spec.render.filter_width == 0.01  # demo_spec's default: point-sampled
+    aa = renderer.render(dataclasses.replace(spec, render=dataclasses.replace(spec.render, filter_width=1.5)))
+    assert renderer.versions()["filter_width"] == "1.5"  # the spec's setting reached Cycles
     for key in ("instance", "depth", "uv", "px_count_all"):
         np.testing.assert_array_equal(aa[key], out[key], err_msg=key)
     np.testing.assert_allclose(aa["normal"], out["normal"], atol=1e-6)
@@ -255,14 +252,9 @@ def test_antialiased_rgb_blends_silhouettes_mask_stays_exact(renderer, tmp_path)
     spec = demo_spec(tmp_path, n_objects=1, n_views=1, width=64, height=48, samples=4, hdri=False, textured=False)
     spec.objects[0].material = MaterialSpec(base_color=(0.9, 0.9, 0.9), roughness=1.0)
     spec.box.floor_material = spec.box.wall_material = MaterialSpec(base_color=(0.02, 0.02, 0.02))
-    old = renderer.filter_width
-    try:
-        renderer.filter_width = 0.01  # what filter_width=0 becomes
-        point = renderer.render(spec)
-        renderer.filter_width = 1.5
-        aa = renderer.render(spec)
-    finally:
-        renderer.filter_width = old
+    point = renderer.render(dataclasses.replace(spec, render=dataclasses.replace(spec.render, filter_width=0)))
+    assert renderer.filter_width == 0.01  # what filter_width=0 becomes
+    aa = renderer.render(dataclasses.replace(spec, render=dataclasses.replace(spec.render, filter_width=1.5)))
     np.testing.assert_array_equal(aa["instance"], point["instance"])
     np.testing.assert_array_equal(aa["depth"], point["depth"])
     mask = point["instance"][0] == spec.objects[0].inst_id

@@ -251,9 +251,7 @@ def sample_scene(
         )
     c = cfg.camera
     cam = CameraSpec(K=intrinsics(cfg), width=c.width, height=c.height, T_world_cam=np.zeros((0, 4, 4)))
-    r = cfg.render
-    render = RenderSettings(samples=r.samples, adaptive_threshold=r.adaptive_threshold, denoise=r.denoise,
-                            device=r.device, max_bounces=r.max_bounces, seed=int(seed % (2**31)))
+    render = RenderSettings.from_config(cfg.render, seed=int(seed % (2**31)))
     return SceneSpec(scene_id=scene_id, seed=seed, objects=insts, box=box, world=world, lights=lights, camera=cam,
                      render=render)
 

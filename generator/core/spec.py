@@ -126,12 +126,25 @@ class CameraSpec:
 
 @dataclass
 class RenderSettings:
+    """Every Cycles setting of a scene: the one route from the config's ``render`` section to the renderer
+    (``from_config``). A new setting is a field here and in ``generator.config.RenderConfig`` (same name) and what
+    the renderer does with it; nothing in between changes."""
+
     samples: int = 16
     adaptive_threshold: float = 0.05
     denoise: bool = True
     device: str = "CPU"  # generator.config.RENDER_DEVICES: CPU | GPU (the first backend found) | CUDA | OPTIX | ...
     max_bounces: int = 4
     seed: int = 0  # Cycles' own seed, derived from the scene seed
+    # The RGB's pixel filter width (px); 0: point-sampled (specs recorded before the field came had the config's 1.5)
+    filter_width: float = 1.5
+
+    @classmethod
+    def from_config(cls, section: Any, seed: int) -> RenderSettings:
+        """The settings of a scene with Cycles seed ``seed``: every other field from the config section of the same
+        name (``GeneratorConfig.render``)."""
+        return cls(seed=int(seed), **{f.name: getattr(section, f.name) for f in dataclasses.fields(cls)
+                                      if f.name != "seed"})
 
 
 @dataclass

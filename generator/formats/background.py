@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,6 +25,14 @@ class BackgroundWrites:
         self.max_pending = int(max_pending)
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name_prefix=name)
         self._pending: deque[Future] = deque()
+        self.busy_s = 0.0  # seconds the worker thread spent in the calls
+
+    def _timed(self, fn: Callable[..., Any], *args: Any) -> Any:
+        t = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            self.busy_s += time.perf_counter() - t
 
     def __len__(self) -> int:
         """Calls submitted and not yet collected."""
@@ -33,7 +42,7 @@ class BackgroundWrites:
         if self._pool is None:
             raise RuntimeError("BackgroundWrites: closed")
         self._reap(keep=self.max_pending - 1)
-        self._pending.append(self._pool.submit(fn, *args))
+        self._pending.append(self._pool.submit(self._timed, fn, *args))
 
     def flush(self) -> None:
         """Wait for every call submitted so far (raises the first failure)."""

@@ -12,14 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from generator.config import ConfigError, GeneratorConfig
+from generator.config import ConfigError
 from generator.core.annotate import annotate_scene
-from generator.core.conventions import derive_seed, make_rng
-from generator.core.scene import SceneSamplingError, place_on_floor, sample_cameras, sample_scene
+from generator.core.conventions import derive_seed
+from generator.core.scene import SceneSamplingError
 from generator.core.sensor import sensor_depth
 from generator.core.spec import SceneSpec
 from generator.errors import UserError
-from generator.formats.assetrefs import portable_scene_dict
 from generator.formats.shards import (
     DATASET_FILE,
     MANIFEST_FILE,
@@ -34,9 +33,9 @@ from generator.formats.shards import (
     shard_name,
 )
 from generator.run.dataset import DatasetConfigMismatchError, DatasetContext, output_errors
+from generator.run.prefetch import MAX_SCENE_ATTEMPTS, ScenePrefetcher, plan_scene
 
 # ------------------------------------------------------------------------------------------------------ shards
-MAX_SCENE_ATTEMPTS = 8
 # dataset.json's config hash by (inode, size, mtime): resume checks it once per shard, and a big object table takes a
 # while to parse. A replaced file (new inode) or any edit that changes size or mtime is read again.
 _HASH_CACHE: dict[Path, tuple[tuple[int, int, int], str]] = {}
@@ -105,24 +104,22 @@ def _set_aside(shard_dir: Path) -> Path:
     return dst
 
 
-def _settle(spec: SceneSpec, cfg: GeneratorConfig, rng: np.random.Generator) -> tuple[SceneSpec, list, dict]:
-    if cfg.scene.placement == "floor":
-        return place_on_floor(spec, rng), [], {}
-    from generator.physics import sample_drop_poses, settle
-
-    res = settle(sample_drop_poses(spec, rng, cfg.physics), rng, cfg.physics)
-    if not res.spec.objects:
-        raise SceneSamplingError("every object was dropped by physics")
-    return res.spec, list(res.dropped), {"physics_s": getattr(res, "wall_time_s", 0.0)}
-
-
 def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, heartbeat=None,
-                 background_writes: bool = True) -> Path:
+                 background_writes: bool = True, prefetch: bool | None = None) -> Path:
     """Render shard ``index`` of the dataset (skipped if complete). Returns the shard folder.
 
     ``background_writes``: frames are encoded and written on the shard writer's thread while the next scene is
     sampled, settled and rendered (``ShardWriter(background=True)``; the same bytes); False writes each scene's
-    frames before the next starts (``make bench-render`` times both).
+    frames before the next starts. ``prefetch``: scene k+1 is sampled, settled and given its cameras in a helper
+    process while scene k renders (``generator.run.prefetch``; the same bytes); None (default) does it where it
+    pays, with physics placement and more than one scene per shard; False plans each scene in this process right
+    before it renders (``make bench-render`` times both ways).
+
+    The manifest's ``timings`` (seconds, summed over the shard's scenes): ``sample_s`` / ``physics_s`` wherever they
+    ran, ``prefetched_s`` the part of them the helper did, ``prefetch_wait_s`` this process waiting for the helper,
+    ``render_s`` the renderer's calls (``renderer_*_s`` its stages, ``cycles_*_s`` Cycles' own sync and path
+    tracing), ``annotate_s``, ``write_s`` this process handing frames to the writer and waiting for it,
+    ``writer_busy_s`` the writer's thread encoding and writing (with ``background_writes``).
 
     ``progress`` (optional) is called with the number of frames just written, for progress bars; ``heartbeat``
     (optional) after every scene, to keep a claim alive (``generator.run.executors``).
@@ -135,53 +132,39 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
         with output_errors(f"setting torn shard {index} aside", root):
             _set_aside(root / SHARDS_DIR / shard_name(index))
     seed = derive_seed(cfg.seed, index)
-    timings = {"sample_s": 0.0, "physics_s": 0.0, "render_s": 0.0, "annotate_s": 0.0, "write_s": 0.0}
+    S = cfg.scene.scenes_per_shard
+    if prefetch is None:
+        prefetch = cfg.scene.placement == "physics" and S > 1
+    timings = dict.fromkeys(("sample_s", "physics_s", "prefetched_s", "prefetch_wait_s", "render_s", "annotate_s",
+                             "write_s"), 0.0)
     with (output_errors(f"writing shard {index}", root),
           ShardWriter(root, index, seed=seed, config_hash=cfg.hash(), format_version=cfg.output.format_version,
-                      background=background_writes) as w):
-        # write_s: the time this loop spends handing frames to the writer's thread and waiting for them
-        for k in range(cfg.scene.scenes_per_shard):
-            scene_id = index * cfg.scene.scenes_per_shard + k
-            for attempt in range(MAX_SCENE_ATTEMPTS):
-                rng = make_rng(cfg.seed, "shard", index, "scene", k, "attempt", attempt)
-                scene_seed = derive_seed(cfg.seed, "shard", index, "scene", k, "attempt", attempt)
+                      background=background_writes) as w,
+          ScenePrefetcher(ctx, index, enabled=prefetch) as plans):
+        plans.request(1)  # the helper starts and plans scene 1 while this process plans and renders scene 0
+        for k in range(S):
+            scene_id = index * S + k
+            plan = plans.take(k)
+            plans.request(k + 1)
+            while True:
+                for name, v in plan.timings.items():
+                    timings[name] += v
+                    timings["prefetched_s"] += v if plan.helper else 0.0
+                for what, reason, extra in plan.skips:
+                    w.record_skip(what, reason, **extra)
                 try:
-                    t = time.perf_counter()
-                    spec = sample_scene(cfg, ctx.objects, rng, scene_id=scene_id, seed=scene_seed,
-                                        textures=ctx.textures, hdris=ctx.hdris, pbr_sets=ctx.pbr_sets)
-                    timings["sample_s"] += time.perf_counter() - t
-                    t = time.perf_counter()
-                    spec, dropped, _ = _settle(spec, cfg, rng)
-                    timings["physics_s"] += time.perf_counter() - t
-                    t = time.perf_counter()
-                    spec = sample_cameras(spec, cfg, rng)
-                    timings["sample_s"] += time.perf_counter() - t
-                    t = time.perf_counter()
-                    images = renderer.render(spec)
-                    timings["render_s"] += time.perf_counter() - t
-                    for name, v in (getattr(renderer, "last_timings", None) or {}).items():
-                        # Cycles' own sync / path-tracing time and the renderer's stages, for the benchmark
-                        key = f"{name}_s" if name.startswith("cycles_") else f"renderer_{name}_s"
-                        if name != "total":
-                            timings[key] = timings.get(key, 0.0) + float(v)
-                    # Texture coordinates repeat (tiled textures have UVs beyond [0, 1]): store them wrapped, which
-                    # is what a repeating texture lookup does, so the UV pass is always in [0, 1).
-                    uv = images["uv"]
-                    images["uv"] = np.where(images["instance"][..., None] > 0, uv - np.floor(uv), 0.0).astype(
-                        np.float32)
-                    t = time.perf_counter()
-                    frames = annotate_scene(spec, images)
-                    timings["annotate_s"] += time.perf_counter() - t
+                    images, frames = _render_scene(renderer, plan.spec, timings)
                     break
                 except (ConfigError, UserError):
                     raise  # the config or an input is wrong: resampling cannot help, and must not hide it
                 except (SceneSamplingError, RuntimeError, ValueError) as e:
-                    w.record_skip(f"scene {scene_id} attempt {attempt}", f"{type(e).__name__}: {e}",
-                                  scene_id=scene_id, attempt=attempt)
-                    if attempt == MAX_SCENE_ATTEMPTS - 1:
+                    w.record_skip(f"scene {scene_id} attempt {plan.attempt}", f"{type(e).__name__}: {e}",
+                                  scene_id=scene_id, attempt=plan.attempt)
+                    if plan.attempt == MAX_SCENE_ATTEMPTS - 1:
                         raise RuntimeError(f"shard {index}: scene {scene_id} failed {MAX_SCENE_ATTEMPTS} times; "
                                            f"last error: {e}") from e
-            for inst_id, reason in dropped:
+                    plan = plan_scene(ctx, index, k, plan.attempt + 1)  # the next attempt, here
+            for inst_id, reason in plan.dropped:
                 w.record_skip(f"scene {scene_id} instance {inst_id}", str(reason), scene_id=scene_id)
             t = time.perf_counter()
             for v, fr in enumerate(frames):
@@ -193,13 +176,16 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                 w.add_frame(imgs, fr)
                 if progress:
                     progress(1)
-            w.add_scene(portable_scene_dict(spec.to_dict(), root))  # paths relative to root or content hashes
+            w.add_scene(plan.record)  # paths relative to root or content hashes
             timings["write_s"] += time.perf_counter() - t
             if heartbeat:
                 heartbeat()
         t = time.perf_counter()
         w.flush()
         timings["write_s"] += time.perf_counter() - t
+        timings["prefetch_wait_s"] = plans.wait_s
+        if background_writes:
+            timings["writer_busy_s"] = w.background_busy_s
         software = {}
         if hasattr(renderer, "versions"):
             software.update(renderer.versions())
@@ -211,5 +197,25 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
             except ImportError:
                 pass
         return w.finalize(software=software, timings={k: round(v, 4) for k, v in timings.items()})
+
+
+def _render_scene(renderer, spec: SceneSpec, timings: dict[str, float]) -> tuple[dict[str, np.ndarray], list]:
+    """Render every view of ``spec`` and annotate them: (images, frame annotations); adds to ``timings``."""
+    t = time.perf_counter()
+    images = renderer.render(spec)
+    timings["render_s"] += time.perf_counter() - t
+    for name, v in (getattr(renderer, "last_timings", None) or {}).items():
+        # Cycles' own sync / path-tracing time and the renderer's stages, for the benchmark
+        key = f"{name}_s" if name.startswith("cycles_") else f"renderer_{name}_s"
+        if name != "total":
+            timings[key] = timings.get(key, 0.0) + float(v)
+    # Texture coordinates repeat (tiled textures have UVs beyond [0, 1]): store them wrapped, which is what a
+    # repeating texture lookup does, so the UV pass is always in [0, 1).
+    uv = images["uv"]
+    images["uv"] = np.where(images["instance"][..., None] > 0, uv - np.floor(uv), 0.0).astype(np.float32)
+    t = time.perf_counter()
+    frames = annotate_scene(spec, images)
+    timings["annotate_s"] += time.perf_counter() - t
+    return images, frames
 
 
