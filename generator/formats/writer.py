@@ -124,11 +124,6 @@ class ShardWriter:
         """Seconds the background writer's thread has spent encoding and writing frames so far (0 in the foreground)."""
         return 0.0 if self._bg is None else self._bg.busy_s
 
-    @property
-    def background_busy_s(self) -> float:
-        """Seconds the background writer's thread has spent encoding and writing frames so far (0 in the foreground)."""
-        return 0.0 if self._bg is None else self._bg.busy_s
-
     def flush(self) -> None:
         """Wait until every frame added so far is on disk (raises a background write's failure)."""
         if self._bg is not None:
