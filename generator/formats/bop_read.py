@@ -50,7 +50,15 @@ from typing import Any
 
 import numpy as np
 
+from generator.formats.bop_info import (  # noqa: F401 (_symmetry_m: re-exported)
+    BOP_FORMAT_DOC,
+    EXPORT_MARKER,
+    KNOWN_OBJECT_NAMES,
+    _symmetry_m,
+    bop_objects,
+)
 from generator.formats.bop_scene import BopScene, _read_json, bbox_from_bop
+from generator.formats.bop_tar import BopWebDataset
 from generator.formats.ply import BopFormatError, PlyMesh, load_ply, read_ply  # noqa: F401 (re-exported)
 from generator.formats.shards import Dataset, DatasetAccess, open_dataset
 
@@ -73,24 +81,8 @@ __all__ = [
     "read_ply",
 ]
 
-BOP_FORMAT_DOC = "https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md"
-EXPORT_MARKER = "bop_export.json"  # written by generator.formats.bop_export (ours, not BOP's)
 _SCENE_DIR = re.compile(r"^\d+$")
 _TAR_SHARD = re.compile(r"^shard-(\d+)\.tar$")
-
-#: Object names of the BOP versions of LineMOD (LM, LM-O share ids) and YCB-Video, by BOP obj_id.
-_LM_NAMES = ("ape", "benchvise", "bowl", "camera", "can", "cat", "cup", "driller", "duck", "eggbox", "glue",
-             "holepuncher", "iron", "lamp", "phone")
-_YCBV_NAMES = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
-               "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
-               "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl", "025_mug",
-               "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker", "051_large_clamp",
-               "052_extra_large_clamp", "061_foam_brick")
-KNOWN_OBJECT_NAMES: dict[str, dict[int, str]] = {
-    "lm": dict(enumerate(_LM_NAMES, start=1)),
-    "lmo": dict(enumerate(_LM_NAMES, start=1)),
-    "ycbv": dict(enumerate(_YCBV_NAMES, start=1)),
-}
 
 
 # -------------------------------------------------------------------------------------------------------- dataset
@@ -213,53 +205,6 @@ class BopDataset(DatasetAccess):
         return []
 
 
-def bop_objects(info: Any, path: Path, *, dataset: str, mesh_dir: str,
-                ours: dict[str, Any] | None = None) -> dict[int, dict[str, Any]]:
-    """``objects`` of a BOP dataset from its ``models_info.json`` content ``info`` (read from ``path``): metres,
-    names from our export's record ``ours`` (its ``objects``) or ``KNOWN_OBJECT_NAMES[dataset]``, ``mesh`` =
-    ``MESH_DIR/obj_NNNNNN.ply`` (relative to the dataset's root)."""
-    if not isinstance(info, dict):
-        raise BopFormatError(f"{path}: expected a JSON object keyed by obj_id")
-    names = KNOWN_OBJECT_NAMES.get(dataset.lower(), {})
-    out: dict[int, dict[str, Any]] = {}
-    for k, v in sorted(info.items(), key=lambda kv: int(kv[0])):
-        obj_id = int(k)
-        try:
-            lo = np.array([v["min_x"], v["min_y"], v["min_z"]], dtype=np.float64) / 1000.0
-            size = np.array([v["size_x"], v["size_y"], v["size_z"]], dtype=np.float64) / 1000.0
-            diameter_m = float(v["diameter"]) / 1000.0  # mm -> m
-        except (KeyError, TypeError, ValueError) as e:
-            raise BopFormatError(f"{path}: obj {k}: {e!r}") from e
-        mine = (ours or {}).get(str(obj_id)) or {}  # our export records names and categories
-        name = mine.get("name") or names.get(obj_id) or f"obj_{obj_id:06d}"
-        out[obj_id] = {
-            "obj_id": obj_id, "name": name, "category": mine.get("category") or "bop",
-            "source": f"bop:{dataset}",
-            "mesh": f"{mesh_dir}/obj_{obj_id:06d}.ply", "diameter_m": diameter_m,
-            "bbox_min": lo.tolist(), "bbox_max": (lo + size).tolist(), "symmetry": _symmetry_m(v),
-        }
-    return out
-
-
-def _symmetry_m(v: dict[str, Any]) -> dict[str, Any] | None:
-    """models_info symmetries ([BOP-fmt]; 4x4 row-major with mm translations, continuous ``{axis, offset mm}``)
-    converted to metres, or None when the object has none."""
-    out: dict[str, Any] = {}
-    if v.get("symmetries_discrete"):
-        mats = []
-        for s in v["symmetries_discrete"]:
-            T = np.asarray(s, dtype=np.float64).reshape(4, 4).copy()
-            T[:3, 3] /= 1000.0
-            mats.append(T.tolist())
-        out["symmetries_discrete"] = mats
-    if v.get("symmetries_continuous"):
-        out["symmetries_continuous"] = [
-            {"axis": [float(a) for a in s["axis"]], "offset": [float(o) / 1000.0 for o in s.get("offset", [0, 0, 0])]}
-            for s in v["symmetries_continuous"]
-        ]
-    return out or None
-
-
 def is_bop_folder(path: str | os.PathLike) -> bool:
     """``path`` is a BOP dataset folder (``camera*.json`` or ``models*/models_info.json``, or BOP-webdataset shards),
     not our dataset."""
@@ -315,8 +260,6 @@ def open_any(path: str | os.PathLike, split: str | None = None, *,
     ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones). A split
     of BOP-webdataset shards (``SPLIT/shard-*.tar``), or such a folder itself, opens as ``bop_tar.BopWebDataset``.
     """
-    from generator.formats.bop_tar import BopWebDataset
-
     p = Path(path)
     if (p / "dataset.json").is_file():
         return open_dataset(p)

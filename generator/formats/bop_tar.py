@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from generator.formats.bop_read import BOP_FORMAT_DOC, EXPORT_MARKER, bop_objects
+from generator.formats.bop_info import BOP_FORMAT_DOC, EXPORT_MARKER, bop_objects
 from generator.formats.bop_scene import IMAGE_KEYS, _read_json, bop_annotations, compose_instance
 from generator.formats.files import atomic_write_bytes
 from generator.formats.ply import BopFormatError, load_ply
