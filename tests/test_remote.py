@@ -129,6 +129,44 @@ def test_a_second_open_fetches_only_what_changed(s3, local_ds, tmp_path, monkeyp
     assert len((ds.root / "dataset.json").read_bytes()) < 8192  # small at any object count
 
 
+def test_an_uploaded_index_spares_the_manifests_and_goes_stale_with_them(s3, local_ds, tmp_path, capsys,
+                                                                          monkeypatch):
+    """`generator index --data URL` uploads index.npz; a reader of the URL then fetches no manifest or annotations
+    to list shards or count instances, and a shard removed from the store makes the index stale."""
+    from generator.formats.remote import RemoteStore
+
+    url = _upload(s3, local_ds, "indexed")
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache-a"))
+    assert cli_main(["index", "--data", url]) == 0
+    assert "written and uploaded" in capsys.readouterr().out
+    assert cli_main(["index", "--data", url]) == 0 and "was up to date" in capsys.readouterr().out
+    monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache-b"))  # a fresh reader
+    got: list[str] = []
+    real = RemoteStore.fetch
+
+    def spy(self, rel, *a, **k):
+        got.append(rel)
+        return real(self, rel, *a, **k)
+
+    monkeypatch.setattr(RemoteStore, "fetch", spy)
+    ds, ref = open_dataset(url), open_dataset(local_ds)
+    assert ds.shard_indices == [0, 1] and "index.npz" in got
+    assert not [g for g in got if g.startswith("shards/")]  # no manifest fetched to list the shards
+    assert cli_main(["stats", "--data", url, "--json"]) == 0
+    remote_stats = json.loads(capsys.readouterr().out)
+    assert cli_main(["stats", "--data", str(local_ds), "--json"]) == 0
+    local_stats = json.loads(capsys.readouterr().out)
+    drop = ("bytes_on_disk",)  # a URL counts what the manifests list, a folder what is on disk
+    assert {k: v for k, v in remote_stats.items() if k not in drop} == \
+        {k: v for k, v in local_stats.items() if k not in drop}
+    assert not [g for g in got if g.endswith(("manifest.json", "annotations.npz"))]
+    for s, f in ref.frames():  # frames are fetched on first use, checked against the manifest the index holds
+        np.testing.assert_array_equal(ds.read_frame(s, f).images["depth"], ref.read_frame(s, f).images["depth"])
+    s3.rm(f"{BUCKET}/indexed/shards/shard-000001/manifest.json")
+    assert open_dataset(url).shard_indices == [0]  # the listing changed: the index is not used
+    assert cli_main(["index", "--data", url]) == 0 and "1 shard(s)" in capsys.readouterr().out
+
+
 def test_verify_names_corrupt_and_unlisted_objects_by_url(s3, local_ds, tmp_path, capsys, monkeypatch):
     url = _upload(s3, local_ds, "bad")
     monkeypatch.setenv("SHAPENET6D_CACHE", str(tmp_path / "cache"))

@@ -27,7 +27,7 @@ from generator.formats.files import atomic_write_bytes
 from generator.formats.layout import ANNOTATIONS_FILE, MANIFEST_FILE, SHARDS_DIR, shard_name
 
 __all__ = ["INDEX_FILE", "INDEX_SCHEMA_VERSION", "build_index", "ensure_index", "indexed_shards", "load_index",
-           "write_index"]
+           "load_remote_index", "write_index", "write_remote_index"]
 
 INDEX_FILE = "index.npz"
 INDEX_SCHEMA = "shapenet6d-index"
@@ -164,7 +164,7 @@ def _read(root: Path, ds: Any, groups: tuple[dict[str, Any], ...] = GROUPS) -> d
             if set(z.files) != {"meta", "manifest_bytes", *SHARD_KEYS, *FRAME_KEYS, *INSTANCE_KEYS}:
                 return None
             meta = json.loads(z["meta"].tobytes().decode())
-            if meta != _meta(ds):
+            if not isinstance(meta, dict) or {k: meta.get(k) for k in _meta(ds)} != _meta(ds):
                 return None
             cols = {k: z[k] for g in (SHARD_KEYS, *groups) for k in g}
             cols["manifest_bytes"] = z["manifest_bytes"]
@@ -206,14 +206,26 @@ def _fresh(cols: dict[str, np.ndarray], shards: dict[int, Any]) -> set[int]:
 
 def load_index(root: str | Path, ds: Any, groups: tuple[dict[str, Any], ...] = GROUPS) -> dict[str, np.ndarray] | None:
     """The index of ``ds`` (an open local ``Dataset`` of ``root``) when it is fresh, else None (missing, truncated,
-    corrupt, another config's, or a shard added, removed or rewritten since it was written)."""
+    corrupt, another config's, or a shard added, removed or rewritten since it was written). A fresh result is kept
+    on ``ds`` (``_fresh_index``) until ``ds.refresh()``: one freshness check per open dataset, not one per use."""
+    memo = getattr(ds, "_fresh_index", None)
+    if memo is not None and memo[0] == os.fspath(root) and (groups == () or memo[1] == len(groups)):
+        return memo[2]
     cols = _read(Path(root), ds, groups)
     if cols is None:
         return None
     shards = _complete_shards(Path(root))
     if len(shards) != len(cols["shard_index"]) or _fresh(cols, shards) != set(shards):
         return None
+    _remember(ds, root, groups, cols)
     return cols
+
+
+def _remember(ds: Any, root: str | Path, groups: tuple[dict[str, Any], ...], cols: dict[str, np.ndarray]) -> None:
+    try:
+        ds._fresh_index = (os.fspath(root), len(groups), cols)
+    except AttributeError:  # an object without attributes of its own: nothing kept
+        pass
 
 
 def build_index(ds: Any, old: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -229,11 +241,68 @@ def build_index(ds: Any, old: dict[str, np.ndarray] | None = None) -> dict[str, 
     return _join(parts)
 
 
-def _to_bytes(cols: dict[str, np.ndarray], ds: Any) -> bytes:
+def _to_bytes(cols: dict[str, np.ndarray], ds: Any, extra: dict[str, Any] | None = None) -> bytes:
     buf = io.BytesIO()
-    meta = np.frombuffer(json.dumps(_meta(ds)).encode(), dtype=np.uint8)
+    meta = np.frombuffer(json.dumps({**_meta(ds), **(extra or {})}).encode(), dtype=np.uint8)
     np.savez(buf, meta=meta, **cols)
     return buf.getvalue()
+
+
+def _listing_stamps(ds: Any, manifests: dict[str, int]) -> dict[str, list[Any]]:
+    """Shard folder name -> [manifest size, what the store's listing says of its version] for a dataset URL."""
+    st = ds.store.stamps
+    return {n: [int(z), st.get(f"{SHARDS_DIR}/{n}/{MANIFEST_FILE}", "")] for n, z in sorted(manifests.items())}
+
+
+def load_remote_index(ds: Any, manifests: dict[str, int] | None = None,
+                      groups: tuple[dict[str, Any], ...] = GROUPS) -> dict[str, np.ndarray] | None:
+    """The index of a dataset read by URL (``python -m generator index --data URL`` uploads it) when it is fresh:
+    its copy in the read cache is the stored object (size and listing stamp), and the shards' manifests are those
+    it was built from (the same names, sizes and listing stamps -- S3's ETag, else a modification time; ``manifests``
+    is ``store.complete_shards()[0]``, listed when not given). Else None."""
+    store = ds.store
+    memo = getattr(ds, "_fresh_index", None)
+    if memo is not None and memo[0] == store.url and (groups == () or memo[1] == len(groups)):
+        return memo[2]
+    if manifests is None:
+        manifests = store.complete_shards()[0]
+    size = store.size(INDEX_FILE)
+    if size is None:
+        return None
+    stamp_file = Path(ds.root) / ".index-stamp.json"
+    want = [size, store.stamps.get(INDEX_FILE, "")]
+    try:
+        same = json.loads(stamp_file.read_text()) == want and (Path(ds.root) / INDEX_FILE).stat().st_size == size
+    except (OSError, ValueError):
+        same = False
+    store.fetch(INDEX_FILE, size, refresh=not same)
+    if not same:
+        atomic_write_bytes(stamp_file, json.dumps(want).encode(), fsync=False)
+    cols = _read(Path(ds.root), ds, groups)
+    if cols is None:
+        return None
+    try:
+        with np.load(Path(ds.root) / INDEX_FILE, allow_pickle=False) as z:
+            listed = json.loads(z["meta"].tobytes().decode()).get("listing")
+    except (OSError, ValueError, KeyError):
+        return None
+    if listed != _listing_stamps(ds, manifests):
+        return None
+    _remember(ds, store.url, groups, cols)
+    return cols
+
+
+def write_remote_index(ds: Any) -> dict[str, np.ndarray]:
+    """Build the index of a dataset read by URL (every shard's manifest and annotations fetched into the read cache)
+    and upload it as ``URL/index.npz``; its meta records the shards' listing (names, sizes, stamps) it was built
+    from, taken before the build, so a shard rewritten meanwhile makes it stale."""
+    manifests = ds.store.complete_shards()[0]
+    listing = _listing_stamps(ds, manifests)
+    ds.refresh()
+    cols = build_index(ds)
+    atomic_write_bytes(Path(ds.root) / INDEX_FILE, _to_bytes(cols, ds, {"listing": listing}), fsync=False)
+    ds.store.put_file(Path(ds.root) / INDEX_FILE, INDEX_FILE)
+    return cols
 
 
 def write_index(ds: Any, cols: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -248,7 +317,14 @@ def ensure_index(ds: Any) -> dict[str, np.ndarray]:
     """The index columns of ``ds``: loaded when fresh, else brought up to date and written back (kept in memory
     only where the folder is not writable)."""
     root = Path(ds.root)
-    cols = load_index(root, ds)
+    if getattr(ds, "store", None) is not None:  # a URL: its uploaded index when fresh, else built in memory
+        cols = load_remote_index(ds)
+        if cols is None:
+            ds.refresh()
+            cols = build_index(ds)
+            _remember(ds, ds.store.url, GROUPS, cols)
+    else:
+        cols = load_index(root, ds)
     if cols is None:
         ds.refresh()  # the shards as they are now
         cols = build_index(ds, _read(root, ds))
@@ -275,8 +351,9 @@ def indexed_shards(ds: Any, known: set[int] | None, make: Any) -> dict[int, Any]
 
     root = Path(ds.root)
     sdir = root / SHARDS_DIR
-    cols = load_index(root, ds, groups=())
-    if cols is None or os.path.islink(sdir):
+    remote = getattr(ds, "store", None) is not None
+    cols = load_remote_index(ds, groups=()) if remote else load_index(root, ds, groups=())
+    if cols is None or (not remote and os.path.islink(sdir)):
         return None
     found: dict[int, Any] = {}
     mb, b0 = cols["manifest_bytes"].tobytes(), 0
@@ -284,6 +361,8 @@ def indexed_shards(ds: Any, known: set[int] | None, make: Any) -> dict[int, Any]
     sd = os.fspath(sdir)
     for i, n in zip(cols["shard_index"].tolist(), cols["manifest_size"].tolist(), strict=True):
         found[i] = make(Path(sd, shard_name(i)), i, mb[b0:b0 + n], known, h, dj)
+        if remote:  # its files are fetched on first use, as for a shard listed from the store
+            found[i].attach_store(ds.store, f"{SHARDS_DIR}/{shard_name(i)}")
         b0 += n
     return found
 

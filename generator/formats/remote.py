@@ -126,6 +126,15 @@ def default_cache_dir(url: str) -> Path:
     return base / hashlib.sha256(url.rstrip("/").encode()).hexdigest()[:16]
 
 
+def _stamp(info: dict[str, Any]) -> str:
+    """What a listing says of an object's version besides its size: S3's ETag, else a modification time (GCS,
+    HTTP, local and memory file systems name it differently); "" when the backend says nothing."""
+    for k in ("ETag", "etag", "md5Hash", "LastModified", "last_modified", "mtime", "updated", "created"):
+        if info.get(k) not in (None, ""):
+            return f"{k}={info[k]}"
+    return ""
+
+
 class RemoteStore:
     """A dataset URL, its fsspec file system and a local mirror folder (``cache``)."""
 
@@ -150,6 +159,8 @@ class RemoteStore:
             tmp = marker.with_name(f"{marker.name}.{secrets.token_hex(4)}.tmp")
             tmp.write_text(json.dumps({"url": self.url}))
             os.replace(tmp, marker)
+
+        self.stamps: dict[str, str] = {}  # rel -> what the last listing said of its version (ETag, mtime)
 
     def remote(self, rel: str) -> str:
         return f"{self.path}/{rel}"
@@ -200,7 +211,22 @@ class RemoteStore:
             p = p.lstrip("/") if not self.path.startswith("/") else p
             if info.get("type", "file") == "file" and p.startswith(self.path + "/"):
                 out[p[n:]] = int(info.get("size") or 0)
+                self.stamps[p[n:]] = _stamp(info)
         return out
+
+    def size(self, rel: str) -> int | None:
+        """The size of ``rel`` in the store, None when it is not there (its stamp goes to ``stamps``)."""
+        try:
+            self.fs.invalidate_cache(self.remote(rel))
+            info = self.fs.info(self.remote(rel))
+        except FileNotFoundError:
+            return None
+        except Exception as e:
+            if not _client_error(e):
+                raise
+            raise remote_error(f"{self.url}/{rel}", "reach", e) from e
+        self.stamps[rel] = _stamp(info)
+        return int(info.get("size") or 0)
 
     def complete_shards(self) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
         """``({shard folder name: manifest size}, {shard folder name: {file: size}})`` of every shard prefix."""

@@ -220,6 +220,10 @@ class _IndexedShard(Shard):
             self._m = m
         return self._m
 
+    def attach_store(self, store: Any, prefix: str) -> None:
+        """A shard of a dataset read by URL: its files are fetched into the read cache on first use."""
+        self._fetch = _ShardFetch(store, prefix)
+
     @property
     def _files(self) -> dict[str, Any]:  # type: ignore[override]
         if self._fl is None:
@@ -242,8 +246,9 @@ class DatasetAccess:
         raise NotImplementedError
 
     def refresh(self) -> None:
-        """Forget the scanned shards (the next access scans again)."""
+        """Forget the scanned shards and the index found fresh (the next access scans and checks again)."""
         self._shards = None
+        self._fresh_index = None
 
     @property
     def shard_indices(self) -> list[int]:
@@ -364,7 +369,7 @@ class Dataset(DatasetAccess):
         return [sdir / name for name in sorted(manifests)]
 
     def _scan(self) -> dict[int, Shard]:
-        if self._shards is None and self.store is None:  # a fresh index.npz lists them (generator.formats.index)
+        if self._shards is None:  # a fresh index.npz lists them (generator.formats.index; for a URL, the uploaded one)
             self._shards = _indexed_shards(self, set(self.objects), _IndexedShard)
         if self._shards is None:
             found: dict[int, Shard] = {}

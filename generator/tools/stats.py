@@ -27,27 +27,14 @@ def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
         return bop_stats(*bop)
     ds = open_dataset(root)  # a folder or a URL
     shards = ds.shards()
-    if ds.url is None:  # from the dataset index (generator.formats.index): no annotations.npz opened
-        c = ensure_index(ds)
-        t = {"obj_id": c["obj_id"], "visib_fract": c["visib_fract"]}
-        n_frames = len(c["frame"])
-        scenes = set(zip(c["frame_shard"].tolist(), c["scene_id"].tolist(), strict=True))
-        per_frame = np.bincount(c["frame_row"], minlength=n_frames)
-        visible_per_frame = np.bincount(c["frame_row"][c["px_count_visib"] > 0], minlength=n_frames)
-    else:
-        t = ds.instance_table()
-        n_frames = sum(s.num_frames for s in shards)
-        scenes = set()
-        for s in shards:
-            scenes.update((s.index, int(x)) for x in np.unique(s.annotations.scene_id))
-        per_frame = np.zeros(n_frames, dtype=int)
-        visible_per_frame = np.zeros(n_frames, dtype=int)
-    off = 0
-    for s in shards if ds.url is not None else ():
-        a = s.annotations
-        np.add.at(per_frame, off + a.inst_frame, 1)
-        np.add.at(visible_per_frame, off + a.inst_frame[a.px_count_visib > 0], 1)
-        off += s.num_frames
+    # From the dataset index (generator.formats.index; for a URL the uploaded one when fresh, else built from the
+    # shards' annotations in memory): no annotations.npz opened where it is fresh.
+    c = ensure_index(ds)
+    t = {"obj_id": c["obj_id"], "visib_fract": c["visib_fract"]}
+    n_frames = len(c["frame"])
+    scenes = set(zip(c["frame_shard"].tolist(), c["scene_id"].tolist(), strict=True))
+    per_frame = np.bincount(c["frame_row"], minlength=n_frames)
+    visible_per_frame = np.bincount(c["frame_row"][c["px_count_visib"] > 0], minlength=n_frames)
     cats = Counter(ds.objects[int(o)].get("category", "?") for o in np.asarray(t["obj_id"], dtype=int)
                    if int(o) in ds.objects)
     if ds.url is None:

@@ -70,10 +70,10 @@ class InstanceIndex:
 
     @staticmethod
     def from_dataset(ds: Dataset, *, use_index: bool = True) -> InstanceIndex:
-        """Our local dataset: from its index (``generator.formats.index``: loaded when fresh, else brought up to
-        date), once per process and dataset state (the arrays are shared, read-only); otherwise (a BOP folder, a
-        URL, ``use_index=False``) shard by shard, the same columns."""
-        if use_index and isinstance(ds, Dataset) and ds.url is None:
+        """Our dataset: from its index (``generator.formats.index``: loaded when fresh, else brought up to date; for
+        a URL the uploaded one when fresh, else built in memory), once per process and dataset state (the arrays
+        are shared, read-only); otherwise (a BOP folder, ``use_index=False``) shard by shard, the same columns."""
+        if use_index and isinstance(ds, Dataset):  # a URL too: its uploaded index, when fresh
             from generator.shards import ensure_index
 
             c = ensure_index(ds)
