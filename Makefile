@@ -92,6 +92,13 @@ SCALE_SHARDS ?= 300,3000
 bench-scale: $(STAMP)
 	$(BIN)/python -m bench.scale --shards $(SCALE_SHARDS)
 
+# Many objects (docs/scaling.md "Many objects"): dataset.json version 2 (one file) vs 3 (objects.json apart) at
+# OBJECTS objects: bytes, open_dataset, and the bytes a second open of a dataset URL fetches.
+OBJECTS ?= 12000
+.PHONY: bench-objects
+bench-objects: $(STAMP)
+	$(BIN)/python -m bench.objects --objects $(OBJECTS)
+
 clean:
 	rm -rf $(VENV) .pytest_cache
 
