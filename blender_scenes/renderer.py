@@ -98,6 +98,8 @@ class BlenderRenderer(SceneBuilder):
         quiet: silence Blender's per-render stdout lines.
 
     Attributes:
+        extract_on_thread: True (default): a view's passes are extracted on the extraction thread while the next
+            view renders; False: before it (``make bench-render``'s old pipeline). The same arrays either way.
         last_timings: seconds spent in the last ``render``: ``build`` (scene construction in bpy), ``render``
             (the ``bpy.ops.render.render`` calls: Cycles sync + path tracing + denoising + writing the EXR),
             ``extract`` (reading the EXRs, converting passes) and ``raster`` (``px_count_all``), both on the
@@ -125,6 +127,7 @@ class BlenderRenderer(SceneBuilder):
         self.threads = int(threads)
         self.filter_width = EXACT_FILTER_WIDTH  # the last scene's (spec.render.filter_width)
         self._pool: ThreadPoolExecutor | None = None  # the extraction thread (started by the first render)
+        self.extract_on_thread = True  # False: each view's passes are extracted before the next view renders
         self.quiet = bool(quiet)
         self._tmp = tempfile.mkdtemp(prefix="blender_render_", dir=None if tmp_dir is None else str(tmp_dir))
         # Removes the folder on close(), on garbage collection or at interpreter exit, whichever comes first.
@@ -288,7 +291,9 @@ class BlenderRenderer(SceneBuilder):
                 timings["render"] += time.perf_counter() - t0
                 # The EXRs are read, converted and px_count_all counted on the extraction thread while the next
                 # view renders (bpy releases the GIL during the render call); the same arithmetic, so the same bits.
-                jobs.append(self._pool.submit(self._finish_view, paths, spec, meshes, T_world_cam[v], out, v))
+                job = (self._pool.submit if self.extract_on_thread else _run_now)(
+                    self._finish_view, paths, spec, meshes, T_world_cam[v], out, v)
+                jobs.append(job)
             t0 = time.perf_counter()
             for job in jobs:  # in view order
                 for key, t in job.result().items():
@@ -462,6 +467,13 @@ def _aux_override_material() -> bpy.types.Material:
     em.inputs["Strength"].default_value = 0.0
     nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
     return mat
+
+
+def _run_now(fn, *args) -> Future:
+    """``fn(*args)`` here, as a finished future (``extract_on_thread = False``; its error is raised at once)."""
+    job: Future = Future()
+    job.set_result(fn(*args))
+    return job
 
 
 def _alive(idb: bpy.types.ID) -> bool:

@@ -140,3 +140,10 @@ def test_prefetch_on_and_off_give_the_same_cycles_renders(tmp_path):
             ctx = _ctx(tmp_path / f"ds-{on}", "render.samples=1", scenes=2, width=32, height=24, views_per_scene=2)
             out[on] = _shard_files(render_shard(ctx, 0, r, prefetch=on))
     assert out[True] == out[False]
+
+
+def test_frames_encoded_on_several_threads_are_the_foreground_bytes(tmp_path, monkeypatch):
+    monkeypatch.setattr("generator.run.shard.writer_threads", lambda: 3)
+    fg = render_shard(_ctx(tmp_path / "fg"), 0, FakeRenderer(), background_writes=False)
+    bg = render_shard(_ctx(tmp_path / "bg"), 0, FakeRenderer(), background_writes=True)
+    assert _shard_files(fg) == _shard_files(bg)

@@ -1,7 +1,8 @@
-"""Writes that run on a thread of their own, in order, with bounded backlog (``ShardWriter(background=True)``)."""
+"""Writes that run on threads of their own, collected in order, with a bounded backlog (``ShardWriter``)."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -12,27 +13,33 @@ __all__ = ["BackgroundWrites"]
 
 
 class BackgroundWrites:
-    """Calls ``fn(*args)`` one after another on one worker thread while the caller goes on.
+    """Calls ``fn(*args)`` on ``threads`` worker threads (one: one after another) while the caller goes on; the
+    calls must be independent of each other (``ShardWriter``'s: one frame file each).
 
-    At most ``max_pending`` calls wait: ``submit`` first waits for the oldest (memory stays bounded). A call that
-    raised re-raises its exception in the next ``submit`` or ``flush``; ``close`` cancels what has not started and
-    returns once nothing runs any more.
+    At most ``max_pending`` calls wait: ``submit`` first waits for the oldest (memory stays bounded). Calls are
+    collected in submission order: a call that raised re-raises its exception in the next ``submit`` or ``flush``;
+    ``close`` cancels what has not started and returns once nothing runs any more. ``busy_s``: the seconds the
+    threads spent in the calls, summed.
     """
 
-    def __init__(self, name: str, max_pending: int = 8) -> None:
+    def __init__(self, name: str, max_pending: int = 8, threads: int = 1) -> None:
         if max_pending < 1:
             raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         self.max_pending = int(max_pending)
-        self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(int(threads), thread_name_prefix=name)
         self._pending: deque[Future] = deque()
-        self.busy_s = 0.0  # seconds the worker thread spent in the calls
+        self.busy_s = 0.0
+        self._lock = threading.Lock()
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> Any:
         t = time.perf_counter()
         try:
             return fn(*args)
         finally:
-            self.busy_s += time.perf_counter() - t
+            with self._lock:
+                self.busy_s += time.perf_counter() - t
 
     def __len__(self) -> int:
         """Calls submitted and not yet collected."""

@@ -50,7 +50,7 @@ class ShardWriter:
             w.add_frame(images, annotation)
             w.finalize(software=..., timings=...)
 
-    ``background=True`` encodes and writes the frame files on one thread of its own, in order, while the caller
+    ``background=True`` encodes and writes the frame files on ``threads`` threads of its own while the caller
     goes on (the renderer builds and settles the next scene meanwhile: libwebp and OpenEXR release the GIL). At most
     ``max_pending`` frames wait (memory stays bounded; ``add_frame`` then waits for the oldest); a write that failed
     raises in the next ``add_frame`` or in ``finalize``, which waits for every write before anything is checksummed.
@@ -59,12 +59,12 @@ class ShardWriter:
 
     def __init__(self, dataset_dir: str | Path, shard_index: int, *, seed: int, config_hash: str | None = None,
                  format_version: int = SHARD_SCHEMA_VERSION, background: bool = False,
-                 max_pending: int = 8) -> None:
+                 max_pending: int = 8, threads: int = 1) -> None:
         if format_version not in SHARD_SCHEMA_VERSIONS_READ:
             raise ValueError(f"ShardWriter: unknown shard format version {format_version!r} "
                              f"(known: {SHARD_SCHEMA_VERSIONS_READ})")
         # (before any folder exists: a bad max_pending leaves nothing behind)
-        self._bg = BackgroundWrites(f"shard-{shard_index}-writer", max_pending) if background else None
+        self._bg = BackgroundWrites(f"shard-{shard_index}-writer", max_pending, threads) if background else None
         self.format_version = int(format_version)
         self.dataset_dir = Path(dataset_dir)
         self.shard_index = int(shard_index)

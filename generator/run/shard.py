@@ -7,6 +7,7 @@ scheduler (process pool, Ray, a Slurm array) produces the same dataset.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -109,7 +110,8 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
     """Render shard ``index`` of the dataset (skipped if complete). Returns the shard folder.
 
     ``background_writes``: frames are encoded and written on the shard writer's thread while the next scene is
-    sampled, settled and rendered (``ShardWriter(background=True)``; the same bytes); False writes each scene's
+    sampled, settled and rendered (``ShardWriter(background=True)``, ``writer_threads()`` threads: the frames of the
+    last scene, which nothing hides, are encoded side by side; the same bytes); False writes each scene's
     frames before the next starts. ``prefetch``: scene k+1 is sampled, settled and given its cameras in a helper
     process while scene k renders (``generator.run.prefetch``; the same bytes); None (default) does it where it
     pays, with physics placement and more than one scene per shard; False plans each scene in this process right
@@ -139,7 +141,7 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
                              "write_s"), 0.0)
     with (output_errors(f"writing shard {index}", root),
           ShardWriter(root, index, seed=seed, config_hash=cfg.hash(), format_version=cfg.output.format_version,
-                      background=background_writes) as w,
+                      background=background_writes, threads=writer_threads()) as w,
           ScenePrefetcher(ctx, index, enabled=prefetch) as plans):
         plans.request(1)  # the helper starts and plans scene 1 while this process plans and renders scene 0
         for k in range(S):
@@ -197,6 +199,15 @@ def render_shard(ctx: DatasetContext, index: int, renderer, *, progress=None, he
             except ImportError:
                 pass
         return w.finalize(software=software, timings={k: round(v, 4) for k, v in timings.items()})
+
+
+def writer_threads() -> int:
+    """Threads that encode a shard's frames: the usable CPUs (affinity / cgroup cpuset), at most 4."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(4, cpus))
 
 
 def _render_scene(renderer, spec: SceneSpec, timings: dict[str, float]) -> tuple[dict[str, np.ndarray], list]:
