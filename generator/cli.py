@@ -413,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     eb.set_defaults(func=cmd_export_bop)
 
     mg = sub.add_parser("migrate", help="rewrite version-1 shards in shard format version 2 (atomic per shard, "
-                        "resumable)")
+                        "resumable) and a version-2 dataset.json in version 3 (objects in objects.json)")
     mg.add_argument("dir", help="dataset folder")
     mg.add_argument("--drop-normals", action="store_true",
                     help="leave the normal images out (new version-2 renders have none by default)")
