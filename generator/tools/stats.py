@@ -3,6 +3,7 @@ and for one split of a BOP dataset folder (``--split``)."""
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,7 @@ def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
                    if int(o) in ds.objects)
     if ds.url is None:
         index = Path(root) / INDEX_FILE
-        size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file() and p != index)  # index: derived
+        size = _tree_bytes(Path(root), skip=index)  # the index is derived: not counted
     else:  # a URL: what the manifests and dataset.json list (nothing is downloaded for this)
         size = sum(e["size"] for s in shards for e in s.manifest["files"]) + sum(
             e["size"] for e in ds.info.get("files", []))
@@ -54,6 +55,23 @@ def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
         "bytes_on_disk": int(size),
         "render_s_per_frame": float(sum(render_s) / n_frames) if n_frames and render_s else None,
     }
+
+
+def _tree_bytes(root: Path, skip: Path | None = None) -> int:
+    """Bytes of the regular files below ``root`` (links not followed), one ``scandir`` per folder: what
+    ``Path.rglob`` + ``stat`` give, without a ``Path`` object and two ``stat`` calls per file."""
+    total, stack, skip_s = 0, [os.fspath(root)], None if skip is None else os.fspath(skip)
+    while stack:
+        try:
+            entries = list(os.scandir(stack.pop()))
+        except OSError:
+            continue
+        for e in entries:
+            if e.is_dir(follow_symlinks=False):
+                stack.append(e.path)
+            elif e.is_file(follow_symlinks=False) and e.path != skip_s:
+                total += e.stat(follow_symlinks=False).st_size
+    return total
 
 
 def _counts(ds: Any, shards: list[Any], t: dict[str, Any], n_scenes: int, per_frame: np.ndarray,
