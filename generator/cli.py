@@ -99,6 +99,15 @@ def cmd_render(args: argparse.Namespace) -> int:
     note = library_note(cfg)
     if note:
         print(note, file=sys.stderr)
+    gpus = None
+    if args.gpus is not None:  # one worker per listed GPU, each with its CUDA_VISIBLE_DEVICES
+        from generator.run.executors import parse_gpus
+
+        gpus = parse_gpus(args.gpus, args.workers)
+        args.workers = len(gpus)
+        if str(cfg.render.device).upper() == "CPU":
+            print("note: --gpus with render.device CPU: Cycles renders on the CPU (--set render.device='\"GPU\"' "
+                  "renders on the GPUs)", file=sys.stderr)
     if args.shards < 0 or args.start < 0 or args.workers < 0:
         print("error: --shards, --start and --workers must be >= 0", file=sys.stderr)
         return EXIT_USAGE
@@ -115,7 +124,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     summary = render_dataset(args.out, cfg, args.shards, workers=args.workers, progress=not args.quiet,
                              start=args.start, executor=args.executor, timeout_s=args.timeout, retries=args.retries,
-                             ray_address=args.ray_address, make_renderer=make_renderer, wait_s=args.wait)
+                             ray_address=args.ray_address, make_renderer=make_renderer, wait_s=args.wait, gpus=gpus)
     print(f"{args.out}: {summary.line()}")
     for i, msg in summary.failed:
         print(f"  shard {i} FAILED: {msg.splitlines()[0] if msg else ''}", file=sys.stderr)
@@ -332,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--start", type=int, default=0, help="first shard index (default 0)")
     r.add_argument("--workers", type=int, default=1,
                    help="parallel shards: worker processes, one per shard (0 = render in this process)")
+    r.add_argument("--gpus", metavar="LIST", default=None,
+                   help="comma-separated GPU ids, e.g. 0,1: one worker per entry, each with CUDA_VISIBLE_DEVICES set "
+                   "to it (0,0,1,1: two workers per GPU); sets the workers, needs render.device GPU, OPTIX or CUDA")
     r.add_argument("--executor", default="local", choices=["local", "ray"],
                    help="local process pool (default) or Ray tasks (one per shard)")
     r.add_argument("--ray-address", default=None, help="Ray cluster address ('auto' to join one); default: local")

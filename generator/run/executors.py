@@ -2,7 +2,8 @@
 
 * ``local`` — a pool of spawned worker processes, **one process per shard**: a crash, a hang (per-shard timeout,
   then SIGKILL) or Blender's memory growth is confined to one shard's process and ends with it; failed shards are
-  retried.
+  retried. ``gpus=["0", "1"]`` (``render --gpus 0,1``): one worker slot per listed GPU, each worker started with
+  ``CUDA_VISIBLE_DEVICES`` set to its slot's entry (list a GPU twice for two workers on it).
 * ``ray`` — one Ray task per shard (``--ray-address auto`` joins a cluster), with the same timeouts and retries.
 * array jobs — ``python -m generator render-shard --index I`` (Slurm, Kubernetes Indexed Jobs): no executor at all.
 
@@ -29,7 +30,7 @@ from typing import Any
 
 from generator.config import GeneratorConfig, config_from_dict
 from generator.core.spec import RendererFactory
-from generator.errors import OutputError
+from generator.errors import OutputError, UsageError
 from generator.run.claims import DEFAULT_CLAIM_TTL_S, ShardClaim, claim_and_render, clean_stale_tmp
 from generator.run.dataset import open_or_create_dataset, record_num_shards
 from generator.run.shard import is_complete
@@ -50,12 +51,26 @@ class RunSummary:
 
 
 # ------------------------------------------------------------------------------------------------ local executor
+def parse_gpus(text: str, workers: int = 1) -> list[str]:
+    """``render --gpus 0,1`` -> ``["0", "1"]``: one worker per entry (a CUDA index, ``GPU-<uuid>`` or ``MIG-<uuid>``;
+    an entry twice: two workers on that GPU). ``workers`` is ``--workers``: it must be left at 1."""
+    gpus = [g.strip() for g in str(text).split(",")]
+    if not gpus or any(not g or not all(c.isalnum() or c in "-_:" for c in g) for g in gpus):
+        raise UsageError(f"--gpus {text!r}: a comma-separated list of GPU ids, e.g. 0,1 (0,0,1,1: two workers per GPU)")
+    if workers != 1:
+        raise UsageError(f"--gpus sets the workers (one per listed GPU: {len(gpus)}); leave --workers out")
+    return gpus
+
+
 def _shard_process(root: str, cfg_dict: dict[str, Any], index: int, q: Any, ttl_s: float,
-                   make_renderer: RendererFactory) -> None:
+                   make_renderer: RendererFactory, gpu: str | None = None) -> None:
     """Body of one worker process: render one shard, report frames and the outcome on ``q``. When the parent
     (``run_local``) dies -- killed with SIGKILL, so it could not stop its workers -- the worker stops before its next
-    scene and releases its claim (``claim_and_render``'s ``parent_pid``): no orphan keeps rendering."""
+    scene and releases its claim (``claim_and_render``'s ``parent_pid``): no orphan keeps rendering. ``gpu``: this
+    worker's ``CUDA_VISIBLE_DEVICES``, set before the renderer (and so CUDA) starts."""
     parent = os.getppid()
+    if gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
     try:
         cfg = config_from_dict(cfg_dict)
         ctx = open_or_create_dataset(root, cfg, progress=False)
@@ -83,8 +98,10 @@ def run_local(
     progress: bool = True,
     claim_ttl_s: float = DEFAULT_CLAIM_TTL_S,
     make_renderer: RendererFactory,
+    gpus: list[str] | None = None,
 ) -> RunSummary:
-    """Render ``indices`` with up to ``workers`` spawned processes, one per shard, with timeout and retries."""
+    """Render ``indices`` with up to ``workers`` spawned processes, one per shard, with timeout and retries.
+    ``gpus``: one worker per entry (``workers`` is then ``len(gpus)``), with ``CUDA_VISIBLE_DEVICES`` = its entry."""
     import multiprocessing as mp
 
     from generator.progress import tqdm  # a bar on a terminal, else periodic lines
@@ -101,11 +118,14 @@ def run_local(
     q = ctx.Queue()
     pending = list(todo)
     running: dict[int, tuple[Any, float]] = {}
+    slots = list(gpus) if gpus else [None] * max(1, workers)  # a GPU per worker slot, or none
+    slot_of: dict[int, int] = {}
     frames_done: dict[int, int] = {}
     cfg_dict = cfg.to_dict()
 
     def finish(i: int, status: str, msg: str) -> None:
         proc, _ = running.pop(i)
+        slot_of.pop(i, None)
         proc.join(timeout=30)
         if status in ("done", "complete"):
             (summary.done if status == "done" else summary.skipped).append(i)
@@ -126,10 +146,11 @@ def run_local(
 
     try:
         while pending or running:
-            while pending and len(running) < max(1, workers):
+            while pending and len(running) < len(slots):
                 i = pending.pop(0)
-                p = ctx.Process(target=_shard_process, args=(str(root), cfg_dict, i, q, claim_ttl_s, make_renderer),
-                                daemon=True)
+                slot_of[i] = slot = min(set(range(len(slots))) - set(slot_of.values()))
+                p = ctx.Process(target=_shard_process, args=(str(root), cfg_dict, i, q, claim_ttl_s, make_renderer,
+                                                             slots[slot]), daemon=True)
                 p.start()
                 running[i] = (p, time.monotonic())
             try:
@@ -300,7 +321,7 @@ def wait_for_busy(root: Path, summary: RunSummary, wait_s: float, rerender, *, p
 def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_renderer: RendererFactory,
                    workers: int = 1, progress: bool = True, start: int = 0, executor: str = "local",
                    timeout_s: float | None = None, retries: int = 1, ray_address: str | None = None,
-                   wait_s: float = 0.0) -> RunSummary:
+                   wait_s: float = 0.0, gpus: list[str] | None = None) -> RunSummary:
     """Render shards ``start .. start+shards-1`` that are not complete yet, each with a renderer from
     ``make_renderer(cfg)``; returns a ``RunSummary``.
 
@@ -308,7 +329,11 @@ def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_
     ``workers == 0`` renders in this process; otherwise each shard runs in its own spawned process (``local``) or
     Ray task (``ray``), with ``timeout_s`` per shard and ``retries`` further attempts. Shards another live worker
     holds are waited for up to ``wait_s`` seconds (``wait_for_busy``); those still held after it are ``busy``.
+    ``gpus`` (local executor, ``workers`` > 0): one worker per listed GPU (``run_local``).
     """
+    if gpus and (executor != "local" or workers <= 0):
+        raise UsageError("--gpus: one worker process per listed GPU is the local executor's (--executor local, "
+                         "not --workers 0); under Ray or an array job set CUDA_VISIBLE_DEVICES per task")
 
     root = Path(root)
     open_or_create_dataset(root, cfg, progress=progress)
@@ -326,7 +351,7 @@ def render_dataset(root: str | Path, cfg: GeneratorConfig, shards: int, *, make_
         if workers <= 0:
             return run_inprocess(root, cfg, indices, progress=progress, make_renderer=make_renderer)
         return run_local(root, cfg, indices, workers=workers, timeout_s=timeout_s, retries=retries,
-                         progress=progress, make_renderer=make_renderer)
+                         progress=progress, make_renderer=make_renderer, gpus=gpus)
 
     summary = run(indices)
     summary = wait_for_busy(root, summary, wait_s, run, progress=progress) if wait_s > 0 else summary

@@ -18,7 +18,7 @@ from generator.core.conventions import invert_T, transform_points
 from generator.core.raster import interpolate, rasterize_many, unoccluded_pixel_counts
 from generator.core.spec import SceneSpec, empty_render_output
 
-__all__ = ["FakeRenderer", "box_mesh"]
+__all__ = ["EnvRecordingFactory", "FakeRenderer", "box_mesh"]
 
 
 def box_mesh(size: tuple[float, float, float], walls: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -136,3 +136,21 @@ class FakeRenderer:
             del offs
         self.last_timings = {"render_s": time.perf_counter() - t0}
         return out
+
+
+class EnvRecordingFactory:
+    """A picklable ``make_renderer`` for tests of executors: each call (one per worker process) appends the
+    process id and its ``CUDA_VISIBLE_DEVICES`` (None when unset) to ``<folder>/<pid>.json`` and returns a
+    ``FakeRenderer``."""
+
+    def __init__(self, folder: str) -> None:
+        self.folder = str(folder)
+
+    def __call__(self, cfg) -> FakeRenderer:
+        import json
+        import os
+
+        with open(os.path.join(self.folder, f"{os.getpid()}.json"), "a") as f:
+            f.write(json.dumps({"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES")})
+                    + "\n")
+        return FakeRenderer()
