@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -16,6 +17,7 @@ from generator.errors import (
     EXIT_PROBLEMS,
     EXIT_TEMPFAIL,
     EXIT_USAGE,
+    UsageError,
     error_line,
 )
 
@@ -26,17 +28,25 @@ DEFAULT_WAIT_S = 3600.0  # render --wait: how long to wait for shards another wo
 INDEX_ENV = ("SHARD_INDEX", "SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX")
 
 
-def make_renderer(cfg):
+def make_renderer(cfg, threads: int = 0):
     """The command line's renderer choice (``render.renderer``): Blender/Cycles, or the numpy fake for tests. The
     CLI is the composition root: the only module of ``generator`` that names ``blender_scenes``, and only here, at
-    run time; executors receive this function and send it to their workers."""
+    run time; executors receive this function and send it to their workers. ``threads``: Cycles' CPU threads
+    (``--threads``; 0: all cores), a resource of the worker, not a setting of the scenes (no pixel depends on it)."""
     if cfg.render.renderer == "fake":
         from generator.testing.fake_renderer import FakeRenderer
 
         return FakeRenderer()
     from blender_scenes import BlenderRenderer
 
-    return BlenderRenderer()  # every Cycles setting comes with each scene (spec.render, from cfg.render)
+    return BlenderRenderer(threads=threads)  # every Cycles setting comes with each scene (spec.render, cfg.render)
+
+
+def _factory(args: argparse.Namespace):
+    """``make_renderer`` with ``--threads`` bound (picklable: it travels to spawned workers)."""
+    if not 0 <= args.threads <= 1024:
+        raise UsageError(f"--threads must be in [0, 1024] (0: all cores), got {args.threads}")
+    return functools.partial(make_renderer, threads=args.threads) if args.threads else make_renderer
 
 
 def _resolve_config(args: argparse.Namespace):
@@ -124,7 +134,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     summary = render_dataset(args.out, cfg, args.shards, workers=args.workers, progress=not args.quiet,
                              start=args.start, executor=args.executor, timeout_s=args.timeout, retries=args.retries,
-                             ray_address=args.ray_address, make_renderer=make_renderer, wait_s=args.wait, gpus=gpus)
+                             ray_address=args.ray_address, make_renderer=_factory(args), wait_s=args.wait, gpus=gpus)
     print(f"{args.out}: {summary.line()}")
     for i, msg in summary.failed:
         print(f"  shard {i} FAILED: {msg.splitlines()[0] if msg else ''}", file=sys.stderr)
@@ -176,7 +186,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
             args.config = args.config or "default"
             return _resolve_config(args)
 
-        status = render_shard_to_url(args.out, index, config, make_renderer, progress=not args.quiet)
+        status = render_shard_to_url(args.out, index, config, _factory(args), progress=not args.quiet)
         if status == "busy":
             print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
             return EX_TEMPFAIL
@@ -189,7 +199,7 @@ def cmd_render_shard(args: argparse.Namespace) -> int:
         args.config = args.config or "default"
         cfg = _resolve_config(args)
     ctx = open_or_create_dataset(out, cfg, progress=not args.quiet)
-    status = render_claimed(ctx, index, make_renderer)
+    status = render_claimed(ctx, index, _factory(args))
     if status == "busy":
         print(f"shard {index}: busy (another worker holds its claim); exit {EX_TEMPFAIL}: retry later")
         return EX_TEMPFAIL
@@ -344,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gpus", metavar="LIST", default=None,
                    help="comma-separated GPU ids, e.g. 0,1: one worker per entry, each with CUDA_VISIBLE_DEVICES set "
                    "to it (0,0,1,1: two workers per GPU); sets the workers, needs render.device GPU, OPTIX or CUDA")
+    r.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="Cycles CPU threads per worker (default 0: all cores; K workers on a C-core CPU node: C/K)")
     r.add_argument("--executor", default="local", choices=["local", "ray"],
                    help="local process pool (default) or Ray tasks (one per shard)")
     r.add_argument("--ray-address", default=None, help="Ray cluster address ('auto' to join one); default: local")
@@ -363,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"dataset folder or URL (s3://bucket/ds, gs://..., any fsspec URL; default {DEFAULT_OUT})")
     rs.add_argument("--index", type=int, help=f"shard index (default: ${' / $'.join(INDEX_ENV)})")
     rs.add_argument("--index-offset", type=int, default=0, help="added to the index (array ids starting at 1 etc.)")
+    rs.add_argument("--threads", type=int, default=0, metavar="N",
+                    help="Cycles CPU threads per worker (default 0: all cores; K workers on a C-core CPU node: C/K)")
     common_config(rs, default=None)
     rs.set_defaults(func=cmd_render_shard)
 

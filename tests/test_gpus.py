@@ -1,5 +1,6 @@
-"""``render --gpus 0,1``: the local executor runs one worker per listed GPU, each with its ``CUDA_VISIBLE_DEVICES``
-(a fake renderer records the environment it was made in); the flag's misuses are usage errors (exit 2)."""
+"""Sizing a node: ``render --gpus 0,1`` runs one local worker per listed GPU, each with its ``CUDA_VISIBLE_DEVICES``
+(a fake renderer records the environment it was made in); ``--threads N`` reaches each worker's renderer; misuses
+are usage errors (exit 2)."""
 
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def test_gpu_lists():
     (["--gpus", "0,1", "--workers", "3"], "--gpus sets the workers (one per listed GPU: 2); leave --workers out"),
     (["--gpus", "0,1", "--executor", "ray"], "--gpus: one worker process per listed GPU is the local executor's"),
     (["--gpus", "0;1"], "a comma-separated list of GPU ids"),
+    (["--threads", "-1"], "--threads must be in [0, 1024] (0: all cores), got -1"),
 ])
 def test_misused_gpus_is_a_usage_error(tmp_path, capsys, extra, text):
     from generator.cli import main
@@ -49,3 +51,13 @@ def test_misused_gpus_is_a_usage_error(tmp_path, capsys, extra, text):
     rc = main(["render", "--config", "fake", "--out", str(tmp_path / "ds"), "--shards", "0", "--quiet", *extra])
     err = capsys.readouterr().err
     assert rc == EXIT_USAGE and text in err and "Traceback" not in err
+
+
+def test_threads_reach_each_workers_renderer_factory():
+    import pickle
+
+    from generator.cli import _factory, build_parser, make_renderer
+
+    f = pickle.loads(pickle.dumps(_factory(build_parser().parse_args(["render", "--shards", "1", "--threads", "4"]))))
+    assert f.func is make_renderer and f.keywords == {"threads": 4}  # picklable: it travels to spawned workers
+    assert _factory(build_parser().parse_args(["render-shard", "--index", "0"])) is make_renderer  # 0: all cores
