@@ -279,11 +279,12 @@ def test_incomplete_and_missing_scenes_of_an_export(work, tmp_path):
 
 
 def test_webdataset_splits(work, tmp_path):
-    """A BOP-webdataset export (``export-bop --layout webdataset``): stats counts it, verify says it is not checked."""
+    """A BOP-webdataset export (``export-bop --layout webdataset``): stats counts it, verify checks its tars
+    (tests/test_verify_webdataset.py: the corruptions)."""
     web = tmp_path / "web"
     assert cli(["export-bop", "--data", work / "ds", "--out", web, "--layout", "webdataset", "--quiet"])[0] == EXIT_OK
     rc, out, err = cli(["stats", "--data", web, "--json"])
     assert rc == EXIT_OK, err
     assert json.loads(out)["frames"] == json.loads(cli(["stats", "--data", work / "ds", "--json"])[1])["frames"]
     rc, out, _ = cli(["verify", "--data", web, "--quiet"])
-    assert rc == EXIT_OK and "SKIPPED  " in out and "BOP-webdataset" in out and not problems(out)
+    assert rc == EXIT_OK and "1 of 1 tar(s) OK" in out and not problems(out)

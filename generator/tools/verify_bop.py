@@ -33,7 +33,10 @@ count)`` (10 px, 2 %), a box coordinate by ``BBOX_TOL`` (2 px). ``px_count_all``
 counts the silhouette outside the image too, ours counts the rasterised model, which ``mask`` unites with the
 visible mask.
 
-Folders of BOP-webdataset shards (``SPLIT/shard-*.tar``) are listed in ``skipped``, not checked.
+Splits of BOP-webdataset shards (``SPLIT/shard-*.tar``, or such a folder itself, its models here or beside it) are
+checked by ``generator.tools.verify_bop_tar`` (its docstring lists the checks): the tars, their members, the JSON
+of every image as above, the RLE masks against ``gt_info.json`` and ``key_to_shard.json``; no camera file is needed
+(every image carries its ``camera.json``).
 
 Never raises on bad data: every problem is one line naming the file. ``workers`` > 1 checks the scenes in that many
 processes, in contiguous chunks merged in order: the report one process gives.
@@ -89,7 +92,8 @@ class BopVerifyReport:
     missing: list[str] = field(default_factory=list)  # "SPLIT/NNNNNN" expected but absent
     expected_from: str | None = None  # "--expect-shards N" or "bop_export.json"
     frames_checked: int = 0
-    skipped: list[str] = field(default_factory=list)  # BOP-webdataset split folders (shard-*.tar): not checked
+    tars_ok: list[str] = field(default_factory=list)  # "SPLIT/shard-NNNNNN.tar" (BOP-webdataset splits)
+    tars_checked: int = 0
 
     @property
     def ok(self) -> bool:
@@ -252,14 +256,18 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
         rep.problems.append(f"{root}: not a BOP dataset folder (does not exist)")
         return rep
     if is_webdataset_folder(root):  # a folder of BOP-webdataset shards is one split itself
-        rep.skipped = [str(root)]
+        base = next((d for d in (root, root.parent) if (d / "models" / "models_info.json").is_file()), root)
+        ids = None
+        if (base / "models" / "models_info.json").is_file():
+            ids = _check_models(base / "models", deep, rep.problems)
+        else:
+            rep.problems.append(f"{root / 'models' / 'models_info.json'}: missing (here or in {root.parent})")
+        rec = _export_record(base, rep.problems) if (base / EXPORT_MARKER).is_file() else None
+        _check_web(rep, [root], ids, rec, deep, workers, progress)
         return rep
     found = _split_dirs(root)
     web = [w for w in bop_splits(root) if w not in found and (split is None or w == split)]
-    rep.skipped = [str(root / w) for w in web]
-    if web and not found:  # BOP-webdataset only: its samples carry their own cameras
-        return rep
-    size, scale = _check_camera(root, rep.problems)
+    size, scale = (None, None) if web and not found else _check_camera(root, rep.problems)  # tars carry cameras
     if not (root / "models" / "models_info.json").is_file():
         dirs = sorted(p.name for p in root.glob("models*") if p.is_dir())
         rep.problems.append(f"{root / 'models' / 'models_info.json'}: missing (model folders here: {dirs})")
@@ -271,9 +279,9 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
     rec = _export_record(root, rep.problems)
     _check_targets(root, rep.problems)
     if split is not None and split not in found and split not in web:
-        rep.problems.append(f"{root / split}: no such split folder with scenes (splits here: {found})")
+        rep.problems.append(f"{root / split}: no such split folder with scenes (splits here: {found + web})")
     rep.splits = [split] if split is not None and split in found else ([] if split is not None else found)
-    if split is None and not found:
+    if split is None and not found and not web:
         rep.problems.append(f"{root}: no split folder with scene folders (SPLIT/NNNNNN/scene_camera.json)")
     scenes: list[Path] = []
     for s in rep.splits:
@@ -325,7 +333,29 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
         rep.frames_checked += n
         if ok:
             rep.scenes_ok.append(f"{d.parent.name}/{d.name}")
+    _check_web(rep, [root / w for w in web], obj_ids, rec, deep, workers, progress)
     return rep
+
+
+def _check_web(rep: BopVerifyReport, dirs: list[Path], obj_ids: frozenset[int] | None, rec: dict[str, Any] | None,
+               deep: bool, workers: int, progress: bool) -> None:
+    """The BOP-webdataset splits ``dirs`` (``generator.tools.verify_bop_tar``) into ``rep``."""
+    from generator.tools.verify_bop_tar import TarContext, verify_web_split
+
+    ctx = TarContext(obj_ids=obj_ids, exact=rec is not None, deep=deep)
+    for d in dirs:
+        srec = ((rec or {}).get("splits") or {}).get(d.name)
+        w = verify_web_split(d, ctx, record=srec if isinstance(srec, dict) else None, workers=workers,
+                             progress=progress)
+        rep.splits.append(d.name)
+        rep.problems += w.problems
+        rep.incomplete += w.incomplete
+        rep.missing += w.missing
+        rep.tars_ok += w.tars_ok
+        rep.tars_checked += w.tars_checked
+        rep.frames_checked += w.frames_checked
+        if w.missing:
+            rep.expected_from = EXPORT_MARKER
 
 
 def print_report(rep: BopVerifyReport, strict: bool) -> int:
@@ -336,14 +366,16 @@ def print_report(rep: BopVerifyReport, strict: bool) -> int:
         print(f"PROBLEM  {p}")
     for p in rep.incomplete:
         print(f"INCOMPLETE  {p}")
-    for s in rep.skipped:
-        print(f"SKIPPED  {s}: BOP-webdataset shards (shard-*.tar), which verify does not check")
     for s in rep.missing:
-        print(f"MISSING  scene {s}: no scene folder, expected by {rep.expected_from}")
+        if s.endswith(".tar"):
+            print(f"MISSING  tar {s}: absent, recorded by {EXPORT_MARKER}")
+        else:
+            print(f"MISSING  scene {s}: no scene folder, expected by {rep.expected_from}")
     missing = f", {len(rep.missing)} missing" if rep.missing else ""
-    print(f"{rep.root}: BOP folder, split(s) {', '.join(rep.splits) or '-'}: {len(rep.scenes_ok)} of "
-          f"{rep.scenes_checked} scene(s) OK, {len(rep.problems)} problem(s), {len(rep.incomplete)} incomplete"
-          f"{missing}, {rep.frames_checked} image(s) decoded")
+    tars = f"{len(rep.tars_ok)} of {rep.tars_checked} tar(s) OK, " if rep.tars_checked else ""
+    scenes = f"{len(rep.scenes_ok)} of {rep.scenes_checked} scene(s) OK, " if rep.scenes_checked or not tars else ""
+    print(f"{rep.root}: BOP folder, split(s) {', '.join(rep.splits) or '-'}: {scenes}{tars}{len(rep.problems)} "
+          f"problem(s), {len(rep.incomplete)} incomplete{missing}, {rep.frames_checked} image(s) decoded")
     if rep.problems:
         return EXIT_INPUT
     return EXIT_PROBLEMS if strict and (rep.incomplete or rep.missing) else EXIT_OK
