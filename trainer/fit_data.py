@@ -148,10 +148,11 @@ def resolve_data_split(root: Path, requested: str | None) -> str | None:
 
 
 def data_root_of(data: str | Path) -> Path:
-    """``--data``: a folder, or a dataset URL (``s3://bucket/ds``), read through its local cache folder."""
-    from generator.shards import is_url, open_dataset
+    """``--data``: a folder, or a dataset URL (``s3://bucket/ds``: our dataset, or BOP-webdataset shards), read
+    through its local cache folder (``generator.shards.local_folder``)."""
+    from generator.shards import local_folder
 
-    return open_dataset(data).root if is_url(data) else Path(data)
+    return local_folder(str(data))
 
 
 def open_datasets(root: Path, cfg: TrainerConfig,
@@ -169,6 +170,8 @@ def open_datasets(root: Path, cfg: TrainerConfig,
         ds = open_any(root, data_split)
         objects = sorted(ds.objects)
         shards = list(ds.shards())
+        if getattr(ds, "remote", None) is not None:  # BOP-webdataset tars at a URL: their header scans in parallel
+            ds.build_index()
     except ShardFormatError as e:
         raise FitInputError(f"{root} is not a readable dataset folder ({e}): {hint}") from e
     if not shards:

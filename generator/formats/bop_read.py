@@ -57,9 +57,11 @@ from generator.formats.bop_info import (  # noqa: F401 (_symmetry_m: re-exported
     _symmetry_m,
     bop_objects,
 )
+from generator.formats.bop_remote import mirror_webdataset, remote_webdataset_url
 from generator.formats.bop_scene import BopScene, _read_json, bbox_from_bop
 from generator.formats.bop_tar import BopWebDataset
 from generator.formats.ply import BopFormatError, PlyMesh, load_ply, read_ply  # noqa: F401 (re-exported)
+from generator.formats.remote import is_url
 from generator.formats.shards import Dataset, DatasetAccess, open_dataset
 
 __all__ = [
@@ -76,6 +78,7 @@ __all__ = [
     "image_ids",
     "is_bop_folder",
     "is_webdataset_folder",
+    "local_folder",
     "open_any",
     "read_bop19_targets",
     "read_ply",
@@ -97,9 +100,21 @@ def _find_camera_file(root: Path) -> Path | None:
 
 
 def is_webdataset_folder(path: str | os.PathLike) -> bool:
-    """``path`` holds BOP-webdataset shards (``shard-NNNNNN.tar``; ``generator.formats.bop_tar`` reads them)."""
+    """``path`` holds BOP-webdataset shards (``shard-NNNNNN.tar``; ``generator.formats.bop_tar`` reads them), or is
+    the read cache folder of such shards at a URL."""
     p = Path(path)
-    return p.is_dir() and any(_TAR_SHARD.match(q.name) for q in p.glob("shard-*.tar"))
+    return p.is_dir() and (any(_TAR_SHARD.match(q.name) for q in p.glob("shard-*.tar"))
+                           or remote_webdataset_url(p) is not None)
+
+
+def local_folder(url: str, *, cache_dir: str | os.PathLike | None = None) -> Path:
+    """The local folder a dataset URL is read through, for code that takes folders (``open_any`` on it reads the
+    URL): the read cache of our dataset (``open_dataset(url).root``) or of BOP-webdataset shards
+    (``bop_remote.mirror_webdataset``: the split, or the root with its split folders). A path is returned as is."""
+    if not is_url(url):
+        return Path(url)
+    local = mirror_webdataset(str(url), cache_dir=cache_dir)
+    return local if local is not None else open_dataset(str(url), cache_dir=cache_dir).root
 
 
 def _list_splits(root: Path) -> list[str]:
@@ -259,7 +274,16 @@ def open_any(path: str | os.PathLike, split: str | None = None, *,
     ``lm/test``) is accepted too. ``split`` defaults to the folder's only split; a folder with several splits needs
     ``split`` (no split is preferred silently: ``train_pbr`` holds synthetic images, ``test`` real ones). A split
     of BOP-webdataset shards (``SPLIT/shard-*.tar``), or such a folder itself, opens as ``bop_tar.BopWebDataset``.
+    ``path`` may be a URL: of our dataset (``open_dataset``) or of BOP-webdataset shards (a split or a root with
+    split folders of tars; read through ``local_folder``'s cache).
     """
+    if is_url(path):
+        local = mirror_webdataset(str(path), models=models)
+        if local is None:
+            if split is not None:
+                raise BopFormatError(f"{path}: our dataset, which has no splits (split={split!r})")
+            return open_dataset(str(path))
+        path = local
     p = Path(path)
     if (p / "dataset.json").is_file():
         return open_dataset(p)

@@ -20,6 +20,10 @@ Conversions are those of the scenewise reader (``generator.formats.bop_read``, `
 index wins). Frames of a tar are its image keys in sorted order. Our ``scene_id`` / ``view_id`` come from our
 export's ``bop_export.json``; for other datasets they are the key's ``SSSSSS`` / ``IIIIII`` numbers. Models: the
 folder's ``models/``, else its parent's (``ROOT/models`` beside ``ROOT/train_pbr_web``).
+
+At a URL (``BopWebDataset("s3://bucket/megapose-gso/train_pbr_web")``, ``open_any(url)``; any fsspec URL) the
+small files are mirrored into a local read cache folder, which becomes ``root``, and the tars are read where they
+are: the index by a header scan through ranged reads, a frame by one ranged read (``generator.formats.bop_remote``).
 """
 
 from __future__ import annotations
@@ -36,9 +40,11 @@ from typing import Any
 import numpy as np
 
 from generator.formats.bop_info import BOP_FORMAT_DOC, EXPORT_MARKER, bop_objects
+from generator.formats.bop_remote import SCAN_BLOCK, RemoteTars, remote_webdataset_url, scan_tar
 from generator.formats.bop_scene import IMAGE_KEYS, _read_json, bop_annotations, compose_instance
 from generator.formats.files import atomic_write_bytes
 from generator.formats.ply import BopFormatError, load_ply
+from generator.formats.remote import is_url
 from generator.formats.shards import DatasetAccess, Frame, FrameAnnotation, ShardAnnotations
 
 __all__ = ["TAR_INDEX_DIR", "BopTarShard", "BopWebDataset", "rle_to_mask", "tar_member_index"]
@@ -102,12 +108,15 @@ class BopTarShard:
     ``generator.formats.shards.Shard``: ``index`` is the tar's number, frame ``f`` the ``f``-th image key
     (``keys``, sorted). Annotations are read from the tar's JSON members on first use, images per frame."""
 
-    def __init__(self, dataset: BopWebDataset, path: Path, index: int, keys: list[str] | None = None) -> None:
+    def __init__(self, dataset: BopWebDataset, path: Path | str, index: int, keys: list[str] | None = None,
+                 remote: tuple[int, str] | None = None) -> None:
         self.dataset = dataset
-        self.path = path
+        self.path = path  # a URL (str) when ``remote`` = (size, version stamp) of the tar at the dataset's URL
         self.index = int(index)
         self._keys_hint = sorted(keys) if keys is not None else None
         self._ann: ShardAnnotations | None = None
+        self._remote = remote
+        self._inline: dict[str, bytes] = {}  # small JSON members kept with the index (remote tars)
 
     def __repr__(self) -> str:
         return f"BopTarShard({self.path})"
@@ -129,20 +138,42 @@ class BopTarShard:
                                  f"{self.index} ({len(out)} here, {len(self._keys_hint)} there)")
         return out
 
+    @property
+    def tar_name(self) -> str:
+        return str(self.path).rsplit("/", 1)[-1]
+
+    def _open(self) -> Any:
+        """The tar for seek + read: the local file, or ranged reads of the tar at the URL."""
+        if self._remote is None:
+            return open(self.path, "rb")
+        return self.dataset.remote.open(self.tar_name, self._remote[0])
+
     def _cached_index(self) -> dict[str, tuple[int, int]]:
-        st = self.path.stat()
-        cache = self.dataset.root / TAR_INDEX_DIR / f"{self.path.stem}.json"
-        stamp = {"version": _INDEX_VERSION, "tar_bytes": st.st_size, "tar_mtime_ns": st.st_mtime_ns}
+        cache = self.dataset.root / TAR_INDEX_DIR / f"{Path(self.tar_name).stem}.json"
+        if self._remote is None:
+            st = self.path.stat()
+            stamp = {"version": _INDEX_VERSION, "tar_bytes": st.st_size, "tar_mtime_ns": st.st_mtime_ns}
+        else:
+            stamp = {"version": _INDEX_VERSION, "tar_bytes": self._remote[0], "tar_stamp": self._remote[1]}
         try:
             d = json.loads(cache.read_text())
             if {k: d.get(k) for k in stamp} == stamp:
+                self._inline = {n: t.encode() for n, t in (d.get("inline") or {}).items()}
                 return {n: (int(o), int(s)) for n, o, s in d["members"]}
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             pass
-        idx = tar_member_index(self.path)
+        texts: dict[str, str] = {}
+        if self._remote is None:
+            idx = tar_member_index(self.path)
+        else:
+            with self.dataset.remote.open(self.tar_name, self._remote[0], SCAN_BLOCK) as f:
+                idx, texts = scan_tar(f, str(self.path))
+            self._inline = {n: t.encode() for n, t in texts.items()}
         try:
             cache.parent.mkdir(exist_ok=True)
             body = {**stamp, "members": [[n, o, s] for n, (o, s) in idx.items()]}
+            if texts:
+                body["inline"] = texts
             atomic_write_bytes(cache, json.dumps(body, separators=(",", ":")).encode(), fsync=False)
         except OSError:
             pass  # a read-only folder: the index lives in memory
@@ -166,8 +197,12 @@ class BopTarShard:
     def num_frames(self) -> int:
         return len(self.keys)
 
-    def _read(self, fh: Any, key: str, ext: str) -> bytes:
+    def _read(self, fh: Any, key: str, ext: str, limit: int | None = None) -> bytes:
+        """The member's bytes (its first ``limit`` bytes)."""
         off, size = self.members[key][ext]
+        if f"{key}.{ext}" in self._inline:
+            return self._inline[f"{key}.{ext}"]
+        size = size if limit is None else min(size, int(limit))
         fh.seek(off)
         data = fh.read(size)
         if len(data) != size:
@@ -190,7 +225,7 @@ class BopTarShard:
         cams: list[Any] = []
         gts: list[Any] = []
         infos: list[Any] = []
-        with open(self.path, "rb") as fh:
+        with self._open() as fh:
             for key in self.keys:
                 if self._member(key, ("camera.json",)) is None:
                     raise BopFormatError(f"{self.path}: image {key} has no {key}.camera.json")
@@ -230,8 +265,16 @@ class BopTarShard:
         ext = self._member(key, (*_RGB_EXTS, "depth.png"))
         if ext is None:
             raise BopFormatError(f"{self.path}: image {key} has no rgb or depth member")
-        with open(self.path, "rb") as fh, Image.open(io.BytesIO(self._read(fh, key, ext))) as im:
-            w, h = im.size
+        with self._open() as fh:
+            for limit in ((1 << 12, None) if self._remote is not None else (None,)):  # a URL: the header alone
+                try:
+                    with Image.open(io.BytesIO(self._read(fh, key, ext, limit))) as im:
+                        w, h = im.size
+                    break
+                except Exception as e:  # noqa: BLE001 (Pillow raises many types for bad data)
+                    if limit is None:
+                        raise BopFormatError(f"{self.path}:{key}.{ext}: cannot read the image header: "
+                                             f"{type(e).__name__}: {e}") from e
         return int(h), int(w)
 
     @property
@@ -253,7 +296,12 @@ class BopTarShard:
         want = IMAGE_KEYS if keys is None else tuple(k for k in IMAGE_KEYS if k in keys)
         key = self.key(f)
         out: dict[str, np.ndarray] = {}
-        with open(self.path, "rb") as fh:
+        with self._open() as fh:
+            if hasattr(fh, "prefetch"):  # a tar at a URL: the frame's members in one ranged read
+                have = self.members.get(key, {})
+                exts = [self._member(key, _RGB_EXTS) if "rgb" in want else None,
+                        "depth.png" if "depth" in want else None, "mask_visib.json" if "instance" in want else None]
+                fh.prefetch([have[e] for e in exts if e in have])
             if "rgb" in want:
                 ext = self._member(key, _RGB_EXTS)
                 if ext is None:
@@ -300,18 +348,38 @@ class BopTarShard:
 class BopWebDataset(DatasetAccess):
     """A folder of BOP-webdataset shards with the interface of ``generator.formats.shards.Dataset`` (module
     docstring). ``root``: the folder of ``shard-*.tar`` (``split`` = its name); ``models``: the model folder's name,
-    looked up in ``root`` and then in its parent. ``objects`` as ``bop_read.BopDataset``'s (metres)."""
+    looked up in ``root`` and then in its parent. ``objects`` as ``bop_read.BopDataset``'s (metres).
 
-    def __init__(self, root: str | os.PathLike, *, models: str = "models") -> None:
+    ``root`` may be the URL of a folder of tars (``url``; ``remote``: its ``bop_remote.RemoteTars``): ``root`` is
+    then its local read cache folder (``cache_dir``, default ``$SHAPENET6D_CACHE/<hash>/``), and opening that folder
+    reads the same URL."""
+
+    def __init__(self, root: str | os.PathLike, *, models: str = "models",
+                 cache_dir: str | os.PathLike | None = None) -> None:
+        self.url: str | None = None
+        self.remote: RemoteTars | None = None
+        if is_url(root):
+            from generator.formats.bop_remote import mirror_webdataset
+
+            local = mirror_webdataset(str(root), models=str(models), cache_dir=cache_dir)
+            if local is None or remote_webdataset_url(local) is None:
+                raise BopFormatError(f"{root}: not a folder of BOP-webdataset shards ("
+                                     + ("our dataset: open_dataset" if local is None else "a BOP root with split "
+                                        "folders: open_any(url, split) or the split's URL") + ")")
+            root = local
         self.root = Path(root)
         if not self.root.is_dir():
             raise BopFormatError(f"{self.root}: not a folder of BOP-webdataset shards (does not exist)")
+        url = remote_webdataset_url(self.root)
+        if url is not None:
+            self.url, self.remote = url, RemoteTars(url)
         self.split = self.root.name
         self.models_name = str(models)
         base = next((d for d in (self.root, self.root.parent) if (d / self.models_name / "models_info.json").is_file()),
                     None)
         if base is None:
-            raise BopFormatError(f"{self.root}: no {self.models_name}/models_info.json here or in {self.root.parent}")
+            raise BopFormatError(f"{self.url or self.root}: no {self.models_name}/models_info.json here or in "
+                                 f"{self.root.parent if self.url is None else 'its parent'}")
         self.models_dir = base / self.models_name
         self.key_file = self.root / "key_to_shard.json"
         self.export_record: dict[str, Any] | None = None
@@ -335,7 +403,7 @@ class BopWebDataset(DatasetAccess):
         self._shards: dict[int, BopTarShard] | None = None
 
     def __repr__(self) -> str:
-        return f"BopWebDataset({str(self.root)!r})"
+        return f"BopWebDataset({self.url or str(self.root)!r})"
 
     def object_mesh_path(self, obj_id: int) -> Path:
         return self.models_dir / f"obj_{int(obj_id):06d}.ply"
@@ -356,7 +424,12 @@ class BopWebDataset(DatasetAccess):
                 for k, v in k2s.items():
                     by_tar.setdefault(int(v), []).append(str(k))
             found: dict[int, BopTarShard] = {}
-            for p in sorted(self.root.glob("shard-*.tar")):
+            if self.remote is not None:  # the tars at the URL: one listing
+                for name, (size, stamp) in self.remote.tars().items():
+                    i = int(_TAR.match(name).group(1))
+                    found[i] = BopTarShard(self, f"{self.url}/{name}", i, None if by_tar is None else by_tar.get(i, []),
+                                           remote=(size, stamp))
+            for p in sorted(self.root.glob("shard-*.tar")) if self.remote is None else []:
                 m = _TAR.match(p.name)
                 if m and p.is_file():
                     i = int(m.group(1))
@@ -365,13 +438,29 @@ class BopWebDataset(DatasetAccess):
         return self._shards
 
     def _no_shard(self, index: int, known: list[int]) -> str:
-        return f"{self.root}: no shard-{index:06d}.tar (shards: {known})"
+        return f"{self.url or self.root}: no shard-{index:06d}.tar (shards: {known})"
+
+    def build_index(self, threads: int = 8) -> int:
+        """Scan every tar not yet indexed (cached in ``.tar_index/``), ``threads`` at a time (for tars at a URL:
+        the scans wait on the network); returns how many were scanned. Reading needs no call: a tar is indexed on
+        first use."""
+        todo = [t for t in self.shards() if "members" not in t.__dict__]
+        if len(todo) > 1 and threads > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(min(int(threads), len(todo))) as pool:
+                list(pool.map(lambda t: t.members, todo))
+        for t in todo:
+            t.members  # noqa: B018 (builds, or re-raises a scan's error)
+        return len(todo)
 
     def shard(self, index: int) -> BopTarShard:
         return super().shard(int(index))
 
-    def incomplete(self) -> list[Path]:
-        """Tars being written (``.tmp-*`` of an unfinished export)."""
+    def incomplete(self) -> list[Path | str]:
+        """Tars being written (``.tmp-*`` of an unfinished export; for a URL, their URLs)."""
+        if self.remote is not None:
+            return [f"{self.url}/{n}" for n in sorted(self.remote.entries()) if n.startswith(".tmp-")]
         return sorted(self.root.glob(".tmp-*"))
 
     def _our_ids(self, t: BopTarShard) -> tuple[np.ndarray, np.ndarray]:
