@@ -56,10 +56,15 @@ demo: $(STAMP)
 # Benchmarks print ratios measured side by side in one run (never timed assertions in tests).
 bench: bench-render bench-data bench-io bench-pose bench-train bench-eval
 
-# DEVICE=gpu renders on the first GPU backend Cycles finds (OptiX, CUDA, HIP, Metal, oneAPI), else the CPU.
+# The pipeline without and with prefetching, side by side. DEVICE=gpu renders on the first GPU backend Cycles finds
+# (OptiX, CUDA, HIP, Metal, oneAPI), else the CPU; SAMPLES=1 is a short run on a CPU (minutes); PATH_TRACE: the
+# path-tracing seconds per frame of the GPU the throughput is projected for.
 DEVICE  ?= CPU
+SAMPLES ?= 16
+PATH_TRACE ?= 1.0
 bench-render: $(STAMP)
-	$(BIN)/python -m bench.render --width 640 --height 480 --samples 16 --objects 5 --views 4 --scenes 2 --device $(DEVICE)
+	$(BIN)/python -m bench.render --width 640 --height 480 --samples $(SAMPLES) --objects 5 --views 4 --scenes 2 \
+	  --device $(DEVICE) --assume-path-trace $(PATH_TRACE)
 
 bench-data: $(STAMP)
 	$(BIN)/python -m bench.data
