@@ -242,7 +242,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     from generator.tools.stats import dataset_stats, format_stats
 
-    st = dataset_stats(args.dir, split=args.split)
+    if not 1 <= args.workers <= 256:
+        print(f"error: --workers must be in [1, 256], got {args.workers}", file=sys.stderr)
+        return EXIT_USAGE
+    st = dataset_stats(args.dir, split=args.split, workers=args.workers)
     print(json.dumps(st, indent=1) if args.json else format_stats(st))
     return 0
 
@@ -397,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("stats", help="counts: shards, frames, objects, instances per frame, visible fractions")
     s.add_argument("dir", help="dataset folder or URL")
     s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--workers", type=int, default=1, metavar="K",
+                   help="read the shards in K processes where the dataset index is missing or stale (the same "
+                   "report as one; default 1)")
     s.add_argument("--split", default=None, metavar="NAME", help="BOP dataset folders: the split to count "
                    "(needed when the folder has several, e.g. LineMOD's train and test)")
     s.set_defaults(func=cmd_stats)

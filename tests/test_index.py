@@ -241,3 +241,22 @@ def test_verify_with_workers_reports_the_same(root):
     assert one.problems and one.shards_ok == [0, 2]
     assert (one.shards_ok, one.problems, one.frames_checked, one.incomplete, one.missing) == \
         (two.shards_ok, two.problems, two.frames_checked, two.incomplete, two.missing)
+
+
+def test_stats_with_workers_builds_the_same_index_and_report(root, capsys):
+    """stats --workers K (one rule with verify and export-bop): where the index is missing, the shards are read in
+    K processes; the index's columns and the report are those of one process."""
+    from generator.cli import main as cli_main
+
+    assert cli_main(["stats", "--data", str(root), "--json"]) == 0
+    one = json.loads(capsys.readouterr().out)
+    first = {k: v.copy() for k, v in np.load(root / INDEX_FILE).items()}
+    (root / INDEX_FILE).unlink()
+    assert cli_main(["stats", "--data", str(root), "--json", "--workers", "2"]) == 0
+    two = json.loads(capsys.readouterr().out)
+    assert two == one
+    again = dict(np.load(root / INDEX_FILE).items())
+    for k in first:
+        if not k.endswith("mtime_ns"):
+            np.testing.assert_array_equal(again[k], first[k], err_msg=k)
+    assert cli_main(["stats", "--data", str(root), "--workers", "0"]) == 2

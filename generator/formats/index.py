@@ -228,16 +228,43 @@ def _remember(ds: Any, root: str | Path, groups: tuple[dict[str, Any], ...], col
         pass
 
 
-def build_index(ds: Any, old: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    """The index columns of ``ds`` (a local ``Dataset``), reusing the rows of ``old`` for unchanged shards."""
+def _rows_chunk(root: str, indices: list[int]) -> list[dict[str, np.ndarray]]:
+    """A worker's share of ``build_index(workers=K)``: the rows of these shards of the dataset at ``root`` (a
+    folder, or the read cache of a URL, which opens that URL again)."""
+    from generator.formats.shards import Dataset
+
+    ds = Dataset(root)
+    shards = _complete_shards(Path(root))
+    out = []
+    for i in indices:
+        s = ds.shard(i)
+        out.append(_shard_rows(s, shards.get(i) or (os.stat(s.path / MANIFEST_FILE), None)))
+    return out
+
+
+def build_index(ds: Any, old: dict[str, np.ndarray] | None = None, workers: int = 1) -> dict[str, np.ndarray]:
+    """The index columns of ``ds`` (a local ``Dataset``, or one read by URL), reusing the rows of ``old`` for
+    unchanged shards; the others are read in ``workers`` processes (contiguous chunks, joined in shard order: the
+    same columns as one process gives)."""
     root = Path(ds.root)
     shards = _complete_shards(root)
     keep = _split(old) if old is not None else {}
     fresh = _fresh(old, shards) if old is not None else set()
-    parts = []
-    for s in ds.shards():
-        st = shards.get(s.index) or (os.stat(s.path / MANIFEST_FILE), None)
-        parts.append(keep[s.index] if s.index in fresh else _shard_rows(s, st))
+    listed = ds.shards()
+    todo = [s for s in listed if s.index not in fresh]
+    parts = [keep[s.index] for s in listed if s.index in fresh]
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        size = max(1, min(256, len(todo) // (workers * 4)))
+        chunks = [[s.index for s in todo[i:i + size]] for i in range(0, len(todo), size)]
+        with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=mp.get_context("spawn")) as pool:
+            for res in pool.map(_rows_chunk, [os.fspath(root)] * len(chunks), chunks):
+                parts += res
+    else:
+        for s in todo:
+            parts.append(_shard_rows(s, shards.get(s.index) or (os.stat(s.path / MANIFEST_FILE), None)))
     return _join(parts)
 
 
@@ -313,21 +340,21 @@ def write_index(ds: Any, cols: dict[str, np.ndarray] | None = None) -> dict[str,
     return cols
 
 
-def ensure_index(ds: Any) -> dict[str, np.ndarray]:
-    """The index columns of ``ds``: loaded when fresh, else brought up to date and written back (kept in memory
-    only where the folder is not writable)."""
+def ensure_index(ds: Any, workers: int = 1) -> dict[str, np.ndarray]:
+    """The index columns of ``ds``: loaded when fresh, else brought up to date (the changed shards read in
+    ``workers`` processes) and written back (kept in memory only where the folder is not writable)."""
     root = Path(ds.root)
     if getattr(ds, "store", None) is not None:  # a URL: its uploaded index when fresh, else built in memory
         cols = load_remote_index(ds)
         if cols is None:
             ds.refresh()
-            cols = build_index(ds)
+            cols = build_index(ds, workers=workers)
             _remember(ds, ds.store.url, GROUPS, cols)
     else:
         cols = load_index(root, ds)
     if cols is None:
         ds.refresh()  # the shards as they are now
-        cols = build_index(ds, _read(root, ds))
+        cols = build_index(ds, _read(root, ds), workers=workers)
         try:
             write_index(ds, cols)
         except OSError:

@@ -18,9 +18,10 @@ from generator.formats.shards import open_dataset
 __all__ = ["bop_stats", "dataset_stats", "format_stats"]
 
 
-def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
+def dataset_stats(root: str | Path, split: str | None = None, workers: int = 1) -> dict[str, Any]:
     """The counts of our dataset (a folder or a URL) or of one split of a BOP dataset folder (``split``: needed when
-    it has several; ``bop_stats``)."""
+    it has several; ``bop_stats``). ``workers``: processes reading the shards' annotations where the dataset index
+    is missing or stale (the same report as one)."""
     from generator.tools.verify_bop import bop_target
 
     bop = bop_target(root, split)  # --split for anything else than a BOP folder: a UsageError
@@ -30,7 +31,7 @@ def dataset_stats(root: str | Path, split: str | None = None) -> dict[str, Any]:
     shards = ds.shards()
     # From the dataset index (generator.formats.index; for a URL the uploaded one when fresh, else built from the
     # shards' annotations in memory): no annotations.npz opened where it is fresh.
-    c = ensure_index(ds)
+    c = ensure_index(ds, workers=workers)
     t = {"obj_id": c["obj_id"], "visib_fract": c["visib_fract"]}
     n_frames = len(c["frame"])
     scenes = set(zip(c["frame_shard"].tolist(), c["scene_id"].tolist(), strict=True))
