@@ -362,3 +362,18 @@ def test_trainer_fit_on_webdataset(tmp_path, capsys):
     split = json.loads((tmp_path / "run" / "split.json").read_text())
     assert split["val_images"]["fraction"] == 0.25  # BOP data: validation on a held-out quarter of the images
     assert (tmp_path / "run" / "last.pt").exists()
+
+
+def test_stats_preview_and_verify_read_webdataset_shards(src, out, tmp_path, capsys):
+    """Every read tool takes the webdataset split: stats counts what the source holds, preview --poses draws the
+    models under their poses (a PNG), verify checks the tars."""
+    assert cli_main(["stats", "--data", str(out), "--split", WEB, "--json"]) == EXIT_OK
+    st = json.loads(capsys.readouterr().out)
+    assert st["frames"] == open_dataset(src).num_frames == 8
+    png = tmp_path / "preview.png"
+    assert cli_main(["preview", "--data", str(out), "--split", WEB, "--poses", "--image", str(png)]) == EXIT_OK
+    capsys.readouterr()
+    im = np.asarray(Image.open(png))
+    assert im.ndim == 3 and im.shape[0] > 4 * 48 and im.std() > 10
+    assert cli_main(["verify", "--data", str(out), "--split", WEB, "--quiet"]) == EXIT_OK
+    assert "3 of 3 tar(s) OK, 0 problem(s)" in capsys.readouterr().out
