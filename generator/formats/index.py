@@ -228,12 +228,11 @@ def _remember(ds: Any, root: str | Path, groups: tuple[dict[str, Any], ...], col
         pass
 
 
-def _rows_chunk(root: str, indices: list[int]) -> list[dict[str, np.ndarray]]:
-    """A worker's share of ``build_index(workers=K)``: the rows of these shards of the dataset at ``root`` (a
-    folder, or the read cache of a URL, which opens that URL again)."""
-    from generator.formats.shards import Dataset
-
-    ds = Dataset(root)
+def _rows_chunk(opener: Any, root: str, indices: list[int]) -> list[dict[str, np.ndarray]]:
+    """A worker's share of ``build_index(workers=K)``: the rows of these shards of the dataset ``opener(root)``
+    opens (the reader's own class, handed over by ``build_index``: a folder, or the read cache of a URL, which opens
+    that URL again)."""
+    ds = opener(root)
     shards = _complete_shards(Path(root))
     out = []
     for i in indices:
@@ -260,7 +259,7 @@ def build_index(ds: Any, old: dict[str, np.ndarray] | None = None, workers: int 
         size = max(1, min(256, len(todo) // (workers * 4)))
         chunks = [[s.index for s in todo[i:i + size]] for i in range(0, len(todo), size)]
         with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=mp.get_context("spawn")) as pool:
-            for res in pool.map(_rows_chunk, [os.fspath(root)] * len(chunks), chunks):
+            for res in pool.map(_rows_chunk, [type(ds)] * len(chunks), [os.fspath(root)] * len(chunks), chunks):
                 parts += res
     else:
         for s in todo:
