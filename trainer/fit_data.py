@@ -160,14 +160,14 @@ def open_datasets(root: Path, cfg: TrainerConfig,
     """Training and held-out episode datasets, with errors that say what is wrong with the folder or the split.
     ``data_split``: for a BOP folder, the split both read (``resolve_data_split``)."""
     from generator.shards import ShardFormatError
-    from trainer.data.bop import open_any
+    from trainer.data.episodes import open_shared
 
     hint = (f"render one with `make render OUT={root}` or `python -m generator render --out {root} --shards 2`, "
             "download a BOP dataset (docs/bop.md: LineMOD / YCB-V), or pass --data DIR")
     if not root.exists():
         raise FitInputError(f"dataset folder {root} does not exist: {hint}")
     try:
-        ds = open_any(root, data_split)
+        ds = open_shared(root, data_split)  # the Dataset the episode builders below use too
         objects = sorted(ds.objects)
         shards = list(ds.shards())
         if getattr(ds, "remote", None) is not None:  # BOP-webdataset tars at a URL: their header scans in parallel

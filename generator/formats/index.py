@@ -208,22 +208,44 @@ def load_index(root: str | Path, ds: Any, groups: tuple[dict[str, Any], ...] = G
     """The index of ``ds`` (an open local ``Dataset`` of ``root``) when it is fresh, else None (missing, truncated,
     corrupt, another config's, or a shard added, removed or rewritten since it was written). A fresh result is kept
     on ``ds`` (``_fresh_index``) until ``ds.refresh()``: one freshness check per open dataset, not one per use."""
+    try:
+        st = os.stat(Path(root) / INDEX_FILE)
+    except OSError:
+        return None
+    stamp = (os.fspath(root), st.st_size, st.st_mtime_ns, st.st_ino)
+    got = _memo(ds, stamp, groups)
+    if got is not None:
+        return got
     memo = getattr(ds, "_fresh_index", None)
-    if memo is not None and memo[0] == os.fspath(root) and (groups == () or memo[1] == len(groups)):
-        return memo[2]
-    cols = _read(Path(root), ds, groups)
-    if cols is None:
-        return None
-    shards = _complete_shards(Path(root))
-    if len(shards) != len(cols["shard_index"]) or _fresh(cols, shards) != set(shards):
-        return None
-    _remember(ds, root, groups, cols)
+    if memo is not None and memo[0] == stamp:  # found fresh before, the file unchanged: other columns of it
+        cols = _read(Path(root), ds, groups)
+    else:
+        cols = _read(Path(root), ds, groups)
+        if cols is None:
+            return None
+        shards = _complete_shards(Path(root))
+        if len(shards) != len(cols["shard_index"]) or _fresh(cols, shards) != set(shards):
+            return None
+    if cols is not None:
+        _remember(ds, stamp, groups, cols)
     return cols
 
 
-def _remember(ds: Any, root: str | Path, groups: tuple[dict[str, Any], ...], cols: dict[str, np.ndarray]) -> None:
+def _memo(ds: Any, stamp: Any, groups: tuple[dict[str, Any], ...]) -> dict[str, np.ndarray] | None:
+    """The columns ``ds`` keeps of an index it found fresh (``stamp``: where, and which file), for ``groups``
+    (the full columns serve any ``groups``)."""
+    memo = getattr(ds, "_fresh_index", None)
+    if memo is None or memo[0] != stamp:
+        return None
+    return memo[1].get(len(groups)) or memo[1].get(len(GROUPS))
+
+
+def _remember(ds: Any, stamp: Any, groups: tuple[dict[str, Any], ...], cols: dict[str, np.ndarray]) -> None:
+    memo = getattr(ds, "_fresh_index", None)
+    kept = memo[1] if memo is not None and memo[0] == stamp else {}
+    kept[len(groups)] = cols
     try:
-        ds._fresh_index = (os.fspath(root), len(groups), cols)
+        ds._fresh_index = (stamp, kept)
     except AttributeError:  # an object without attributes of its own: nothing kept
         pass
 
@@ -287,9 +309,9 @@ def load_remote_index(ds: Any, manifests: dict[str, int] | None = None,
     it was built from (the same names, sizes and listing stamps -- S3's ETag, else a modification time; ``manifests``
     is ``store.complete_shards()[0]``, listed when not given). Else None."""
     store = ds.store
-    memo = getattr(ds, "_fresh_index", None)
-    if memo is not None and memo[0] == store.url and (groups == () or memo[1] == len(groups)):
-        return memo[2]
+    got = _memo(ds, store.url, groups)
+    if got is not None:
+        return got
     if manifests is None:
         manifests = store.complete_shards()[0]
     size = store.size(INDEX_FILE)

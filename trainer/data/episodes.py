@@ -30,16 +30,39 @@ from trainer.data.support import CroppedView, SupportView, make_support_view, se
 from trainer.data.views import CropBox, EpisodeError, ViewCrop, crop_view, relaxed_box, sample_points
 from trainer.geometry.correspondence import correspondence_radius, mutual_nearest_matches_views
 
-__all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView"]
+__all__ = ["EpisodeBuilder", "EpisodeNp", "InstanceIndex", "QueryView", "open_shared"]
 
 IMAGE_KEYS = ("rgb", "depth", "instance", "uv", "normal", "depth_sensor")
 
 
-def _open(root: Path, split: str | None = None) -> Dataset:
-    """Our shards, or one split of a BOP dataset folder behind the same interface (``trainer.data.bop.open_any``)."""
+def open_shared(root: Path, split: str | None = None) -> Dataset:
+    """Our shards, or one split of a BOP dataset folder behind the same interface (``trainer.data.bop.open_any``).
+    Our dataset folders are opened once per process while ``dataset.json``, ``shards/`` and ``index.npz`` keep their
+    ``stat`` (the training and validation builders share one ``Dataset``: its shard list and its index, checked for
+    freshness once); anything else is opened each time."""
     from trainer.data.bop import open_any
 
-    return open_any(root, split)
+    key = _open_key(root, split)
+    if key is not None and key in _OPEN:
+        return _OPEN[key]
+    ds = open_any(root, split)
+    if key is not None and isinstance(ds, Dataset):
+        _OPEN.clear()  # one dataset state at a time
+        _OPEN[key] = ds
+    return ds
+
+
+def _open_key(root: Path, split: str | None) -> tuple[Any, ...] | None:
+    import os
+
+    try:
+        sts = [os.stat(Path(root) / n) for n in ("dataset.json", "shards", "index.npz")]
+    except OSError:  # no dataset.json (a BOP folder, a URL's cache is a folder too: it has one), no index yet
+        return None
+    return (os.path.abspath(root), split, *((st.st_size, st.st_mtime_ns, st.st_ino) for st in sts))
+
+
+_OPEN: dict[tuple[Any, ...], Dataset] = {}
 
 
 _INDEX_CACHE: dict[tuple[str, bytes], dict[str, np.ndarray]] = {}  # InstanceIndex.from_dataset's
@@ -191,7 +214,7 @@ class EpisodeBuilder:
         self.num_textures = int(num_textures)
         self.cache_frames = None if cache_frames is None else int(cache_frames)
         self.cache_bytes = int(cfg.frame_cache_mb * 2**20)
-        ds = _open(self.root, split)
+        ds = open_shared(self.root, split)
         self.split = getattr(ds, "split", None)  # the split actually read (a BOP folder's only one), None for shards
         if images is not None and images[0] not in ("train", "val"):
             raise ValueError(f"EpisodeBuilder: images must be ('train' | 'val', ValImages), got {images!r}")
@@ -278,7 +301,7 @@ class EpisodeBuilder:
     @property
     def dataset(self) -> Dataset:
         if self._ds is None:
-            self._ds = _open(self.root, self.split)
+            self._ds = open_shared(self.root, self.split)
         return self._ds
 
     def read_images(self, shard: int, frame: int) -> dict[str, np.ndarray]:
