@@ -6,7 +6,6 @@ cache folder reads the URL itself, a changed tar is scanned again; one moto-S3 r
 from __future__ import annotations
 
 import json
-import os
 import secrets
 
 import fsspec
@@ -18,7 +17,7 @@ from generator.shards import BopFormatError, BopWebDataset, ShardFormatError, lo
 from generator.testing import make_fake_dataset
 
 WEB = "train_pbr_web"
-BUCKET = "shapenet6d-wds-test"
+BUCKET = "shapenet6d-test"  # made by the s3 fixture (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
@@ -140,37 +139,6 @@ def test_url_errors_are_one_line(reads):
         fs.pipe_file("/wds-bad/models/models_info.json", b"{}")
         fs.pipe_file("/wds-bad/train_pbr_web/shard-000000.tar", b"not a tar" * 300)
         open_any("memory://wds-bad", WEB).shard(0).num_frames  # noqa: B018
-
-
-@pytest.fixture(scope="module")
-def s3():
-    """A moto S3 server on a free loopback port (as tests/test_remote.py's), dummy credentials."""
-    try:
-        import s3fs  # noqa: F401
-        from moto.server import ThreadedMotoServer
-    except ImportError as e:
-        pytest.skip(f"the S3 tests need moto[server] and s3fs (pip install -e '.[dev]'): {e}")
-    import logging
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    port = server._server.server_address[1]
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    fs = fsspec.filesystem("s3", skip_instance_cache=True)
-    fs.mkdir(BUCKET)
-    try:
-        yield fs
-    finally:
-        server.stop()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def test_s3_url_equals_local_reader(s3, export, tmp_path, monkeypatch):

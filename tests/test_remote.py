@@ -5,7 +5,6 @@ remote one): ``open_dataset("s3://...")`` with a read cache, ``verify`` / ``stat
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -16,41 +15,7 @@ from generator.cli import main as cli_main
 from generator.shards import open_dataset
 from generator.testing import make_fake_dataset
 
-BUCKET = "shapenet6d-test"
-
-
-@pytest.fixture(scope="module")
-def s3():
-    """A moto S3 server on a free loopback port, dummy credentials in the environment; yields the fsspec file
-    system. Skipped, saying why, only when moto's server or s3fs cannot be imported."""
-    try:
-        import s3fs  # noqa: F401
-        from moto.server import ThreadedMotoServer
-    except ImportError as e:
-        pytest.skip(f"the S3 tests need moto[server] and s3fs (pip install -e '.[dev]'): {e}")
-    import logging
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    port = server._server.server_address[1]
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    import fsspec
-
-    fs = fsspec.filesystem("s3", skip_instance_cache=True)
-    fs.mkdir(BUCKET)
-    try:
-        yield fs
-    finally:
-        server.stop()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+BUCKET = "shapenet6d-test"  # made by the s3 fixture (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
