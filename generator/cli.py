@@ -470,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from generator.config import ConfigError
-    from generator.errors import UsageError, UserError
+    from generator.errors import UsageError, UserError, stdout_closed
     from generator.formats.shards import ShardFormatError
 
     parser = build_parser()
@@ -492,6 +492,8 @@ def main(argv: list[str] | None = None) -> int:
     except TimeoutError as e:  # a deadline of the project's own (generator.run.deadlines, a lock)
         print(error_line(e), file=sys.stderr)
         return EXIT_DEADLINE
+    except BrokenPipeError:  # `... | head`: the reader has what it wanted
+        return stdout_closed()
     except OSError as e:  # a path the user named that cannot be read or written
         where = f"{e.filename}: " if getattr(e, "filename", None) else ""
         print(f"error: {where}{e.strerror or e}", file=sys.stderr)

@@ -61,3 +61,19 @@ def error_line(e: BaseException) -> str:
     """``error: <message>``: an exception's text (its type when it has none), as both CLIs print it."""
     text = str(e).strip() or type(e).__name__
     return f"error: {text}"
+
+
+def stdout_closed() -> int:
+    """What both command lines do when the reader of their standard output went away (``... | head``): stop
+    writing, quietly (standard output pointed at ``/dev/null``, so that the interpreter's last flush cannot fail
+    again), and exit ``EXIT_OK``: the command did what it was asked until nobody read it."""
+    import os
+    import sys
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no real stdout (captured in tests): nothing to redirect
+        pass
+    return EXIT_OK

@@ -410,3 +410,14 @@ def test_a_worker_whose_parent_is_killed_stops_and_releases_its_claim(tmp_path):
     assert time.monotonic() - t0 < 10  # one scene, not the remaining ~9 s of the shard
     assert not ShardClaim.is_held(out, 0) and ShardClaim.current(out, 0)[1].get("released") is True
     assert not (out / "shards" / "shard-000000").exists()  # nothing half-published
+
+
+@pytest.mark.parametrize("tool", ["generator", "trainer"])
+def test_a_reader_that_goes_away_is_no_error(ds, tool):
+    """`python -m generator stats DS | head -1`: the pipe's reader is gone before the report is written; the
+    command stops quietly with exit 0 (no `error: Broken pipe`, no traceback)."""
+    argv = ["stats", "--data", str(ds), "--json"] if tool == "generator" else ["config", "show"]
+    p = subprocess.Popen([sys.executable, "-m", tool, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # no reader: every write to the pipe fails with EPIPE
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == EXIT_OK and err == "", err

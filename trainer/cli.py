@@ -193,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `... | head`: the reader has what it wanted
+        from generator.errors import stdout_closed
+
+        return stdout_closed()
     except Exception as e:
         code = exit_status(e)
         if code is None:
