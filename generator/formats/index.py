@@ -275,14 +275,12 @@ def build_index(ds: Any, old: dict[str, np.ndarray] | None = None, workers: int 
     todo = [s for s in listed if s.index not in fresh]
     parts = [keep[s.index] for s in listed if s.index in fresh]
     if workers > 1 and len(todo) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from functools import partial
 
-        size = max(1, min(256, len(todo) // (workers * 4)))
-        chunks = [[s.index for s in todo[i:i + size]] for i in range(0, len(todo), size)]
-        with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=mp.get_context("spawn")) as pool:
-            for res in pool.map(_rows_chunk, [type(ds)] * len(chunks), [os.fspath(root)] * len(chunks), chunks):
-                parts += res
+        from generator.formats.chunks import map_chunks
+
+        parts += map_chunks(partial(_rows_chunk, type(ds), os.fspath(root)), [s.index for s in todo], workers,
+                            max_chunk=256)
     else:
         for s in todo:
             parts.append(_shard_rows(s, shards.get(s.index) or (os.stat(s.path / MANIFEST_FILE), None)))

@@ -294,21 +294,16 @@ def _verify_chunk(root: Path, paths: list[Path], deep: bool) -> list[tuple[list[
 
 
 def _verify_parallel(root: Path, dirs: list[Path], deep: bool, report: VerifyReport, workers: int, bar) -> None:
-    """The shards in ``workers`` processes, in contiguous chunks; merged in shard order, so the report is the one
-    a single process gives."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    """The shards in ``workers`` processes (``generator.formats.chunks.map_chunks``): the report a single process
+    gives."""
+    from functools import partial
 
-    size = max(1, min(64, len(dirs) // (workers * 4)))
-    chunks = [dirs[i:i + size] for i in range(0, len(dirs), size)]
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        for chunk, res in zip(chunks, pool.map(_verify_chunk, [root] * len(chunks), chunks, [deep] * len(chunks)),
-                              strict=True):
-            for ok, problems, frames in res:
-                report.shards_ok += ok
-                report.problems += problems
-                report.frames_checked += frames
-            bar.update(len(chunk))
+    from generator.formats.chunks import map_chunks
+
+    for ok, problems, frames in map_chunks(partial(_verify_chunk, root, deep=deep), dirs, workers, bar=bar):
+        report.shards_ok += ok
+        report.problems += problems
+        report.frames_checked += frames
     bar.close()
 
 

@@ -313,15 +313,11 @@ def verify_bop(root: str | os.PathLike, *, split: str | None = None, deep: bool 
     bar = tqdm(total=len(scenes), desc="verify", unit="scene", disable=not progress)
     results: list[tuple[bool, list[str], int]] = []
     if workers > 1 and len(scenes) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from functools import partial
 
-        n = max(1, min(64, len(scenes) // (workers * 4)))
-        chunks = [scenes[i:i + n] for i in range(0, len(scenes), n)]
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for chunk, res in zip(chunks, pool.map(check_chunk, [ctx] * len(chunks), chunks), strict=True):
-                results += res
-                bar.update(len(chunk))
+        from generator.formats.chunks import map_chunks
+
+        results = map_chunks(partial(check_chunk, ctx), scenes, workers, bar=bar)
     else:
         for d in scenes:
             results.append(check_scene(ctx, d))

@@ -381,15 +381,11 @@ def verify_web_split(split_dir: Path, ctx: TarContext, *, record: dict[str, Any]
     bar = tqdm(total=len(tars), desc=f"verify {name}", unit="tar", disable=not progress)
     results: list[TarResult] = []
     if workers > 1 and len(tars) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from functools import partial
 
-        n = max(1, min(16, len(tars) // (workers * 4)))
-        chunks = [tars[i:i + n] for i in range(0, len(tars), n)]
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for chunk, res in zip(chunks, pool.map(_check_chunk, [ctx] * len(chunks), chunks), strict=True):
-                results += res
-                bar.update(len(chunk))
+        from generator.formats.chunks import map_chunks
+
+        results = map_chunks(partial(_check_chunk, ctx), tars, workers, max_chunk=16, bar=bar)
     else:
         for p in tars:
             results.append(check_tar(ctx, p))
